@@ -1,0 +1,117 @@
+"""Single-env throughput of CoTransport-v0 next to Pendulum-v1, measured in the same run.
+
+    python -m benchmarks.single_env [--seconds 1.0] [--repeats 5]
+
+Both envs are created with ``gymnasium.make`` (so both carry the same wrappers) and stepped
+with a fixed action, resetting at episode ends. Measurements are interleaved and the median
+of the repeats is reported, since this machine is noisy; the ratio is the number to quote.
+A second table splits CoTransport-v0's step into its parts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import gymnasium as gym
+import numpy as np
+
+import cotransport_env  # noqa: F401  (registers CoTransport-v0)
+from cotransport_env.gym_env import validate_action
+
+
+def steps_per_second(env, action, seconds: float) -> float:
+    env.reset(seed=0)
+    n, t0 = 0, time.perf_counter()
+    deadline = t0 + seconds
+    while True:
+        for _ in range(200):
+            _, _, term, trunc, _ = env.step(action)
+            if term or trunc:
+                env.reset()
+        n += 200
+        now = time.perf_counter()
+        if now >= deadline:
+            return n / (now - t0)
+
+
+def per_call_us(fn, seconds: float) -> float:
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        for _ in range(200):
+            fn()
+        n += 200
+    return (time.perf_counter() - t0) / n * 1e6
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=1.0, help="per measurement")
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args(argv)
+
+    pend = gym.make("Pendulum-v1")
+    ours = gym.make("CoTransport-v0")
+    # A steady controller-like action that keeps the object in contact (no early ends).
+    act = np.zeros(ours.action_space.shape, dtype=np.float32)
+    pend_act = np.zeros(pend.action_space.shape, dtype=np.float32)
+    rates = {"Pendulum-v1": [], "CoTransport-v0": []}
+    for _ in range(args.repeats):
+        rates["Pendulum-v1"].append(steps_per_second(pend, pend_act, args.seconds))
+        rates["CoTransport-v0"].append(steps_per_second(ours, act, args.seconds))
+    ratios = [o / p for o, p in zip(rates["CoTransport-v0"], rates["Pendulum-v1"], strict=True)]
+
+    print("| env (gymnasium.make, default config) | steps/s (median) | us/step |")
+    print("|---|---:|---:|")
+    for name, r in rates.items():
+        med = statistics.median(r)
+        print(f"| {name} | {med:,.0f} | {1e6 / med:.1f} |")
+    print(f"\nCoTransport-v0 / Pendulum-v1 = {statistics.median(ratios):.3f} (median of ratios)\n")
+
+    env = ours.unwrapped
+    env.reset(seed=0)
+    sim = env.sim
+    cfg = env.config
+    rv = np.zeros((1, cfg.n_robots, cfg.dim))
+    from cotransport_env.dynamics import step_zoh
+
+    def physics():
+        step_zoh(
+            sim.robot_pos, sim.object_pos, sim.object_vel, rv, cfg.control_dt,
+            cfg.n_substeps, cfg.contact_radius, cfg.contact_gain,
+        )  # fmt: skip
+
+    def full_step():
+        _, _, term, trunc, _ = ours.step(act)
+        if term or trunc:
+            ours.reset()
+
+    ours.reset(seed=0)
+    s = args.seconds / 2
+    parts = [
+        ("gymnasium.make(...).step, total", per_call_us(full_step, s)),
+        ("  unwrapped env.step", per_call_us(lambda: _unwrapped_step(env, act), s)),
+        ("    TransportSim.step", per_call_us(lambda: sim.step(rv), s)),
+        (f"      dynamics.step_zoh ({cfg.n_substeps} RK4 substeps)", per_call_us(physics, s)),
+        (
+            "      command.evaluate",
+            per_call_us(lambda: sim.command.evaluate(sim.time, sim.command_params, cfg.dim), s),
+        ),
+        ("    TransportSim.observation", per_call_us(sim.observation, s)),
+        ("    validate_action", per_call_us(lambda: validate_action(act, act.shape), s)),
+    ]
+    print("| part of one CoTransport-v0 step | us |")
+    print("|---|---:|")
+    for name, us in parts:
+        print(f"| {name} | {us:.1f} |")
+
+
+def _unwrapped_step(env, act):
+    _, _, term, trunc, _ = env.step(act)
+    if term or trunc:
+        env.reset()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,348 @@
+"""Velocity-command signals ``v_c(t)`` with analytic ``dv_c`` and ``ddv_c``, batched.
+
+Every signal satisfies the paper's Assumption 1: smooth, with ``|v_c| <= speed_bound``,
+``|dv_c| <= accel_bound`` and ``|ddv_c| <= jerk_bound`` for all ``t >= 0``
+(:meth:`VelocityCommand.bounds`). A signal is a *family*: :meth:`VelocityCommand.sample`
+draws one member's parameters (a flat float vector) from the environment's RNG at reset, and
+:meth:`VelocityCommand.evaluate` evaluates a batch of members, one parameter row per
+environment. Deterministic signals (``"paper"``) have zero parameters.
+
+To use your own signal, subclass :class:`VelocityCommand` and pass an instance as
+``command=`` to the environment. ``evaluate`` must be vectorised over the batch axis.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "COMMANDS",
+    "CircleCommand",
+    "CommandBounds",
+    "ConstantCommand",
+    "LissajousCommand",
+    "PaperCommand",
+    "RandomSmoothCommand",
+    "VelocityCommand",
+    "make_command",
+]
+
+
+@dataclass(frozen=True)
+class CommandBounds:
+    """Assumption 1's constants: bounds on ``|v_c|``, ``|dv_c|`` and ``|ddv_c|``."""
+
+    speed: float
+    accel: float
+    jerk: float
+
+
+def _check_range(name: str, value, low_ok: float = 0.0) -> tuple[float, float]:
+    """Accept a positive number or a ``(low, high)`` pair with ``0 < low <= high``."""
+    if np.isscalar(value):
+        lo = hi = float(value)
+    else:
+        pair = tuple(value)
+        if len(pair) != 2:
+            raise ValueError(f"{name} must be a number or a (low, high) pair, got {value!r}")
+        lo, hi = float(pair[0]), float(pair[1])
+    if not (np.isfinite(lo) and np.isfinite(hi) and low_ok < lo <= hi):
+        raise ValueError(f"{name} must satisfy {low_ok} < low <= high < inf, got {value!r}")
+    return lo, hi
+
+
+def _random_unit(rng: np.random.Generator, dim: int) -> np.ndarray:
+    while True:
+        u = rng.normal(size=dim)
+        n = np.linalg.norm(u)
+        if n > 1e-6:
+            return u / n
+
+
+def _random_orthonormal_pair(rng: np.random.Generator, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two orthonormal vectors spanning a random plane (for dim 1, ``u=[1], w=[0]``)."""
+    if dim == 1:
+        return np.array([1.0]), np.array([0.0])
+    u = _random_unit(rng, dim)
+    while True:
+        w = rng.normal(size=dim)
+        w -= (w @ u) * u
+        n = np.linalg.norm(w)
+        if n > 1e-6:
+            return u, w / n
+
+
+class VelocityCommand(abc.ABC):
+    """A family of smooth velocity commands, evaluated in batch.
+
+    Subclasses implement :meth:`param_size`, :meth:`sample`, :meth:`evaluate` and
+    :meth:`bounds`. ``evaluate(t, params, dim)`` takes ``t`` of shape ``(B,)`` and
+    ``params`` of shape ``(B, param_size(dim))`` and returns ``(v_c, dv_c, ddv_c)``,
+    each ``(B, dim)``.
+    """
+
+    name: str = "custom"
+
+    @abc.abstractmethod
+    def param_size(self, dim: int) -> int:
+        """Length of one member's parameter vector."""
+
+    @abc.abstractmethod
+    def sample(self, rng: np.random.Generator, dim: int) -> np.ndarray:
+        """Draw one member's parameters (shape ``(param_size(dim),)``) from ``rng``."""
+
+    @abc.abstractmethod
+    def evaluate(
+        self, t: np.ndarray, params: np.ndarray, dim: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return ``(v_c, dv_c, ddv_c)`` at times ``t`` for parameter rows ``params``."""
+
+    @abc.abstractmethod
+    def bounds(self) -> CommandBounds:
+        """Assumption 1's bounds, valid for every member of the family and every dim."""
+
+    def __repr__(self) -> str:
+        fields = ", ".join(f"{k}={v!r}" for k, v in vars(self).items() if not k.startswith("_"))
+        return f"{type(self).__name__}({fields})"
+
+    def __eq__(self, other) -> bool:
+        return type(self) is type(other) and vars(self) == vars(other)
+
+    def __hash__(self) -> int:
+        return hash((type(self), tuple(sorted(vars(self).items()))))
+
+
+class PaperCommand(VelocityCommand):
+    """The paper's Section V command ``v_c(t) = -speed [cos(w t), sin(w t)]``, ``w = pi/10``.
+
+    dim 3: the same circle in the plane tilted by 45 degrees about the x axis,
+    ``-speed [cos wt, sin wt cos(pi/4), sin wt sin(pi/4)]`` (still ``|v_c| = speed``).
+    dim 1: its first component, ``-speed cos(wt)``.
+    """
+
+    name = "paper"
+
+    def __init__(self, speed: float = 1.0, angular_frequency: float = np.pi / 10):
+        self.speed = _check_range("speed", speed)[0]
+        self.angular_frequency = _check_range("angular_frequency", angular_frequency)[0]
+
+    def param_size(self, dim: int) -> int:
+        return 0
+
+    def sample(self, rng: np.random.Generator, dim: int) -> np.ndarray:
+        return np.empty(0)
+
+    def evaluate(self, t, params, dim):
+        w, s = self.angular_frequency, self.speed
+        wt = w * np.asarray(t, dtype=float)
+        c, sn = np.cos(wt), np.sin(wt)
+        if dim == 1:
+            basis = np.array([[1.0], [0.0]])
+        elif dim == 2:
+            basis = np.eye(2)
+        else:
+            h = np.sqrt(0.5)
+            basis = np.array([[1.0, 0.0, 0.0], [0.0, h, h]])
+        cs = np.stack([c, sn], axis=-1)
+        dcs = np.stack([-sn, c], axis=-1)
+        v = -s * cs @ basis
+        dv = -s * w * dcs @ basis
+        return v, dv, -(w * w) * v
+
+    def bounds(self) -> CommandBounds:
+        w, s = self.angular_frequency, self.speed
+        return CommandBounds(s, s * w, s * w * w)
+
+
+class ConstantCommand(VelocityCommand):
+    """A constant velocity: random direction, magnitude uniform in ``speed``.
+
+    Pass ``velocity=[...]`` to fix it instead (its length must match ``dim``).
+    """
+
+    name = "constant"
+
+    def __init__(self, speed=(0.5, 1.0), velocity=None):
+        self.speed = _check_range("speed", speed)
+        if velocity is not None:
+            vel = np.asarray(velocity, dtype=float)
+            if vel.ndim != 1 or not np.all(np.isfinite(vel)):
+                raise ValueError(f"velocity must be a finite 1-D vector, got {velocity!r}")
+            velocity = tuple(float(x) for x in vel)
+        self.velocity = velocity
+
+    def param_size(self, dim: int) -> int:
+        return dim
+
+    def sample(self, rng, dim):
+        if self.velocity is not None:
+            if len(self.velocity) != dim:
+                raise ValueError(
+                    f"ConstantCommand velocity has length {len(self.velocity)}, expected dim={dim}"
+                )
+            return np.array(self.velocity)
+        return rng.uniform(*self.speed) * _random_unit(rng, dim)
+
+    def evaluate(self, t, params, dim):
+        v = np.array(params, dtype=float, copy=True)
+        zero = np.zeros_like(v)
+        return v, zero, zero.copy()
+
+    def bounds(self) -> CommandBounds:
+        speed = self.speed[1]
+        if self.velocity is not None:
+            speed = float(np.linalg.norm(self.velocity))
+        return CommandBounds(speed, 0.0, 0.0)
+
+
+class _PlanarPeriodic(VelocityCommand):
+    """Shared sampling for signals drawn in a random plane ``(u, w)`` with a random phase."""
+
+    def param_size(self, dim: int) -> int:
+        return 3 + 2 * dim  # speed, angular frequency, phase, u, w
+
+    def _unpack(self, t, params, dim):
+        params = np.asarray(params, dtype=float)
+        speed, omega, phase = params[:, 0:1], params[:, 1:2], params[:, 2:3]
+        u, w = params[:, 3 : 3 + dim], params[:, 3 + dim : 3 + 2 * dim]
+        theta = omega * np.asarray(t, dtype=float)[:, None] + phase
+        return speed, omega, theta, u, w
+
+
+class CircleCommand(_PlanarPeriodic):
+    """Circular motion: ``v_c = s (cos(th) u + sin(th) w)``, ``th = w_c t + phi``.
+
+    Speed ``s`` uniform in ``speed``, path radius ``r`` uniform in ``radius`` (so the angular
+    frequency is ``s / r``), random sense of rotation, random phase and (in 3D) a random plane.
+    In 1D the signal is the projection ``s cos(th)``. The paper's command is the member
+    ``s=1, r=10/pi``.
+    """
+
+    name = "circle"
+
+    def __init__(self, speed=(0.5, 1.0), radius=(1.5, 5.0)):
+        self.speed = _check_range("speed", speed)
+        self.radius = _check_range("radius", radius)
+
+    def sample(self, rng, dim):
+        s = rng.uniform(*self.speed)
+        omega = s / rng.uniform(*self.radius) * rng.choice([-1.0, 1.0])
+        u, w = _random_orthonormal_pair(rng, dim)
+        return np.concatenate([[s, omega, rng.uniform(0.0, 2.0 * np.pi)], u, w])
+
+    def evaluate(self, t, params, dim):
+        s, om, th, u, w = self._unpack(t, params, dim)
+        c, sn = np.cos(th), np.sin(th)
+        v = s * (c * u + sn * w)
+        dv = s * om * (c * w - sn * u)
+        return v, dv, -(om * om) * v
+
+    def bounds(self) -> CommandBounds:
+        s = self.speed[1]
+        w = s / self.radius[0]
+        return CommandBounds(s, s * w, s * w * w)
+
+
+class LissajousCommand(_PlanarPeriodic):
+    """Figure-eight: ``v_c = s/sqrt(2) (cos(th) u + cos(2 th) w)``, ``th = 2pi t / T + phi``.
+
+    The position integrates to ``sin(th) u + sin(2 th) w / 2`` scaled, a figure-eight.
+    ``T`` uniform in ``period``, speed scale ``s`` uniform in ``speed``.
+    """
+
+    name = "lissajous"
+
+    def __init__(self, speed=(0.5, 1.0), period=(15.0, 30.0)):
+        self.speed = _check_range("speed", speed)
+        self.period = _check_range("period", period)
+
+    def sample(self, rng, dim):
+        s = rng.uniform(*self.speed)
+        omega = 2.0 * np.pi / rng.uniform(*self.period)
+        u, w = _random_orthonormal_pair(rng, dim)
+        return np.concatenate([[s, omega, rng.uniform(0.0, 2.0 * np.pi)], u, w])
+
+    def evaluate(self, t, params, dim):
+        s, om, th, u, w = self._unpack(t, params, dim)
+        a = s / np.sqrt(2.0)
+        v = a * (np.cos(th) * u + np.cos(2 * th) * w)
+        dv = a * om * (-np.sin(th) * u - 2.0 * np.sin(2 * th) * w)
+        ddv = a * om * om * (-np.cos(th) * u - 4.0 * np.cos(2 * th) * w)
+        return v, dv, ddv
+
+    def bounds(self) -> CommandBounds:
+        a = self.speed[1] / np.sqrt(2.0)
+        w = 2.0 * np.pi / self.period[0]
+        # |(-sin th, -2 sin 2th)| <= sqrt(1 + 4), |(-cos th, -4 cos 2th)| <= sqrt(1 + 16)
+        return CommandBounds(self.speed[1], a * w * np.sqrt(5.0), a * w * w * np.sqrt(17.0))
+
+
+class RandomSmoothCommand(VelocityCommand):
+    """A random smooth signal: per component a sum of ``n_components`` sinusoids.
+
+    ``v_c,d(t) = sum_k a_dk sin(w_dk t + phi_dk)`` with frequencies uniform in
+    ``angular_frequency`` and amplitudes scaled so that ``sum_k |a_dk| = speed / sqrt(dim)``.
+    Hence ``|v_c| <= speed``, ``|dv_c| <= speed w_max``, ``|ddv_c| <= speed w_max^2``.
+    """
+
+    name = "random_smooth"
+
+    def __init__(self, speed: float = 1.0, angular_frequency=(0.1, 0.6), n_components: int = 3):
+        self.speed = _check_range("speed", speed)[0]
+        self.angular_frequency = _check_range("angular_frequency", angular_frequency)
+        if not isinstance(n_components, int | np.integer) or n_components < 1:
+            raise ValueError(f"n_components must be a positive integer, got {n_components!r}")
+        self.n_components = int(n_components)
+
+    def param_size(self, dim: int) -> int:
+        return 3 * self.n_components * dim
+
+    def sample(self, rng, dim):
+        k = self.n_components
+        amp = rng.uniform(0.2, 1.0, size=(dim, k)) * rng.choice([-1.0, 1.0], size=(dim, k))
+        amp *= self.speed / np.sqrt(dim) / np.abs(amp).sum(axis=1, keepdims=True)
+        omega = rng.uniform(*self.angular_frequency, size=(dim, k))
+        phase = rng.uniform(0.0, 2.0 * np.pi, size=(dim, k))
+        return np.concatenate([amp.ravel(), omega.ravel(), phase.ravel()])
+
+    def evaluate(self, t, params, dim):
+        k = self.n_components
+        p = np.asarray(params, dtype=float).reshape(-1, 3, dim, k)
+        amp, omega, phase = p[:, 0], p[:, 1], p[:, 2]
+        th = omega * np.asarray(t, dtype=float)[:, None, None] + phase
+        s, c = np.sin(th), np.cos(th)
+        v = (amp * s).sum(-1)
+        dv = (amp * omega * c).sum(-1)
+        ddv = -(amp * omega * omega * s).sum(-1)
+        return v, dv, ddv
+
+    def bounds(self) -> CommandBounds:
+        w = self.angular_frequency[1]
+        return CommandBounds(self.speed, self.speed * w, self.speed * w * w)
+
+
+COMMANDS: dict[str, type[VelocityCommand]] = {
+    cls.name: cls
+    for cls in (PaperCommand, ConstantCommand, CircleCommand, LissajousCommand, RandomSmoothCommand)
+}
+
+
+def make_command(command: str | VelocityCommand) -> VelocityCommand:
+    """Resolve a command name (one of :data:`COMMANDS`) or pass an instance through."""
+    if isinstance(command, VelocityCommand):
+        return command
+    if isinstance(command, str):
+        try:
+            return COMMANDS[command]()
+        except KeyError:
+            raise ValueError(
+                f"unknown command {command!r}; known commands: {sorted(COMMANDS)} "
+                "(or pass a VelocityCommand instance)"
+            ) from None
+    raise TypeError(
+        f"command must be a name in {sorted(COMMANDS)} or a VelocityCommand, "
+        f"got {type(command).__name__}"
+    )

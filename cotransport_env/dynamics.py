@@ -1,0 +1,107 @@
+"""Contact force (the paper's equation (3)) and the integrator, pure numpy, leading batch axis.
+
+Shapes: ``B`` environments, ``N`` robots, ``n = dim``. Robot positions ``(B, N, n)``,
+object position and velocity ``(B, n)``.
+
+Model. Robots are single integrators, ``dp_i/dt = v_i``; the object is a double integrator
+driven by one-sided springs,
+
+    dv_o/dt = f = -k_f sum_i max(D + D_o - |p_i - p_o|, 0) (p_i - p_o) / |p_i - p_o|.
+
+Singular case: when a robot centre coincides with the object centre (``p_i = p_o``) the
+direction is undefined (the paper defines ``f`` only for ``p_i != p_o``). We set that robot's
+contribution to zero, the average over all directions of the set-valued limit; the force stays
+finite everywhere.
+
+Integration over one control period ``dt`` with the robot velocities held (zero-order hold):
+robot positions are exact, ``p_i(t + tau) = p_i(t) + v_i tau``. The object is integrated with
+``n_substeps`` classical Runge-Kutta (RK4) steps, in the Runge-Kutta-Nystrom form for
+second-order systems, with the robot positions evaluated exactly at each stage time. The
+force is only Lipschitz (the ``max`` has a kink when contact begins or ends), so the observed
+order drops from 4 toward 2 at contact events; ``tests/test_dynamics.py`` measures the error
+against ``scipy.integrate.solve_ivp`` and its convergence as the substep shrinks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["contact_acceleration", "penetrations", "step_zoh"]
+
+
+# Added to distances before dividing: a robot exactly at the object centre has p_i - p_o = 0,
+# so its term coef * (p_i - p_o) is 0 for any finite coef (the convention of the docstring).
+_TINY = 1e-300
+
+
+def penetrations(rel_pos: np.ndarray, contact_radius: float) -> np.ndarray:
+    """Overlap depths ``max(D + D_o - |p_i - p_o|, 0)``, shape ``(B, N)``.
+
+    ``rel_pos`` holds ``p_i - p_o`` with shape ``(B, N, n)``.
+    """
+    dist = np.sqrt((rel_pos * rel_pos).sum(axis=-1))
+    return np.maximum(contact_radius - dist, 0.0)
+
+
+def contact_acceleration(
+    rel_pos: np.ndarray, contact_radius: float, contact_gain: float
+) -> np.ndarray:
+    """The object's acceleration ``f`` of equation (3), shape ``(B, n)``.
+
+    ``rel_pos`` holds ``p_i - p_o``, shape ``(B, N, n)``. A robot exactly at the object centre
+    contributes zero (see the module docstring).
+    """
+    return _acceleration_t(np.asarray(rel_pos).transpose(2, 1, 0), contact_radius, contact_gain).T
+
+
+def _acceleration_t(q: np.ndarray, radius: float, gain: float) -> np.ndarray:
+    """:func:`contact_acceleration` in batch-last layout: ``q`` is ``(n, N, B)``, returns ``(n, B)``.
+
+    Reductions over the small robot and component axes are fast in numpy only when the batch
+    axis is the contiguous one, so the integrator works in this layout (3x faster at B=1024).
+    Numpy call overhead dominates at small batch, so this uses as few array operations as
+    possible: ``max(R - d, 0) / d == max(R / d - 1, 0)``.
+    """
+    dist = np.sqrt((q * q).sum(axis=0))
+    coef = np.maximum(radius / (dist + _TINY) - 1.0, 0.0)
+    return (q * coef).sum(axis=1) * -gain
+
+
+def step_zoh(
+    robot_pos: np.ndarray,
+    object_pos: np.ndarray,
+    object_vel: np.ndarray,
+    robot_vel: np.ndarray,
+    dt: float,
+    n_substeps: int,
+    contact_radius: float,
+    contact_gain: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Advance the state by ``dt`` with ``robot_vel`` held; return new arrays.
+
+    Shapes as in the module docstring; returns ``(robot_pos, object_pos, object_vel)`` after
+    ``dt``. Inputs are not modified. Works internally in relative coordinates
+    ``q_i = p_i - p_o``, whose rate is ``v_i - v_o``, in batch-last layout.
+    """
+    h = dt / n_substeps
+    half = 0.5 * h
+    c3, c4, cp, cv = half * half, half * h, h * h / 6.0, h / 6.0
+    radius, gain = contact_radius, contact_gain
+    p = object_pos.T.copy()  # (n, B)
+    v = object_vel.T.copy()
+    vel = np.ascontiguousarray(np.transpose(robot_vel, (2, 1, 0)))  # (n, N, B)
+    q = np.ascontiguousarray(np.transpose(robot_pos, (2, 1, 0))) - p[:, None, :]
+    for _ in range(n_substeps):
+        # RK4 in Runge-Kutta-Nystrom form; robot positions are exact at every stage time.
+        w = vel - v[:, None, :]
+        q_mid = q + w * half
+        q_end = q + w * h
+        a1 = _acceleration_t(q, radius, gain)
+        a2 = _acceleration_t(q_mid, radius, gain)
+        a3 = _acceleration_t(q_mid - (a1 * c3)[:, None, :], radius, gain)
+        a4 = _acceleration_t(q_end - (a2 * c4)[:, None, :], radius, gain)
+        dp = (a1 + a2 + a3) * cp
+        p = p + v * h + dp
+        v = v + (a1 + a4 + 2.0 * (a2 + a3)) * cv
+        q = q_end - dp[:, None, :]
+    return robot_pos + robot_vel * dt, p.T, v.T

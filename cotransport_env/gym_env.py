@@ -1,0 +1,225 @@
+"""CoTransport-v0: the single-agent Gymnasium environment (one policy moves all robots)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from cotransport_env.config import TransportConfig
+from cotransport_env.sim import ObsLayout, TransportSim
+
+__all__ = ["CoTransportEnv", "validate_action"]
+
+
+def validate_action(action, shape: tuple[int, ...]) -> np.ndarray:
+    """Return ``action`` as a float array of ``shape`` clipped to [-1, 1].
+
+    Raises ``ValueError`` for a wrong shape or a non-finite entry (the state is not touched),
+    ``TypeError`` for something that is not numeric.
+    """
+    try:
+        arr = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"action must be numeric with shape {shape}, got {action!r}") from exc
+    if arr.shape != shape:
+        raise ValueError(f"action must have shape {shape}, got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"action must be finite, got {arr}")
+    return np.clip(arr, -1.0, 1.0)
+
+
+class CoTransportEnv(gym.Env):
+    """
+    ## Description
+
+    ``N`` spherical robots push one spherical object so that its velocity tracks a velocity
+    command, the setting of Wu, Qin, Liu and Jiang, "Quadratic-Programming-based Control of
+    Multi-Robot Systems for Cooperative Object Transport". Robots are single integrators
+    ``dp_i/dt = v_i``; the object is a double integrator driven by one-sided springs,
+    ``dv_o/dt = -k_f sum_i max(D + D_o - |p_i - p_o|, 0) (p_i - p_o)/|p_i - p_o|``. There is no
+    friction and no rotation. One policy chooses the velocities of all robots; they are held
+    for ``control_dt`` seconds (zero-order hold) while the object is integrated with RK4
+    substeps. Works in 1D, 2D and 3D with any ``N >= dim + 1``.
+
+    ## Action Space
+
+    ``Box(-1, 1, (N * dim,), float32)``: robot velocities divided by ``max_robot_speed``,
+    row-major (robot 0's components first). Actions outside ``[-1, 1]`` are clipped; a wrong
+    shape or a NaN/inf raises ``ValueError`` and leaves the state untouched.
+
+    | Index                  | Action                                  | Unit                 |
+    |------------------------|-----------------------------------------|----------------------|
+    | ``i*dim + k``          | component ``k`` of robot ``i``'s velocity | ``max_robot_speed`` |
+
+    ## Observation Space
+
+    ``Box(-B, B, (N*dim + 4*dim,), float64)``, translation-invariant, world frame, SI units.
+    The bounds ``B`` are derived from the termination thresholds so that every returned
+    observation lies inside the space. Read it through ``env.unwrapped.layout``
+    (an :class:`~cotransport_env.sim.ObsLayout`), never through hard-coded indices.
+
+    | Slice (layout name)  | Size      | Observation                         | Unit   |
+    |----------------------|-----------|-------------------------------------|--------|
+    | ``robot_rel_pos``    | ``N*dim`` | ``p_i - p_o``, robot by robot       | m      |
+    | ``object_vel``       | ``dim``   | object velocity ``v_o``             | m/s    |
+    | ``command_vel``      | ``dim``   | command ``v_c(t)``                  | m/s    |
+    | ``command_acc``      | ``dim``   | command derivative ``dv_c/dt(t)``   | m/s^2  |
+    | ``tracking_error``   | ``dim``   | ``v_o - v_c``                       | m/s    |
+
+    ## Rewards
+
+    At the end of each control step, ``reward = reward_tracking + reward_action +
+    reward_penetration + reward_termination`` with
+
+    - ``reward_tracking = -|v_o - v_c|`` (Euclidean norm, m/s);
+    - ``reward_action = -action_penalty * mean(a^2)`` (normalised action, default weight 0);
+    - ``reward_penetration = -penetration_penalty * sum_i pen_i`` (m, default weight 0);
+    - ``reward_termination = -termination_penalty * v_max * (steps left)`` on termination only,
+      where ``v_max`` is the command family's speed bound: losing the object costs what a
+      standing object would pay for the rest of the episode. Without it a negative per-step
+      reward would make losing the object early the best policy.
+
+    ``info`` holds every term and ``tracking_error`` (``|v_o - v_c|``), ``object_position``,
+    ``object_velocity``, ``command_velocity``, ``command_acceleration``, ``penetration``
+    (per robot, m), ``time`` (s).
+
+    ## Starting State
+
+    ``start="random"`` (default): ``p_o = 0``, ``p_i = l_i (D + D_o) + u_i`` with ``u_i``
+    uniform in the ball of radius ``start_position_noise``, ``v_o`` uniform in the ball of
+    radius ``start_velocity_noise``; a command is drawn from the ``command`` family.
+    ``start="paper"``: Section V's state ``p_1 = [-7, 1]``, ``p_2 = [-9, 1]``,
+    ``p_3 = [-9, -1]``, ``p_o = [-8, 0]``, ``v_o = 0`` (dim 2, N 3 only).
+
+    ## Episode End
+
+    Termination (the object is lost or the state left its sane range), checked after each
+    control step: any robot farther than ``max_separation`` from the object centre;
+    ``|v_o| > max_object_speed``; no robot in contact for ``lost_contact_seconds``
+    (``None`` disables). Truncation: after ``episode_seconds`` (``round(episode_seconds /
+    control_dt)`` steps).
+
+    ## Arguments
+
+    ```python
+    import gymnasium as gym
+    env = gym.make("cotransport_env:CoTransport-v0", n_robots=4, dim=3, control_dt=0.01)
+    env = gym.make("cotransport_env:CoTransport-v0", command="paper", start="paper")
+    ```
+
+    Every field of :class:`~cotransport_env.config.TransportConfig` is a keyword (or pass
+    ``config=TransportConfig(...)``); an unknown keyword raises ``TypeError``.
+
+    | Parameter              | Type           | Default  | Description                                       |
+    |------------------------|----------------|----------|---------------------------------------------------|
+    | ``n_robots``           | int            | 3        | ``N``, at least ``dim + 1``                       |
+    | ``dim``                | int            | 2        | ``n``: 1, 2 or 3                                  |
+    | ``robot_radius``       | float          | 0.2      | ``D`` (m)                                         |
+    | ``object_radius``      | float          | 0.6      | ``D_o`` (m)                                       |
+    | ``contact_gain``       | float          | 30.0     | ``k_f`` (1/s^2)                                   |
+    | ``contact_directions`` | (N, dim) array | spread   | ``l_i``; checked against Theorem 1                |
+    | ``control_dt``         | float          | 0.05     | action hold period (s)                            |
+    | ``physics_dt``         | float or None  | None     | RK4 substep; None: h*sqrt(k_f N) <= 0.3 (0.025 s) |
+    | ``max_robot_speed``    | float          | 3.0      | action scale (m/s)                                |
+    | ``episode_seconds``    | float          | 20.0     | truncation time (s)                               |
+    | ``command``            | str or object  | "circle" | paper, constant, circle, lissajous, random_smooth |
+    | ``start``              | str            | "random" | "random" or "paper"                               |
+    | ``start_position_noise`` | float        | 0.1      | bound on ``|p_i(0) - p_o(0) - l_i (D + D_o)|`` (m) |
+    | ``start_velocity_noise`` | float        | 0.1      | bound on ``|v_o(0)|`` (m/s)                       |
+    | ``max_separation``     | float          | 3.0      | termination distance robot-object (m)             |
+    | ``max_object_speed``   | float          | 10.0     | termination speed (m/s)                           |
+    | ``lost_contact_seconds`` | float or None | 5.0     | termination after this long with no contact (s)   |
+    | ``action_penalty``     | float          | 0.0      | weight of ``mean(a^2)``                           |
+    | ``penetration_penalty``| float          | 0.0      | weight of ``sum_i pen_i``                         |
+    | ``termination_penalty``| float          | 1.0      | weight of the termination term                    |
+
+    ## Version History
+
+    - v0: initial release.
+    """
+
+    metadata = {"render_modes": [], "render_fps": 20}
+
+    def __init__(
+        self, render_mode: str | None = None, config: TransportConfig | None = None, **kwargs
+    ):
+        if config is not None and kwargs:
+            raise TypeError("pass either config=TransportConfig(...) or keywords, not both")
+        if config is None:
+            config = TransportConfig.from_kwargs(**kwargs)
+        elif not isinstance(config, TransportConfig):
+            raise TypeError(f"config must be a TransportConfig, got {type(config).__name__}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                f"got {render_mode!r}"
+            )
+        self.render_mode = render_mode
+        self.config = config
+        self.sim = TransportSim(config, batch_size=1)
+        self.layout: ObsLayout = self.sim.layout
+        self.metadata = {**self.metadata, "render_fps": round(1.0 / config.control_dt)}
+        n, d = config.n_robots, config.dim
+        self._action_shape = (n * d,)
+        # float32: SB3 warns on float64 action spaces (cast errors in its buffers).
+        self.action_space = spaces.Box(-1.0, 1.0, self._action_shape, dtype=np.float32)
+        bound = self.sim.observation_bounds()
+        self.observation_space = spaces.Box(-bound, bound, dtype=np.float64)
+        self._robot_shape = (1, n, d)
+        self._speed = config.max_robot_speed
+        self._action_weight = config.action_penalty
+        self._needs_reset = True
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self.sim.reset(0, self.np_random)
+        self._needs_reset = False
+        return self.sim.observation()[0], self._info(None)
+
+    def step(self, action):
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step() (and after an episode ends)")
+        a = validate_action(action, self._action_shape)
+        sq = np.array([np.dot(a, a) / a.size]) if self._action_weight else None
+        res = self.sim.step(a.reshape(self._robot_shape) * self._speed, sq)
+        terminated, truncated = bool(res.terminated[0]), bool(res.truncated[0])
+        self._needs_reset = terminated or truncated
+        return (
+            self.sim.observation()[0],
+            float(res.reward[0]),
+            terminated,
+            truncated,
+            self._info(res),
+        )
+
+    def _info(self, res) -> dict[str, Any]:
+        sim = self.sim
+        info = {
+            "object_position": sim.object_pos[0].copy(),
+            "object_velocity": sim.object_vel[0].copy(),
+            "command_velocity": sim.command_vel[0].copy(),
+            "command_acceleration": sim.command_acc[0].copy(),
+            "time": float(sim.time[0]),
+        }
+        if res is None:
+            rel = sim.robot_pos[0] - sim.object_pos[0]
+            info["tracking_error"] = float(np.linalg.norm(sim.object_vel[0] - sim.command_vel[0]))
+            info["penetration"] = np.maximum(
+                self.config.contact_radius - np.linalg.norm(rel, axis=1), 0.0
+            )
+        else:
+            info["tracking_error"] = float(res.tracking_error[0])
+            info["penetration"] = res.penetration[0]
+            info["reward_tracking"] = float(res.reward_tracking[0])
+            info["reward_action"] = float(res.reward_action[0])
+            info["reward_penetration"] = float(res.reward_penetration[0])
+            info["reward_termination"] = float(res.reward_termination[0])
+        return info
+
+    @property
+    def state(self) -> dict[str, np.ndarray]:
+        """A copy of the full (absolute) state, for plots and tests."""
+        return self.sim.get_state(0)

@@ -1,0 +1,292 @@
+"""TransportSim: the one batched simulation core behind every environment.
+
+It owns the state of ``B`` independent copies of the task, samples their starts and commands
+from one ``numpy.random.Generator`` per copy, steps them with :func:`dynamics.step_zoh`, and
+builds observations, reward terms and end-of-episode flags. The Gymnasium env is this with
+``B = 1``, the vector env with ``B = K``; the PettingZoo env slices the same observation per
+agent. Nothing here knows about an API.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cotransport_env.config import PAPER_OBJECT_START, PAPER_ROBOT_START, TransportConfig
+from cotransport_env.dynamics import contact_acceleration, step_zoh
+
+__all__ = ["ObsLayout", "StepResult", "TransportSim"]
+
+
+@dataclass(frozen=True)
+class ObsLayout:
+    """Named slices of the flat observation vector (all in the world frame, SI units).
+
+    ============== ============ ==========================================
+    name           size         content
+    ============== ============ ==========================================
+    robot_rel_pos  N * n        ``p_i - p_o`` for i = 0..N-1, row-major (m)
+    object_vel     n            ``v_o`` (m/s)
+    command_vel    n            ``v_c(t)`` (m/s)
+    command_acc    n            ``dv_c/dt(t)`` (m/s^2)
+    tracking_error n            ``v_o - v_c`` (m/s)
+    ============== ============ ==========================================
+    """
+
+    n_robots: int
+    dim: int
+
+    @property
+    def robot_rel_pos(self) -> slice:
+        return slice(0, self.n_robots * self.dim)
+
+    def _after(self, k: int) -> slice:
+        start = self.n_robots * self.dim + k * self.dim
+        return slice(start, start + self.dim)
+
+    @property
+    def object_vel(self) -> slice:
+        return self._after(0)
+
+    @property
+    def command_vel(self) -> slice:
+        return self._after(1)
+
+    @property
+    def command_acc(self) -> slice:
+        return self._after(2)
+
+    @property
+    def tracking_error(self) -> slice:
+        return self._after(3)
+
+    @property
+    def size(self) -> int:
+        return self.n_robots * self.dim + 4 * self.dim
+
+    names = ("robot_rel_pos", "object_vel", "command_vel", "command_acc", "tracking_error")
+
+    def unpack(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """Split observations of shape ``(..., size)`` into named views.
+
+        ``robot_rel_pos`` comes back as ``(..., N, n)``, the others as ``(..., n)``.
+        Raises ``ValueError`` if the last axis is not ``size``.
+        """
+        obs = np.asarray(obs)
+        if obs.ndim == 0 or obs.shape[-1] != self.size:
+            raise ValueError(
+                f"observation must have last axis of length {self.size} "
+                f"(n_robots={self.n_robots}, dim={self.dim}), got shape {obs.shape}"
+            )
+        lead = obs.shape[:-1]
+        out = {name: obs[..., getattr(self, name)] for name in self.names}
+        out["robot_rel_pos"] = out["robot_rel_pos"].reshape(*lead, self.n_robots, self.dim)
+        return out
+
+
+@dataclass
+class StepResult:
+    """What one control step produced, batched (``B`` leading)."""
+
+    reward: np.ndarray  # (B,)
+    terminated: np.ndarray  # (B,) bool
+    truncated: np.ndarray  # (B,) bool
+    reward_tracking: np.ndarray
+    reward_action: np.ndarray
+    reward_penetration: np.ndarray
+    reward_termination: np.ndarray
+    tracking_error: np.ndarray  # (B,) |v_o - v_c|
+    penetration: np.ndarray  # (B, N)
+
+
+class TransportSim:
+    """``batch_size`` copies of the cooperative-transport task, stepped together.
+
+    State (all numpy, batch first): ``robot_pos (B, N, n)``, ``object_pos (B, n)``,
+    ``object_vel (B, n)``, ``time (B,)``, ``steps (B,)``, ``no_contact_steps (B,)``,
+    ``command_params (B, P)``. Each copy draws its start and command from its own generator.
+    """
+
+    def __init__(self, config: TransportConfig, batch_size: int = 1):
+        if not isinstance(config, TransportConfig):
+            raise TypeError(f"config must be a TransportConfig, got {type(config).__name__}")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer):
+            raise TypeError(f"batch_size must be an int, got {type(batch_size).__name__}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.config = cfg = config
+        self.batch_size = b = int(batch_size)
+        self.layout = ObsLayout(cfg.n_robots, cfg.dim)
+        self.directions = cfg.direction_matrix
+        self.command = cfg.command
+        n, d = cfg.n_robots, cfg.dim
+        self.robot_pos = np.zeros((b, n, d))
+        self.object_pos = np.zeros((b, d))
+        self.object_vel = np.zeros((b, d))
+        self.time = np.zeros(b)
+        self.steps = np.zeros(b, dtype=np.int64)
+        self.no_contact_steps = np.zeros(b, dtype=np.int64)
+        self.command_params = np.zeros((b, self.command.param_size(d)))
+        self.command_vel = np.zeros((b, d))
+        self.command_acc = np.zeros((b, d))
+        self._bounds = self.observation_bounds()
+        self._lost_steps = cfg.lost_contact_steps
+        self._term_scale = -cfg.termination_penalty * cfg.command_bounds.speed
+        self._radius2 = cfg.contact_radius**2
+        self._sep2 = cfg.max_separation**2
+        self._speed2 = cfg.max_object_speed**2
+        self._zeros = np.zeros(b)
+        self._zeros.flags.writeable = False
+
+    # ------------------------------------------------------------------ bounds
+    def observation_bounds(self) -> np.ndarray:
+        """Per-component bound ``B`` with every observation inside ``[-B, B]``.
+
+        Non-terminal states have ``|p_i - p_o| <= max_separation`` and
+        ``|v_o| <= max_object_speed``; one control step changes ``|v_o|`` by at most
+        ``k_f N (D + D_o) dt`` and the separation by at most ``(max_robot_speed + |v_o|) dt``,
+        so the state returned at termination is still inside these bounds.
+        """
+        cfg = self.config
+        accel_max = cfg.contact_gain * cfg.n_robots * cfg.contact_radius
+        vel = cfg.max_object_speed + accel_max * cfg.control_dt
+        sep = cfg.max_separation + (cfg.max_robot_speed + vel) * cfg.control_dt
+        cb = cfg.command_bounds
+        bound = np.empty(self.layout.size)
+        lay = self.layout
+        bound[lay.robot_rel_pos] = sep
+        bound[lay.object_vel] = vel
+        bound[lay.command_vel] = cb.speed
+        bound[lay.command_acc] = cb.accel
+        bound[lay.tracking_error] = vel + cb.speed
+        # Round up, with a margin against floating-point round-off at the boundary.
+        return np.ceil(bound * 1.01 + 1e-6)
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, index: int, rng: np.random.Generator) -> None:
+        """Sample a fresh start and command for copy ``index`` from ``rng``."""
+        cfg = self.config
+        if cfg.start == "paper":
+            self.robot_pos[index] = PAPER_ROBOT_START
+            self.object_pos[index] = PAPER_OBJECT_START
+            self.object_vel[index] = 0.0
+        else:
+            n, d = cfg.n_robots, cfg.dim
+            offsets = _uniform_ball(rng, n, d, cfg.start_position_noise)
+            self.object_pos[index] = 0.0
+            self.robot_pos[index] = self.directions * cfg.contact_radius + offsets
+            self.object_vel[index] = _uniform_ball(rng, 1, d, cfg.start_velocity_noise)[0]
+        self.command_params[index] = self.command.sample(rng, cfg.dim)
+        self.time[index] = 0.0
+        self.steps[index] = 0
+        self.no_contact_steps[index] = 0
+        v, dv, _ = self.command.evaluate(
+            self.time[index : index + 1], self.command_params[index : index + 1], cfg.dim
+        )
+        self.command_vel[index] = v[0]
+        self.command_acc[index] = dv[0]
+
+    # ------------------------------------------------------------------ step
+    def step(self, robot_vel: np.ndarray, action_sq: np.ndarray | None = None) -> StepResult:
+        """Advance every copy by one control period with ``robot_vel`` ``(B, N, n)`` held.
+
+        ``action_sq`` is the mean squared normalised action per copy, for the action
+        penalty (``None`` when the penalty is off). The caller validates the input.
+        """
+        cfg = self.config
+        self.robot_pos, self.object_pos, self.object_vel = step_zoh(
+            self.robot_pos,
+            self.object_pos,
+            self.object_vel,
+            robot_vel,
+            cfg.control_dt,
+            cfg.n_substeps,
+            cfg.contact_radius,
+            cfg.contact_gain,
+        )
+        self.steps += 1
+        self.time = self.steps * cfg.control_dt
+        v, dv, _ = self.command.evaluate(self.time, self.command_params, cfg.dim)
+        self.command_vel, self.command_acc = v, dv
+
+        rel = self.robot_pos - self.object_pos[:, None, :]
+        dist2 = (rel * rel).sum(axis=-1)
+        pen = np.maximum(cfg.contact_radius - np.sqrt(dist2), 0.0)
+        err = self.object_vel - v
+        err_norm = np.sqrt((err * err).sum(axis=-1))
+        # No contact this step <=> every robot at or beyond the contact radius.
+        self.no_contact_steps += 1
+        self.no_contact_steps[dist2.min(axis=1) < self._radius2] = 0
+
+        speed2 = (self.object_vel * self.object_vel).sum(axis=-1)
+        # `not (x <= bound)` is also true for NaN.
+        terminated = ~((dist2.max(axis=1) <= self._sep2) & (speed2 <= self._speed2))
+        if self._lost_steps is not None:
+            terminated |= self.no_contact_steps >= self._lost_steps
+        truncated = (self.steps >= cfg.episode_steps) & ~terminated
+
+        r_track = -err_norm
+        zeros = self._zeros
+        r_action = zeros if action_sq is None else -cfg.action_penalty * action_sq
+        r_pen = -cfg.penetration_penalty * pen.sum(axis=1) if cfg.penetration_penalty else zeros
+        if terminated.any():
+            remaining = cfg.episode_steps - self.steps
+            r_term = np.where(terminated, self._term_scale * remaining, 0.0)
+        else:
+            r_term = zeros
+        reward = r_track + r_action + r_pen + r_term
+        return StepResult(
+            reward=reward,
+            terminated=terminated,
+            truncated=truncated,
+            reward_tracking=r_track,
+            reward_action=r_action,
+            reward_penetration=r_pen,
+            reward_termination=r_term,
+            tracking_error=err_norm,
+            penetration=pen,
+        )
+
+    # ------------------------------------------------------------------ observation
+    def observation(self, out: np.ndarray | None = None) -> np.ndarray:
+        """The flat observations ``(B, layout.size)`` (see :class:`ObsLayout`)."""
+        lay = self.layout
+        if out is None:
+            out = np.empty((self.batch_size, lay.size))
+        out[:, lay.robot_rel_pos] = (self.robot_pos - self.object_pos[:, None, :]).reshape(
+            self.batch_size, -1
+        )
+        out[:, lay.object_vel] = self.object_vel
+        out[:, lay.command_vel] = self.command_vel
+        out[:, lay.command_acc] = self.command_acc
+        out[:, lay.tracking_error] = self.object_vel - self.command_vel
+        return out
+
+    def object_acceleration(self) -> np.ndarray:
+        """The contact acceleration ``f`` at the current state, ``(B, n)``."""
+        rel = self.robot_pos - self.object_pos[:, None, :]
+        return contact_acceleration(rel, self.config.contact_radius, self.config.contact_gain)
+
+    # ------------------------------------------------------------------ state copy
+    def get_state(self, index: int) -> dict[str, np.ndarray]:
+        """A copy of copy ``index``'s state (for tests, rendering and checkpoints)."""
+        return {
+            "robot_pos": self.robot_pos[index].copy(),
+            "object_pos": self.object_pos[index].copy(),
+            "object_vel": self.object_vel[index].copy(),
+            "time": float(self.time[index]),
+            "steps": int(self.steps[index]),
+            "command_params": self.command_params[index].copy(),
+        }
+
+
+def _uniform_ball(rng: np.random.Generator, count: int, dim: int, radius: float) -> np.ndarray:
+    """``count`` points uniform in the ``dim``-ball of ``radius``."""
+    if radius == 0.0:
+        return np.zeros((count, dim))
+    direction = rng.normal(size=(count, dim))
+    norm = np.linalg.norm(direction, axis=1, keepdims=True)
+    direction /= np.where(norm > 0, norm, 1.0)
+    r = radius * rng.uniform(size=(count, 1)) ** (1.0 / dim)
+    return direction * r

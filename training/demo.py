@@ -1,0 +1,59 @@
+"""`make demo`: a short seeded rollout of CoTransport-v0 and its tracking-error summary.
+
+    python -m training.demo [--seed 0] [--episodes 3]
+
+Rolls out the zero policy (robots stand still) and a random policy on the default task and
+prints, per policy, the mean tracking error |v_o - v_c|, the return and how episodes ended.
+Later issues extend this to the QP baseline and trained PPO policies.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import gymnasium as gym
+import numpy as np
+
+import cotransport_env  # noqa: F401  (registers CoTransport-v0)
+
+
+def run_episode(env, policy, seed):
+    obs, info = env.reset(seed=seed)
+    errors, ret = [], 0.0
+    while True:
+        obs, r, term, trunc, info = env.step(policy(obs))
+        errors.append(info["tracking_error"])
+        ret += r
+        if term or trunc:
+            return np.array(errors), ret, "terminated" if term else "truncated"
+
+
+def main(argv=None) -> dict[str, dict[str, float]]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--episodes", type=int, default=3)
+    args = parser.parse_args(argv)
+
+    env = gym.make("CoTransport-v0")
+    rng = np.random.default_rng(args.seed)
+    policies = {
+        "zero": lambda obs: np.zeros(env.action_space.shape, dtype=np.float32),
+        "random": lambda obs: rng.uniform(-1, 1, env.action_space.shape).astype(np.float32),
+    }
+    summary = {}
+    print("| policy | mean |v_o - v_c| (m/s) | mean return | episodes lost |")
+    print("|---|---:|---:|---:|")
+    for name, policy in policies.items():
+        errs, rets, lost = [], [], 0
+        for ep in range(args.episodes):
+            e, ret, end = run_episode(env, policy, args.seed + ep)
+            errs.append(e.mean())
+            rets.append(ret)
+            lost += end == "terminated"
+        summary[name] = {"tracking_error": float(np.mean(errs)), "return": float(np.mean(rets))}
+        print(f"| {name} | {np.mean(errs):.3f} | {np.mean(rets):.1f} | {lost}/{args.episodes} |")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
