@@ -2,9 +2,9 @@
 
     python -m training.demo [--seed 0] [--episodes 3]
 
-Rolls out the zero policy (robots stand still) and a random policy on the default task and
-prints, per policy, the mean tracking error |v_o - v_c|, the return and how episodes ended.
-Later issues extend this to the QP baseline and trained PPO policies.
+Rolls out the paper's QP controller (parameter set 1), the zero policy (robots stand still)
+and a random policy on the default task, same seeds for all, and prints per policy the mean
+tracking error |v_o - v_c|, the return and how episodes ended.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 
 import cotransport_env  # noqa: F401  (registers CoTransport-v0)
+from baselines.qp_controller import QPController
 
 
 def run_episode(env, policy, seed):
@@ -36,7 +37,9 @@ def main(argv=None) -> dict[str, dict[str, float]]:
 
     env = gym.make("CoTransport-v0")
     rng = np.random.default_rng(args.seed)
+    qp = QPController.from_env(env)
     policies = {
+        "qp (paper set 1)": lambda obs: qp.predict(obs)[0],
         "zero": lambda obs: np.zeros(env.action_space.shape, dtype=np.float32),
         "random": lambda obs: rng.uniform(-1, 1, env.action_space.shape).astype(np.float32),
     }

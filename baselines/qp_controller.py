@@ -1,0 +1,146 @@
+"""QPController: the paper's controller (equations (4)-(6)) as a policy on observations.
+
+Given an observation of :class:`cotransport_env.CoTransportEnv` (read through its
+:class:`~cotransport_env.sim.ObsLayout`):
+
+1. ``s* = argmin_{s >= 0} eps |s|^2 + |k_f L s - k_v (v_o - v_c) + dv_c|^2`` (equation (5),
+   :class:`baselines.qp.AllocationQP`);
+2. ideal positions ``p_i* = p_o + l_i (D + D_o - s_i*)`` (equation (4));
+3. position tracking ``v_i = -k_p (p_i - p_i*) + v_o`` (equation (6));
+
+and returns ``v_i / max_robot_speed`` clipped to the action box, the env's action units. It
+needs nothing but the observation and the env's config, so an evaluation loop treats it like
+any trained policy (SB3's ``predict`` protocol).
+
+Default regularisation ``eps = 0.01`` (the paper gives none). It only has to make the QP
+strictly convex: the allocated force differs from the requested one by a relative
+``eps / (k_f^2 lambda_min+(L^T L))``, 1.5e-5 for the paper's setup, and the closed loop is the
+same to four digits for eps from 1e-4 to 1 (``python -m baselines.reproduce_paper`` prints
+the sweep). Smaller eps makes the QP's Hessian worse conditioned for no gain.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from baselines.qp import EXACT_FASTER_UP_TO, AllocationQP
+from cotransport_env.config import TransportConfig
+from cotransport_env.sim import ObsLayout
+
+__all__ = ["PAPER_GAINS", "QPController"]
+
+# Section V's two parameter sets.
+PAPER_GAINS = {
+    1: {"velocity_gain": 0.5, "position_gain": 1.0},
+    2: {"velocity_gain": 0.5, "position_gain": 0.1},
+}
+
+
+class QPController:
+    """The paper's QP allocation plus position tracking, as an SB3-style policy.
+
+    Parameters
+    ----------
+    config : the environment's :class:`~cotransport_env.config.TransportConfig`.
+    velocity_gain : ``k_v`` (default 0.5, both of the paper's sets).
+    position_gain : ``k_p`` (default 1.0, the paper's set 1).
+    regularization : ``eps`` (default 0.01, see the module docstring).
+    solver : ``"auto"`` (piqp for one observation, the batched exact solver for a batch when
+        ``N <= 8``, where it is faster than a loop of piqp solves), ``"piqp"`` or ``"exact"``.
+    fallback : answer a failed piqp solve with the exact solver (counted) instead of raising.
+    """
+
+    def __init__(
+        self,
+        config: TransportConfig,
+        velocity_gain: float = 0.5,
+        position_gain: float = 1.0,
+        regularization: float = 0.01,
+        solver: str = "auto",
+        fallback: bool = False,
+    ):
+        if not isinstance(config, TransportConfig):
+            raise TypeError(f"config must be a TransportConfig, got {type(config).__name__}")
+        if not (np.isscalar(position_gain) and np.isfinite(position_gain) and position_gain > 0):
+            raise ValueError(f"position_gain must be a finite number > 0, got {position_gain!r}")
+        if solver not in ("auto", "piqp", "exact"):
+            raise ValueError(f"unknown solver {solver!r}; known solvers: ['auto', 'piqp', 'exact']")
+        self.config = config
+        self.layout = ObsLayout(config.n_robots, config.dim)
+        self.directions = config.direction_matrix
+        self.velocity_gain = float(velocity_gain)
+        self.position_gain = float(position_gain)
+        self.regularization = float(regularization)
+        self.solver = solver
+        kw = dict(
+            directions=self.directions,
+            contact_gain=config.contact_gain,
+            velocity_gain=velocity_gain,
+            regularization=regularization,
+        )
+        can_exact = config.n_robots <= EXACT_FASTER_UP_TO
+        self._single_qp = AllocationQP(
+            **kw, solver="exact" if solver == "exact" else "piqp", fallback=fallback
+        )
+        if solver == "piqp" or (solver == "auto" and not can_exact):
+            self._batch_qp = self._single_qp
+        else:
+            self._batch_qp = AllocationQP(**kw, solver="exact")
+        self.last_allocation: np.ndarray | None = None
+        self.last_ideal_offsets: np.ndarray | None = None
+
+    @classmethod
+    def from_env(cls, env, **gains) -> QPController:
+        """Build from an env (any wrapper of a cotransport env) and gains as keywords."""
+        base = getattr(env, "unwrapped", env)
+        config = getattr(base, "config", None)
+        if not isinstance(config, TransportConfig):
+            raise TypeError(f"{env!r} is not a cotransport_env environment (no TransportConfig)")
+        return cls(config, **gains)
+
+    @property
+    def qp(self) -> AllocationQP:
+        """The allocation QP used for single observations."""
+        return self._single_qp
+
+    def robot_velocities(self, observation: np.ndarray) -> np.ndarray:
+        """Physical robot velocities ``(B, N, n)`` for observations ``(B, obs_dim)``."""
+        parts = self.layout.unpack(observation)
+        batch = observation.shape[0]
+        qp = self._single_qp if batch == 1 else self._batch_qp
+        s = qp.solve(parts["tracking_error"], parts["command_acc"])  # (B, N)
+        offsets = self.directions[None] * (self.config.contact_radius - s)[:, :, None]
+        self.last_allocation = s
+        self.last_ideal_offsets = offsets  # p_i* - p_o
+        v_o = parts["object_vel"][:, None, :]
+        return -self.position_gain * (parts["robot_rel_pos"] - offsets) + v_o
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        """SB3's policy protocol: ``(actions, None)`` in normalised action units.
+
+        ``observation`` is ``(obs_dim,)`` or ``(n_envs, obs_dim)``; the actions have shape
+        ``(N*dim,)`` or ``(n_envs, N*dim)`` and lie in ``[-1, 1]``.
+        """
+        obs = np.asarray(observation, dtype=np.float64)
+        size = self.layout.size
+        if obs.ndim not in (1, 2) or obs.shape[-1] != size:
+            raise ValueError(
+                f"observation must have shape ({size},) or (n_envs, {size}) for n_robots="
+                f"{self.config.n_robots}, dim={self.config.dim}; got {obs.shape}"
+            )
+        if not np.all(np.isfinite(obs)):
+            raise ValueError("observation must be finite")
+        single = obs.ndim == 1
+        vel = self.robot_velocities(obs[None] if single else obs)
+        act = np.clip(vel.reshape(vel.shape[0], -1) / self.config.max_robot_speed, -1.0, 1.0)
+        act = act.astype(np.float32)
+        return (act[0] if single else act), None
+
+    def __call__(self, observation):
+        return self.predict(observation)[0]
+
+    def __repr__(self) -> str:
+        return (
+            f"QPController(velocity_gain={self.velocity_gain}, position_gain="
+            f"{self.position_gain}, regularization={self.regularization}, solver={self.solver!r})"
+        )
