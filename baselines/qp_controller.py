@@ -12,6 +12,10 @@ and returns ``v_i / max_robot_speed`` clipped to the action box, the env's actio
 needs nothing but the observation and the env's config, so an evaluation loop treats it like
 any trained policy (SB3's ``predict`` protocol).
 
+:class:`DecentralizedQPController` is the same controller run by each robot of the PettingZoo
+env ``cotransport_v0`` on its own observation (steps 1-3 with only its own ``s_i*``); both
+share :func:`tracking_velocity`, so they give the same actions.
+
 Default regularisation ``eps = 0.01`` (the paper gives none). It only has to make the QP
 strictly convex: the allocated force differs from the requested one by a relative
 ``eps / (k_f^2 lambda_min+(L^T L))``, 1.5e-5 for the paper's setup, and the closed loop is the
@@ -25,15 +29,44 @@ import numpy as np
 
 from baselines.qp import EXACT_FASTER_UP_TO, AllocationQP
 from cotransport_env.config import TransportConfig
+from cotransport_env.parallel_env import AgentObsLayout
 from cotransport_env.sim import ObsLayout
 
-__all__ = ["PAPER_GAINS", "QPController"]
+__all__ = [
+    "PAPER_GAINS",
+    "DecentralizedQPController",
+    "QPController",
+    "to_action",
+    "tracking_velocity",
+]
 
 # Section V's two parameter sets.
 PAPER_GAINS = {
     1: {"velocity_gain": 0.5, "position_gain": 1.0},
     2: {"velocity_gain": 0.5, "position_gain": 0.1},
 }
+
+# An agent observation carries l_i exactly; this only absorbs a float32 round trip.
+_DIRECTION_MATCH_TOL = 1e-6
+
+
+def tracking_velocity(
+    rel_pos, directions, allocation, object_vel, contact_radius: float, position_gain: float
+):
+    """Equations (4) and (6): ``p_i* - p_o = l_i (D + D_o - s_i*)`` and
+    ``v_i = -k_p (p_i - p_i*) + v_o``, for any broadcastable leading axes.
+
+    ``rel_pos`` (``p_i - p_o``) and ``directions`` end in ``n``; ``allocation`` (``s_i*``)
+    has their shape without the last axis. Returns ``(v_i, p_i* - p_o)``. The centralised and
+    the decentralised controllers both call this, so they compute the same floats.
+    """
+    offsets = directions * (contact_radius - allocation)[..., None]
+    return -position_gain * (rel_pos - offsets) + object_vel, offsets
+
+
+def to_action(velocity: np.ndarray, max_robot_speed: float) -> np.ndarray:
+    """Physical velocities to the env's action units: ``/ max_robot_speed``, clipped, float32."""
+    return np.clip(velocity / max_robot_speed, -1.0, 1.0).astype(np.float32)
 
 
 class QPController:
@@ -109,11 +142,17 @@ class QPController:
         batch = observation.shape[0]
         qp = self._single_qp if batch == 1 else self._batch_qp
         s = qp.solve(parts["tracking_error"], parts["command_acc"])  # (B, N)
-        offsets = self.directions[None] * (self.config.contact_radius - s)[:, :, None]
+        vel, offsets = tracking_velocity(
+            parts["robot_rel_pos"],
+            self.directions,
+            s,
+            parts["object_vel"][:, None, :],
+            self.config.contact_radius,
+            self.position_gain,
+        )
         self.last_allocation = s
         self.last_ideal_offsets = offsets  # p_i* - p_o
-        v_o = parts["object_vel"][:, None, :]
-        return -self.position_gain * (parts["robot_rel_pos"] - offsets) + v_o
+        return vel
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         """SB3's policy protocol: ``(actions, None)`` in normalised action units.
@@ -132,8 +171,7 @@ class QPController:
             raise ValueError("observation must be finite")
         single = obs.ndim == 1
         vel = self.robot_velocities(obs[None] if single else obs)
-        act = np.clip(vel.reshape(vel.shape[0], -1) / self.config.max_robot_speed, -1.0, 1.0)
-        act = act.astype(np.float32)
+        act = to_action(vel.reshape(vel.shape[0], -1), self.config.max_robot_speed)
         return (act[0] if single else act), None
 
     def __call__(self, observation):
@@ -143,4 +181,120 @@ class QPController:
         return (
             f"QPController(velocity_gain={self.velocity_gain}, position_gain="
             f"{self.position_gain}, regularization={self.regularization}, solver={self.solver!r})"
+        )
+
+
+class DecentralizedQPController:
+    """The paper's controller run by each robot on its own agent observation.
+
+    One shared policy for every agent of ``cotransport_v0`` (:mod:`cotransport_env.parallel_env`):
+    ``s*`` depends only on ``v_o - v_c`` and ``dv_c``, which every agent observes, so each
+    agent solves the whole allocation QP, keeps its own ``s_i*`` and tracks its own ideal
+    position with :func:`tracking_velocity`, the centralised :class:`QPController`'s formula.
+    The robot is recognised from the ``l_i`` in the observation (matched against the config's
+    directions); robots that share a direction (possible only in 1D) also share ``s_i*``, as
+    the QP's minimiser is unique and symmetric in identical columns, so either match is right.
+
+    Parameters are those of :class:`QPController`, plus ``observe_others`` (the env's option:
+    it sets the observation length; the other robots' positions are not used).
+    """
+
+    def __init__(
+        self,
+        config: TransportConfig,
+        observe_others: bool = False,
+        velocity_gain: float = 0.5,
+        position_gain: float = 1.0,
+        regularization: float = 0.01,
+        solver: str = "auto",
+        fallback: bool = False,
+    ):
+        # The centralised controller validates the gains and owns the QPs (one implementation).
+        self._central = QPController(
+            config, velocity_gain, position_gain, regularization, solver, fallback
+        )
+        self.config = config
+        self.layout = AgentObsLayout(config.n_robots, config.dim, bool(observe_others))
+        self.directions = config.direction_matrix
+        self.last_allocation: np.ndarray | None = None
+
+    @classmethod
+    def from_env(cls, env, **gains) -> DecentralizedQPController:
+        """Build from a ``cotransport_v0`` env (parallel or AEC) and gains as keywords."""
+        base = getattr(env, "unwrapped", env)
+        config = getattr(base, "config", None)
+        if not isinstance(config, TransportConfig) or not hasattr(base, "agent_layout"):
+            raise TypeError(f"{env!r} is not a cotransport_v0 PettingZoo environment")
+        return cls(config, observe_others=base.agent_layout.observe_others, **gains)
+
+    @property
+    def qp(self) -> AllocationQP:
+        return self._central.qp
+
+    def robot_index(self, contact_direction: np.ndarray) -> np.ndarray:
+        """Which robot each ``l_i`` ``(B, n)`` belongs to, ``(B,)``; ``ValueError`` if none."""
+        d2 = ((contact_direction[:, None, :] - self.directions[None]) ** 2).sum(axis=-1)
+        index = d2.argmin(axis=1)
+        bad = d2[np.arange(len(index)), index] > _DIRECTION_MATCH_TOL**2
+        if bad.any():
+            raise ValueError(
+                f"contact direction {contact_direction[bad][0]} in the observation matches no "
+                f"robot's l_i {self.directions.tolist()}: observation from another config?"
+            )
+        return index
+
+    def robot_velocities(self, observation: np.ndarray) -> np.ndarray:
+        """Physical velocities ``(B, n)`` for agent observations ``(B, agent_obs_dim)``."""
+        parts = self.layout.unpack(observation)
+        index = self.robot_index(parts["contact_direction"])
+        c = self._central
+        qp = c._single_qp if observation.shape[0] == 1 else c._batch_qp
+        s = qp.solve(parts["tracking_error"], parts["command_acc"])  # (B, N): the whole QP
+        self.last_allocation = s
+        vel, _ = tracking_velocity(
+            parts["robot_rel_pos"],
+            self.directions[index],
+            s[np.arange(len(index)), index],
+            parts["object_vel"],
+            self.config.contact_radius,
+            c.position_gain,
+        )
+        return vel
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        """SB3's policy protocol: ``(actions, None)``, actions ``(dim,)`` or ``(B, dim)``.
+
+        ``observation`` is one agent's ``(agent_obs_dim,)`` or a batch ``(B, agent_obs_dim)``
+        whose rows may come from different agents.
+        """
+        obs = np.asarray(observation, dtype=np.float64)
+        size = self.layout.size
+        if obs.ndim not in (1, 2) or obs.shape[-1] != size:
+            raise ValueError(
+                f"agent observation must have shape ({size},) or (batch, {size}) for n_robots="
+                f"{self.config.n_robots}, dim={self.config.dim}, observe_others="
+                f"{self.layout.observe_others}; got {obs.shape}"
+            )
+        if not np.all(np.isfinite(obs)):
+            raise ValueError("observation must be finite")
+        single = obs.ndim == 1
+        act = to_action(
+            self.robot_velocities(obs[None] if single else obs), self.config.max_robot_speed
+        )
+        return (act[0] if single else act), None
+
+    def act(self, observations: dict) -> dict:
+        """``{agent: action}`` for a parallel env's ``{agent: observation}``, one batched call."""
+        agents = list(observations)
+        actions, _ = self.predict(np.stack([observations[a] for a in agents]))
+        return dict(zip(agents, actions, strict=True))
+
+    def __call__(self, observation):
+        return self.predict(observation)[0]
+
+    def __repr__(self) -> str:
+        c = self._central
+        return (
+            f"DecentralizedQPController(velocity_gain={c.velocity_gain}, position_gain="
+            f"{c.position_gain}, regularization={c.regularization}, solver={c.solver!r})"
         )
