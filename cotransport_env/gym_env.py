@@ -9,6 +9,7 @@ import numpy as np
 from gymnasium import spaces
 
 from cotransport_env.config import TransportConfig
+from cotransport_env.rendering import RENDER_MODES, Renderer
 from cotransport_env.sim import ObsLayout, TransportSim
 
 __all__ = ["CoTransportEnv", "validate_action"]
@@ -135,13 +136,14 @@ class CoTransportEnv(gym.Env):
     | ``action_penalty``     | float          | 0.0      | weight of ``mean(a^2)``                           |
     | ``penetration_penalty``| float          | 0.0      | weight of ``sum_i pen_i``                         |
     | ``termination_penalty``| float          | 1.0      | weight of the termination term                    |
+    | ``render_mode``        | str or None    | None     | "rgb_array": (600, 600, 3) uint8 frames; "human": a pygame window |
 
     ## Version History
 
     - v0: initial release.
     """
 
-    metadata = {"render_modes": [], "render_fps": 20}
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 20}
 
     def __init__(
         self, render_mode: str | None = None, config: TransportConfig | None = None, **kwargs
@@ -172,11 +174,19 @@ class CoTransportEnv(gym.Env):
         self._speed = config.max_robot_speed
         self._action_weight = config.action_penalty
         self._needs_reset = True
+        # Renderer imports pygame; with render_mode=None nothing rendering-related is built.
+        self.renderer: Renderer | None = None
+        if render_mode is not None:
+            self.renderer = Renderer(config, render_mode, fps=self.metadata["render_fps"])
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         self.sim.reset(0, self.np_random)
         self._needs_reset = False
+        if self.renderer is not None:
+            self.renderer.reset(self.sim.object_pos[0])
+            if self.render_mode == "human":
+                self.render()
         return self.sim.observation()[0], self._info(None)
 
     def step(self, action):
@@ -187,6 +197,10 @@ class CoTransportEnv(gym.Env):
         res = self.sim.step(a.reshape(self._robot_shape) * self._speed, sq)
         terminated, truncated = bool(res.terminated[0]), bool(res.truncated[0])
         self._needs_reset = terminated or truncated
+        if self.renderer is not None:
+            self.renderer.record(self.sim.object_pos[0])
+            if self.render_mode == "human":
+                self.render()
         return (
             self.sim.observation()[0],
             float(res.reward[0]),
@@ -196,28 +210,28 @@ class CoTransportEnv(gym.Env):
         )
 
     def _info(self, res) -> dict[str, Any]:
-        sim = self.sim
-        info = {
-            "object_position": sim.object_pos[0].copy(),
-            "object_velocity": sim.object_vel[0].copy(),
-            "command_velocity": sim.command_vel[0].copy(),
-            "command_acceleration": sim.command_acc[0].copy(),
-            "time": float(sim.time[0]),
+        # Row 0 of the core's batched info; scalars as Python floats.
+        return {
+            k: float(v[0]) if v.ndim == 1 else v[0].copy() for k, v in self.sim.info(res).items()
         }
-        if res is None:
-            rel = sim.robot_pos[0] - sim.object_pos[0]
-            info["tracking_error"] = float(np.linalg.norm(sim.object_vel[0] - sim.command_vel[0]))
-            info["penetration"] = np.maximum(
-                self.config.contact_radius - np.linalg.norm(rel, axis=1), 0.0
+
+    def render(self) -> np.ndarray | None:
+        """The current scene: an ``(H, W, 3)`` uint8 frame for ``"rgb_array"``, ``None`` for
+        ``"human"`` (shown in a pygame window). See :mod:`cotransport_env.rendering`."""
+        if self.renderer is None:
+            gym.logger.warn(
+                "render() called without a render_mode; make the env with "
+                'render_mode="rgb_array" or "human"'
             )
-        else:
-            info["tracking_error"] = float(res.tracking_error[0])
-            info["penetration"] = res.penetration[0]
-            info["reward_tracking"] = float(res.reward_tracking[0])
-            info["reward_action"] = float(res.reward_action[0])
-            info["reward_penetration"] = float(res.reward_penetration[0])
-            info["reward_termination"] = float(res.reward_termination[0])
-        return info
+            return None
+        sim = self.sim
+        return self.renderer.render(
+            sim.robot_pos[0], sim.object_pos[0], sim.object_vel[0], sim.command_vel[0], sim.time[0]
+        )
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
 
     @property
     def state(self) -> dict[str, np.ndarray]:

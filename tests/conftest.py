@@ -1,3 +1,8 @@
+import os
+
+# Rendering tests and check_env's render checks run headless.
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
 import numpy as np
 import pytest
 

@@ -1,0 +1,227 @@
+"""Roll out a policy in CoTransport-v0 and write the rendered episode as a GIF (or MP4).
+
+    python -m training.render --policy qp --out rollout.gif [--seed 0] [--steps N] [--fps F]
+        [--command paper --start paper --control-dt 0.02 ...]
+
+``--policy`` is ``qp`` (the paper's controller, parameter set 1), ``zero`` (robots stand
+still), ``random`` (uniform actions) or the path of a stable-baselines3 PPO ``.zip``. Every
+field of ``TransportConfig`` is an option (``--n-robots 4 --dim 3``). The rollout runs one
+episode (or ``--steps`` control steps, whichever ends first) and keeps every k-th frame so that
+the video plays in real time at about ``--fps``. GIFs are written with Pillow (no ffmpeg);
+``.mp4`` needs imageio with its ffmpeg plugin.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from cotransport_env.config import TransportConfig
+
+POLICIES = ("qp", "zero", "random")
+VIDEO_SUFFIXES = (".gif", ".mp4")
+DEFAULT_FPS = 25.0
+
+
+def make_policy(
+    name_or_path: str, env: gym.Env, seed: int = 0
+) -> Callable[[np.ndarray], np.ndarray]:
+    """An ``observation -> action`` function for ``env`` from a policy name or a model path.
+
+    Names: ``qp``, ``zero``, ``random`` (seeded with ``seed``); a training run folder (with
+    ``args.json``, from ``training.train_ppo``) is loaded with ``training.policies.load_run``,
+    which applies its observation normalisation (and the baseline, for residual runs); any
+    other path is loaded as a bare stable-baselines3 PPO model (``PPO.load``, deterministic
+    actions). Raises ``ValueError`` for a name that is neither a known policy nor a file.
+    """
+    shape = env.action_space.shape
+    if name_or_path == "qp":
+        from baselines.qp_controller import QPController
+
+        ctrl = QPController.from_env(env)
+        return lambda obs: ctrl.predict(obs)[0]
+    if name_or_path == "zero":
+        zeros = np.zeros(shape, dtype=np.float32)
+        return lambda obs: zeros
+    if name_or_path == "random":
+        rng = np.random.default_rng(seed)
+        return lambda obs: rng.uniform(-1.0, 1.0, shape).astype(np.float32)
+    path = Path(name_or_path)
+    if (path / "args.json").is_file():
+        from training.policies import load_run
+
+        run = load_run(path)
+        return lambda obs: run.predict(obs)[0]
+    # PPO.load appends ".zip" itself, so "runs/ppo" names "runs/ppo.zip".
+    if not (path.is_file() or path.with_name(path.name + ".zip").is_file()):
+        raise ValueError(
+            f"--policy must be one of {POLICIES} or the path of a stable-baselines3 PPO .zip; "
+            f"{name_or_path!r} is neither"
+        )
+    from stable_baselines3 import PPO
+
+    model = PPO.load(path, device="cpu")
+    return lambda obs: model.predict(obs, deterministic=True)[0]
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: float) -> None:
+    """Write ``(H, W, 3)`` uint8 frames to ``path`` (.gif with Pillow, .mp4 with imageio)."""
+    if not frames:
+        raise ValueError("no frames to write")
+    if path.suffix.lower() == ".gif":
+        from PIL import Image
+
+        images = [Image.fromarray(f) for f in frames]
+        # GIF delays are in hundredths of a second.
+        duration = max(20, 10 * round(100 / fps))
+        images[0].save(path, save_all=True, append_images=images[1:], duration=duration, loop=0)
+    else:
+        import imageio.v2 as imageio
+
+        with imageio.get_writer(path, fps=fps) as writer:
+            for f in frames:
+                writer.append_data(f)
+
+
+def _check_writer(path: Path) -> None:
+    """Fail before the rollout, not after it, when the video cannot be written."""
+    suffix = path.suffix.lower()
+    if suffix not in VIDEO_SUFFIXES:
+        raise ValueError(f"--out must end in one of {VIDEO_SUFFIXES}, got {str(path)!r}")
+    if suffix == ".gif":
+        try:
+            import PIL  # noqa: F401
+        except ImportError as exc:
+            raise gym.error.DependencyNotInstalled(
+                'writing a GIF needs Pillow: pip install "cotransport-env[render]"'
+            ) from exc
+        return
+    try:
+        import imageio.v2  # noqa: F401
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError as exc:
+        raise gym.error.DependencyNotInstalled(
+            "writing .mp4 needs imageio and imageio-ffmpeg (pip install imageio imageio-ffmpeg); "
+            "or write a GIF: --out rollout.gif"
+        ) from exc
+
+
+def _float_or_none(text: str) -> float | None:
+    return None if text.lower() == "none" else float(text)
+
+
+def _config_options(parser: argparse.ArgumentParser) -> list[str]:
+    """One ``--name`` option per scalar TransportConfig field; returns the field names."""
+    group = parser.add_argument_group("environment (TransportConfig fields, see its docstring)")
+    names = []
+    for f in dataclasses.fields(TransportConfig):
+        if not f.init or f.name == "contact_directions":  # an array: not a command-line value
+            continue
+        default = f.default
+        # Annotations are strings here (postponed evaluation): "float | None" and the like.
+        nullable = "None" in str(f.type)
+        if isinstance(default, int) and not nullable:
+            kind, metavar = int, "INT"
+        elif isinstance(default, str):
+            kind, metavar = str, "NAME"
+        else:
+            kind, metavar = (_float_or_none if nullable else float), "FLOAT"
+        group.add_argument(
+            "--" + f.name.replace("_", "-"),
+            dest=f.name,
+            type=kind,
+            default=argparse.SUPPRESS,  # unset options keep the config's own default
+            metavar=metavar,
+            help=f"default: {default}" + (" ('none' for None)" if nullable else ""),
+        )
+        names.append(f.name)
+    return names
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
+    parser.add_argument(
+        "--policy",
+        default="qp",
+        help=f"one of {', '.join(POLICIES)} or the path of a stable-baselines3 PPO .zip",
+    )
+    parser.add_argument(
+        "--out", type=Path, default=Path("rollout.gif"), help="video file (.gif or .mp4)"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of env.reset (and of --policy random)"
+    )
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="at most this many control steps (None: one episode)",
+    )
+    parser.add_argument(
+        "--fps",
+        type=float,
+        default=DEFAULT_FPS,
+        help="target frame rate of the video; frames are subsampled so that it plays in real time",
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the script; returns a summary (path, frames, fps, steps, mean tracking error)."""
+    parser = build_parser()
+    config_names = _config_options(parser)
+    args = parser.parse_args(argv)
+    if args.steps is not None and args.steps < 1:
+        parser.error(f"--steps must be >= 1, got {args.steps}")
+    if not (math.isfinite(args.fps) and args.fps > 0):
+        parser.error(f"--fps must be a finite number > 0, got {args.fps}")
+    _check_writer(args.out)
+    env_kwargs = {name: getattr(args, name) for name in config_names if hasattr(args, name)}
+
+    env = gym.make("cotransport_env:CoTransport-v0", render_mode="rgb_array", **env_kwargs)
+    try:
+        policy = make_policy(args.policy, env, seed=args.seed)
+        env_fps = env.metadata["render_fps"]
+        stride = max(1, round(env_fps / args.fps))
+        fps = env_fps / stride
+        steps = env.unwrapped.config.episode_steps if args.steps is None else args.steps
+        obs, _ = env.reset(seed=args.seed)
+        frames, errors = [env.render()], []
+        for k in range(1, steps + 1):
+            obs, _, terminated, truncated, info = env.step(policy(obs))
+            errors.append(info["tracking_error"])
+            done = terminated or truncated
+            if k % stride == 0 or done or k == steps:
+                frames.append(env.render())
+            if done:
+                break
+    finally:
+        env.close()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    write_video(frames, args.out, fps)
+    summary = {
+        "path": str(args.out),
+        "frames": len(frames),
+        "fps": fps,
+        "steps": len(errors),
+        "end": "terminated" if terminated else "truncated" if truncated else "steps",
+        "mean_tracking_error": float(np.mean(errors)),
+    }
+    print(
+        f"wrote {summary['path']}: {summary['frames']} frames at {fps:g} fps, "
+        f"{summary['steps']} steps ({summary['end']}), "
+        f"mean |v_o - v_c| = {summary['mean_tracking_error']:.3f} m/s"
+    )
+    return summary
+
+
+if __name__ == "__main__":
+    main()
