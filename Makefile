@@ -38,8 +38,20 @@ format: $(VENV)/.test
 	$(VENV)/bin/ruff check --fix .
 	$(VENV)/bin/ruff format .
 
-bench: $(VENV)/.test
-	$(PY) -m benchmarks.single_env
+# Benchmarks against VMAS and MPE2 run in a separate environment: mpe2 pulls pygame-ce,
+# which replaces pygame's module (see pyproject.toml, extra `bench`).
+BENCH_VENV := .venv-bench
+$(BENCH_VENV)/.ok: pyproject.toml
+	$(PYTHON) -m venv $(BENCH_VENV)
+	$(BENCH_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(BENCH_VENV)/bin/python -m pip install --quiet torch==2.13.0
+	$(BENCH_VENV)/bin/python -m pip install --quiet -e ".[bench,test]"
+	touch $@
+
+bench: $(BENCH_VENV)/.ok
+	$(BENCH_VENV)/bin/python -m benchmarks.single_env
+	$(BENCH_VENV)/bin/python -m benchmarks.qp_solvers
+	$(BENCH_VENV)/bin/python -m benchmarks.throughput
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) $(BENCH_VENV) build *.egg-info

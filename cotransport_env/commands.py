@@ -56,23 +56,32 @@ def _check_range(name: str, value, low_ok: float = 0.0) -> tuple[float, float]:
 
 def _random_unit(rng: np.random.Generator, dim: int) -> np.ndarray:
     while True:
-        u = rng.normal(size=dim)
-        n = np.linalg.norm(u)
+        u = rng.standard_normal(dim)
+        n = float(np.sqrt(u @ u))
         if n > 1e-6:
             return u / n
 
 
-def _random_orthonormal_pair(rng: np.random.Generator, dim: int) -> tuple[np.ndarray, np.ndarray]:
-    """Two orthonormal vectors spanning a random plane (for dim 1, ``u=[1], w=[0]``)."""
+def _random_plane(rng: np.random.Generator, dim: int) -> np.ndarray:
+    """Orthonormal ``u, w`` (concatenated) spanning the plane of a planar signal.
+
+    1D: ``u = [1], w = [0]``. 2D: the plane is fixed (a random phase and sense already cover
+    every orientation). 3D: a random plane (Gram-Schmidt on two Gaussian vectors).
+    """
     if dim == 1:
-        return np.array([1.0]), np.array([0.0])
-    u = _random_unit(rng, dim)
+        return np.array([1.0, 0.0])
+    if dim == 2:
+        return np.array([1.0, 0.0, 0.0, 1.0])
     while True:
-        w = rng.normal(size=dim)
-        w -= (w @ u) * u
-        n = np.linalg.norm(w)
-        if n > 1e-6:
-            return u, w / n
+        a, b = rng.standard_normal((2, 3))
+        na = float(np.sqrt(a @ a))
+        if na < 1e-6:
+            continue
+        u = a / na
+        w = b - (b @ u) * u
+        nw = float(np.sqrt(w @ w))
+        if nw > 1e-6:
+            return np.concatenate([u, w / nw])
 
 
 class VelocityCommand(abc.ABC):
@@ -184,7 +193,8 @@ class ConstantCommand(VelocityCommand):
                     f"ConstantCommand velocity has length {len(self.velocity)}, expected dim={dim}"
                 )
             return np.array(self.velocity)
-        return rng.uniform(*self.speed) * _random_unit(rng, dim)
+        speed = self.speed[0] + (self.speed[1] - self.speed[0]) * rng.random()
+        return speed * _random_unit(rng, dim)
 
     def evaluate(self, t, params, dim):
         v = np.array(params, dtype=float, copy=True)
@@ -216,7 +226,8 @@ class CircleCommand(_PlanarPeriodic):
     """Circular motion: ``v_c = s (cos(th) u + sin(th) w)``, ``th = w_c t + phi``.
 
     Speed ``s`` uniform in ``speed``, path radius ``r`` uniform in ``radius`` (so the angular
-    frequency is ``s / r``), random sense of rotation, random phase and (in 3D) a random plane.
+    frequency is ``s / r``), random sense of rotation, random phase and (in 3D) a random plane
+    (in 2D the phase already covers every orientation).
     In 1D the signal is the projection ``s cos(th)``. The paper's command is the member
     ``s=1, r=10/pi``.
     """
@@ -228,10 +239,11 @@ class CircleCommand(_PlanarPeriodic):
         self.radius = _check_range("radius", radius)
 
     def sample(self, rng, dim):
-        s = rng.uniform(*self.speed)
-        omega = s / rng.uniform(*self.radius) * rng.choice([-1.0, 1.0])
-        u, w = _random_orthonormal_pair(rng, dim)
-        return np.concatenate([[s, omega, rng.uniform(0.0, 2.0 * np.pi)], u, w])
+        u = rng.random(4)  # speed, radius, sense, phase in one draw
+        s = self.speed[0] + (self.speed[1] - self.speed[0]) * u[0]
+        radius = self.radius[0] + (self.radius[1] - self.radius[0]) * u[1]
+        omega = s / radius if u[2] < 0.5 else -s / radius
+        return np.concatenate([[s, omega, 2.0 * np.pi * u[3]], _random_plane(rng, dim)])
 
     def evaluate(self, t, params, dim):
         s, om, th, u, w = self._unpack(t, params, dim)
@@ -260,10 +272,11 @@ class LissajousCommand(_PlanarPeriodic):
         self.period = _check_range("period", period)
 
     def sample(self, rng, dim):
-        s = rng.uniform(*self.speed)
-        omega = 2.0 * np.pi / rng.uniform(*self.period)
-        u, w = _random_orthonormal_pair(rng, dim)
-        return np.concatenate([[s, omega, rng.uniform(0.0, 2.0 * np.pi)], u, w])
+        u = rng.random(3)  # speed, period, phase
+        s = self.speed[0] + (self.speed[1] - self.speed[0]) * u[0]
+        period = self.period[0] + (self.period[1] - self.period[0]) * u[1]
+        omega = 2.0 * np.pi / period
+        return np.concatenate([[s, omega, 2.0 * np.pi * u[2]], _random_plane(rng, dim)])
 
     def evaluate(self, t, params, dim):
         s, om, th, u, w = self._unpack(t, params, dim)

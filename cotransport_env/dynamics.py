@@ -62,9 +62,10 @@ def _acceleration_t(q: np.ndarray, radius: float, gain: float) -> np.ndarray:
     Numpy call overhead dominates at small batch, so this uses as few array operations as
     possible: ``max(R - d, 0) / d == max(R / d - 1, 0)``.
     """
-    dist = np.sqrt((q * q).sum(axis=0))
+    dist = np.sqrt(np.einsum("dnb,dnb->nb", q, q))
     coef = np.maximum(radius / (dist + _TINY) - 1.0, 0.0)
-    return (q * coef).sum(axis=1) * -gain
+    coef *= -gain
+    return np.einsum("dnb,nb->db", q, coef)
 
 
 def step_zoh(

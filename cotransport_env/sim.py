@@ -166,26 +166,50 @@ class TransportSim:
     # ------------------------------------------------------------------ reset
     def reset(self, index: int, rng: np.random.Generator) -> None:
         """Sample a fresh start and command for copy ``index`` from ``rng``."""
+        self.reset_many([index], [rng])
+
+    def reset_many(self, indices, rngs) -> None:
+        """Reset copies ``indices``, copy ``indices[j]`` drawing from ``rngs[j]``.
+
+        Only the random draws loop over the copies (each copy owns its generator, so that a
+        copy of the vector env replays a single env seeded the same way); everything else is
+        vectorised over the reset copies. Draw order per copy: start, then command.
+        """
         cfg = self.config
+        idx = np.asarray(indices, dtype=np.intp)
+        m, n, d = idx.size, cfg.n_robots, cfg.dim
+        if m == 0:
+            return
+        params = np.empty((m, self.command_params.shape[1]))
         if cfg.start == "paper":
-            self.robot_pos[index] = PAPER_ROBOT_START
-            self.object_pos[index] = PAPER_OBJECT_START
-            self.object_vel[index] = 0.0
+            for j, rng in enumerate(rngs):
+                params[j] = self.command.sample(rng, d)
+            self.robot_pos[idx] = PAPER_ROBOT_START
+            self.object_pos[idx] = PAPER_OBJECT_START
+            self.object_vel[idx] = 0.0
         else:
-            n, d = cfg.n_robots, cfg.dim
-            offsets = _uniform_ball(rng, n, d, cfg.start_position_noise)
-            self.object_pos[index] = 0.0
-            self.robot_pos[index] = self.directions * cfg.contact_radius + offsets
-            self.object_vel[index] = _uniform_ball(rng, 1, d, cfg.start_velocity_noise)[0]
-        self.command_params[index] = self.command.sample(rng, cfg.dim)
-        self.time[index] = 0.0
-        self.steps[index] = 0
-        self.no_contact_steps[index] = 0
-        v, dv, _ = self.command.evaluate(
-            self.time[index : index + 1], self.command_params[index : index + 1], cfg.dim
-        )
-        self.command_vel[index] = v[0]
-        self.command_acc[index] = dv[0]
+            # Uniform points in balls: a Gaussian direction and a radius u^(1/dim); rows 0..N-1
+            # are the robots' offsets from the formation, row N the object velocity.
+            normal = np.empty((m, n + 1, d))
+            unif = np.empty((m, n + 1))
+            for j, rng in enumerate(rngs):
+                normal[j] = rng.standard_normal((n + 1, d))
+                unif[j] = rng.random(n + 1)
+                params[j] = self.command.sample(rng, d)
+            norm = np.sqrt((normal * normal).sum(axis=-1, keepdims=True))
+            ball = normal / np.where(norm > 0.0, norm, 1.0) * unif[..., None] ** (1.0 / d)
+            self.object_pos[idx] = 0.0
+            self.robot_pos[idx] = (
+                self.directions * cfg.contact_radius + cfg.start_position_noise * ball[:, :n]
+            )
+            self.object_vel[idx] = cfg.start_velocity_noise * ball[:, n]
+        self.command_params[idx] = params
+        self.time[idx] = 0.0
+        self.steps[idx] = 0
+        self.no_contact_steps[idx] = 0
+        v, dv, _ = self.command.evaluate(self.time[idx], params, d)
+        self.command_vel[idx] = v
+        self.command_acc[idx] = dv
 
     # ------------------------------------------------------------------ step
     def step(self, robot_vel: np.ndarray, action_sq: np.ndarray | None = None) -> StepResult:
@@ -263,6 +287,36 @@ class TransportSim:
         out[:, lay.tracking_error] = self.object_vel - self.command_vel
         return out
 
+    def penetration(self) -> np.ndarray:
+        """Per-robot overlap depths ``max(D + D_o - |p_i - p_o|, 0)`` now, ``(B, N)``."""
+        rel = self.robot_pos - self.object_pos[:, None, :]
+        return np.maximum(self.config.contact_radius - np.sqrt((rel * rel).sum(axis=-1)), 0.0)
+
+    def info(self, res: StepResult | None = None) -> dict[str, np.ndarray]:
+        """The batched info arrays every env reports (one builder for all of them).
+
+        Without ``res`` (at reset) the reward terms are absent and ``tracking_error`` and
+        ``penetration`` are computed from the state; with it they come from the step.
+        """
+        err = self.object_vel - self.command_vel
+        info = {
+            "tracking_error": np.sqrt((err * err).sum(axis=-1))
+            if res is None
+            else res.tracking_error,
+            "object_position": self.object_pos.copy(),
+            "object_velocity": self.object_vel.copy(),
+            "command_velocity": self.command_vel.copy(),
+            "command_acceleration": self.command_acc.copy(),
+            "penetration": self.penetration() if res is None else res.penetration,
+            "time": self.time.copy(),
+        }
+        if res is not None:
+            info["reward_tracking"] = res.reward_tracking
+            info["reward_action"] = res.reward_action
+            info["reward_penetration"] = res.reward_penetration
+            info["reward_termination"] = res.reward_termination
+        return info
+
     def object_acceleration(self) -> np.ndarray:
         """The contact acceleration ``f`` at the current state, ``(B, n)``."""
         rel = self.robot_pos - self.object_pos[:, None, :]
@@ -279,14 +333,3 @@ class TransportSim:
             "steps": int(self.steps[index]),
             "command_params": self.command_params[index].copy(),
         }
-
-
-def _uniform_ball(rng: np.random.Generator, count: int, dim: int, radius: float) -> np.ndarray:
-    """``count`` points uniform in the ``dim``-ball of ``radius``."""
-    if radius == 0.0:
-        return np.zeros((count, dim))
-    direction = rng.normal(size=(count, dim))
-    norm = np.linalg.norm(direction, axis=1, keepdims=True)
-    direction /= np.where(norm > 0, norm, 1.0)
-    r = radius * rng.uniform(size=(count, 1)) ** (1.0 / dim)
-    return direction * r

@@ -1,0 +1,307 @@
+"""CoTransportVectorEnv: the simulation core with batch K, as a native Gymnasium vector env."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from cotransport_env.config import TransportConfig
+from cotransport_env.rendering import RENDER_MODES, Renderer, tile_frames
+from cotransport_env.sim import ObsLayout, TransportSim
+
+__all__ = ["CoTransportVectorEnv"]
+
+
+class CoTransportVectorEnv(VectorEnv):
+    """``num_envs`` copies of ``CoTransport-v0`` stepped together by one batched core.
+
+    ```python
+    import gymnasium as gym
+    envs = gym.make_vec("cotransport_env:CoTransport-v0", num_envs=1024,
+                        vectorization_mode="vector_entry_point", n_robots=4, dim=3)
+    ```
+
+    Spaces, reward, info keys, termination and truncation are those of
+    :class:`~cotransport_env.gym_env.CoTransportEnv`, batched: observations ``(K, obs_dim)``,
+    actions ``(K, N*dim)``, each info key an array with a leading ``K`` axis plus Gymnasium's
+    ``"_key"`` mask saying which sub-envs carry it.
+
+    Seeding: ``reset(seed=s)`` seeds sub-env ``k`` with ``s + k`` (a list gives one seed per
+    sub-env), exactly as :class:`gymnasium.vector.SyncVectorEnv` seeds its copies, so sub-env
+    ``k`` reproduces a single ``CoTransport-v0`` reset with seed ``s + k``, step for step and
+    across episode boundaries (each sub-env draws from its own generator).
+
+    Autoreset (``autoreset_mode``, also in ``metadata["autoreset_mode"]``):
+
+    - ``AutoresetMode.NEXT_STEP`` (default, Gymnasium's default): a sub-env that ended is reset
+      on the next ``step``, whose action for it is ignored; that step returns its first
+      observation with reward 0, not terminated, not truncated, and no reward terms in info.
+    - ``AutoresetMode.SAME_STEP``: a sub-env that ends is reset within the same step; the step
+      returns the new episode's first observation and puts the last one in
+      ``info["final_obs"]`` (and its info in ``info["final_info"]``), masked by
+      ``info["_final_obs"]``. The SB3 adapter uses this mode.
+    - ``AutoresetMode.DISABLED``: no automatic reset; reset ended sub-envs with
+      ``reset(options={"reset_mask": mask})``. Stepping an ended sub-env raises ``RuntimeError``.
+
+    Bad actions (wrong shape, NaN or inf) raise ``ValueError`` before any sub-env moves.
+
+    Rendering: ``render_mode="rgb_array"`` or ``"human"`` draws the sub-envs listed in
+    ``render_indices`` (default ``(0,)``): one index gives that sub-env's frame, several a tiled
+    grid (``cotransport_env.rendering.tile_frames``). Each rendered sub-env keeps its own trail.
+    """
+
+    metadata = {
+        "render_modes": list(RENDER_MODES),
+        "render_fps": 20,
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
+    }
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        render_mode: str | None = None,
+        config: TransportConfig | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        render_indices=(0,),
+        **kwargs,
+    ):
+        if config is not None and kwargs:
+            raise TypeError("pass either config=TransportConfig(...) or keywords, not both")
+        if config is None:
+            config = TransportConfig.from_kwargs(**kwargs)
+        elif not isinstance(config, TransportConfig):
+            raise TypeError(f"config must be a TransportConfig, got {type(config).__name__}")
+        try:
+            autoreset_mode = AutoresetMode(autoreset_mode)
+        except ValueError:
+            raise ValueError(
+                f"autoreset_mode must be one of {[m.value for m in AutoresetMode]}, "
+                f"got {autoreset_mode!r}"
+            ) from None
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                f"got {render_mode!r}"
+            )
+        self.config = config
+        self.sim = TransportSim(config, batch_size=num_envs)  # validates num_envs
+        self.num_envs = self.sim.batch_size
+        self.layout: ObsLayout = self.sim.layout
+        self.render_mode = render_mode
+        self.autoreset_mode = autoreset_mode
+        self.metadata = {
+            **self.metadata,
+            "render_fps": round(1.0 / config.control_dt),
+            "autoreset_mode": autoreset_mode,
+        }
+        n, d = config.n_robots, config.dim
+        bound = self.sim.observation_bounds()
+        self.single_observation_space = spaces.Box(-bound, bound, dtype=np.float64)
+        self.single_action_space = spaces.Box(-1.0, 1.0, (n * d,), dtype=np.float32)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._action_shape = (self.num_envs, n * d)
+        self._robot_shape = (self.num_envs, n, d)
+        self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
+        self._ended = np.zeros(self.num_envs, dtype=bool)
+        self._needs_reset = True
+        self.render_indices = self._check_render_indices(render_indices)
+        self._renderers: list[Renderer] = []
+        if render_mode is not None:
+            # Frames are composed here; only the tiled result goes to a window.
+            self._renderers = [
+                Renderer(config, "rgb_array", caption=f"CoTransport-v0 [{k}]")
+                for k in self.render_indices
+            ]
+            self._window = Renderer(config, "human", fps=self.metadata["render_fps"])
+
+    def _check_render_indices(self, indices) -> tuple[int, ...]:
+        try:
+            out = tuple(int(k) for k in np.atleast_1d(indices))
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"render_indices must be integers, got {indices!r}") from exc
+        if not out or any(not 0 <= k < self.num_envs for k in out):
+            raise ValueError(
+                f"render_indices must be sub-env indices in [0, {self.num_envs}), got {indices!r}"
+            )
+        return out
+
+    # ------------------------------------------------------------------ seeding / reset
+    def _seeds(self, seed) -> list[int | None]:
+        k = self.num_envs
+        if seed is None:
+            return [None] * k
+        if isinstance(seed, int | np.integer) and not isinstance(seed, bool):
+            return [int(seed) + i for i in range(k)]
+        seeds = list(seed)
+        if len(seeds) != k:
+            raise ValueError(f"seed list must have num_envs={k} entries, got {len(seeds)}")
+        return seeds
+
+    def _reset_rows(self, indices, seeds=None) -> None:
+        # Same rule as gymnasium.Env.reset: a seed makes a fresh generator, no seed keeps the
+        # current one (or starts an unseeded one), so sub-env k follows a single env exactly.
+        indices = [int(k) for k in indices]
+        for j, k in enumerate(indices):
+            seed = None if seeds is None else seeds[j]
+            if seed is not None or self._rngs[k] is None:
+                self._rngs[k], _ = seeding.np_random(seed)
+        self.sim.reset_many(indices, [self._rngs[k] for k in indices])
+        if self._renderers:
+            for renderer, k in zip(self._renderers, self.render_indices, strict=True):
+                if k in indices:
+                    renderer.reset(self.sim.object_pos[k])
+
+    def reset(self, *, seed=None, options: dict[str, Any] | None = None):
+        seeds = self._seeds(seed)
+        if isinstance(seed, int | np.integer) and not isinstance(seed, bool):
+            self._np_random, self._np_random_seed = seeding.np_random(int(seed))
+        mask = None if options is None else options.get("reset_mask")
+        if mask is None:
+            indices = np.arange(self.num_envs)
+        else:
+            mask = np.asarray(mask)
+            if mask.shape != (self.num_envs,) or mask.dtype != np.bool_:
+                raise ValueError(
+                    f"options['reset_mask'] must be a bool array of shape ({self.num_envs},), "
+                    f"got {mask.dtype} {mask.shape}"
+                )
+            indices = np.flatnonzero(mask)
+        self._reset_rows(indices, [seeds[k] for k in indices])
+        self._ended[indices] = False
+        self._needs_reset = False
+        info = self._masked(self.sim.info(None))
+        return self.sim.observation(), info
+
+    # ------------------------------------------------------------------ step
+    def step(self, actions):
+        out = self._step(actions)
+        if self._renderers:
+            self._after_step()
+        return out
+
+    def _step(self, actions):
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step()")
+        try:
+            a = np.asarray(actions, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"actions must be numeric with shape {self._action_shape}") from exc
+        if a.shape != self._action_shape:
+            raise ValueError(f"actions must have shape {self._action_shape}, got {a.shape}")
+        if not np.isfinite(a).all():
+            bad = np.flatnonzero(~np.isfinite(a).all(axis=1))
+            raise ValueError(f"actions must be finite; sub-envs {bad[:10].tolist()} are not")
+        mode = self.autoreset_mode
+        pending = self._ended.copy()
+        if mode == AutoresetMode.DISABLED and pending.any():
+            raise RuntimeError(
+                f"sub-envs {np.flatnonzero(pending)[:10].tolist()} ended; with autoreset "
+                "disabled, reset them with reset(options={'reset_mask': mask}) first"
+            )
+        a = np.clip(a, -1.0, 1.0)
+        cfg = self.config
+        sq = (a * a).mean(axis=1) if cfg.action_penalty else None
+        res = self.sim.step(a.reshape(self._robot_shape) * cfg.max_robot_speed, sq)
+        reward = res.reward
+        terminated, truncated = res.terminated, res.truncated
+
+        if mode == AutoresetMode.NEXT_STEP and pending.any():
+            # Sub-envs that ended last step start their next episode now; this step's
+            # motion of theirs is discarded (their action is ignored).
+            self._reset_rows(np.flatnonzero(pending))
+            reward = np.where(pending, 0.0, reward)
+            terminated = terminated & ~pending
+            truncated = truncated & ~pending
+            info = self._merge(self.sim.info(res), pending)
+            self._ended = terminated | truncated
+            return self.sim.observation(), reward, terminated, truncated, info
+
+        ended = terminated | truncated
+        step_info = self.sim.info(res)
+        if mode == AutoresetMode.SAME_STEP and ended.any():
+            obs = self.sim.observation()
+            final_obs = np.empty(self.num_envs, dtype=object)
+            for k in np.flatnonzero(ended):
+                final_obs[k] = obs[k].copy()
+            final_info = self._masked(step_info, rows=ended)
+            self._reset_rows(np.flatnonzero(ended))
+            info = self._merge(step_info, ended)
+            info["final_obs"], info["_final_obs"] = final_obs, ended.copy()
+            info["final_info"], info["_final_info"] = final_info, ended.copy()
+            self._ended = np.zeros_like(ended)
+            return self.sim.observation(), reward, terminated, truncated, info
+        self._ended = ended
+        return self.sim.observation(), reward, terminated, truncated, self._masked(step_info)
+
+    def _after_step(self) -> None:
+        for renderer, k in zip(self._renderers, self.render_indices, strict=True):
+            renderer.record(self.sim.object_pos[k])
+        if self.render_mode == "human":
+            self.render()
+
+    def render(self):
+        """``rgb_array``: the frame of the one rendered sub-env, or the tiled frames of
+        several; ``human``: shows it and returns ``None``."""
+        if not self._renderers:
+            return None
+        sim = self.sim
+        frames = [
+            r.render(
+                sim.robot_pos[k],
+                sim.object_pos[k],
+                sim.object_vel[k],
+                sim.command_vel[k],
+                sim.time[k],
+            )
+            for r, k in zip(self._renderers, self.render_indices, strict=True)
+        ]
+        frame = frames[0] if len(frames) == 1 else tile_frames(frames)
+        if self.render_mode == "human":
+            self._window.show(frame)
+            return None
+        return frame
+
+    def close_extras(self, **kwargs) -> None:
+        if self._renderers:
+            self._window.close()
+
+    def _merge(self, step_info: dict, reset_rows: np.ndarray) -> dict:
+        """Info after resetting ``reset_rows``: their rows describe the new episode's start
+        (as ``reset`` would) and carry no reward terms; the other rows are the step's."""
+        fresh = self.sim.info(None)
+        info = {}
+        for key, value in step_info.items():
+            if key in fresh:
+                rows = reset_rows.reshape((-1,) + (1,) * (value.ndim - 1))
+                value = np.where(rows, fresh[key], value)
+            info[key] = value
+        return self._masked(info, rows=~reset_rows, only_rewards=True)
+
+    def _masked(self, info: dict, rows: np.ndarray | None = None, only_rewards=False) -> dict:
+        """Add Gymnasium's ``"_key"`` masks (which sub-envs carry ``key``): ``rows`` for every
+        key (or, with ``only_rewards``, for the reward terms only), all sub-envs otherwise.
+        Values outside the mask are zeroed so that nothing stale is reported."""
+        everyone = np.ones(self.num_envs, dtype=bool)
+        out = {}
+        for key, value in info.items():
+            mask = everyone
+            if rows is not None and (not only_rewards or key.startswith("reward_")):
+                mask = rows
+                value = np.where(mask.reshape((-1,) + (1,) * (value.ndim - 1)), value, 0.0)
+            out[key] = value
+            out["_" + key] = mask
+        return out
+
+    # ------------------------------------------------------------------ helpers
+    def sub_env_state(self, index: int) -> dict[str, np.ndarray]:
+        """A copy of sub-env ``index``'s full state (see ``CoTransportEnv.state``)."""
+        return self.sim.get_state(index)
+
+    def __repr__(self) -> str:
+        return f"CoTransportVectorEnv(num_envs={self.num_envs}, {self.config!r})"
