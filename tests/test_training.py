@@ -1,0 +1,144 @@
+"""Training and comparison: smoke tests per mode, the residual wrapper, the evaluation suite."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from baselines.qp_controller import QPController
+from cotransport_env import CoTransportEnv, TransportConfig
+from cotransport_env.sb3 import CoTransportSB3VecEnv
+from training.evaluation import EVAL_SEED, evaluate_policy_on, evaluation_suite, summarize
+from training.residual import ResidualActionWrapper, ResidualVecEnv
+
+
+def _tiny(mode, tmp_path, **kw):
+    from training.train_ppo import Args, main
+
+    args = Args(
+        mode=mode,
+        seed=1,
+        out=tmp_path / mode,
+        total_timesteps=256,
+        n_envs=4,
+        eval_freq=128,
+        checkpoint_freq=128,
+        progress_bar=False,
+        env_kwargs=json.dumps({"episode_seconds": 1.0}),
+        **kw,
+    )
+    return main(args)
+
+
+@pytest.mark.parametrize("mode", ["single", "residual", "multi"])
+def test_training_smoke_per_mode(mode, tmp_path, monkeypatch):
+    # A tiny config so the smoke test runs in seconds.
+    small = {
+        "n_envs": 4, "n_steps": 32, "batch_size": 64, "n_epochs": 1, "learning_rate": 3e-4,
+        "gamma": 0.98, "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0,
+        "max_grad_norm": 0.5, "net_arch": [16, 16], "log_std_init": -1.0,
+        "total_timesteps": 256, "residual_scale": 0.3, "eval_freq": 128, "n_eval_episodes": 2,
+    }  # fmt: skip
+    cfg = tmp_path / "hp.json"
+    cfg.write_text(json.dumps(small))
+    out = _tiny(mode, tmp_path, config=cfg)
+    for name in (
+        "args.json", "final_model.zip", "best_model.zip", "vecnormalize.pkl",
+        "vecnormalize_best.pkl", "evaluations.npz", "eval_log.csv", "train_summary.json",
+    ):  # fmt: skip
+        assert (out / name).exists(), name
+    assert list((out / "checkpoints").glob("rl_model_*_steps.zip"))
+    from training.policies import load_run
+
+    policy = load_run(out)
+    env = CoTransportEnv(episode_seconds=1.0)
+    obs, _ = env.reset(seed=0)
+    act, state = policy.predict(obs)
+    assert act.shape == env.action_space.shape and state is None
+    assert env.action_space.contains(act)
+    batch = np.stack([obs, obs])
+    np.testing.assert_allclose(policy.predict(batch)[0][0], act, atol=1e-6)
+    # Resume from a checkpoint continues the step count.
+    ckpt = sorted((out / "checkpoints").glob("rl_model_*_steps.zip"))[-1]
+    out2 = _tiny(mode, tmp_path / "resumed", config=cfg, resume=ckpt)
+    assert json.loads((out2 / "train_summary.json").read_text())["timesteps"] > 256
+
+
+def test_zero_residual_reproduces_the_baseline_exactly():
+    config = TransportConfig(command="paper", start="paper")
+    ctrl = QPController(config, velocity_gain=4.0, position_gain=10.0)
+    plain = CoTransportEnv(config=config)
+    wrapped = ResidualActionWrapper(CoTransportEnv(config=config), ctrl, scale=0.3)
+    o1, _ = plain.reset(seed=0)
+    o2, _ = wrapped.reset(seed=0)
+    zero = np.zeros(6, np.float32)
+    for _ in range(100):
+        o1, r1, *_ = plain.step(ctrl.predict(o1)[0])
+        o2, r2, *_ = wrapped.step(zero)
+        np.testing.assert_array_equal(o1, o2)
+        assert r1 == r2
+    # The batched SB3 wrapper agrees too.
+    venv = ResidualVecEnv(CoTransportSB3VecEnv(num_envs=2, config=config), ctrl, scale=0.3)
+    obs = venv.reset()
+    o1, _ = plain.reset(seed=None)
+    for _ in range(20):
+        obs, *_ = venv.step(np.zeros((2, 6), np.float32))
+    assert np.all(np.isfinite(obs))
+    with pytest.raises(ValueError, match="scale"):
+        ResidualActionWrapper(CoTransportEnv(), ctrl, scale=0.0)
+
+
+def test_residual_vec_env_with_zero_residual_matches_controller_in_loop():
+    config = TransportConfig()
+    ctrl = QPController(config, velocity_gain=4.0, position_gain=10.0)
+    venv = ResidualVecEnv(CoTransportSB3VecEnv(num_envs=3, config=config), ctrl, scale=0.5)
+    ref = CoTransportSB3VecEnv(num_envs=3, config=config)
+    venv.seed(4)
+    ref.seed(4)
+    a, b = venv.reset(), ref.reset()
+    for _ in range(50):
+        a, ra, *_ = venv.step(np.zeros((3, 6), np.float32))
+        b, rb, *_ = ref.step(ctrl.predict(b)[0])
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(ra, rb)
+
+
+def test_evaluation_suite_is_deterministic_and_disjoint_from_training_seeds():
+    suite = evaluation_suite(n_random=5, episode_seconds=3.0)
+    assert suite.groups["paper"][0].start == "paper"
+    seeds = suite.groups["random"][1]
+    assert min(seeds) > EVAL_SEED and len(set(seeds)) == 5
+    config = suite.groups["random"][0]
+    ctrl = QPController(config)
+    a = evaluate_policy_on(ctrl, config, seeds)
+    b = evaluate_policy_on(ctrl, config, seeds)
+    np.testing.assert_array_equal(a.tracking_error, b.tracking_error)
+    m = summarize(a)
+    assert m["episodes"] == 5 and m["episodes_lost"] == 0
+    # Each batched episode equals the same episode played alone in a single env.
+    env = gym.make("cotransport_env:CoTransport-v0", config=config)
+    obs, _ = env.reset(seed=seeds[2])
+    errs = []
+    for _ in range(config.episode_steps):
+        obs, _, term, trunc, info = env.step(ctrl.predict(obs)[0])
+        errs.append(info["tracking_error"])
+        if term or trunc:
+            break
+    np.testing.assert_allclose(a.tracking_error[2, : len(errs)], errs, atol=1e-8)
+
+
+def test_compare_on_a_tiny_suite_produces_the_table(tmp_path):
+    from training.compare import main
+
+    rows = main(["--runs", "--episodes", "3", "--out", str(tmp_path), "--random", "--no-plots"])
+    names = [r["policy"] for r in rows]
+    assert names[0] == "QP, paper gains (set 1)"
+    assert any(n.startswith("QP, tuned gains") for n in names)
+    assert names[-2:] == ["zero", "random"]
+    text = (tmp_path / "results.md").read_text()
+    assert text.count("\n|") == len(rows) + 2
+    assert (tmp_path / "results.csv").read_text().count("\n") == len(rows) + 1
+    tuned = next(r for r in rows if r["policy"].startswith("QP, tuned"))
+    paper = rows[0]
+    assert tuned["mean_tracking_error"] < paper["mean_tracking_error"] / 10

@@ -1,0 +1,198 @@
+"""Compare policies on one fixed, seeded evaluation suite under the same reward.
+
+    python -m training.compare [--runs training/models/*] [--control-dt 0.05] [--out outputs/compare]
+    cotransport-compare --quick
+
+Policies: the QP baseline with the paper's gains, the QP baseline with gains tuned for the
+control period (``training/configs/tuned_gains*.json``, from ``training.gain_search``), every
+trained run given with ``--runs`` (folders written by ``training.train_ppo``), the zero policy
+and (with ``--random``) a random policy. Writes ``results.md`` and ``results.csv`` (one row per
+policy: mean return, mean / steady-state / 95th-percentile tracking error with 95% CIs over
+episodes, episodes lost), ``tracking_error_paper.png`` (error over time per policy on the
+paper's scenario) and ``trajectories_paper.png`` (object paths side by side).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from baselines.qp_controller import PAPER_GAINS, QPController
+from training.evaluation import evaluate_policy_on, evaluation_suite, summarize
+from training.policies import RandomPolicy, ZeroPolicy, load_run
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+COLUMNS = [
+    "policy",
+    "mean_tracking_error",
+    "mean_tracking_error_ci95",
+    "steady_tracking_error",
+    "steady_tracking_error_ci95",
+    "p95_tracking_error",
+    "mean_return",
+    "mean_return_ci95",
+    "episodes_lost",
+    "episodes",
+]
+
+
+def tuned_gains(control_dt: float) -> dict | None:
+    name = "tuned_gains.json" if control_dt == 0.05 else f"tuned_gains_dt{control_dt:g}.json"
+    path = CONFIG_DIR / name
+    if not path.exists():
+        return None
+    data = json.loads(path.read_text())
+    return {"velocity_gain": data["velocity_gain"], "position_gain": data["position_gain"]}
+
+
+def build_policies(config, runs, control_dt: float, include_random: bool) -> dict:
+    policies = {"QP, paper gains (set 1)": QPController(config, **PAPER_GAINS[1])}
+    gains = tuned_gains(control_dt)
+    if gains is not None:
+        label = f"QP, tuned gains (k_v={gains['velocity_gain']:g}, k_p={gains['position_gain']:g})"
+        policies[label] = QPController(config, **gains)
+    for run in runs:
+        policy = load_run(run)
+        if abs(policy.config.control_dt - control_dt) > 1e-12:
+            label = (
+                f"PPO {policy.mode} ({Path(run).name}, trained at dt={policy.config.control_dt:g})"
+            )
+        else:
+            label = f"PPO {policy.mode} ({Path(run).name})"
+        policies[label] = policy
+    policies["zero"] = ZeroPolicy(config)
+    if include_random:
+        policies["random"] = RandomPolicy(config, seed=0)
+    return policies
+
+
+def run_comparison(runs, control_dt: float, n_random: int, include_random: bool):
+    suite = evaluation_suite(control_dt=control_dt, n_random=n_random)
+    config = suite.groups["random"][0]
+    policies = build_policies(config, runs, control_dt, include_random)
+    rows, paper_runs = [], {}
+    for name, policy in policies.items():
+        results = [evaluate_policy_on(policy, cfg, seeds) for cfg, seeds in suite.groups.values()]
+        paper_runs[name] = results[0]
+        merged = _concat(results)
+        rows.append({"policy": name, **summarize(merged)})
+    return rows, paper_runs
+
+
+def _concat(results):
+    from training.evaluation import EpisodeResults
+
+    steps = max(r.tracking_error.shape[1] for r in results)
+
+    def pad(a, width):
+        out = np.full((a.shape[0], width, *a.shape[2:]), np.nan)
+        out[:, : a.shape[1]] = a
+        return out
+
+    return EpisodeResults(
+        tracking_error=np.concatenate([pad(r.tracking_error, steps) for r in results]),
+        returns=np.concatenate([r.returns for r in results]),
+        lost=np.concatenate([r.lost for r in results]),
+        object_pos=np.concatenate([pad(r.object_pos, steps + 1) for r in results]),
+        control_dt=results[0].control_dt,
+    )
+
+
+def write_tables(rows, out: Path, title: str) -> None:
+    with open(out / "results.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r[k] for k in COLUMNS})
+    lines = [
+        f"<!-- {title} -->",
+        "| policy | mean |v_o - v_c| (m/s) | steady (t >= 5 s) | 95th pct | mean return | lost |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['policy']} | {r['mean_tracking_error']:.4f} ± {r['mean_tracking_error_ci95']:.4f}"
+            f" | {r['steady_tracking_error']:.4f} ± {r['steady_tracking_error_ci95']:.4f}"
+            f" | {r['p95_tracking_error']:.4f} | {r['mean_return']:.1f} ± {r['mean_return_ci95']:.1f}"
+            f" | {r['episodes_lost']}/{r['episodes']} |"
+        )
+    (out / "results.md").write_text("\n".join(lines) + "\n")
+
+
+def write_plots(paper_runs, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for name, res in paper_runs.items():
+        t = np.arange(1, res.tracking_error.shape[1] + 1) * res.control_dt
+        ax.semilogy(t, res.tracking_error[0], label=name, lw=1.2)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("|v_o - v_c| (m/s)")
+    ax.set_title("Tracking error on the paper's scenario")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "tracking_error_paper.png", dpi=110)
+    plt.close(fig)
+
+    n = len(paper_runs)
+    cols = min(n, 3)
+    fig, axes = plt.subplots(
+        (n + cols - 1) // cols, cols, figsize=(4 * cols, 4 * ((n + cols - 1) // cols))
+    )
+    axes = np.atleast_1d(axes).ravel()
+    for ax, (name, res) in zip(axes, paper_runs.items(), strict=False):
+        p = res.object_pos[0]
+        ax.plot(p[:, 0], p[:, 1], lw=1.2)
+        ax.set_title(name, fontsize=8)
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+    for ax in axes[n:]:
+        ax.axis("off")
+    fig.suptitle("Object paths on the paper's scenario")
+    fig.tight_layout()
+    fig.savefig(out / "trajectories_paper.png", dpi=100)
+    plt.close(fig)
+
+
+def main(argv=None) -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=Path, nargs="*", default=None,
+                        help="training run folders (default: the checked-in training/models/*)")  # fmt: skip
+    parser.add_argument("--control-dt", type=float, default=0.05)
+    parser.add_argument("--episodes", type=int, default=24, help="random episodes in the suite")
+    parser.add_argument("--random", action="store_true", help="also evaluate a random policy")
+    parser.add_argument("--no-plots", action="store_true")
+    parser.add_argument("--out", type=Path, default=Path("outputs/compare"))
+    args = parser.parse_args(argv)
+    runs = args.runs
+    if runs is None:
+        models = Path(__file__).resolve().parent / "models"
+        runs = sorted(p for p in models.glob("*") if (p / "args.json").exists())
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows, paper_runs = run_comparison(runs, args.control_dt, args.episodes, args.random)
+    title = (
+        f"python -m training.compare --control-dt {args.control_dt} --episodes {args.episodes}: "
+        f"paper scenario + {args.episodes} seeded random episodes"
+    )
+    write_tables(rows, args.out, title)
+    if not args.no_plots:
+        write_plots(paper_runs, args.out)
+    print((args.out / "results.md").read_text())
+    return rows
+
+
+def cli() -> None:
+    """Console-script entry point (``cotransport-compare``)."""
+    main()
+
+
+if __name__ == "__main__":
+    cli()

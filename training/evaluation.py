@@ -1,0 +1,133 @@
+"""One fixed, seeded evaluation suite and one loop that evaluates any policy on it.
+
+The suite (:func:`evaluation_suite`): the paper's scenario (``command="paper"``,
+``start="paper"``) plus ``n_random`` episodes from the default task (random start near the
+formation, command drawn from the default ``circle`` family), seeds ``EVAL_SEED + k``. Training
+and gain tuning use other seeds (training seeds are small integers, the gain search uses
+``GAIN_SEARCH_SEED + k``), never these.
+
+Every policy is anything with SB3's ``predict(obs, state, episode_start, deterministic)``
+taking a batch ``(B, obs_dim)``. All episodes of a suite run side by side in the batched
+vector env; each sub-env's first episode is recorded, whatever it does after is masked out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from gymnasium.vector import AutoresetMode
+
+from cotransport_env import TransportConfig
+from cotransport_env.vector_env import CoTransportVectorEnv
+
+__all__ = [
+    "EVAL_SEED",
+    "GAIN_SEARCH_SEED",
+    "SETTLE_SECONDS",
+    "EpisodeResults",
+    "evaluate_policy_on",
+    "evaluation_suite",
+    "summarize",
+]
+
+EVAL_SEED = 1_000_000
+GAIN_SEARCH_SEED = 2_000_000
+SETTLE_SECONDS = 5.0  # the steady-state window starts here
+
+
+@dataclass
+class Suite:
+    """Named groups of episodes: each group is one config and a list of seeds."""
+
+    groups: dict[str, tuple[TransportConfig, list[int]]]
+
+
+def evaluation_suite(
+    control_dt: float = 0.05, n_random: int = 24, episode_seconds: float = 20.0, **env_kwargs
+) -> Suite:
+    base = TransportConfig.from_kwargs(
+        control_dt=control_dt, episode_seconds=episode_seconds, **env_kwargs
+    )
+    paper = base.replace(command="paper", start="paper", lost_contact_seconds=None)
+    return Suite(
+        {
+            "paper": (paper, [EVAL_SEED]),
+            "random": (base, [EVAL_SEED + 1 + k for k in range(n_random)]),
+        }
+    )
+
+
+@dataclass
+class EpisodeResults:
+    """Per-episode arrays of one policy on one group (errors in m/s)."""
+
+    tracking_error: np.ndarray  # (episodes, steps), NaN after an episode ended
+    returns: np.ndarray  # (episodes,)
+    lost: np.ndarray  # (episodes,) bool: terminated early
+    object_pos: np.ndarray  # (episodes, steps + 1, dim)
+    control_dt: float
+
+
+def evaluate_policy_on(policy, config: TransportConfig, seeds: list[int]) -> EpisodeResults:
+    """Play one episode per seed, all in one batched env; return the per-step records."""
+    k = len(seeds)
+    # Sub-envs that ended are reset by the next step; their later results are masked out.
+    env = CoTransportVectorEnv(num_envs=k, config=config, autoreset_mode=AutoresetMode.NEXT_STEP)
+    obs, info = env.reset(seed=list(seeds))
+    steps = config.episode_steps
+    errors = np.full((k, steps), np.nan)
+    positions = np.full((k, steps + 1, config.dim), np.nan)
+    positions[:, 0] = info["object_position"]
+    returns = np.zeros(k)
+    alive = np.ones(k, dtype=bool)
+    lost = np.zeros(k, dtype=bool)
+    episode_start = np.ones(k, dtype=bool)
+    for t in range(steps):
+        action, _ = policy.predict(obs, None, episode_start, True)
+        episode_start[:] = False
+        obs, reward, term, trunc, info = env.step(action)
+        errors[alive, t] = info["tracking_error"][alive]
+        positions[alive, t + 1] = info["object_position"][alive]
+        returns[alive] += reward[alive]
+        lost |= term & alive
+        alive &= ~(term | trunc)
+        if not alive.any():
+            break
+    return EpisodeResults(errors, returns, lost, positions, config.control_dt)
+
+
+def _ci95(x: np.ndarray) -> float:
+    """Half-width of a normal-approximation 95% confidence interval of the mean."""
+    x = x[np.isfinite(x)]
+    if x.size < 2:
+        return float("nan")
+    return float(1.96 * x.std(ddof=1) / math.sqrt(x.size))
+
+
+def _nanmean(x: np.ndarray) -> float:
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else float("nan")
+
+
+def summarize(res: EpisodeResults) -> dict[str, float]:
+    """Per-policy metrics over episodes: means with 95% CIs over episodes."""
+    err = res.tracking_error
+    settle = round(SETTLE_SECONDS / res.control_dt)
+    per_ep_mean = np.nanmean(err, axis=1)
+    steady = err[:, settle:] if err.shape[1] > settle else err
+    reached = np.isfinite(steady).any(axis=1)  # episodes lost before the window have none
+    per_ep_steady = np.full(err.shape[0], np.nan)
+    per_ep_steady[reached] = np.nanmean(steady[reached], axis=1)
+    return {
+        "episodes": int(err.shape[0]),
+        "mean_return": float(res.returns.mean()),
+        "mean_return_ci95": _ci95(res.returns),
+        "mean_tracking_error": float(per_ep_mean.mean()),
+        "mean_tracking_error_ci95": _ci95(per_ep_mean),
+        "steady_tracking_error": _nanmean(per_ep_steady),
+        "steady_tracking_error_ci95": _ci95(per_ep_steady),
+        "p95_tracking_error": float(np.nanpercentile(err, 95)),
+        "episodes_lost": int(res.lost.sum()),
+    }

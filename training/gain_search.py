@@ -1,0 +1,94 @@
+"""Tune the QP baseline's gains (k_v, k_p) for a control period, on the training distribution.
+
+    python -m training.gain_search [--control-dt 0.05] [--episodes 64] [--out training/configs/tuned_gains.json]
+
+The paper's gains (k_v = 0.5, k_p = 1) are conservative for a sampled-data loop. This grid
+search evaluates the controller on ``--episodes`` episodes of the default task with seeds
+``GAIN_SEARCH_SEED + k`` (never the evaluation suite's seeds) and picks the pair with the lowest
+mean tracking error among those that lose no episode; a finer grid around the winner follows.
+The result (and the whole table) is written as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+
+from baselines.qp_controller import QPController
+from cotransport_env import TransportConfig
+from training.evaluation import GAIN_SEARCH_SEED, evaluate_policy_on, summarize
+
+COARSE_KV = [0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0]
+
+
+def coarse_kp(control_dt: float) -> list[float]:
+    # The robot loop p_i(t+dt) - p_i* = (1 - k_p dt)(p_i - p_i*) is stable for k_p dt < 2 and
+    # deadbeat at k_p dt = 1: search up to just below 2 / dt.
+    top = 1.9 / control_dt
+    return [float(x) for x in np.unique(np.round(np.geomspace(1.0, top, 9), 3))]
+
+
+def score(config: TransportConfig, seeds, kv: float, kp: float) -> dict:
+    ctrl = QPController(config, velocity_gain=kv, position_gain=kp)
+    m = summarize(evaluate_policy_on(ctrl, config, seeds))
+    return {"velocity_gain": kv, "position_gain": kp, **m}
+
+
+def search(control_dt: float, episodes: int) -> dict:
+    config = TransportConfig(control_dt=control_dt)
+    seeds = [GAIN_SEARCH_SEED + k for k in range(episodes)]
+    table = [
+        score(config, seeds, kv, kp)
+        for kv, kp in itertools.product(COARSE_KV, coarse_kp(control_dt))
+    ]
+
+    def best_of(rows):
+        ok = [r for r in rows if r["episodes_lost"] == 0] or rows
+        return min(ok, key=lambda r: r["mean_tracking_error"])
+
+    b = best_of(table)
+    fine = [
+        (b["velocity_gain"] * a, b["position_gain"] * c)
+        for a, c in itertools.product([0.7, 0.85, 1.0, 1.2, 1.4], [0.8, 0.9, 1.0, 1.1, 1.2])
+    ]
+    fine = [(kv, kp) for kv, kp in fine if kp * control_dt < 1.95]
+    table += [score(config, seeds, round(kv, 4), round(kp, 4)) for kv, kp in fine]
+    b = best_of(table)
+    paper = score(config, seeds, 0.5, 1.0)
+    return {
+        "control_dt": control_dt,
+        "episodes": episodes,
+        "seed_base": GAIN_SEARCH_SEED,
+        "velocity_gain": b["velocity_gain"],
+        "position_gain": b["position_gain"],
+        "mean_tracking_error": b["mean_tracking_error"],
+        "paper_gains_mean_tracking_error": paper["mean_tracking_error"],
+        "table": table,
+    }
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--control-dt", type=float, default=0.05)
+    parser.add_argument("--episodes", type=int, default=64)
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    result = search(args.control_dt, args.episodes)
+    out = args.out or Path(__file__).resolve().parent / "configs" / (
+        "tuned_gains.json" if args.control_dt == 0.05 else f"tuned_gains_dt{args.control_dt:g}.json"
+    )
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(
+        f"control_dt={args.control_dt}: k_v={result['velocity_gain']}, k_p={result['position_gain']}"
+        f" mean |v_o - v_c| {result['mean_tracking_error']:.4f} (paper gains "
+        f"{result['paper_gains_mean_tracking_error']:.4f}) -> {out}"
+    )
+    return result
+
+
+if __name__ == "__main__":
+    main()
