@@ -4,10 +4,10 @@ VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 
-.PHONY: demo test lint format bench clean
+.PHONY: demo test train lint format bench clean
 
 # torch is pinned first: this machine's pip serves a local CPU build of 2.13.0; any other request
-# for torch would pull a multi-GB CUDA build (see DEVELOPERS.md).
+# for torch would pull a multi-GB CUDA build.
 $(VENV)/.torch:
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip
@@ -29,6 +29,14 @@ test: $(VENV)/.test
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q
+
+# Regenerates the checked-in models (about 20 min on 2 cores): tuned gains, then one run per mode.
+train: $(VENV)/.demo
+	$(PY) -m training.gain_search
+	for mode in single multi residual; do \
+		$(PY) -m training.train_ppo --mode $$mode --seed 0 --out training/models/$$mode --no-progress-bar || exit 1; \
+		rm -rf training/models/$$mode/checkpoints; \
+	done
 
 lint: $(VENV)/.test
 	$(VENV)/bin/ruff check .

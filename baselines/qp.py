@@ -1,4 +1,4 @@
-"""The allocation QP of the paper's equation (5), with two solvers behind one interface.
+"""The allocation QP of the paper's equation (8), with two solvers behind one interface.
 
 For contact directions ``L = [l_1 .. l_N]`` (``n x N``), contact gain ``k_f``, velocity gain
 ``k_v`` and regularisation ``eps > 0``, given the tracking error ``e = v_o - v_c`` and the
@@ -29,6 +29,8 @@ Solvers (``solver=``):
 from __future__ import annotations
 
 import numpy as np
+
+from cotransport_env.config import check_positive
 
 __all__ = [
     "EXACT_FASTER_UP_TO",
@@ -87,13 +89,9 @@ class AllocationQP:
         d = np.array(directions, dtype=float)
         if d.ndim != 2 or d.shape[0] < 1 or not np.all(np.isfinite(d)):
             raise ValueError(f"directions must be a finite (N, n) array, got shape {d.shape}")
-        for name, value in (
-            ("contact_gain", contact_gain),
-            ("velocity_gain", velocity_gain),
-            ("regularization", regularization),
-        ):
-            if not (np.isscalar(value) and np.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        contact_gain = check_positive("contact_gain", contact_gain)
+        velocity_gain = check_positive("velocity_gain", velocity_gain)
+        regularization = check_positive("regularization", regularization)
         if solver not in SOLVERS:
             raise UnknownSolverError(f"unknown solver {solver!r}; known solvers: {list(SOLVERS)}")
         if solver == "exact" and d.shape[0] > EXACT_MAX_ROBOTS:
@@ -132,6 +130,8 @@ class AllocationQP:
                 f"tracking_error and command_acc must both have shape (n,) or (B, n) with "
                 f"n={self.dim}, got {e.shape} and {dv.shape}"
             )
+        if not (np.isfinite(e2).all() and np.isfinite(dv2).all()):
+            raise ValueError("tracking_error and command_acc must be finite")
         g = self.linear_term(e2, dv2)
         s = self._solve_exact(g) if self.solver == "exact" else self._solve_piqp(g)
         return s[0] if single else s

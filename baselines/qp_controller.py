@@ -1,12 +1,12 @@
-"""QPController: the paper's controller (equations (4)-(6)) as a policy on observations.
+"""QPController: the paper's controller (equations (7), (8) and (12)) as a policy on observations.
 
 Given an observation of :class:`cotransport_env.CoTransportEnv` (read through its
 :class:`~cotransport_env.sim.ObsLayout`):
 
-1. ``s* = argmin_{s >= 0} eps |s|^2 + |k_f L s - k_v (v_o - v_c) + dv_c|^2`` (equation (5),
+1. ``s* = argmin_{s >= 0} eps |s|^2 + |k_f L s - k_v (v_o - v_c) + dv_c|^2`` (equation (8),
    :class:`baselines.qp.AllocationQP`);
-2. ideal positions ``p_i* = p_o + l_i (D + D_o - s_i*)`` (equation (4));
-3. position tracking ``v_i = -k_p (p_i - p_i*) + v_o`` (equation (6));
+2. ideal positions ``p_i* = p_o + l_i (D + D_o - s_i*)`` (equation (7));
+3. position tracking ``v_i = -k_p (p_i - p_i*) + v_o`` (equation (12));
 
 and returns ``v_i / max_robot_speed`` clipped to the action box, the env's action units. It
 needs nothing but the observation and the env's config, so an evaluation loop treats it like
@@ -17,9 +17,9 @@ env ``cotransport_v0`` on its own observation (steps 1-3 with only its own ``s_i
 share :func:`tracking_velocity`, so they give the same actions.
 
 Default regularisation ``eps = 0.01`` (the paper gives none). It only has to make the QP
-strictly convex: the allocated force differs from the requested one by a relative
-``eps / (k_f^2 lambda_min+(L^T L))``, 1.5e-5 for the paper's setup, and the closed loop is the
-same to four digits for eps from 1e-4 to 1 (``python -m baselines.reproduce_paper`` prints
+strictly convex: the allocated force differs from the requested one by a relative amount of
+order ``eps / k_f^2`` (at most about 2e-5 for the paper's setup, measured), and the closed loop
+is the same to three digits for eps from 1e-4 to 1 (``python -m baselines.reproduce_paper`` prints
 the sweep). Smaller eps makes the QP's Hessian worse conditioned for no gain.
 """
 
@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from baselines.qp import EXACT_FASTER_UP_TO, AllocationQP
-from cotransport_env.config import TransportConfig
+from cotransport_env.config import TransportConfig, check_positive
 from cotransport_env.parallel_env import AgentObsLayout
 from cotransport_env.sim import ObsLayout
 
@@ -53,7 +53,7 @@ _DIRECTION_MATCH_TOL = 1e-6
 def tracking_velocity(
     rel_pos, directions, allocation, object_vel, contact_radius: float, position_gain: float
 ):
-    """Equations (4) and (6): ``p_i* - p_o = l_i (D + D_o - s_i*)`` and
+    """Equations (7) and (12): ``p_i* - p_o = l_i (D + D_o - s_i*)`` and
     ``v_i = -k_p (p_i - p_i*) + v_o``, for any broadcastable leading axes.
 
     ``rel_pos`` (``p_i - p_o``) and ``directions`` end in ``n``; ``allocation`` (``s_i*``)
@@ -94,8 +94,7 @@ class QPController:
     ):
         if not isinstance(config, TransportConfig):
             raise TypeError(f"config must be a TransportConfig, got {type(config).__name__}")
-        if not (np.isscalar(position_gain) and np.isfinite(position_gain) and position_gain > 0):
-            raise ValueError(f"position_gain must be a finite number > 0, got {position_gain!r}")
+        position_gain = check_positive("position_gain", position_gain)
         if solver not in ("auto", "piqp", "exact"):
             raise ValueError(f"unknown solver {solver!r}; known solvers: ['auto', 'piqp', 'exact']")
         self.config = config

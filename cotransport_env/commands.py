@@ -113,6 +113,12 @@ class VelocityCommand(abc.ABC):
     def bounds(self) -> CommandBounds:
         """Assumption 1's bounds, valid for every member of the family and every dim."""
 
+    def validate(self, dim: int) -> None:
+        """Raise ``ValueError`` if this family cannot produce signals in ``dim`` dimensions
+        (called by ``TransportConfig``, before any episode starts). Most families work in
+        every dim, hence this default."""
+        return None
+
     def __repr__(self) -> str:
         fields = ", ".join(f"{k}={v!r}" for k, v in vars(self).items() if not k.startswith("_"))
         return f"{type(self).__name__}({fields})"
@@ -186,12 +192,15 @@ class ConstantCommand(VelocityCommand):
     def param_size(self, dim: int) -> int:
         return dim
 
+    def validate(self, dim: int) -> None:
+        if self.velocity is not None and len(self.velocity) != dim:
+            raise ValueError(
+                f"ConstantCommand velocity has length {len(self.velocity)}, expected dim={dim}"
+            )
+
     def sample(self, rng, dim):
         if self.velocity is not None:
-            if len(self.velocity) != dim:
-                raise ValueError(
-                    f"ConstantCommand velocity has length {len(self.velocity)}, expected dim={dim}"
-                )
+            self.validate(dim)
             return np.array(self.velocity)
         speed = self.speed[0] + (self.speed[1] - self.speed[0]) * rng.random()
         return speed * _random_unit(rng, dim)

@@ -11,7 +11,7 @@ import numpy as np
 from cotransport_env.commands import CommandBounds, VelocityCommand, make_command
 from cotransport_env.geometry import check_contact_directions, default_contact_directions
 
-__all__ = ["START_MODES", "TransportConfig"]
+__all__ = ["START_MODES", "TransportConfig", "check_positive"]
 
 START_MODES = ("random", "paper")
 
@@ -23,6 +23,13 @@ PAPER_OBJECT_START = (-8.0, 0.0)
 # where omega_max = sqrt(k_f N) bounds the contact springs' natural frequency. At 0.3 the RK4
 # step's relative error on a harmonic oscillator is about (0.3)^5 / 120 = 2e-5.
 DEFAULT_STEP_PHASE = 0.3
+MAX_ROBOTS = 64
+
+
+def check_positive(name: str, value) -> float:
+    """``value`` as a float if it is a finite real number > 0; else ``TypeError``/``ValueError``
+    naming ``name`` (booleans and strings are not numbers here)."""
+    return _positive(name, value)
 
 
 def _positive(name: str, value) -> float:
@@ -90,6 +97,11 @@ class TransportConfig:
             set_(name, int(value))
         if self.dim not in (1, 2, 3):
             raise ValueError(f"dim must be 1, 2 or 3, got {self.dim}")
+        if self.n_robots > MAX_ROBOTS:
+            raise ValueError(
+                f"n_robots must be <= {MAX_ROBOTS} (Theorem 1's checks enumerate every set of "
+                f"dim directions), got {self.n_robots}"
+            )
         if self.n_robots < self.dim + 1:
             raise ValueError(
                 f"n_robots must be >= dim + 1 = {self.dim + 1} (fewer robots cannot positively "
@@ -155,6 +167,7 @@ class TransportConfig:
         set_("episode_steps", int(steps))
 
         set_("command", make_command(self.command))
+        self.command.validate(self.dim)
         if self.start not in START_MODES:
             raise ValueError(f"start must be one of {START_MODES}, got {self.start!r}")
         if self.start == "paper" and (self.dim, self.n_robots) != (2, 3):
@@ -218,6 +231,17 @@ class TransportConfig:
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in dataclasses.fields(cls) if f.init)
+
+    @classmethod
+    def resolve(cls, config: TransportConfig | None, kwargs: dict) -> TransportConfig:
+        """What every env constructor accepts: ``config=TransportConfig(...)`` or keywords."""
+        if config is not None and kwargs:
+            raise TypeError("pass either config=TransportConfig(...) or keywords, not both")
+        if config is None:
+            return cls.from_kwargs(**kwargs)
+        if not isinstance(config, TransportConfig):
+            raise TypeError(f"config must be a TransportConfig, got {type(config).__name__}")
+        return config
 
     @classmethod
     def from_kwargs(cls, **kwargs) -> TransportConfig:

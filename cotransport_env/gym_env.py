@@ -148,12 +148,7 @@ class CoTransportEnv(gym.Env):
     def __init__(
         self, render_mode: str | None = None, config: TransportConfig | None = None, **kwargs
     ):
-        if config is not None and kwargs:
-            raise TypeError("pass either config=TransportConfig(...) or keywords, not both")
-        if config is None:
-            config = TransportConfig.from_kwargs(**kwargs)
-        elif not isinstance(config, TransportConfig):
-            raise TypeError(f"config must be a TransportConfig, got {type(config).__name__}")
+        config = TransportConfig.resolve(config, kwargs)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode must be one of {self.metadata['render_modes']} or None, "
@@ -163,7 +158,7 @@ class CoTransportEnv(gym.Env):
         self.config = config
         self.sim = TransportSim(config, batch_size=1)
         self.layout: ObsLayout = self.sim.layout
-        self.metadata = {**self.metadata, "render_fps": round(1.0 / config.control_dt)}
+        self.metadata = {**self.metadata, "render_fps": 1.0 / config.control_dt}
         n, d = config.n_robots, config.dim
         self._action_shape = (n * d,)
         # float32: SB3 warns on float64 action spaces (cast errors in its buffers).

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
+from pettingzoo.utils import BaseWrapper
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from cotransport_env.config import TransportConfig
@@ -207,9 +208,9 @@ class CoTransportParallelEnv(ParallelEnv):
     (``pettingzoo.utils.conversions.parallel_to_aec``, which adds ``OrderEnforcingWrapper``).
     PettingZoo's ``ClipOutOfBoundsWrapper`` and ``AssertOutOfBoundsWrapper`` are not applied:
     they warn or assert on out-of-range actions, whereas this env clips them silently and
-    raises ``ValueError`` for a wrong shape or NaN/inf. In the AEC env the actions are checked
-    when the last agent of a cycle steps (the team moves then); a bad one raises there,
-    naming its agent, and the cycle can be completed again with a good action.
+    raises ``ValueError`` for a wrong shape or NaN/inf. In the AEC env each agent's action is
+    checked when that agent steps (a bad one raises, naming the agent, and is not stored, so
+    the agent can step again with a good action); the team moves when the last agent steps.
 
     ## Actions
 
@@ -242,7 +243,7 @@ class CoTransportParallelEnv(ParallelEnv):
     One shared team reward, the single env's (``-|v_o - v_c|`` plus the optional action and
     penetration penalties plus the termination term), given to every agent. Each agent's
     info holds the single env's info keys (the reward terms, ``tracking_error``,
-    ``object_position``, ...); the arrays in them are shared between agents, read only.
+    ``object_position``, ...); the arrays in them are shared between agents (do not modify).
 
     ## Episode End
 
@@ -304,7 +305,7 @@ class CoTransportParallelEnv(ParallelEnv):
         self.agent_layout = AgentObsLayout(cfg.n_robots, cfg.dim, self.observe_others)
         self.directions = cfg.direction_matrix
         self.directions.flags.writeable = False
-        self.metadata = {**self.metadata, "render_fps": round(1.0 / cfg.control_dt)}
+        self.metadata = {**self.metadata, "render_fps": 1.0 / cfg.control_dt}
         self.possible_agents = [f"robot_{i}" for i in range(cfg.n_robots)]
         self.agents: list[str] = []  # no episode before reset()
         self._action_shape = (cfg.dim,)
@@ -413,6 +414,30 @@ def parallel_env(**kwargs) -> CoTransportParallelEnv:
     return CoTransportParallelEnv(**kwargs)
 
 
+class _ValidateEachAgent(BaseWrapper):
+    """Checks each agent's action when that agent steps, before the AEC conversion stores it.
+
+    ``parallel_to_aec`` only hands the stored actions to the parallel env when the last agent
+    of a cycle steps; a bad action stored by an earlier agent would then fail every later
+    attempt to finish the cycle. Rejecting it at once keeps the cycle recoverable: the same
+    agent can simply step again with a good action.
+    """
+
+    def step(self, action) -> None:
+        agent = self.agent_selection
+        done = self.terminations.get(agent, False) or self.truncations.get(agent, False)
+        if action is not None or not done:
+            space = self.action_space(agent)
+            try:
+                validate_action(action, space.shape)
+            except ValueError as exc:
+                raise ValueError(f"invalid action for agent {agent!r}: {exc}") from None
+            except TypeError as exc:
+                raise TypeError(f"invalid action for agent {agent!r}: {exc}") from None
+        self.env.step(action)
+
+
 def env(**kwargs):
-    """The AEC env: ``parallel_to_aec(raw_env(**kwargs))``, with ``OrderEnforcingWrapper``."""
-    return parallel_to_aec(CoTransportParallelEnv(**kwargs))
+    """The AEC env: ``parallel_to_aec(raw_env(**kwargs))`` (with its ``OrderEnforcingWrapper``),
+    wrapped so that each agent's action is checked when that agent steps."""
+    return _ValidateEachAgent(parallel_to_aec(CoTransportParallelEnv(**kwargs)))

@@ -252,7 +252,7 @@ class Renderer:
 
     The env calls :meth:`reset` on reset and :meth:`record` once per step, then :meth:`render`
     with its state: ``"rgb_array"`` returns the frame, ``"human"`` shows it at ``fps`` frames per
-    second (default ``round(1 / control_dt)``, real time) and returns ``None``. :meth:`show`
+    second (default ``1 / control_dt``, real time) and returns ``None``. :meth:`show`
     displays any frame (a vector env's tiles, say). pygame is imported here, so a missing
     pygame fails when the env is made, not at its first frame.
     """

@@ -59,10 +59,10 @@ class _BatchedSB3VecEnv(VecEnv):
 
     # -- SB3 VecEnv API
     def reset(self):
-        # SB3 passes seeds via seed() to the next reset; one seed per batch row, and copy k
-        # takes the seed of its first row (for the single-agent adapter, row k).
-        seeds = self._seeds[:: self.num_envs // self.copies]
-        seed = None if all(s is None for s in seeds) else list(seeds)
+        # SB3's seed(s) asks for seeds s + row at the next reset; copy k gets s + k, as in the
+        # vector env (for the single-agent adapter that is the same thing).
+        first = self._seeds[0]
+        seed = None if first is None else [int(first) + k for k in range(self.copies)]
         obs, _ = self.vector_env.reset(seed=seed)
         self._reset_seeds()
         self._reset_options()
@@ -164,9 +164,7 @@ class CoTransportMultiAgentSB3VecEnv(_BatchedSB3VecEnv):
 
         self._agent_observations, self._raw_env = agent_observations, raw_env
         self.observe_others = bool(observe_others)
-        if config is not None and kwargs:
-            raise TypeError("pass either config=TransportConfig(...) or keywords, not both")
-        cfg = config if config is not None else TransportConfig.from_kwargs(**kwargs)
+        cfg = TransportConfig.resolve(config, kwargs)
         self._n_agents = cfg.n_robots
         super().__init__(num_copies, cfg, {}, batch=num_copies * cfg.n_robots)
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cotransport_env.config import PAPER_OBJECT_START, PAPER_ROBOT_START, TransportConfig
-from cotransport_env.dynamics import contact_acceleration, step_zoh
+from cotransport_env.dynamics import contact_acceleration, penetrations, step_zoh
 
 __all__ = ["ObsLayout", "StepResult", "TransportSim"]
 
@@ -131,6 +131,11 @@ class TransportSim:
         self.command_vel = np.zeros((b, d))
         self.command_acc = np.zeros((b, d))
         self._bounds = self.observation_bounds()
+        if not np.all(np.isfinite(self._bounds)):
+            raise ValueError(
+                "the observation bounds implied by max_object_speed, max_separation, "
+                "max_robot_speed and the command are not finite; use smaller values"
+            )
         self._lost_steps = cfg.lost_contact_steps
         self._term_scale = -cfg.termination_penalty * cfg.command_bounds.speed
         self._radius2 = cfg.contact_radius**2
@@ -289,8 +294,9 @@ class TransportSim:
 
     def penetration(self) -> np.ndarray:
         """Per-robot overlap depths ``max(D + D_o - |p_i - p_o|, 0)`` now, ``(B, N)``."""
-        rel = self.robot_pos - self.object_pos[:, None, :]
-        return np.maximum(self.config.contact_radius - np.sqrt((rel * rel).sum(axis=-1)), 0.0)
+        return penetrations(
+            self.robot_pos - self.object_pos[:, None, :], self.config.contact_radius
+        )
 
     def info(self, res: StepResult | None = None) -> dict[str, np.ndarray]:
         """The batched info arrays every env reports (one builder for all of them).

@@ -70,12 +70,9 @@ class CoTransportVectorEnv(VectorEnv):
         render_indices=(0,),
         **kwargs,
     ):
-        if config is not None and kwargs:
-            raise TypeError("pass either config=TransportConfig(...) or keywords, not both")
-        if config is None:
-            config = TransportConfig.from_kwargs(**kwargs)
-        elif not isinstance(config, TransportConfig):
-            raise TypeError(f"config must be a TransportConfig, got {type(config).__name__}")
+        config = TransportConfig.resolve(config, kwargs)
+        if not _is_int(num_envs) or num_envs < 1:
+            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
         try:
             autoreset_mode = AutoresetMode(autoreset_mode)
         except ValueError:
@@ -96,7 +93,7 @@ class CoTransportVectorEnv(VectorEnv):
         self.autoreset_mode = autoreset_mode
         self.metadata = {
             **self.metadata,
-            "render_fps": round(1.0 / config.control_dt),
+            "render_fps": 1.0 / config.control_dt,
             "autoreset_mode": autoreset_mode,
         }
         n, d = config.n_robots, config.dim
@@ -133,14 +130,27 @@ class CoTransportVectorEnv(VectorEnv):
 
     # ------------------------------------------------------------------ seeding / reset
     def _seeds(self, seed) -> list[int | None]:
+        """One seed (a non-negative int or None) per sub-env, all checked before any is used."""
         k = self.num_envs
         if seed is None:
             return [None] * k
-        if isinstance(seed, int | np.integer) and not isinstance(seed, bool):
+        if _is_int(seed):
             return [int(seed) + i for i in range(k)]
-        seeds = list(seed)
+        try:
+            seeds = list(seed)
+        except TypeError:
+            raise TypeError(
+                f"seed must be None, an int or a list of num_envs={k} ints/None, got {seed!r}"
+            ) from None
         if len(seeds) != k:
             raise ValueError(f"seed list must have num_envs={k} entries, got {len(seeds)}")
+        bad = [s for s in seeds if not (s is None or _is_int(s))]
+        if bad:
+            raise TypeError(f"seeds must be ints or None, got {bad[:5]}")
+        seeds = [None if s is None else int(s) for s in seeds]
+        negative = [s for s in seeds if s is not None and s < 0]
+        if negative:
+            raise ValueError(f"seeds must be >= 0, got {negative[:5]}")
         return seeds
 
     def _reset_rows(self, indices, seeds=None) -> None:
@@ -159,7 +169,9 @@ class CoTransportVectorEnv(VectorEnv):
 
     def reset(self, *, seed=None, options: dict[str, Any] | None = None):
         seeds = self._seeds(seed)
-        if isinstance(seed, int | np.integer) and not isinstance(seed, bool):
+        if _is_int(seed):
+            if seed < 0:
+                raise ValueError(f"seed must be >= 0, got {seed}")
             self._np_random, self._np_random_seed = seeding.np_random(int(seed))
         mask = None if options is None else options.get("reset_mask")
         if mask is None:
@@ -305,3 +317,7 @@ class CoTransportVectorEnv(VectorEnv):
 
     def __repr__(self) -> str:
         return f"CoTransportVectorEnv(num_envs={self.num_envs}, {self.config!r})"
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int | np.integer) and not isinstance(x, bool | np.bool_)

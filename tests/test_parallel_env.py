@@ -184,7 +184,7 @@ def test_metadata_module_alias_and_aec_wrapping():
         "rgb_array",
     ]
     aec = cotransport_v0.env()
-    assert isinstance(aec, OrderEnforcingWrapper)
+    assert isinstance(aec.env, OrderEnforcingWrapper)  # inside our per-agent action check
     assert isinstance(aec.unwrapped, CoTransportParallelEnv)
 
 
@@ -268,6 +268,20 @@ def test_aec_bad_action_names_agent_and_cycle_can_be_completed():
     aec.step(np.zeros(2, np.float32))
     assert aec.agent_selection == "robot_0"
     assert aec.unwrapped._team.state["steps"] == 1
+
+
+def test_aec_bad_action_of_a_first_agent_is_rejected_at_once():
+    aec = cotransport_v0.env()
+    aec.reset(seed=0)
+    with pytest.raises(ValueError, match="'robot_0'"):
+        aec.step(np.array([np.nan, 0.0]))
+    assert aec.agent_selection == "robot_0"  # not stored: robot_0 steps again
+    for _ in range(3):
+        aec.step(np.zeros(2, np.float32))
+    assert aec.agent_selection == "robot_0"
+    assert aec.unwrapped._team.state["steps"] == 1
+    with pytest.raises(TypeError, match="'robot_0'"):
+        aec.step("fast")
 
 
 # ---------------------------------------------------------------- agent_observations

@@ -116,6 +116,17 @@ def test_bad_parameters(kwargs, match):
         AllocationQP(default_contact_directions(3, 2), **{**base, **kwargs})
 
 
+def test_bad_input_values_and_types():
+    dirs = default_contact_directions(3, 2)
+    with pytest.raises(TypeError, match="velocity_gain"):
+        AllocationQP(dirs, 30.0, "fast", 0.01)
+    with pytest.raises(TypeError, match="contact_gain"):
+        AllocationQP(dirs, True, 0.5, 0.01)
+    qp = AllocationQP(dirs, 30.0, 0.5, 0.01)
+    with pytest.raises(ValueError, match="finite"):
+        qp.solve([np.nan, 0.0], [0.0, 0.0])
+
+
 def test_bad_input_shapes():
     qp = AllocationQP(default_contact_directions(3, 2), 30.0, 0.5, 0.01)
     with pytest.raises(ValueError, match="shape"):

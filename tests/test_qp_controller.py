@@ -131,16 +131,25 @@ def test_bad_gains_and_env():
 def test_works_through_sb3_evaluate_policy():
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
 
-    env = Monitor(
-        gym.make("cotransport_env:CoTransport-v0", command="constant", episode_seconds=5.0)
-    )
-    ctrl = QPController.from_env(env)
-    mean_qp, _ = evaluate_policy(ctrl, env, n_eval_episodes=3, deterministic=True)
+    def venv():
+        v = DummyVecEnv(
+            [lambda: Monitor(gym.make("cotransport_env:CoTransport-v0", command="constant"))]
+        )
+        v.seed(0)  # both policies see the same episodes
+        return v
+
+    probe = venv()
+    ctrl = QPController.from_env(probe.envs[0])
+    mean_qp, _ = evaluate_policy(ctrl, probe, n_eval_episodes=3, deterministic=True)
 
     class Zero:
         def predict(self, obs, state=None, episode_start=None, deterministic=True):
             return np.zeros((obs.shape[0], 6), np.float32), None
 
-    mean_zero, _ = evaluate_policy(Zero(), env, n_eval_episodes=3)
-    assert mean_qp > mean_zero
+    mean_zero, _ = evaluate_policy(Zero(), venv(), n_eval_episodes=3)
+    # Over 20 s the paper's gains bring the error down by an order of magnitude while the
+    # zero policy leaves |v_o - v_c| near |v_c| (a few seconds are not enough: set 1's slow
+    # position loop can first make the error grow).
+    assert mean_qp > 0.6 * mean_zero

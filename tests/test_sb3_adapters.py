@@ -111,3 +111,41 @@ def test_attribute_access_and_bad_actions():
         venv.step_wait()
     with pytest.raises(RuntimeError, match="step_async"):
         venv.step_wait()
+
+
+def test_multi_agent_adapter_rows_seeds_and_terminal_observations():
+    from cotransport_env.parallel_env import agent_observations
+    from cotransport_env.sb3 import CoTransportMultiAgentSB3VecEnv
+
+    venv = CoTransportMultiAgentSB3VecEnv(num_copies=2, **SHORT)
+    assert venv.num_envs == 6 and venv.action_space.shape == (2,)
+    venv.seed(7)
+    obs = venv.reset()
+    singles = [CoTransportEnv(**SHORT) for _ in range(2)]
+    cfg = venv.config
+    for k, env in enumerate(singles):
+        o, _ = env.reset(seed=7 + k)  # copy k is seeded 7 + k, as in the vector env
+        np.testing.assert_array_equal(obs[3 * k : 3 * k + 3], agent_observations(o[None], cfg)[0])
+    rng = np.random.default_rng(0)
+    last = [None, None]
+    for step in range(10):
+        acts = rng.uniform(-1, 1, (6, 2)).astype(np.float32)
+        obs, rew, dones, infos = venv.step(acts)
+        for k, env in enumerate(singles):
+            o, r, term, trunc, _ = env.step(acts[3 * k : 3 * k + 3].ravel())  # row k*N + i
+            last[k] = o
+            np.testing.assert_allclose(rew[3 * k : 3 * k + 3], r)
+            assert (dones[3 * k : 3 * k + 3] == (term or trunc)).all()
+            if step < 9:
+                np.testing.assert_allclose(
+                    obs[3 * k : 3 * k + 3], agent_observations(o[None], cfg)[0], atol=1e-12
+                )
+    assert dones.all()
+    for k in range(2):
+        rows = infos[3 * k : 3 * k + 3]
+        assert all(info["TimeLimit.truncated"] is True for info in rows)
+        np.testing.assert_allclose(
+            np.stack([info["terminal_observation"] for info in rows]),
+            agent_observations(last[k][None], cfg)[0],
+            atol=1e-12,
+        )

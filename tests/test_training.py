@@ -62,7 +62,11 @@ def test_training_smoke_per_mode(mode, tmp_path, monkeypatch):
     # Resume from a checkpoint continues the step count.
     ckpt = sorted((out / "checkpoints").glob("rl_model_*_steps.zip"))[-1]
     out2 = _tiny(mode, tmp_path / "resumed", config=cfg, resume=ckpt)
-    assert json.loads((out2 / "train_summary.json").read_text())["timesteps"] > 256
+    summary = json.loads((out2 / "train_summary.json").read_text())
+    assert summary["env_steps"] > 256
+    first = json.loads((out / "train_summary.json").read_text())
+    rows = 3 if mode == "multi" else 1  # multi: SB3 counts one step per robot
+    assert first["sb3_timesteps"] == first["env_steps"] * rows and first["env_steps"] >= 256
 
 
 def test_zero_residual_reproduces_the_baseline_exactly():

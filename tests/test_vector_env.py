@@ -79,6 +79,17 @@ def test_seeding_rules():
     assert not np.allclose(a[0], a[1])
     with pytest.raises(ValueError, match="num_envs=3"):
         vec.reset(seed=[1, 2])
+    np.testing.assert_array_equal(vec.reset(seed=np.arange(5, 8))[0], a)  # numpy ints are fine
+    before = vec.reset(seed=5)[0]
+    for bad, exc in (([5, 6, -1], ValueError), ([5, 6, 1.5], TypeError), (True, TypeError),
+                     (-3, ValueError)):  # fmt: skip
+        with pytest.raises(exc, match="seed"):
+            vec.reset(seed=bad)
+        # Nothing was re-seeded by the failed call: the next unseeded episode is as before.
+    ref = CoTransportVectorEnv(num_envs=3)
+    ref.reset(seed=5)
+    np.testing.assert_array_equal(vec.reset()[0], ref.reset()[0])
+    assert before.shape == (3, 14)
 
 
 def test_reset_mask_resets_only_selected():
@@ -185,5 +196,5 @@ def test_observations_stay_in_space_and_close():
 def test_step_before_reset_raises_and_bad_num_envs():
     with pytest.raises(RuntimeError, match="reset"):
         CoTransportVectorEnv(num_envs=2).step(np.zeros((2, 6)))
-    with pytest.raises(ValueError, match="batch_size"):
+    with pytest.raises(ValueError, match="num_envs"):
         CoTransportVectorEnv(num_envs=0)

@@ -1,7 +1,7 @@
 """Compare policies on one fixed, seeded evaluation suite under the same reward.
 
     python -m training.compare [--runs training/models/*] [--control-dt 0.05] [--out outputs/compare]
-    cotransport-compare --quick
+    cotransport-compare --episodes 8 --no-plots   # a quicker look
 
 Policies: the QP baseline with the paper's gains, the QP baseline with gains tuned for the
 control period (``training/configs/tuned_gains*.json``, from ``training.gain_search``), every

@@ -1,10 +1,12 @@
-"""`make demo`: a short seeded rollout of CoTransport-v0 and its tracking-error summary.
+"""`make demo`: a seeded rollout summary, then the comparison of the checked-in policies.
 
-    python -m training.demo [--seed 0] [--episodes 3]
+    python -m training.demo [--seed 0] [--episodes 3] [--out outputs/compare]
 
-Rolls out the paper's QP controller (parameter set 1), the zero policy (robots stand still)
-and a random policy on the default task, same seeds for all, and prints per policy the mean
-tracking error |v_o - v_c|, the return and how episodes ended.
+First rolls out the paper's QP controller (parameter set 1), the zero policy (robots stand
+still) and a random policy on the default task through ``gymnasium.make``, same seeds for all,
+and prints per policy the mean tracking error |v_o - v_c|, the return and how episodes ended.
+Then runs ``training.compare`` on the evaluation suite with the trained models checked in under
+``training/models/`` (no training needed) and writes its tables and plots to ``--out``.
 """
 
 from __future__ import annotations
@@ -33,6 +35,8 @@ def main(argv=None) -> dict[str, dict[str, float]]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--out", default="outputs/compare")
+    parser.add_argument("--no-compare", action="store_true", help="only the rollout summary")
     args = parser.parse_args(argv)
 
     env = gym.make("CoTransport-v0")
@@ -55,6 +59,12 @@ def main(argv=None) -> dict[str, dict[str, float]]:
             lost += end == "terminated"
         summary[name] = {"tracking_error": float(np.mean(errs)), "return": float(np.mean(rets))}
         print(f"| {name} | {np.mean(errs):.3f} | {np.mean(rets):.1f} | {lost}/{args.episodes} |")
+    if not args.no_compare:
+        from training.compare import main as compare
+
+        print("\nComparison on the evaluation suite (python -m training.compare):\n")
+        compare(["--out", args.out])
+        print(f"tables and plots in {args.out}/")
     return summary
 
 

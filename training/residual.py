@@ -14,13 +14,13 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
+from cotransport_env.config import check_positive
+
 __all__ = ["ResidualActionWrapper", "ResidualVecEnv", "zero_init_policy"]
 
 
 def _check_scale(scale: float) -> float:
-    if not (np.isscalar(scale) and np.isfinite(scale) and scale > 0):
-        raise ValueError(f"residual scale must be a finite number > 0, got {scale!r}")
-    return float(scale)
+    return check_positive("residual scale", scale)
 
 
 def compose(base: np.ndarray, residual: np.ndarray, scale: float) -> np.ndarray:

@@ -25,6 +25,9 @@ from pathlib import Path
 from typing import Any
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+# The training-time evaluation env's seeds (EVAL_ENV_SEED + seed + k): disjoint from the
+# training envs' (seed + k) and from the comparison suite's (training.evaluation).
+EVAL_ENV_SEED = 10_000
 MODES = ("single", "multi", "residual")
 
 
@@ -41,7 +44,9 @@ class Args:
         default=None,
         metadata={"help": "hyperparameter JSON (default training/configs/<mode>.json)"},
     )
-    total_timesteps: int | None = field(default=None, metadata={"help": "override the config"})
+    total_timesteps: int | None = field(
+        default=None, metadata={"help": "env-steps to train (override the config)"}
+    )
     n_envs: int | None = field(
         default=None, metadata={"help": "parallel env copies (override the config)"}
     )
@@ -143,7 +148,7 @@ def make_venv(args: Args, hp: dict, config, n_envs: int, gains: dict | None):
 def main(args: Args) -> Path:
     import torch
 
-    torch.set_num_threads(1)  # two threads on two cores oversubscribe them (DEVELOPERS.md)
+    torch.set_num_threads(1)  # two threads on two cores oversubscribe them, up to 10x slower
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
@@ -176,7 +181,6 @@ def main(args: Args) -> Path:
         eval_venv = VecNormalize(eval_venv, gamma=hp["gamma"])
     eval_venv.training = False
     eval_venv.norm_reward = False
-    eval_venv.seed(10_000 + args.seed)  # evaluation episodes never share seeds with training
     venv.seed(args.seed)
 
     if args.resume is not None:
@@ -208,11 +212,25 @@ def main(args: Args) -> Path:
             venv.save(str(out / "vecnormalize_best.pkl"))
             return True
 
-    batch = venv.num_envs
-    eval_cb = EvalCallback(
+    class SeededEvalCallback(EvalCallback):
+        """Every evaluation plays the same seeded episodes, so that the best-model choice
+        compares policies, not episodes."""
+
+        def _on_step(self) -> bool:
+            if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+                self.eval_env.seed(EVAL_ENV_SEED + args.seed)
+            return super()._on_step()
+
+    # Budgets and frequencies are in env-steps (steps of the team). In multi mode SB3 counts
+    # one step per batch row (copies x robots), so they are scaled by the number of robots,
+    # and every evaluation row (agent of a copy) plays exactly one episode.
+    rows_per_step = config.n_robots if args.mode == "multi" else 1
+    batch = venv.num_envs // rows_per_step
+    n_eval = eval_venv.num_envs if args.mode == "multi" else hp["n_eval_episodes"]
+    eval_cb = SeededEvalCallback(
         eval_venv,
         callback_on_new_best=SaveStatsOnBest(),
-        n_eval_episodes=hp["n_eval_episodes"],
+        n_eval_episodes=n_eval,
         eval_freq=max(1, hp["eval_freq"] // batch),
         log_path=str(out),
         best_model_save_path=str(out),
@@ -226,7 +244,7 @@ def main(args: Args) -> Path:
     )
     t0 = time.perf_counter()
     model.learn(
-        total_timesteps=hp["total_timesteps"],
+        total_timesteps=hp["total_timesteps"] * rows_per_step,
         callback=[eval_cb, ckpt_cb],
         progress_bar=args.progress_bar,
         reset_num_timesteps=args.resume is None,
@@ -238,7 +256,11 @@ def main(args: Args) -> Path:
         model.save(str(out / "best_model.zip"))
         venv.save(str(out / "vecnormalize_best.pkl"))
     _write_eval_log(out)
-    summary = {"timesteps": int(model.num_timesteps), "wall_seconds": wall}
+    summary = {
+        "env_steps": int(model.num_timesteps) // rows_per_step,
+        "sb3_timesteps": int(model.num_timesteps),
+        "wall_seconds": wall,
+    }
     (out / "train_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return out
 
