@@ -2,7 +2,7 @@
 and how the baseline degrades with the control period (zero-order hold on the robots).
 
     python -m baselines.reproduce_paper [--out outputs/paper] [--control-dt 0.001]
-    cotransport-reproduce --quick        # a shorter sweep for a fast look
+    cotransport-reproduce --quick        # coarser sweeps for a fast look (about 20 s)
 
 Writes into ``--out``: ``fig1_trajectories_set1.png``, ``fig2_errors.png``,
 ``fig3_object_velocity.png``, ``fig4_robot_velocities.png``, ``fig5_trajectories_set2.png``,
@@ -107,7 +107,7 @@ def summarize(run: dict, config: TransportConfig, controller: QPController) -> M
         steady_mean_tracking_error=float(run["err"][ss].mean()),
         steady_max_tracking_error=float(run["err"][ss].max()),
         peak_tracking_error=float(run["err"].max()),
-        peak_tracking_error_after_5s=float(run["err"][t >= 5.0].max()),
+        peak_tracking_error_after_5s=float(run["err"][t >= min(5.0, t[-1])].max()),
         steady_max_position_error=float(run["pos_err"][ss].max()),
         steady_min_contacts=int(run["contacts"][ss].min()),
         steady_mean_contacts=float(run["contacts"][ss].mean()),
@@ -260,7 +260,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", type=Path, default=Path("outputs/paper"))
     parser.add_argument("--control-dt", type=float, default=0.001, help="for the figures")
     parser.add_argument("--seconds", type=float, default=60.0)
-    parser.add_argument("--quick", action="store_true", help="coarser sweeps (a few seconds)")
+    parser.add_argument(
+        "--quick", action="store_true", help="coarser control_dt and eps sweeps (about 20 s)"
+    )
     parser.add_argument("--no-figures", action="store_true")
     args = parser.parse_args(argv)
     out: Path = args.out

@@ -23,9 +23,9 @@ import numpy as np
 
 from baselines.qp_controller import PAPER_GAINS, QPController
 from training.evaluation import evaluate_policy_on, evaluation_suite, summarize
+from training.gain_search import tuned_gains_path
 from training.policies import RandomPolicy, ZeroPolicy, load_run
 
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 COLUMNS = [
     "policy",
     "mean_tracking_error",
@@ -41,8 +41,7 @@ COLUMNS = [
 
 
 def tuned_gains(control_dt: float) -> dict | None:
-    name = "tuned_gains.json" if control_dt == 0.05 else f"tuned_gains_dt{control_dt:g}.json"
-    path = CONFIG_DIR / name
+    path = tuned_gains_path(control_dt)
     if not path.exists():
         return None
     data = json.loads(path.read_text())

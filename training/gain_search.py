@@ -25,6 +25,12 @@ from training.evaluation import GAIN_SEARCH_SEED, evaluate_policy_on, summarize
 COARSE_KV = [0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0]
 
 
+def tuned_gains_path(control_dt: float) -> Path:
+    """Where the tuned gains for ``control_dt`` live (``training/configs/``)."""
+    name = "tuned_gains.json" if control_dt == 0.05 else f"tuned_gains_dt{control_dt:g}.json"
+    return Path(__file__).resolve().parent / "configs" / name
+
+
 def coarse_kp(control_dt: float) -> list[float]:
     # The robot loop p_i(t+dt) - p_i* = (1 - k_p dt)(p_i - p_i*) is stable for k_p dt < 2 and
     # deadbeat at k_p dt = 1: search up to just below 2 / dt.
@@ -78,9 +84,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     result = search(args.control_dt, args.episodes)
-    out = args.out or Path(__file__).resolve().parent / "configs" / (
-        "tuned_gains.json" if args.control_dt == 0.05 else f"tuned_gains_dt{args.control_dt:g}.json"
-    )
+    out = args.out or tuned_gains_path(args.control_dt)
     out.write_text(json.dumps(result, indent=2) + "\n")
     print(
         f"control_dt={args.control_dt}: k_v={result['velocity_gain']}, k_p={result['position_gain']}"
