@@ -186,7 +186,7 @@ def main(argv=None) -> dict[str, float]:
 
     def ratio(a: str, b: str, label: str):
         if a in med and b in med:
-            ratios.append(f"- {label}: {med[a] / med[b]:.1f}x")
+            ratios.append(f"- {label}: {med[a] / med[b]:.3g}x")
 
     ratio("CoTransportVectorEnv K=1024", "VMAS transport (CPU, 1 thread) K=1024",
           "vector env K=1024 / VMAS transport K=1024")  # fmt: skip

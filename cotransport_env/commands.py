@@ -248,11 +248,13 @@ class CircleCommand(_PlanarPeriodic):
         self.radius = _check_range("radius", radius)
 
     def sample(self, rng, dim):
-        u = rng.random(4)  # speed, radius, sense, phase in one draw
-        s = self.speed[0] + (self.speed[1] - self.speed[0]) * u[0]
-        radius = self.radius[0] + (self.radius[1] - self.radius[0]) * u[1]
-        omega = s / radius if u[2] < 0.5 else -s / radius
-        return np.concatenate([[s, omega, 2.0 * np.pi * u[3]], _random_plane(rng, dim)])
+        u0, u1, u2, u3 = rng.random(4).tolist()  # speed, radius, sense, phase in one draw
+        s = self.speed[0] + (self.speed[1] - self.speed[0]) * u0
+        radius = self.radius[0] + (self.radius[1] - self.radius[0]) * u1
+        omega = s / radius if u2 < 0.5 else -s / radius
+        if dim == 2:  # the common case without array concatenation
+            return np.array([s, omega, 2.0 * np.pi * u3, 1.0, 0.0, 0.0, 1.0])
+        return np.concatenate([[s, omega, 2.0 * np.pi * u3], _random_plane(rng, dim)])
 
     def evaluate(self, t, params, dim):
         s, om, th, u, w = self._unpack(t, params, dim)

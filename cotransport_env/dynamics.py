@@ -39,7 +39,7 @@ def penetrations(rel_pos: np.ndarray, contact_radius: float) -> np.ndarray:
 
     ``rel_pos`` holds ``p_i - p_o`` with shape ``(B, N, n)``.
     """
-    dist = np.sqrt((rel_pos * rel_pos).sum(axis=-1))
+    dist = np.sqrt(np.einsum("bnd,bnd->bn", rel_pos, rel_pos))
     return np.maximum(contact_radius - dist, 0.0)
 
 

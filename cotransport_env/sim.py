@@ -197,10 +197,11 @@ class TransportSim:
             # are the robots' offsets from the formation, row N the object velocity.
             normal = np.empty((m, n + 1, d))
             unif = np.empty((m, n + 1))
+            sample = self.command.sample
             for j, rng in enumerate(rngs):
                 normal[j] = rng.standard_normal((n + 1, d))
                 unif[j] = rng.random(n + 1)
-                params[j] = self.command.sample(rng, d)
+                params[j] = sample(rng, d)
             norm = np.sqrt((normal * normal).sum(axis=-1, keepdims=True))
             ball = normal / np.where(norm > 0.0, norm, 1.0) * unif[..., None] ** (1.0 / d)
             self.object_pos[idx] = 0.0
@@ -240,15 +241,16 @@ class TransportSim:
         self.command_vel, self.command_acc = v, dv
 
         rel = self.robot_pos - self.object_pos[:, None, :]
-        dist2 = (rel * rel).sum(axis=-1)
+        # einsum: numpy's sum over a short last axis is several times slower at large batch.
+        dist2 = np.einsum("bnd,bnd->bn", rel, rel)
         pen = np.maximum(cfg.contact_radius - np.sqrt(dist2), 0.0)
         err = self.object_vel - v
-        err_norm = np.sqrt((err * err).sum(axis=-1))
+        err_norm = np.sqrt(np.einsum("bd,bd->b", err, err))
         # No contact this step <=> every robot at or beyond the contact radius.
         self.no_contact_steps += 1
         self.no_contact_steps[dist2.min(axis=1) < self._radius2] = 0
 
-        speed2 = (self.object_vel * self.object_vel).sum(axis=-1)
+        speed2 = np.einsum("bd,bd->b", self.object_vel, self.object_vel)
         # `not (x <= bound)` is also true for NaN.
         terminated = ~((dist2.max(axis=1) <= self._sep2) & (speed2 <= self._speed2))
         if self._lost_steps is not None:
@@ -306,7 +308,7 @@ class TransportSim:
         """
         err = self.object_vel - self.command_vel
         info = {
-            "tracking_error": np.sqrt((err * err).sum(axis=-1))
+            "tracking_error": np.sqrt(np.einsum("bd,bd->b", err, err))
             if res is None
             else res.tracking_error,
             "object_position": self.object_pos.copy(),

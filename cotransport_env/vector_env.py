@@ -230,26 +230,32 @@ class CoTransportVectorEnv(VectorEnv):
             reward = np.where(pending, 0.0, reward)
             terminated = terminated & ~pending
             truncated = truncated & ~pending
-            info = self._merge(self.sim.info(res), pending)
+            info = self._merge(res, pending)
             self._ended = terminated | truncated
             return self.sim.observation(), reward, terminated, truncated, info
 
         ended = terminated | truncated
-        step_info = self.sim.info(res)
         if mode == AutoresetMode.SAME_STEP and ended.any():
+            step_info = self.sim.info(res)
             obs = self.sim.observation()
             final_obs = np.empty(self.num_envs, dtype=object)
             for k in np.flatnonzero(ended):
                 final_obs[k] = obs[k].copy()
             final_info = self._masked(step_info, rows=ended)
             self._reset_rows(np.flatnonzero(ended))
-            info = self._merge(step_info, ended)
+            info = self._merge(res, ended)
             info["final_obs"], info["_final_obs"] = final_obs, ended.copy()
             info["final_info"], info["_final_info"] = final_info, ended.copy()
             self._ended = np.zeros_like(ended)
             return self.sim.observation(), reward, terminated, truncated, info
         self._ended = ended
-        return self.sim.observation(), reward, terminated, truncated, self._masked(step_info)
+        return (
+            self.sim.observation(),
+            reward,
+            terminated,
+            truncated,
+            self._masked(self.sim.info(res)),
+        )
 
     def _after_step(self) -> None:
         for renderer, k in zip(self._renderers, self.render_indices, strict=True):
@@ -283,16 +289,17 @@ class CoTransportVectorEnv(VectorEnv):
         if self._renderers:
             self._window.close()
 
-    def _merge(self, step_info: dict, reset_rows: np.ndarray) -> dict:
+    def _merge(self, res, reset_rows: np.ndarray) -> dict:
         """Info after resetting ``reset_rows``: their rows describe the new episode's start
-        (as ``reset`` would) and carry no reward terms; the other rows are the step's."""
-        fresh = self.sim.info(None)
-        info = {}
-        for key, value in step_info.items():
-            if key in fresh:
-                rows = reset_rows.reshape((-1,) + (1,) * (value.ndim - 1))
-                value = np.where(rows, fresh[key], value)
-            info[key] = value
+        (as ``reset`` would) and carry no reward terms; the other rows are the step's.
+
+        The state-based keys are recomputed from the current state for every row: for rows
+        that were not reset this is the same arithmetic as the step's own (bitwise equal)."""
+        info = self.sim.info(None)
+        info["reward_tracking"] = res.reward_tracking
+        info["reward_action"] = res.reward_action
+        info["reward_penetration"] = res.reward_penetration
+        info["reward_termination"] = res.reward_termination
         return self._masked(info, rows=~reset_rows, only_rewards=True)
 
     def _masked(self, info: dict, rows: np.ndarray | None = None, only_rewards=False) -> dict:

@@ -56,12 +56,10 @@ def build_policies(config, runs, control_dt: float, include_random: bool) -> dic
         policies[label] = QPController(config, **gains)
     for run in runs:
         policy = load_run(run)
+        name = Path(run).name
+        label = f"PPO {policy.mode}" + ("" if name == policy.mode else f" ({name})")
         if abs(policy.config.control_dt - control_dt) > 1e-12:
-            label = (
-                f"PPO {policy.mode} ({Path(run).name}, trained at dt={policy.config.control_dt:g})"
-            )
-        else:
-            label = f"PPO {policy.mode} ({Path(run).name})"
+            label += f", trained at dt={policy.config.control_dt:g}"
         policies[label] = policy
     policies["zero"] = ZeroPolicy(config)
     if include_random:
@@ -112,11 +110,17 @@ def write_tables(rows, out: Path, title: str) -> None:
         "| policy | mean |v_o - v_c| (m/s) | steady (t >= 5 s) | 95th pct | mean return | lost |",
         "|---|---:|---:|---:|---:|---:|",
     ]
+
+    def pm(mean, ci, fmt):
+        if not np.isfinite(mean):
+            return "n/a"  # e.g. no episode reached the steady-state window
+        return f"{mean:{fmt}} ± {ci:{fmt}}" if np.isfinite(ci) else f"{mean:{fmt}}"
+
     for r in rows:
         lines.append(
-            f"| {r['policy']} | {r['mean_tracking_error']:.4f} ± {r['mean_tracking_error_ci95']:.4f}"
-            f" | {r['steady_tracking_error']:.4f} ± {r['steady_tracking_error_ci95']:.4f}"
-            f" | {r['p95_tracking_error']:.4f} | {r['mean_return']:.1f} ± {r['mean_return_ci95']:.1f}"
+            f"| {r['policy']} | {pm(r['mean_tracking_error'], r['mean_tracking_error_ci95'], '.4f')}"
+            f" | {pm(r['steady_tracking_error'], r['steady_tracking_error_ci95'], '.4f')}"
+            f" | {r['p95_tracking_error']:.4f} | {pm(r['mean_return'], r['mean_return_ci95'], '.1f')}"
             f" | {r['episodes_lost']}/{r['episodes']} |"
         )
     (out / "results.md").write_text("\n".join(lines) + "\n")
@@ -128,7 +132,7 @@ def write_plots(paper_runs, out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = plt.subplots(figsize=(10.5, 4.5))
     for name, res in paper_runs.items():
         t = np.arange(1, res.tracking_error.shape[1] + 1) * res.control_dt
         ax.semilogy(t, res.tracking_error[0], label=name, lw=1.2)
@@ -136,7 +140,7 @@ def write_plots(paper_runs, out: Path) -> None:
     ax.set_ylabel("|v_o - v_c| (m/s)")
     ax.set_title("Tracking error on the paper's scenario")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=8, bbox_to_anchor=(1.01, 1.0), loc="upper left")
     fig.tight_layout()
     fig.savefig(out / "tracking_error_paper.png", dpi=110)
     plt.close(fig)
@@ -144,7 +148,11 @@ def write_plots(paper_runs, out: Path) -> None:
     n = len(paper_runs)
     cols = min(n, 3)
     fig, axes = plt.subplots(
-        (n + cols - 1) // cols, cols, figsize=(4 * cols, 4 * ((n + cols - 1) // cols))
+        (n + cols - 1) // cols,
+        cols,
+        figsize=(4 * cols, 4 * ((n + cols - 1) // cols)),
+        sharex=True,
+        sharey=True,  # one scale for all, so paths compare at a glance
     )
     axes = np.atleast_1d(axes).ravel()
     for ax, (name, res) in zip(axes, paper_runs.items(), strict=False):
@@ -174,7 +182,11 @@ def main(argv=None) -> list[dict]:
     runs = args.runs
     if runs is None:
         models = Path(__file__).resolve().parent / "models"
-        runs = sorted(p for p in models.glob("*") if (p / "args.json").exists())
+        order = {"single": 0, "multi": 1, "residual": 2}
+        runs = sorted(
+            (p for p in models.glob("*") if (p / "args.json").exists()),
+            key=lambda p: (order.get(p.name, 3), p.name),
+        )
     args.out.mkdir(parents=True, exist_ok=True)
     rows, paper_runs = run_comparison(runs, args.control_dt, args.episodes, args.random)
     title = (

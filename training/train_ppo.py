@@ -192,7 +192,7 @@ def main(args: Args) -> Path:
             n_steps=hp["n_steps"],
             batch_size=hp["batch_size"],
             n_epochs=hp["n_epochs"],
-            learning_rate=hp["learning_rate"],
+            learning_rate=_learning_rate(hp),
             gamma=hp["gamma"],
             gae_lambda=hp["gae_lambda"],
             clip_range=hp["clip_range"],
@@ -263,6 +263,17 @@ def main(args: Args) -> Path:
     }
     (out / "train_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return out
+
+
+def _learning_rate(hp: dict):
+    """``learning_rate`` constant, or decayed linearly to 0 with ``"lr_schedule": "linear"``
+    (SB3 passes the remaining progress, 1 -> 0)."""
+    lr, schedule = float(hp["learning_rate"]), hp.get("lr_schedule", "constant")
+    if schedule == "constant":
+        return lr
+    if schedule == "linear":
+        return lambda progress_remaining: lr * progress_remaining
+    raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {schedule!r}")
 
 
 def _stats_beside(checkpoint: Path) -> Path:
