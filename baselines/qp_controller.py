@@ -64,6 +64,18 @@ def tracking_velocity(
     return -position_gain * (rel_pos - offsets) + object_vel, offsets
 
 
+def _observation_batch(observation, size: int, expected: str) -> tuple[np.ndarray, bool]:
+    """``(B, size)`` float64 observations and whether a single one was given; ``ValueError``
+    (``expected`` with ``{size}`` filled in) for a wrong shape, and for NaN/inf."""
+    obs = np.asarray(observation, dtype=np.float64)
+    if obs.ndim not in (1, 2) or obs.shape[-1] != size:
+        raise ValueError(f"{expected.format(size=size)}; got {obs.shape}")
+    if not np.all(np.isfinite(obs)):
+        raise ValueError("observation must be finite")
+    single = obs.ndim == 1
+    return (obs[None] if single else obs), single
+
+
 def to_action(velocity: np.ndarray, max_robot_speed: float) -> np.ndarray:
     """Physical velocities to the env's action units: ``/ max_robot_speed``, clipped, float32."""
     return np.clip(velocity / max_robot_speed, -1.0, 1.0).astype(np.float32)
@@ -159,17 +171,13 @@ class QPController:
         ``observation`` is ``(obs_dim,)`` or ``(n_envs, obs_dim)``; the actions have shape
         ``(N*dim,)`` or ``(n_envs, N*dim)`` and lie in ``[-1, 1]``.
         """
-        obs = np.asarray(observation, dtype=np.float64)
-        size = self.layout.size
-        if obs.ndim not in (1, 2) or obs.shape[-1] != size:
-            raise ValueError(
-                f"observation must have shape ({size},) or (n_envs, {size}) for n_robots="
-                f"{self.config.n_robots}, dim={self.config.dim}; got {obs.shape}"
-            )
-        if not np.all(np.isfinite(obs)):
-            raise ValueError("observation must be finite")
-        single = obs.ndim == 1
-        vel = self.robot_velocities(obs[None] if single else obs)
+        obs, single = _observation_batch(
+            observation,
+            self.layout.size,
+            f"observation must have shape ({{size}},) or (n_envs, {{size}}) for n_robots="
+            f"{self.config.n_robots}, dim={self.config.dim}",
+        )
+        vel = self.robot_velocities(obs)
         act = to_action(vel.reshape(vel.shape[0], -1), self.config.max_robot_speed)
         return (act[0] if single else act), None
 
@@ -266,20 +274,14 @@ class DecentralizedQPController:
         ``observation`` is one agent's ``(agent_obs_dim,)`` or a batch ``(B, agent_obs_dim)``
         whose rows may come from different agents.
         """
-        obs = np.asarray(observation, dtype=np.float64)
-        size = self.layout.size
-        if obs.ndim not in (1, 2) or obs.shape[-1] != size:
-            raise ValueError(
-                f"agent observation must have shape ({size},) or (batch, {size}) for n_robots="
-                f"{self.config.n_robots}, dim={self.config.dim}, observe_others="
-                f"{self.layout.observe_others}; got {obs.shape}"
-            )
-        if not np.all(np.isfinite(obs)):
-            raise ValueError("observation must be finite")
-        single = obs.ndim == 1
-        act = to_action(
-            self.robot_velocities(obs[None] if single else obs), self.config.max_robot_speed
+        obs, single = _observation_batch(
+            observation,
+            self.layout.size,
+            f"agent observation must have shape ({{size}},) or (batch, {{size}}) for n_robots="
+            f"{self.config.n_robots}, dim={self.config.dim}, observe_others="
+            f"{self.layout.observe_others}",
         )
+        act = to_action(self.robot_velocities(obs), self.config.max_robot_speed)
         return (act[0] if single else act), None
 
     def act(self, observations: dict) -> dict:
