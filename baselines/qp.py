@@ -31,6 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from cotransport_env.config import check_positive
+from cotransport_env.dynamics import min_over_axis1
 
 __all__ = [
     "EXACT_FASTER_UP_TO",
@@ -181,7 +182,7 @@ class AllocationQP:
         # KKT residual of each candidate: primal s_S >= 0, dual (H s - g)_j >= 0 off S (on S
         # it is 0). Exactly one candidate satisfies both up to round-off; two candidates can
         # tie in cost to 1e-16 (a component of order 1e-8), so the cost alone cannot pick it.
-        viol = np.maximum(cand.min(axis=1) * -hess_norm, -grad.min(axis=1))
+        viol = np.maximum(min_over_axis1(cand) * -hess_norm, -min_over_axis1(grad))
         best = np.argmin(viol, axis=1)
         return np.maximum(cand[np.arange(bsz), :, best], 0.0)
 

@@ -26,12 +26,23 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["contact_acceleration", "penetrations", "step_zoh"]
+__all__ = ["contact_acceleration", "min_over_axis1", "penetrations", "step_zoh"]
 
 
 # Added to distances before dividing: a robot exactly at the object centre has p_i - p_o = 0,
 # so its term coef * (p_i - p_o) is 0 for any finite coef (the convention of the docstring).
 _TINY = 1e-300
+
+
+def min_over_axis1(x: np.ndarray, maximum: bool = False) -> np.ndarray:
+    """``x.min(axis=1)`` (or ``max``) for a short axis 1 (robots, components), as a chain of
+    elementwise ``np.minimum`` calls: numpy's reduction over a short axis is 5-20x slower
+    than that at large batch (measured at B = 1024, N = 3)."""
+    op = np.maximum if maximum else np.minimum
+    out = op(x[:, 0], x[:, 1]) if x.shape[1] > 1 else x[:, 0].copy()
+    for i in range(2, x.shape[1]):
+        op(out, x[:, i], out=out)
+    return out
 
 
 def penetrations(rel_pos: np.ndarray, contact_radius: float) -> np.ndarray:

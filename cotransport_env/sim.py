@@ -14,7 +14,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from cotransport_env.config import PAPER_OBJECT_START, PAPER_ROBOT_START, TransportConfig
-from cotransport_env.dynamics import contact_acceleration, penetrations, step_zoh
+from cotransport_env.dynamics import (
+    contact_acceleration,
+    min_over_axis1,
+    penetrations,
+    step_zoh,
+)
 
 __all__ = ["ObsLayout", "StepResult", "TransportSim"]
 
@@ -248,11 +253,13 @@ class TransportSim:
         err_norm = np.sqrt(np.einsum("bd,bd->b", err, err))
         # No contact this step <=> every robot at or beyond the contact radius.
         self.no_contact_steps += 1
-        self.no_contact_steps[dist2.min(axis=1) < self._radius2] = 0
+        self.no_contact_steps[min_over_axis1(dist2) < self._radius2] = 0
 
         speed2 = np.einsum("bd,bd->b", self.object_vel, self.object_vel)
         # `not (x <= bound)` is also true for NaN.
-        terminated = ~((dist2.max(axis=1) <= self._sep2) & (speed2 <= self._speed2))
+        terminated = ~(
+            (min_over_axis1(dist2, maximum=True) <= self._sep2) & (speed2 <= self._speed2)
+        )
         if self._lost_steps is not None:
             terminated |= self.no_contact_steps >= self._lost_steps
         truncated = (self.steps >= cfg.episode_steps) & ~terminated

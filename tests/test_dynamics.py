@@ -146,3 +146,15 @@ def test_energy_conserved_with_robots_at_rest(dim):
         drift[sub] = abs(energy(p, v) - e0) / e0
     assert drift[16] < 1e-5
     assert drift[16] < drift[1] / 50
+
+
+@pytest.mark.parametrize("shape", [(5, 1), (4, 3), (2, 8, 7)])
+def test_min_over_axis1_equals_numpy(shape):
+    from cotransport_env.dynamics import min_over_axis1
+
+    x = np.random.default_rng(0).normal(size=shape)
+    np.testing.assert_array_equal(min_over_axis1(x), x.min(axis=1))
+    np.testing.assert_array_equal(min_over_axis1(x, maximum=True), x.max(axis=1))
+    before = x.copy()
+    min_over_axis1(x)
+    np.testing.assert_array_equal(x, before)  # the input is not modified
