@@ -8,7 +8,9 @@ draws one member's parameters (a flat float vector) from the environment's RNG a
 environment. Deterministic signals (``"paper"``) have zero parameters.
 
 To use your own signal, subclass :class:`VelocityCommand` and pass an instance as
-``command=`` to the environment. ``evaluate`` must be vectorised over the batch axis.
+``command=`` to the environment: implement ``param_size``, ``evaluate`` (vectorised over the
+batch axis), ``bounds`` and either ``sample(rng, dim)`` or, for fast batched resets,
+``n_uniforms(dim)`` and ``from_uniforms(u, dim)``.
 """
 
 from __future__ import annotations
@@ -54,34 +56,55 @@ def _check_range(name: str, value, low_ok: float = 0.0) -> tuple[float, float]:
     return lo, hi
 
 
-def _random_unit(rng: np.random.Generator, dim: int) -> np.ndarray:
-    while True:
-        u = rng.standard_normal(dim)
-        n = float(np.sqrt(u @ u))
-        if n > 1e-6:
-            return u / n
+def normals_from_uniforms(u: np.ndarray) -> np.ndarray:
+    """Standard normals from pairs of ``U[0, 1)`` numbers (Box-Muller), same shape as ``u``;
+    the last axis must have even length."""
+    u1, u2 = u[..., 0::2], u[..., 1::2]
+    r = np.sqrt(-2.0 * np.log1p(-u1))  # 1 - u1 lies in (0, 1]
+    out = np.empty_like(u)
+    out[..., 0::2] = r * np.cos(2.0 * np.pi * u2)
+    out[..., 1::2] = r * np.sin(2.0 * np.pi * u2)
+    return out
 
 
-def _random_plane(rng: np.random.Generator, dim: int) -> np.ndarray:
-    """Orthonormal ``u, w`` (concatenated) spanning the plane of a planar signal.
+def _even(k: int) -> int:
+    return k + (k % 2)
+
+
+def _unit_rows(x: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """Rows of ``x`` normalised; rows of (almost) zero norm, probability ~0, get ``fallback``."""
+    norm = np.sqrt(np.einsum("md,md->m", x, x))[:, None]
+    ok = norm > 1e-9
+    return np.where(ok, x / np.where(ok, norm, 1.0), fallback)
+
+
+def _planes(u: np.ndarray, dim: int) -> np.ndarray:
+    """Orthonormal ``u, w`` (concatenated, ``(m, 2 dim)``) spanning each row's signal plane.
 
     1D: ``u = [1], w = [0]``. 2D: the plane is fixed (a random phase and sense already cover
-    every orientation). 3D: a random plane (Gram-Schmidt on two Gaussian vectors).
+    every orientation). 3D: a random plane, Gram-Schmidt on two Gaussian vectors made from
+    the 6 uniforms of each row (see :func:`_plane_uniforms`).
     """
+    m = u.shape[0]
     if dim == 1:
-        return np.array([1.0, 0.0])
+        return np.tile([1.0, 0.0], (m, 1))
     if dim == 2:
-        return np.array([1.0, 0.0, 0.0, 1.0])
-    while True:
-        a, b = rng.standard_normal((2, 3))
-        na = float(np.sqrt(a @ a))
-        if na < 1e-6:
-            continue
-        u = a / na
-        w = b - (b @ u) * u
-        nw = float(np.sqrt(w @ w))
-        if nw > 1e-6:
-            return np.concatenate([u, w / nw])
+        return np.tile([1.0, 0.0, 0.0, 1.0], (m, 1))
+    g = normals_from_uniforms(u)
+    a = _unit_rows(g[:, :3], np.array([1.0, 0.0, 0.0]))
+    b = g[:, 3:] - np.einsum("md,md->m", g[:, 3:], a)[:, None] * a
+    # A fallback orthogonal to a: a x e_z (or a x e_x when a is along e_z).
+    alt = np.cross(a, np.where(np.abs(a[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]]))
+    alt /= np.linalg.norm(alt, axis=1, keepdims=True)
+    return np.concatenate([a, _unit_rows(b, alt)], axis=1)
+
+
+def _plane_uniforms(dim: int) -> int:
+    return 6 if dim == 3 else 0
+
+
+def _lerp(lo_hi: tuple[float, float], u: np.ndarray) -> np.ndarray:
+    return lo_hi[0] + (lo_hi[1] - lo_hi[0]) * u
 
 
 class VelocityCommand(abc.ABC):
@@ -99,9 +122,29 @@ class VelocityCommand(abc.ABC):
     def param_size(self, dim: int) -> int:
         """Length of one member's parameter vector."""
 
-    @abc.abstractmethod
     def sample(self, rng: np.random.Generator, dim: int) -> np.ndarray:
-        """Draw one member's parameters (shape ``(param_size(dim),)``) from ``rng``."""
+        """Draw one member's parameters (shape ``(param_size(dim),)``) from ``rng``.
+
+        Families that implement :meth:`from_uniforms` get this for free (one
+        ``rng.random`` call); others override it.
+        """
+        k = self.n_uniforms(dim)
+        if k is None:
+            raise NotImplementedError(f"{type(self).__name__} must implement sample()")
+        return self.from_uniforms(rng.random((1, k)), dim)[0]
+
+    def n_uniforms(self, dim: int) -> int | None:
+        """How many ``U[0, 1)`` numbers one member needs, if :meth:`from_uniforms` maps them
+        to parameters (``None``: the family draws through :meth:`sample`)."""
+        return None
+
+    def from_uniforms(self, u: np.ndarray, dim: int) -> np.ndarray:
+        """Parameters ``(m, param_size)`` from uniforms ``(m, n_uniforms(dim))``, vectorised.
+
+        The batched reset draws each copy's uniforms from its own generator in one call and
+        maps all copies at once, which is what keeps resets cheap at large batch.
+        """
+        raise NotImplementedError
 
     @abc.abstractmethod
     def evaluate(
@@ -147,8 +190,11 @@ class PaperCommand(VelocityCommand):
     def param_size(self, dim: int) -> int:
         return 0
 
-    def sample(self, rng: np.random.Generator, dim: int) -> np.ndarray:
-        return np.empty(0)
+    def n_uniforms(self, dim: int) -> int:
+        return 0
+
+    def from_uniforms(self, u, dim):
+        return np.empty((u.shape[0], 0))
 
     def evaluate(self, t, params, dim):
         w, s = self.angular_frequency, self.speed
@@ -198,12 +244,17 @@ class ConstantCommand(VelocityCommand):
                 f"ConstantCommand velocity has length {len(self.velocity)}, expected dim={dim}"
             )
 
-    def sample(self, rng, dim):
+    def n_uniforms(self, dim: int) -> int:
+        return 0 if self.velocity is not None else 1 + _even(dim)
+
+    def from_uniforms(self, u, dim):
+        m = u.shape[0]
         if self.velocity is not None:
             self.validate(dim)
-            return np.array(self.velocity)
-        speed = self.speed[0] + (self.speed[1] - self.speed[0]) * rng.random()
-        return speed * _random_unit(rng, dim)
+            return np.tile(np.asarray(self.velocity, dtype=float), (m, 1))
+        fallback = np.eye(dim)[0]
+        direction = _unit_rows(normals_from_uniforms(u[:, 1:])[:, :dim], fallback)
+        return _lerp(self.speed, u[:, :1]) * direction
 
     def evaluate(self, t, params, dim):
         v = np.array(params, dtype=float, copy=True)
@@ -247,14 +298,14 @@ class CircleCommand(_PlanarPeriodic):
         self.speed = _check_range("speed", speed)
         self.radius = _check_range("radius", radius)
 
-    def sample(self, rng, dim):
-        u0, u1, u2, u3 = rng.random(4).tolist()  # speed, radius, sense, phase in one draw
-        s = self.speed[0] + (self.speed[1] - self.speed[0]) * u0
-        radius = self.radius[0] + (self.radius[1] - self.radius[0]) * u1
-        omega = s / radius if u2 < 0.5 else -s / radius
-        if dim == 2:  # the common case without array concatenation
-            return np.array([s, omega, 2.0 * np.pi * u3, 1.0, 0.0, 0.0, 1.0])
-        return np.concatenate([[s, omega, 2.0 * np.pi * u3], _random_plane(rng, dim)])
+    def n_uniforms(self, dim: int) -> int:
+        return 4 + _plane_uniforms(dim)  # speed, radius, sense, phase, plane
+
+    def from_uniforms(self, u, dim):
+        s = _lerp(self.speed, u[:, 0])
+        omega = s / _lerp(self.radius, u[:, 1]) * np.where(u[:, 2] < 0.5, 1.0, -1.0)
+        head = np.stack([s, omega, 2.0 * np.pi * u[:, 3]], axis=1)
+        return np.concatenate([head, _planes(u[:, 4:], dim)], axis=1)
 
     def evaluate(self, t, params, dim):
         s, om, th, u, w = self._unpack(t, params, dim)
@@ -282,12 +333,14 @@ class LissajousCommand(_PlanarPeriodic):
         self.speed = _check_range("speed", speed)
         self.period = _check_range("period", period)
 
-    def sample(self, rng, dim):
-        u = rng.random(3)  # speed, period, phase
-        s = self.speed[0] + (self.speed[1] - self.speed[0]) * u[0]
-        period = self.period[0] + (self.period[1] - self.period[0]) * u[1]
-        omega = 2.0 * np.pi / period
-        return np.concatenate([[s, omega, 2.0 * np.pi * u[2]], _random_plane(rng, dim)])
+    def n_uniforms(self, dim: int) -> int:
+        return 3 + _plane_uniforms(dim)  # speed, period, phase, plane
+
+    def from_uniforms(self, u, dim):
+        s = _lerp(self.speed, u[:, 0])
+        omega = 2.0 * np.pi / _lerp(self.period, u[:, 1])
+        head = np.stack([s, omega, 2.0 * np.pi * u[:, 2]], axis=1)
+        return np.concatenate([head, _planes(u[:, 3:], dim)], axis=1)
 
     def evaluate(self, t, params, dim):
         s, om, th, u, w = self._unpack(t, params, dim)
@@ -324,13 +377,19 @@ class RandomSmoothCommand(VelocityCommand):
     def param_size(self, dim: int) -> int:
         return 3 * self.n_components * dim
 
-    def sample(self, rng, dim):
-        k = self.n_components
-        amp = rng.uniform(0.2, 1.0, size=(dim, k)) * rng.choice([-1.0, 1.0], size=(dim, k))
-        amp *= self.speed / np.sqrt(dim) / np.abs(amp).sum(axis=1, keepdims=True)
-        omega = rng.uniform(*self.angular_frequency, size=(dim, k))
-        phase = rng.uniform(0.0, 2.0 * np.pi, size=(dim, k))
-        return np.concatenate([amp.ravel(), omega.ravel(), phase.ravel()])
+    def n_uniforms(self, dim: int) -> int:
+        return 4 * dim * self.n_components  # amplitude, sign, frequency, phase
+
+    def from_uniforms(self, u, dim):
+        m, k = u.shape[0], self.n_components
+        u = u.reshape(m, 4, dim, k)
+        amp = (0.2 + 0.8 * u[:, 0]) * np.where(u[:, 1] < 0.5, 1.0, -1.0)
+        amp *= self.speed / np.sqrt(dim) / np.abs(amp).sum(axis=2, keepdims=True)
+        omega = _lerp(self.angular_frequency, u[:, 2])
+        phase = 2.0 * np.pi * u[:, 3]
+        return np.concatenate(
+            [amp.reshape(m, -1), omega.reshape(m, -1), phase.reshape(m, -1)], axis=1
+        )
 
     def evaluate(self, t, params, dim):
         k = self.n_components

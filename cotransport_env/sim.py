@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cotransport_env.commands import normals_from_uniforms
 from cotransport_env.config import PAPER_OBJECT_START, PAPER_ROBOT_START, TransportConfig
 from cotransport_env.dynamics import (
     contact_acceleration,
@@ -190,25 +191,32 @@ class TransportSim:
         m, n, d = idx.size, cfg.n_robots, cfg.dim
         if m == 0:
             return
-        params = np.empty((m, self.command_params.shape[1]))
+        command = self.command
+        k_cmd = command.n_uniforms(d)
+        # Each copy makes one draw from its own generator: the start's uniforms, then the
+        # command's; everything is mapped to states and parameters vectorised afterwards.
+        k_start = 0 if cfg.start == "paper" else _even((n + 1) * d) + n + 1
+        k_all = k_start + (k_cmd or 0)
+        u = np.empty((m, k_all))
+        params = None if k_cmd is not None else np.empty((m, self.command_params.shape[1]))
+        for j, rng in enumerate(rngs):
+            u[j] = rng.random(k_all)
+            if params is not None:  # a user family without from_uniforms
+                params[j] = command.sample(rng, d)
+        if params is None:
+            params = command.from_uniforms(u[:, k_start:], d)
         if cfg.start == "paper":
-            for j, rng in enumerate(rngs):
-                params[j] = self.command.sample(rng, d)
             self.robot_pos[idx] = PAPER_ROBOT_START
             self.object_pos[idx] = PAPER_OBJECT_START
             self.object_vel[idx] = 0.0
         else:
             # Uniform points in balls: a Gaussian direction and a radius u^(1/dim); rows 0..N-1
             # are the robots' offsets from the formation, row N the object velocity.
-            normal = np.empty((m, n + 1, d))
-            unif = np.empty((m, n + 1))
-            sample = self.command.sample
-            for j, rng in enumerate(rngs):
-                normal[j] = rng.standard_normal((n + 1, d))
-                unif[j] = rng.random(n + 1)
-                params[j] = sample(rng, d)
-            norm = np.sqrt((normal * normal).sum(axis=-1, keepdims=True))
-            ball = normal / np.where(norm > 0.0, norm, 1.0) * unif[..., None] ** (1.0 / d)
+            k_dir = _even((n + 1) * d)
+            normal = normals_from_uniforms(u[:, :k_dir])[:, : (n + 1) * d].reshape(m, n + 1, d)
+            radius = u[:, k_dir:k_start] ** (1.0 / d)
+            norm = np.sqrt(np.einsum("mkd,mkd->mk", normal, normal))[..., None]
+            ball = normal / np.where(norm > 0.0, norm, 1.0) * radius[..., None]
             self.object_pos[idx] = 0.0
             self.robot_pos[idx] = (
                 self.directions * cfg.contact_radius + cfg.start_position_noise * ball[:, :n]
@@ -348,3 +356,7 @@ class TransportSim:
             "steps": int(self.steps[index]),
             "command_params": self.command_params[index].copy(),
         }
+
+
+def _even(k: int) -> int:
+    return k + (k % 2)

@@ -97,3 +97,32 @@ def test_user_defined_command_drives_the_env():
     env.reset(seed=0)
     _, _, _, _, info = env.step(env.action_space.sample() * 0)
     np.testing.assert_allclose(info["command_velocity"], [np.tanh(0.05), 0.0])
+
+
+def test_normals_from_uniforms_are_standard_normal():
+    from cotransport_env.commands import normals_from_uniforms
+
+    z = normals_from_uniforms(np.random.default_rng(0).random((200_000, 2)))
+    assert np.all(np.isfinite(z))
+    assert abs(z.mean()) < 0.01 and abs(z.std() - 1.0) < 0.01
+    assert abs(np.mean(z[:, 0] * z[:, 1])) < 0.01  # the pair is uncorrelated
+    assert abs(np.mean(np.abs(z) > 1.96) - 0.05) < 0.003
+
+
+@pytest.mark.parametrize("name", ["constant", "circle", "lissajous", "random_smooth"])
+@pytest.mark.parametrize("dim", DIMS)
+def test_batched_sampling_is_rowwise_and_planes_are_orthonormal(name, dim):
+    cmd = make_command(name)
+    u = np.random.default_rng(3).random((50, cmd.n_uniforms(dim)))
+    batch = cmd.from_uniforms(u, dim)
+    assert batch.shape == (50, cmd.param_size(dim))
+    for j in (0, 17, 49):
+        np.testing.assert_array_equal(batch[j], cmd.from_uniforms(u[j : j + 1], dim)[0])
+    if name in ("circle", "lissajous"):
+        a, b = batch[:, 3 : 3 + dim], batch[:, 3 + dim :]
+        if dim > 1:
+            np.testing.assert_allclose(np.linalg.norm(a, axis=1), 1.0, atol=1e-12)
+            np.testing.assert_allclose(np.linalg.norm(b, axis=1), 1.0, atol=1e-12)
+            np.testing.assert_allclose((a * b).sum(axis=1), 0.0, atol=1e-12)
+    if name == "circle":
+        assert (batch[:, 1] > 0).any() and (batch[:, 1] < 0).any()  # both senses of rotation
