@@ -73,8 +73,14 @@ def _acceleration_t(q: np.ndarray, radius: float, gain: float) -> np.ndarray:
     Numpy call overhead dominates at small batch, so this uses as few array operations as
     possible: ``max(R - d, 0) / d == max(R / d - 1, 0)``.
     """
-    dist = np.sqrt(np.einsum("dnb,dnb->nb", q, q))
-    coef = np.maximum(radius / (dist + _TINY) - 1.0, 0.0)
+    # In place after the first einsum: at small batch each avoided allocation is a large
+    # share of the cost (about 35% at B = 1); the arithmetic is unchanged.
+    coef = np.einsum("dnb,dnb->nb", q, q)
+    np.sqrt(coef, out=coef)
+    coef += _TINY
+    np.divide(radius, coef, out=coef)
+    coef -= 1.0
+    np.maximum(coef, 0.0, out=coef)
     coef *= -gain
     return np.einsum("dnb,nb->db", q, coef)
 
@@ -105,15 +111,30 @@ def step_zoh(
     q = np.ascontiguousarray(np.transpose(robot_pos, (2, 1, 0))) - p[:, None, :]
     for _ in range(n_substeps):
         # RK4 in Runge-Kutta-Nystrom form; robot positions are exact at every stage time.
+        # Written with in-place updates (same operations in the same order as the textbook
+        # form q_mid = q + w h/2, q_end = q + w h, ...), which matters at small batch.
         w = vel - v[:, None, :]
-        q_mid = q + w * half
-        q_end = q + w * h
+        q_mid = w * half
+        q_mid += q
+        np.multiply(w, h, out=w)
+        w += q
+        q_end = w
         a1 = _acceleration_t(q, radius, gain)
         a2 = _acceleration_t(q_mid, radius, gain)
-        a3 = _acceleration_t(q_mid - (a1 * c3)[:, None, :], radius, gain)
+        q_mid -= (a1 * c3)[:, None, :]
+        a3 = _acceleration_t(q_mid, radius, gain)
         a4 = _acceleration_t(q_end - (a2 * c4)[:, None, :], radius, gain)
-        dp = (a1 + a2 + a3) * cp
-        p = p + v * h + dp
-        v = v + (a1 + a4 + 2.0 * (a2 + a3)) * cv
-        q = q_end - dp[:, None, :]
+        dp = a1 + a2
+        dp += a3
+        dp *= cp
+        p += v * h
+        p += dp
+        a1 += a4
+        a2 += a3
+        a2 *= 2.0
+        a1 += a2
+        a1 *= cv
+        v += a1
+        q_end -= dp[:, None, :]
+        q = q_end
     return robot_pos + robot_vel * dt, p.T, v.T
