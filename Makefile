@@ -30,7 +30,7 @@ test: $(VENV)/.test
 	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q
 
-# Regenerates the checked-in models (about 20 min on 2 cores): tuned gains, then one run per mode.
+# Regenerates the checked-in models (about 35 min on 2 cores): tuned gains, then one run per mode.
 train: $(VENV)/.demo
 	$(PY) -m training.gain_search
 	for mode in single multi residual; do \
