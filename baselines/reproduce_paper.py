@@ -174,35 +174,35 @@ def write_figures(out: Path, runs: dict, config: TransportConfig) -> list[Path]:
     plt.close(fig)
     paths.append(p)
 
-    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
-    for k, ax in enumerate(axes):
-        ax.plot(r1["t"], r1["v_c"][:, k], "k--", label="v_c")
-        ax.plot(r1["t"], r1["v_o"][:, k], "c", label="v_o")
-        ax.set_ylabel(f"{'xy'[k]} velocity (m/s)")
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper right")
-    axes[1].set_xlabel("t (s)")
-    fig.suptitle("Object velocity and command (set 1)")
-    fig.tight_layout()
-    p = out / "fig3_object_velocity.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    def components(curves, ylabel, title, name):
+        """One panel per x/y component; ``curves`` are ``(series (T, 2), style, label)``."""
+        fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+        for k, ax in enumerate(axes):
+            for series, style, label in curves:
+                ax.plot(r1["t"], series[:, k], style, label=label)
+            ax.set_ylabel(ylabel.format("xy"[k]))
+            ax.grid(alpha=0.3)
+            ax.legend(loc="upper right")
+        axes[1].set_xlabel("t (s)")
+        fig.suptitle(title)
+        fig.tight_layout()
+        path = out / name
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
 
-    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
-    for k, ax in enumerate(axes):
-        for i in range(config.n_robots):
-            ax.plot(r1["t"], r1["v_r"][:, i, k], label=f"robot {i + 1}")
-        ax.set_ylabel(f"v_i,{'xy'[k]} (m/s)")
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper right")
-    axes[1].set_xlabel("t (s)")
-    fig.suptitle("Robot velocities, the control inputs (set 1)")
-    fig.tight_layout()
-    p = out / "fig4_robot_velocities.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    components(
+        [(r1["v_c"], "k--", "v_c"), (r1["v_o"], "c", "v_o")],
+        "{} velocity (m/s)",
+        "Object velocity and command (set 1)",
+        "fig3_object_velocity.png",
+    )
+    components(
+        [(r1["v_r"][:, i], "-", f"robot {i + 1}") for i in range(config.n_robots)],
+        "v_i,{} (m/s)",
+        "Robot velocities, the control inputs (set 1)",
+        "fig4_robot_velocities.png",
+    )
 
     p = out / "fig5_trajectories_set2.png"
     _trajectory_figure(r2, config, "Parameter set 2 (k_v = 0.5, k_p = 0.1)", p, plt)
