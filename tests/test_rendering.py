@@ -338,3 +338,24 @@ def test_pettingzoo_render_test_and_frames_match_the_team_env():
     team = CoTransportEnv(render_mode="rgb_array")
     team.reset(seed=3)
     np.testing.assert_array_equal(pz.render(), team.render())
+
+
+def test_gymnasium_record_video_writes_an_mp4(tmp_path):
+    from gymnasium.wrappers import RecordVideo
+
+    import cotransport_env  # noqa: F401
+
+    env = RecordVideo(
+        gym.make("CoTransport-v0", render_mode="rgb_array", episode_seconds=1.0),
+        str(tmp_path / "videos"),  # a fresh folder: RecordVideo warns when it exists
+        episode_trigger=lambda episode: True,
+        disable_logger=True,
+    )
+    env.reset(seed=0)
+    done = False
+    while not done:
+        _, _, term, trunc, _ = env.step(np.zeros(6, np.float32))
+        done = term or trunc
+    env.close()
+    videos = list((tmp_path / "videos").glob("*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 1000
