@@ -55,6 +55,10 @@ class CoTransportVectorEnv(VectorEnv):
     grid (``cotransport_env.rendering.tile_frames``). Each rendered sub-env keeps its own trail.
     """
 
+    # Class-level default: gymnasium's VectorEnv.__del__ calls close(), also on an instance
+    # whose __init__ raised before setting this.
+    _renderers: tuple = ()
+
     metadata = {
         "render_modes": list(RENDER_MODES),
         "render_fps": 20,
