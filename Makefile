@@ -53,7 +53,7 @@ $(BENCH_VENV)/.ok: pyproject.toml
 	$(PYTHON) -m venv $(BENCH_VENV)
 	$(BENCH_VENV)/bin/python -m pip install --quiet --upgrade pip
 	$(BENCH_VENV)/bin/python -m pip install --quiet torch==2.13.0
-	$(BENCH_VENV)/bin/python -m pip install --quiet -e ".[bench,test]"
+	$(BENCH_VENV)/bin/python -m pip install --quiet -e ".[bench]" "scipy>=1.11"
 	touch $@
 
 bench: $(BENCH_VENV)/.ok
