@@ -42,7 +42,7 @@ class CommandBounds:
     jerk: float
 
 
-def _check_range(name: str, value, low_ok: float = 0.0) -> tuple[float, float]:
+def _check_range(name: str, value) -> tuple[float, float]:
     """Accept a positive number or a ``(low, high)`` pair with ``0 < low <= high``."""
     if np.isscalar(value):
         lo = hi = float(value)
@@ -51,8 +51,8 @@ def _check_range(name: str, value, low_ok: float = 0.0) -> tuple[float, float]:
         if len(pair) != 2:
             raise ValueError(f"{name} must be a number or a (low, high) pair, got {value!r}")
         lo, hi = float(pair[0]), float(pair[1])
-    if not (np.isfinite(lo) and np.isfinite(hi) and low_ok < lo <= hi):
-        raise ValueError(f"{name} must satisfy {low_ok} < low <= high < inf, got {value!r}")
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0.0 < lo <= hi):
+        raise ValueError(f"{name} must satisfy 0 < low <= high < inf, got {value!r}")
     return lo, hi
 
 

@@ -16,7 +16,6 @@ import numpy as np
 from cotransport_env.commands import normals_from_uniforms
 from cotransport_env.config import PAPER_OBJECT_START, PAPER_ROBOT_START, TransportConfig
 from cotransport_env.dynamics import (
-    contact_acceleration,
     min_over_axis1,
     penetrations,
     step_zoh,
@@ -136,8 +135,7 @@ class TransportSim:
         self.command_params = np.zeros((b, self.command.param_size(d)))
         self.command_vel = np.zeros((b, d))
         self.command_acc = np.zeros((b, d))
-        self._bounds = self.observation_bounds()
-        if not np.all(np.isfinite(self._bounds)):
+        if not np.all(np.isfinite(self.observation_bounds())):
             raise ValueError(
                 "the observation bounds implied by max_object_speed, max_separation, "
                 "max_robot_speed and the command are not finite; use smaller values"
@@ -295,11 +293,10 @@ class TransportSim:
         )
 
     # ------------------------------------------------------------------ observation
-    def observation(self, out: np.ndarray | None = None) -> np.ndarray:
+    def observation(self) -> np.ndarray:
         """The flat observations ``(B, layout.size)`` (see :class:`ObsLayout`)."""
         lay = self.layout
-        if out is None:
-            out = np.empty((self.batch_size, lay.size))
+        out = np.empty((self.batch_size, lay.size))
         out[:, lay.robot_rel_pos] = (self.robot_pos - self.object_pos[:, None, :]).reshape(
             self.batch_size, -1
         )
@@ -339,11 +336,6 @@ class TransportSim:
             info["reward_penetration"] = res.reward_penetration
             info["reward_termination"] = res.reward_termination
         return info
-
-    def object_acceleration(self) -> np.ndarray:
-        """The contact acceleration ``f`` at the current state, ``(B, n)``."""
-        rel = self.robot_pos - self.object_pos[:, None, :]
-        return contact_acceleration(rel, self.config.contact_radius, self.config.contact_gain)
 
     # ------------------------------------------------------------------ state copy
     def get_state(self, index: int) -> dict[str, np.ndarray]:

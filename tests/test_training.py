@@ -82,13 +82,7 @@ def test_zero_residual_reproduces_the_baseline_exactly():
         o2, r2, *_ = wrapped.step(zero)
         np.testing.assert_array_equal(o1, o2)
         assert r1 == r2
-    # The batched SB3 wrapper agrees too.
-    venv = ResidualVecEnv(CoTransportSB3VecEnv(num_envs=2, config=config), ctrl, scale=0.3)
-    obs = venv.reset()
-    o1, _ = plain.reset(seed=None)
-    for _ in range(20):
-        obs, *_ = venv.step(np.zeros((2, 6), np.float32))
-    assert np.all(np.isfinite(obs))
+    # (the batched SB3 wrapper is checked against the controller in the next test)
     with pytest.raises(ValueError, match="scale"):
         ResidualActionWrapper(CoTransportEnv(), ctrl, scale=0.0)
 
