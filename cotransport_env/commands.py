@@ -162,6 +162,38 @@ class VelocityCommand(abc.ABC):
         every dim, hence this default."""
         return None
 
+    def to_record(self) -> dict:
+        """This family as plain JSON data, ``{"name": ..., <constructor arguments>}``, for run
+        records (:meth:`TransportConfig.to_record`). Only the built-in families can be
+        recorded: a user's subclass is code, and records hold data only (``ValueError``)."""
+        if COMMANDS.get(self.name) is not type(self):
+            raise ValueError(
+                f"{type(self).__name__} is not a built-in command family {sorted(COMMANDS)}; "
+                "only those can be recorded as data"
+            )
+        params = {k: _plain(v) for k, v in vars(self).items() if not k.startswith("_")}
+        return {"name": self.name, **params}
+
+    @staticmethod
+    def from_record(record: dict) -> VelocityCommand:
+        """The family :meth:`to_record` wrote; ``ValueError`` naming an unknown family or
+        argument."""
+        if not isinstance(record, dict) or not isinstance(record.get("name"), str):
+            raise ValueError(f"a command record must be a dict with a 'name', got {record!r}")
+        params = {k: v for k, v in record.items() if k != "name"}
+        cls = COMMANDS.get(record["name"])
+        if cls is None:
+            raise ValueError(
+                f"unknown command {record['name']!r} in record; known: {sorted(COMMANDS)}"
+            )
+        try:
+            command = cls(**params)
+        except TypeError as exc:
+            raise ValueError(f"bad arguments for command {record['name']!r}: {exc}") from None
+        if command.to_record() != {"name": cls.name, **{k: _plain(v) for k, v in params.items()}}:
+            raise ValueError(f"command record {record!r} does not round-trip")
+        return command
+
     def __repr__(self) -> str:
         fields = ", ".join(f"{k}={v!r}" for k, v in vars(self).items() if not k.startswith("_"))
         return f"{type(self).__name__}({fields})"
@@ -411,6 +443,17 @@ COMMANDS: dict[str, type[VelocityCommand]] = {
     cls.name: cls
     for cls in (PaperCommand, ConstantCommand, CircleCommand, LissajousCommand, RandomSmoothCommand)
 }
+
+
+def _plain(value):
+    """Tuples and numpy scalars as JSON-able lists and floats."""
+    if isinstance(value, tuple | list | np.ndarray):
+        return [_plain(v) for v in value]
+    if isinstance(value, bool | str) or value is None:
+        return value
+    if isinstance(value, int | np.integer):
+        return int(value)
+    return float(value)
 
 
 def make_command(command: str | VelocityCommand) -> VelocityCommand:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,7 +24,15 @@ PAPER_OBJECT_START = (-8.0, 0.0)
 # where omega_max = sqrt(k_f N) bounds the contact springs' natural frequency. At 0.3 the RK4
 # step's relative error on a harmonic oscillator is about (0.3)^5 / 120 = 2e-5.
 DEFAULT_STEP_PHASE = 0.3
+# An explicit physics_dt whose phase h * omega_max exceeds this is refused: RK4 on the
+# one-sided contact springs no longer conserves energy (at h * omega_max = 4.7 the energy of a
+# bouncing contact grew 8.9x in one episode). Between DEFAULT_STEP_PHASE and this it warns.
+MAX_STEP_PHASE = 1.0
 MAX_ROBOTS = 64
+# Lengths, speeds, gains and times above this are refused: their squares and products with
+# the episode length must stay finite floats (1e200 m/s overflowed mid-episode).
+MAX_MAGNITUDE = 1e9
+MAX_EPISODE_STEPS = 10**9
 
 
 def check_positive(name: str, value) -> float:
@@ -38,6 +47,12 @@ def _positive(name: str, value) -> float:
     value = float(value)
     if not (math.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return value
+
+
+def _bounded(name: str, value: float) -> float:
+    if value > MAX_MAGNITUDE:
+        raise ValueError(f"{name} must be <= {MAX_MAGNITUDE:g}, got {value!r}")
     return value
 
 
@@ -81,12 +96,15 @@ class TransportConfig:
     max_separation: float = 3.0
     max_object_speed: float = 10.0
     lost_contact_seconds: float | None = 5.0
+    tracking_tolerance: float = 0.1
     action_penalty: float = 0.0
     penetration_penalty: float = 0.0
     termination_penalty: float = 1.0
     # Derived (not init arguments): resolved in __post_init__.
     n_substeps: int = field(init=False, repr=False)
     episode_steps: int = field(init=False, repr=False)
+    # Whether contact_directions was given (replace() re-derives the default otherwise).
+    _directions_given: bool = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         set_ = object.__setattr__.__get__(self)  # frozen: normalise fields in place
@@ -117,21 +135,22 @@ class TransportConfig:
             "max_separation",
             "max_object_speed",
         ):
-            set_(name, _positive(name, getattr(self, name)))
+            set_(name, _bounded(name, _positive(name, getattr(self, name))))
         for name in (
             "start_position_noise",
             "start_velocity_noise",
+            "tracking_tolerance",
             "action_penalty",
             "penetration_penalty",
             "termination_penalty",
         ):
-            set_(name, _non_negative(name, getattr(self, name)))
+            set_(name, _bounded(name, _non_negative(name, getattr(self, name))))
         if self.lost_contact_seconds is not None:
-            set_(
-                "lost_contact_seconds", _positive("lost_contact_seconds", self.lost_contact_seconds)
-            )
+            value = _positive("lost_contact_seconds", self.lost_contact_seconds)
+            set_("lost_contact_seconds", _bounded("lost_contact_seconds", value))
 
         # Contact directions: default or user-given, checked against Theorem 1.
+        set_("_directions_given", self.contact_directions is not None)
         if self.contact_directions is None:
             dirs = default_contact_directions(self.n_robots, self.dim)
         else:
@@ -145,17 +164,34 @@ class TransportConfig:
         set_("contact_directions", tuple(tuple(float(x) for x in row) for row in dirs))
 
         # Timing.
+        omega_max = math.sqrt(self.contact_gain * self.n_robots)
         if self.physics_dt is None:
-            omega_max = math.sqrt(self.contact_gain * self.n_robots)
             n_sub = max(1, math.ceil(self.control_dt * omega_max / DEFAULT_STEP_PHASE - 1e-9))
         else:
             pdt = _positive("physics_dt", self.physics_dt)
             ratio = self.control_dt / pdt
             n_sub = round(ratio)
-            if n_sub < 1 or abs(ratio - n_sub) > 1e-9 * max(1.0, ratio):
+            # 1e-6 relative: a float32 physics_dt (7 digits) still names its whole ratio.
+            if n_sub < 1 or abs(ratio - n_sub) > 1e-6 * max(1.0, ratio):
                 raise ValueError(
-                    f"physics_dt={pdt} must divide control_dt={self.control_dt} into a whole "
-                    f"number of substeps (control_dt / physics_dt = {ratio:.6g})"
+                    f"physics_dt={pdt!r} must divide control_dt={self.control_dt!r} into a whole "
+                    f"number of substeps (control_dt / physics_dt = {ratio!r})"
+                )
+            phase = self.control_dt / n_sub * omega_max
+            if phase > MAX_STEP_PHASE:
+                raise ValueError(
+                    f"physics_dt={pdt!r} is too coarse for contact_gain={self.contact_gain} and "
+                    f"n_robots={self.n_robots}: physics_dt * sqrt(contact_gain * n_robots) = "
+                    f"{phase:.3g} must be <= {MAX_STEP_PHASE} (the default picks <= "
+                    f"{DEFAULT_STEP_PHASE}; physics_dt=None chooses it for you)"
+                )
+            if phase > DEFAULT_STEP_PHASE:
+                warnings.warn(
+                    f"physics_dt={pdt!r} gives physics_dt * sqrt(contact_gain * n_robots) = "
+                    f"{phase:.3g} > {DEFAULT_STEP_PHASE}: contacts are integrated less "
+                    "accurately than with the default substep (physics_dt=None)",
+                    UserWarning,
+                    stacklevel=3,
                 )
         set_("n_substeps", int(n_sub))
         steps = round(self.episode_seconds / self.control_dt)
@@ -163,6 +199,12 @@ class TransportConfig:
             raise ValueError(
                 f"episode_seconds={self.episode_seconds} is shorter than one control_dt="
                 f"{self.control_dt}"
+            )
+        if steps > MAX_EPISODE_STEPS:
+            raise ValueError(
+                f"episode_seconds / control_dt = {steps} steps; at most {MAX_EPISODE_STEPS} "
+                f"are supported (episode_seconds={self.episode_seconds}, "
+                f"control_dt={self.control_dt})"
             )
         set_("episode_steps", int(steps))
 
@@ -194,6 +236,16 @@ class TransportConfig:
                 f"max_object_speed={self.max_object_speed} must exceed start_velocity_noise="
                 f"{start_speed}"
             )
+        # No rule may end an episode that tracks well: an object within tracking_tolerance of
+        # the command moves at most at the command's speed bound plus the tolerance.
+        v_max = self.command.bounds().speed
+        if not self.max_object_speed > v_max + self.tracking_tolerance:
+            raise ValueError(
+                f"max_object_speed={self.max_object_speed} must exceed the command's speed bound "
+                f"{v_max:g} ({type(self.command).__name__}.bounds().speed) plus "
+                f"tracking_tolerance={self.tracking_tolerance:g}, or episodes that track the "
+                "command well would be terminated"
+            )
 
     # ------------------------------------------------------------------ derived quantities
     @property
@@ -222,8 +274,49 @@ class TransportConfig:
         return max(1, round(self.lost_contact_seconds / self.control_dt))
 
     def replace(self, **changes) -> TransportConfig:
-        """A copy with some fields changed (validated again)."""
-        return type(self).from_kwargs(**{**self.to_kwargs(), **changes})
+        """A copy with some fields changed (validated again). Default contact directions are
+        derived again for the new ``n_robots``/``dim``; given ones are kept."""
+        kwargs = self.to_kwargs()
+        if not self._directions_given:
+            kwargs["contact_directions"] = None
+        return type(self).from_kwargs(**{**kwargs, **changes})
+
+    def to_record(self) -> dict:
+        """Every field as plain JSON data (the command as its
+        :meth:`~cotransport_env.commands.VelocityCommand.to_record`), resolved: the contact
+        directions and the command are written out, so the record rebuilds this exact config
+        whatever a later version's defaults are. ``ValueError`` for a user command class (code
+        cannot be recorded as data)."""
+        record = {}
+        for name, value in self.to_kwargs().items():
+            if name == "command":
+                value = value.to_record()
+            elif name == "contact_directions":
+                value = [list(row) for row in value]
+            record[name] = value
+        return record
+
+    @classmethod
+    def from_record(cls, record: dict) -> TransportConfig:
+        """The config :meth:`to_record` wrote. ``ValueError`` names an unknown or missing
+        field (a record from another version of the package) or a bad value."""
+        if not isinstance(record, dict):
+            raise ValueError(f"a config record must be a dict, got {type(record).__name__}")
+        names = set(cls.field_names())
+        unknown, missing = sorted(set(record) - names), sorted(names - set(record))
+        if unknown or missing:
+            raise ValueError(
+                f"config record does not match this version's TransportConfig: unknown fields "
+                f"{unknown}, missing fields {missing}"
+            )
+        kwargs = dict(record)
+        kwargs["command"] = VelocityCommand.from_record(record["command"])
+        if kwargs["contact_directions"] is not None:
+            kwargs["contact_directions"] = tuple(tuple(r) for r in kwargs["contact_directions"])
+        try:
+            return cls(**kwargs)
+        except TypeError as exc:
+            raise ValueError(f"bad value in config record: {exc}") from exc
 
     def to_kwargs(self) -> dict:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}

@@ -205,9 +205,10 @@ class CoTransportEnv(gym.Env):
         )
 
     def _info(self, res) -> dict[str, Any]:
-        # Row 0 of the core's batched info; scalars as Python floats.
+        # Row 0 of the core's batched info; scalars as Python floats, the reason as str.
         return {
-            k: float(v[0]) if v.ndim == 1 else v[0].copy() for k, v in self.sim.info(res).items()
+            k: (str(v[0]) if v.dtype == object else float(v[0])) if v.ndim == 1 else v[0].copy()
+            for k, v in self.sim.info(res).items()
         }
 
     def render(self) -> np.ndarray | None:

@@ -426,7 +426,13 @@ class _ValidateEachAgent(BaseWrapper):
     def step(self, action) -> None:
         agent = self.agent_selection
         done = self.terminations.get(agent, False) or self.truncations.get(agent, False)
-        if action is not None or not done:
+        if done and action is not None:
+            # parallel_to_aec would fail a bare assert here and leave the cycle broken.
+            raise ValueError(
+                f"agent {agent!r} is done (terminated or truncated): step it with None, "
+                f"got {action!r}"
+            )
+        if not done:
             space = self.action_space(agent)
             try:
                 validate_action(action, space.shape)

@@ -85,6 +85,7 @@ class _BatchedSB3VecEnv(VecEnv):
         if ended.any():
             final = np.stack(list(info["final_obs"][ended]))
             final_batch = self._to_batch_obs(final)
+            reasons = info["final_info"]["termination_reason"]
             per = self.num_envs // self.copies
             for j, k in enumerate(np.flatnonzero(ended)):
                 time_limit = bool(trunc[k] and not term[k])
@@ -92,6 +93,7 @@ class _BatchedSB3VecEnv(VecEnv):
                     infos[k * per + i] = {
                         "terminal_observation": final_batch[j * per + i],
                         "TimeLimit.truncated": time_limit,
+                        "termination_reason": str(reasons[k]),
                     }
         return batch_obs, self._per_copy_to_batch(rew), dones, infos
 
@@ -180,7 +182,15 @@ class CoTransportMultiAgentSB3VecEnv(_BatchedSB3VecEnv):
         return per_agent.reshape(-1, per_agent.shape[-1])
 
     def _to_copy_actions(self, actions):
-        return np.asarray(actions).reshape(self.copies, -1)
+        actions = np.asarray(actions)
+        # Exactly one action row per (copy, robot) row: any other array with the right number
+        # of elements would be silently reshaped into other robots' actions.
+        expected = (self.num_envs, *self.action_space.shape)
+        if actions.shape != expected:
+            raise ValueError(
+                f"actions must have shape {expected} (copies x robots, dim), got {actions.shape}"
+            )
+        return actions.reshape(self.copies, -1)
 
     def _per_copy_to_batch(self, values):
         return np.repeat(values, self._n_agents)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cotransport_env.commands import normals_from_uniforms
+from cotransport_env.commands import COMMANDS, normals_from_uniforms
 from cotransport_env.config import PAPER_OBJECT_START, PAPER_ROBOT_START, TransportConfig
 from cotransport_env.dynamics import (
     min_over_axis1,
@@ -21,7 +21,13 @@ from cotransport_env.dynamics import (
     step_zoh,
 )
 
-__all__ = ["ObsLayout", "StepResult", "TransportSim"]
+__all__ = ["TERMINATION_REASONS", "ObsLayout", "StepResult", "TransportSim"]
+
+#: The termination rules, in the order ``info["termination_reason"]`` reports them when
+#: several fire on the same step (see ``CoTransportEnv``'s "Episode End").
+TERMINATION_REASONS = ("separation", "object_speed", "lost_contact")
+_REASON_NAMES = np.array(["", *TERMINATION_REASONS], dtype=object)
+_BUILTIN_COMMANDS = tuple(COMMANDS.values())
 
 
 @dataclass(frozen=True)
@@ -103,14 +109,25 @@ class StepResult:
     reward_termination: np.ndarray
     tracking_error: np.ndarray  # (B,) |v_o - v_c|
     penetration: np.ndarray  # (B, N)
+    termination_code: np.ndarray  # (B,) int: 0 none, k: TERMINATION_REASONS[k - 1]
+
+    @property
+    def termination_reason(self) -> np.ndarray:
+        """``(B,)`` object array of str: the rule that ended each copy, ``""`` for none."""
+        return _REASON_NAMES[self.termination_code]
 
 
 class TransportSim:
     """``batch_size`` copies of the cooperative-transport task, stepped together.
 
     State (all numpy, batch first): ``robot_pos (B, N, n)``, ``object_pos (B, n)``,
-    ``object_vel (B, n)``, ``time (B,)``, ``steps (B,)``, ``no_contact_steps (B,)``,
+    ``object_vel (B, n)``, ``time (B,)``, ``steps (B,)``, ``lost_steps (B,)`` (consecutive
+    steps with no robot in contact and ``|v_o - v_c| >= tracking_tolerance``),
     ``command_params (B, P)``. Each copy draws its start and command from its own generator.
+
+    A command family that is not one of the built-in ones is user code: its parameters and
+    outputs are checked (shapes, finiteness, its own ``bounds()``) at every reset and step,
+    before the state changes, and a violation raises ``ValueError`` naming the class.
     """
 
     def __init__(self, config: TransportConfig, batch_size: int = 1):
@@ -131,7 +148,7 @@ class TransportSim:
         self.object_vel = np.zeros((b, d))
         self.time = np.zeros(b)
         self.steps = np.zeros(b, dtype=np.int64)
-        self.no_contact_steps = np.zeros(b, dtype=np.int64)
+        self.lost_steps = np.zeros(b, dtype=np.int64)
         self.command_params = np.zeros((b, self.command.param_size(d)))
         self.command_vel = np.zeros((b, d))
         self.command_acc = np.zeros((b, d))
@@ -141,6 +158,11 @@ class TransportSim:
                 "max_robot_speed and the command are not finite; use smaller values"
             )
         self._lost_steps = cfg.lost_contact_steps
+        self._tolerance = cfg.tracking_tolerance
+        # A subclass of a built-in family is user code too.
+        self._check_command = type(self.command) not in _BUILTIN_COMMANDS
+        self._no_codes = np.zeros(b, dtype=np.int8)
+        self._no_codes.flags.writeable = False
         self._term_scale = -cfg.termination_penalty * cfg.command_bounds.speed
         self._radius2 = cfg.contact_radius**2
         self._sep2 = cfg.max_separation**2
@@ -196,13 +218,20 @@ class TransportSim:
         k_start = 0 if cfg.start == "paper" else _even((n + 1) * d) + n + 1
         k_all = k_start + (k_cmd or 0)
         u = np.empty((m, k_all))
-        params = None if k_cmd is not None else np.empty((m, self.command_params.shape[1]))
+        p_size = self.command_params.shape[1]
+        params = None if k_cmd is not None else np.empty((m, p_size))
         for j, rng in enumerate(rngs):
             u[j] = rng.random(k_all)
             if params is not None:  # a user family without from_uniforms
-                params[j] = command.sample(rng, d)
+                params[j] = self._checked_sample(command.sample(rng, d), p_size)
         if params is None:
             params = command.from_uniforms(u[:, k_start:], d)
+            if self._check_command:
+                params = self._checked_params(params, m, p_size)
+        t0 = np.zeros(m)
+        v, dv, ddv = self.command.evaluate(t0, params, d)
+        if self._check_command:  # before anything is written: a bad command changes nothing
+            v, dv = self._checked_output(v, dv, ddv, t0)
         if cfg.start == "paper":
             self.robot_pos[idx] = PAPER_ROBOT_START
             self.object_pos[idx] = PAPER_OBJECT_START
@@ -223,10 +252,64 @@ class TransportSim:
         self.command_params[idx] = params
         self.time[idx] = 0.0
         self.steps[idx] = 0
-        self.no_contact_steps[idx] = 0
-        v, dv, _ = self.command.evaluate(self.time[idx], params, d)
+        self.lost_steps[idx] = 0
         self.command_vel[idx] = v
         self.command_acc[idx] = dv
+
+    # ------------------------------------------------------------------ user commands
+    def _fail(self, what: str) -> None:
+        raise ValueError(f"{type(self.command).__name__} (the env's VelocityCommand) {what}")
+
+    def _checked_sample(self, p, size: int) -> np.ndarray:
+        try:
+            p = np.asarray(p, dtype=float)
+        except (TypeError, ValueError):
+            self._fail(f"sample() returned non-numeric parameters {p!r}")
+        if p.shape != (size,):
+            self._fail(f"sample() returned parameters of shape {p.shape}, expected ({size},)")
+        if not np.isfinite(p).all():
+            self._fail(f"sample() returned non-finite parameters {p}")
+        return p
+
+    def _checked_params(self, params, m: int, size: int) -> np.ndarray:
+        params = np.asarray(params, dtype=float)
+        if params.shape != (m, size):
+            self._fail(f"from_uniforms() returned shape {params.shape}, expected ({m}, {size})")
+        if not np.isfinite(params).all():
+            self._fail("from_uniforms() returned non-finite parameters")
+        return params
+
+    def _checked_output(self, v, dv, ddv, t) -> tuple[np.ndarray, np.ndarray]:
+        """``v_c, dv_c`` as float arrays after checking shapes, finiteness and ``bounds()``."""
+        shape = (t.shape[0], self.config.dim)
+        out = []
+        for name, x in (("v_c", v), ("dv_c", dv), ("ddv_c", ddv)):
+            try:
+                x = np.asarray(x, dtype=float)
+            except (TypeError, ValueError):
+                self._fail(f"evaluate() returned a non-numeric {name}")
+            if x.shape != shape:
+                self._fail(f"evaluate() returned {name} of shape {x.shape}, expected {shape}")
+            bad = ~np.isfinite(x).all(axis=1)
+            if bad.any():
+                k = int(np.flatnonzero(bad)[0])
+                self._fail(f"evaluate() returned a non-finite {name} {x[k]} at t={t[k]:g}")
+            out.append(x)
+        b = self.command.bounds()
+        for name, x, bound, label in (
+            ("|v_c|", out[0], b.speed, "speed"),
+            ("|dv_c|", out[1], b.accel, "accel"),
+            ("|ddv_c|", out[2], b.jerk, "jerk"),
+        ):
+            norm = np.sqrt(np.einsum("bd,bd->b", x, x))
+            over = norm > bound * (1.0 + 1e-9) + 1e-12
+            if over.any():
+                k = int(np.flatnonzero(over)[0])
+                self._fail(
+                    f"evaluate() returned {name} = {norm[k]:.6g} at t={t[k]:g}, above its own "
+                    f"bounds().{label} = {bound:g}"
+                )
+        return out[0], out[1]
 
     # ------------------------------------------------------------------ step
     def step(self, robot_vel: np.ndarray, action_sq: np.ndarray | None = None) -> StepResult:
@@ -236,6 +319,11 @@ class TransportSim:
         penalty (``None`` when the penalty is off). The caller validates the input.
         """
         cfg = self.config
+        steps = self.steps + 1
+        time = steps * cfg.control_dt
+        v, dv, ddv = self.command.evaluate(time, self.command_params, cfg.dim)
+        if self._check_command:  # before the state moves: a bad command changes nothing
+            v, dv = self._checked_output(v, dv, ddv, time)
         self.robot_pos, self.object_pos, self.object_vel = step_zoh(
             self.robot_pos,
             self.object_pos,
@@ -246,9 +334,7 @@ class TransportSim:
             cfg.contact_radius,
             cfg.contact_gain,
         )
-        self.steps += 1
-        self.time = self.steps * cfg.control_dt
-        v, dv, _ = self.command.evaluate(self.time, self.command_params, cfg.dim)
+        self.steps, self.time = steps, time
         self.command_vel, self.command_acc = v, dv
 
         rel = self.robot_pos - self.object_pos[:, None, :]
@@ -257,18 +343,29 @@ class TransportSim:
         pen = np.maximum(cfg.contact_radius - np.sqrt(dist2), 0.0)
         err = self.object_vel - v
         err_norm = np.sqrt(np.einsum("bd,bd->b", err, err))
-        # No contact this step <=> every robot at or beyond the contact radius.
-        self.no_contact_steps += 1
-        self.no_contact_steps[min_over_axis1(dist2) < self._radius2] = 0
+        # Lost contact: no robot in contact (every robot at or beyond the contact radius)
+        # while the tracking error is at least tracking_tolerance. An object coasting at v_c
+        # needs no contact, so a policy that tracks well is never "lost".
+        self.lost_steps += 1
+        self.lost_steps[(min_over_axis1(dist2) < self._radius2) | (err_norm < self._tolerance)] = 0
 
         speed2 = np.einsum("bd,bd->b", self.object_vel, self.object_vel)
         # `not (x <= bound)` is also true for NaN.
-        terminated = ~(
-            (min_over_axis1(dist2, maximum=True) <= self._sep2) & (speed2 <= self._speed2)
-        )
+        separated = ~(min_over_axis1(dist2, maximum=True) <= self._sep2)
+        too_fast = ~(speed2 <= self._speed2)
+        terminated = separated | too_fast
+        lost = None
         if self._lost_steps is not None:
-            terminated |= self.no_contact_steps >= self._lost_steps
+            lost = self.lost_steps >= self._lost_steps
+            terminated |= lost
         truncated = (self.steps >= cfg.episode_steps) & ~terminated
+        code = self._no_codes
+        if terminated.any():  # the first rule of TERMINATION_REASONS that fired
+            code = np.zeros(self.batch_size, dtype=np.int8)
+            if lost is not None:
+                code[lost] = 3
+            code[too_fast] = 2
+            code[separated] = 1
 
         r_track = -err_norm
         zeros = self._zeros
@@ -290,6 +387,7 @@ class TransportSim:
             reward_termination=r_term,
             tracking_error=err_norm,
             penetration=pen,
+            termination_code=code,
         )
 
     # ------------------------------------------------------------------ observation
@@ -329,6 +427,9 @@ class TransportSim:
             "command_acceleration": self.command_acc.copy(),
             "penetration": self.penetration() if res is None else res.penetration,
             "time": self.time.copy(),
+            "termination_reason": _REASON_NAMES[self._no_codes]
+            if res is None
+            else res.termination_reason,
         }
         if res is not None:
             info["reward_tracking"] = res.reward_tracking
