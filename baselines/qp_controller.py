@@ -13,7 +13,7 @@ needs nothing but the observation and the env's config, so an evaluation loop tr
 any trained policy (SB3's ``predict`` protocol).
 
 :class:`DecentralizedQPController` is the same controller run by each robot of the PettingZoo
-env ``cotransport_v0`` on its own observation (steps 1-3 with only its own ``s_i*``); both
+env ``cotransport_v1`` on its own observation (steps 1-3 with only its own ``s_i*``); both
 share :func:`tracking_velocity`, so they give the same actions.
 
 Default regularisation ``eps = 0.01`` (the paper gives none). It only has to make the QP
@@ -194,7 +194,7 @@ class QPController:
 class DecentralizedQPController:
     """The paper's controller run by each robot on its own agent observation.
 
-    One shared policy for every agent of ``cotransport_v0`` (:mod:`cotransport_env.parallel_env`):
+    One shared policy for every agent of ``cotransport_v1`` (:mod:`cotransport_env.parallel_env`):
     ``s*`` depends only on ``v_o - v_c`` and ``dv_c``, which every agent observes, so each
     agent solves the whole allocation QP, keeps its own ``s_i*`` and tracks its own ideal
     position with :func:`tracking_velocity`, the centralised :class:`QPController`'s formula.
@@ -227,11 +227,11 @@ class DecentralizedQPController:
 
     @classmethod
     def from_env(cls, env, **gains) -> DecentralizedQPController:
-        """Build from a ``cotransport_v0`` env (parallel or AEC) and gains as keywords."""
+        """Build from a ``cotransport_v1`` env (parallel or AEC) and gains as keywords."""
         base = getattr(env, "unwrapped", env)
         config = getattr(base, "config", None)
         if not isinstance(config, TransportConfig) or not hasattr(base, "agent_layout"):
-            raise TypeError(f"{env!r} is not a cotransport_v0 PettingZoo environment")
+            raise TypeError(f"{env!r} is not a cotransport_v1 PettingZoo environment")
         return cls(config, observe_others=base.agent_layout.observe_others, **gains)
 
     @property

@@ -1,11 +1,11 @@
-"""Single-env throughput of CoTransport-v0 next to Pendulum-v1, measured in the same run.
+"""Single-env throughput of CoTransport-v1 next to Pendulum-v1, measured in the same run.
 
     python -m benchmarks.single_env [--seconds 1.0] [--repeats 5]
 
 Both envs are created with ``gymnasium.make`` (so both carry the same wrappers) and stepped
 with a fixed action, resetting at episode ends. Measurements are interleaved and the median
 of the repeats is reported, since this machine is noisy; the ratio is the number to quote.
-A second table splits CoTransport-v0's step into its parts.
+A second table splits CoTransport-v1's step into its parts.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import time
 import gymnasium as gym
 import numpy as np
 
-import cotransport_env  # noqa: F401  (registers CoTransport-v0)
+import cotransport_env  # noqa: F401  (registers CoTransport-v1)
 from cotransport_env.gym_env import validate_action
 
 
@@ -52,22 +52,22 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
 
     pend = gym.make("Pendulum-v1")
-    ours = gym.make("CoTransport-v0")
+    ours = gym.make("CoTransport-v1")
     # A steady controller-like action that keeps the object in contact (no early ends).
     act = np.zeros(ours.action_space.shape, dtype=np.float32)
     pend_act = np.zeros(pend.action_space.shape, dtype=np.float32)
-    rates = {"Pendulum-v1": [], "CoTransport-v0": []}
+    rates = {"Pendulum-v1": [], "CoTransport-v1": []}
     for _ in range(args.repeats):
         rates["Pendulum-v1"].append(steps_per_second(pend, pend_act, args.seconds))
-        rates["CoTransport-v0"].append(steps_per_second(ours, act, args.seconds))
-    ratios = [o / p for o, p in zip(rates["CoTransport-v0"], rates["Pendulum-v1"], strict=True)]
+        rates["CoTransport-v1"].append(steps_per_second(ours, act, args.seconds))
+    ratios = [o / p for o, p in zip(rates["CoTransport-v1"], rates["Pendulum-v1"], strict=True)]
 
     print("| env (gymnasium.make, default config) | steps/s (median) | us/step |")
     print("|---|---:|---:|")
     for name, r in rates.items():
         med = statistics.median(r)
         print(f"| {name} | {med:,.0f} | {1e6 / med:.1f} |")
-    print(f"\nCoTransport-v0 / Pendulum-v1 = {statistics.median(ratios):.3f} (median of ratios)\n")
+    print(f"\nCoTransport-v1 / Pendulum-v1 = {statistics.median(ratios):.3f} (median of ratios)\n")
 
     env = ours.unwrapped
     env.reset(seed=0)
@@ -101,7 +101,7 @@ def main(argv=None) -> None:
         ("    TransportSim.observation", per_call_us(sim.observation, s)),
         ("    validate_action", per_call_us(lambda: validate_action(act, act.shape), s)),
     ]
-    print("| part of one CoTransport-v0 step | us |")
+    print("| part of one CoTransport-v1 step | us |")
     print("|---|---:|")
     for name, us in parts:
         print(f"| {name} | {us:.1f} |")

@@ -3,7 +3,7 @@
     python -m benchmarks.throughput [--seconds 1.0] [--repeats 3] [--out benchmarks/results/throughput.md]
 
 Table 1: env-steps/s and agent-steps/s (one agent per robot) with random actions (drawn in
-advance from a pool, so the RNG is not timed) for CoTransport-v0 through ``gymnasium.make``,
+advance from a pool, so the RNG is not timed) for CoTransport-v1 through ``gymnasium.make``,
 the native vector env at K = 1, 64, 1024, 16384, gymnasium's ``SyncVectorEnv`` over the single
 env at K = 64, the vector env with the batched QP controller choosing the actions, and as
 references Pendulum-v1 and, when installed (``pip install "cotransport-env[bench]"``), VMAS
@@ -24,7 +24,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-import cotransport_env  # noqa: F401  (registers CoTransport-v0)
+import cotransport_env  # noqa: F401  (registers CoTransport-v1)
 from baselines.qp_controller import QPController
 from cotransport_env.vector_env import CoTransportVectorEnv
 
@@ -45,7 +45,7 @@ def _rate(step: Callable[[int], None], batch: int, seconds: float) -> float:
 
 
 def single_env_case():
-    env = gym.make("CoTransport-v0")
+    env = gym.make("CoTransport-v1")
     env.reset(seed=0)
     acts = np.random.default_rng(0).uniform(-1, 1, (POOL, *env.action_space.shape))
     acts = acts.astype(np.float32)
@@ -80,7 +80,7 @@ def vector_case(k: int):
 
 
 def sync_case(k: int):
-    env = gym.make_vec("CoTransport-v0", num_envs=k, vectorization_mode="sync")
+    env = gym.make_vec("CoTransport-v1", num_envs=k, vectorization_mode="sync")
     env.reset(seed=0)
     acts = np.random.default_rng(0).uniform(-1, 1, (POOL, *env.action_space.shape))
     acts = acts.astype(np.float32)
@@ -137,11 +137,11 @@ def mpe2_case():
 
 def build_cases(ks) -> list[tuple[str, Callable]]:
     cases = [
-        ("CoTransport-v0, gymnasium.make (single env)", single_env_case),
+        ("CoTransport-v1, gymnasium.make (single env)", single_env_case),
         ("Pendulum-v1, gymnasium.make (reference)", pendulum_case),
     ]
     cases += [(f"CoTransportVectorEnv K={k}", lambda k=k: vector_case(k)) for k in ks]
-    cases.append(("SyncVectorEnv(CoTransport-v0) K=64", lambda: sync_case(64)))
+    cases.append(("SyncVectorEnv(CoTransport-v1) K=64", lambda: sync_case(64)))
     cases.append(
         ("CoTransportVectorEnv K=1024 + batched QP controller", lambda: qp_in_loop_case(1024))
     )
@@ -190,12 +190,12 @@ def main(argv=None) -> dict[str, float]:
 
     ratio("CoTransportVectorEnv K=1024", "VMAS transport (CPU, 1 thread) K=1024",
           "vector env K=1024 / VMAS transport K=1024")  # fmt: skip
-    ratio("CoTransportVectorEnv K=64", "SyncVectorEnv(CoTransport-v0) K=64",
+    ratio("CoTransportVectorEnv K=64", "SyncVectorEnv(CoTransport-v1) K=64",
           "vector env K=64 / SyncVectorEnv K=64")  # fmt: skip
-    ratio("CoTransport-v0, gymnasium.make (single env)", "Pendulum-v1, gymnasium.make (reference)",
-          "CoTransport-v0 / Pendulum-v1 (single env)")  # fmt: skip
-    ratio("CoTransport-v0, gymnasium.make (single env)", "MPE2 simple_spread N=3 (parallel env)",
-          "CoTransport-v0 / MPE2 simple_spread (per env-step)")  # fmt: skip
+    ratio("CoTransport-v1, gymnasium.make (single env)", "Pendulum-v1, gymnasium.make (reference)",
+          "CoTransport-v1 / Pendulum-v1 (single env)")  # fmt: skip
+    ratio("CoTransport-v1, gymnasium.make (single env)", "MPE2 simple_spread N=3 (parallel env)",
+          "CoTransport-v1 / MPE2 simple_spread (per env-step)")  # fmt: skip
 
     from benchmarks.qp_solvers import case_rows
 

@@ -1,11 +1,12 @@
 """cotransport_env: Gymnasium and PettingZoo environments for cooperative object transport.
 
-Importing the package registers ``CoTransport-v0`` with Gymnasium.
+Importing the package registers ``CoTransport-v1`` (and the previous ``CoTransport-v0``,
+kept for reproducing old results) with Gymnasium.
 """
 
 from gymnasium.envs.registration import register, registry
 
-from cotransport_env import cotransport_v0
+from cotransport_env import cotransport_v0, cotransport_v1
 from cotransport_env.commands import (
     COMMANDS,
     CircleCommand,
@@ -16,7 +17,7 @@ from cotransport_env.commands import (
     RandomSmoothCommand,
     VelocityCommand,
 )
-from cotransport_env.config import TransportConfig
+from cotransport_env.config import ENV_ID, V0_OVERRIDES, TransportConfig
 from cotransport_env.gym_env import CoTransportEnv
 from cotransport_env.parallel_env import (
     AgentObsLayout,
@@ -26,12 +27,14 @@ from cotransport_env.parallel_env import (
     parallel_env,
     raw_env,
 )
-from cotransport_env.sim import ObsLayout, TransportSim
+from cotransport_env.sim import TERMINATION_REASONS, ObsLayout, TransportSim
 
 __version__ = "0.1.0"
 
 __all__ = [
     "COMMANDS",
+    "ENV_ID",
+    "TERMINATION_REASONS",
     "AgentObsLayout",
     "CircleCommand",
     "CoTransportEnv",
@@ -47,14 +50,17 @@ __all__ = [
     "VelocityCommand",
     "agent_observations",
     "cotransport_v0",
+    "cotransport_v1",
     "env",
     "parallel_env",
     "raw_env",
 ]
 
-if "CoTransport-v0" not in registry:
-    register(
-        id="CoTransport-v0",
-        entry_point="cotransport_env.gym_env:CoTransportEnv",
-        vector_entry_point="cotransport_env.vector_env:CoTransportVectorEnv",
-    )
+for _id, _kwargs in ((ENV_ID, {}), ("CoTransport-v0", V0_OVERRIDES)):
+    if _id not in registry:
+        register(
+            id=_id,
+            entry_point="cotransport_env.gym_env:CoTransportEnv",
+            vector_entry_point="cotransport_env.vector_env:CoTransportVectorEnv",
+            kwargs=dict(_kwargs),
+        )

@@ -12,7 +12,12 @@ import numpy as np
 from cotransport_env.commands import CommandBounds, VelocityCommand, make_command
 from cotransport_env.geometry import check_contact_directions, default_contact_directions
 
-__all__ = ["START_MODES", "TransportConfig", "check_positive"]
+__all__ = ["ENV_ID", "START_MODES", "V0_OVERRIDES", "TransportConfig", "check_positive"]
+
+#: The current Gymnasium id; run records carry it (see the Version History of CoTransportEnv).
+ENV_ID = "CoTransport-v1"
+#: The keywords that turn v1 into v0 exactly (v0 counted every step without contact as lost).
+V0_OVERRIDES = {"tracking_tolerance": 0.0}
 
 START_MODES = ("random", "paper")
 

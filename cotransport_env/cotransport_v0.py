@@ -1,6 +1,43 @@
-"""The versioned PettingZoo module, as PettingZoo/MPE2 name theirs: ``cotransport_v0.env()``,
-``cotransport_v0.parallel_env()``, ``cotransport_v0.raw_env``. A new version gets a new module."""
+"""The previous PettingZoo version, kept so that v0 results can be reproduced: v1's env with
+``tracking_tolerance=0`` (v0's lost-contact rule: every step without contact counts). Use
+:mod:`cotransport_env.cotransport_v1` for new work; see the Version History of
+:class:`~cotransport_env.parallel_env.CoTransportParallelEnv`."""
 
-from cotransport_env.parallel_env import env, parallel_env, raw_env
+import warnings
+
+from cotransport_env.config import V0_OVERRIDES
+from cotransport_env.parallel_env import env as _env
+from cotransport_env.parallel_env import parallel_env as _parallel_env
+from cotransport_env.parallel_env import raw_env as _raw_env
 
 __all__ = ["env", "parallel_env", "raw_env"]
+
+
+def _v0(kwargs: dict) -> dict:
+    warnings.warn(
+        "cotransport_v0 is out of date (its lost-contact rule ends episodes that track well); "
+        "use cotransport_v1",
+        UserWarning,
+        stacklevel=3,
+    )
+    if kwargs.get("config") is not None:
+        raise TypeError(
+            "cotransport_v0 takes keywords only; for a config object use cotransport_v1 with "
+            "config=TransportConfig(..., tracking_tolerance=0.0)"
+        )
+    return {**V0_OVERRIDES, **kwargs}
+
+
+def parallel_env(**kwargs):
+    """v0's parallel env (see the module docstring)."""
+    return _parallel_env(**_v0(kwargs))
+
+
+def env(**kwargs):
+    """v0's AEC env (see the module docstring)."""
+    return _env(**_v0(kwargs))
+
+
+def raw_env(**kwargs):
+    """v0's parallel env class, instantiated (see the module docstring)."""
+    return _raw_env(**_v0(kwargs))

@@ -1,4 +1,4 @@
-"""CoTransport-v0: the single-agent Gymnasium environment (one policy moves all robots)."""
+"""CoTransport-v1: the single-agent Gymnasium environment (one policy moves all robots)."""
 
 from __future__ import annotations
 
@@ -85,7 +85,7 @@ class CoTransportEnv(gym.Env):
 
     ``info`` holds every term and ``tracking_error`` (``|v_o - v_c|``), ``object_position``,
     ``object_velocity``, ``command_velocity``, ``command_acceleration``, ``penetration``
-    (per robot, m), ``time`` (s).
+    (per robot, m), ``time`` (s), ``termination_reason`` (str, see Episode End).
 
     ## Starting State
 
@@ -97,18 +97,30 @@ class CoTransportEnv(gym.Env):
 
     ## Episode End
 
-    Termination (the object is lost or the state left its sane range), checked after each
-    control step: any robot farther than ``max_separation`` from the object centre;
-    ``|v_o| > max_object_speed``; no robot in contact for ``lost_contact_seconds``
-    (``None`` disables). Truncation: after ``episode_seconds`` (``round(episode_seconds /
-    control_dt)`` steps).
+    Termination, checked after each control step; ``info["termination_reason"]`` names the
+    rule that fired (the first of this list if several did; ``""`` on every other step and at
+    reset):
+
+    | Reason             | Rule                                                                  |
+    |--------------------|-----------------------------------------------------------------------|
+    | ``"separation"``   | a robot farther than ``max_separation`` from the object centre: the  |
+    |                    | workspace around the object, which also bounds the observation space |
+    | ``"object_speed"`` | ``|v_o| > max_object_speed`` (the object ran away)                   |
+    | ``"lost_contact"`` | for ``lost_contact_seconds`` in a row, no robot in contact *and*     |
+    |                    | ``|v_o - v_c| >= tracking_tolerance`` (``None`` disables the rule)    |
+
+    No rule ends an episode that tracks the command within ``tracking_tolerance`` while the
+    robots stay in the workspace: an object coasting at a constant command needs no contact,
+    and ``max_object_speed`` must exceed the command's speed bound plus ``tracking_tolerance``
+    (checked at construction). Truncation: after ``episode_seconds`` (``round(episode_seconds
+    / control_dt)`` steps).
 
     ## Arguments
 
     ```python
     import gymnasium as gym
-    env = gym.make("cotransport_env:CoTransport-v0", n_robots=4, dim=3, control_dt=0.01)
-    env = gym.make("cotransport_env:CoTransport-v0", command="paper", start="paper")
+    env = gym.make("cotransport_env:CoTransport-v1", n_robots=4, dim=3, control_dt=0.01)
+    env = gym.make("cotransport_env:CoTransport-v1", command="paper", start="paper")
     ```
 
     Every field of :class:`~cotransport_env.config.TransportConfig` is a keyword (or pass
@@ -132,7 +144,8 @@ class CoTransportEnv(gym.Env):
     | ``start_velocity_noise`` | float        | 0.1      | bound on ``|v_o(0)|`` (m/s)                       |
     | ``max_separation``     | float          | 3.0      | termination distance robot-object (m)             |
     | ``max_object_speed``   | float          | 10.0     | termination speed (m/s)                           |
-    | ``lost_contact_seconds`` | float or None | 5.0     | termination after this long with no contact (s)   |
+    | ``lost_contact_seconds`` | float or None | 5.0     | termination after this long with no contact while tracking badly (s) |
+    | ``tracking_tolerance`` | float        | 0.1      | ``|v_o - v_c|`` below which an episode is tracking well (m/s) |
     | ``action_penalty``     | float          | 0.0      | weight of ``mean(a^2)``                           |
     | ``penetration_penalty``| float          | 0.0      | weight of ``sum_i pen_i``                         |
     | ``termination_penalty``| float          | 1.0      | weight of the termination term                    |
@@ -140,6 +153,13 @@ class CoTransportEnv(gym.Env):
 
     ## Version History
 
+    - v1: an episode ends only when it does not track the command: the lost-contact rule
+      counts only steps with no robot in contact *and* ``|v_o - v_c| >= tracking_tolerance``
+      (v0 counted every step without contact, so an object coasting at a constant command
+      with the robots 2 mm behind it was "lost" after 5 s with the full termination penalty);
+      ``info["termination_reason"]`` names the rule; ``max_object_speed`` must exceed the
+      command's speed bound plus ``tracking_tolerance``. ``CoTransport-v0`` is still
+      registered (``tracking_tolerance=0`` gives v0's rule exactly).
     - v0: initial release.
     """
 

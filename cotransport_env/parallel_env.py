@@ -1,4 +1,4 @@
-"""cotransport_v0: the PettingZoo environment, one agent per robot, on the same core.
+"""cotransport_v1: the PettingZoo environment, one agent per robot, on the same core.
 
 The team is the single-agent :class:`~cotransport_env.gym_env.CoTransportEnv` (itself
 :class:`~cotransport_env.sim.TransportSim` with batch 1): this module only splits its action
@@ -157,7 +157,7 @@ def agent_observations(
     """Every agent's observation from batched single-agent observations.
 
     ``global_obs`` is ``(B, N*n + 4*n)`` in :class:`~cotransport_env.sim.ObsLayout` order (what
-    ``CoTransport-v0`` or the vector env returns), ``directions`` the ``(N, n)`` contact
+    ``CoTransport-v1`` or the vector env returns), ``directions`` the ``(N, n)`` contact
     directions ``l_i`` (``config.direction_matrix``) or the :class:`TransportConfig` itself.
     Returns a new ``(B, N, size)`` array whose row ``[b, i]`` is robot ``i``'s observation in
     :class:`AgentObsLayout` order: one fancy-indexing gather plus one broadcast write, no
@@ -184,7 +184,7 @@ def agent_observations(
 
 class CoTransportParallelEnv(ParallelEnv):
     """
-    | Import             | ``from cotransport_env import cotransport_v0``                   |
+    | Import             | ``from cotransport_env import cotransport_v1``                   |
     |--------------------|------------------------------------------------------------------|
     | Actions            | Continuous                                                       |
     | Parallel API       | Yes                                                              |
@@ -198,7 +198,7 @@ class CoTransportParallelEnv(ParallelEnv):
 
     ## Description
 
-    ``CoTransport-v0`` (see :class:`~cotransport_env.gym_env.CoTransportEnv` for the physics)
+    ``CoTransport-v1`` (see :class:`~cotransport_env.gym_env.CoTransportEnv` for the physics)
     with one agent per robot: agent ``robot_i`` sets robot ``i``'s velocity and observes the
     task from its own position. Every agent observes its contact direction ``l_i``, so one
     shared policy knows which role it plays. The paper's controller needs only this
@@ -247,36 +247,45 @@ class CoTransportParallelEnv(ParallelEnv):
 
     ## Episode End
 
-    As in ``CoTransport-v0``, for all agents at once: termination when a robot is farther than
-    ``max_separation``, ``|v_o| > max_object_speed`` or contact is lost for
-    ``lost_contact_seconds``; truncation after ``round(episode_seconds / control_dt)`` steps
-    (PettingZoo's ``max_cycles``). After that step ``agents`` is empty until ``reset``.
+    As in ``CoTransport-v1``, for all agents at once (see its "Episode End" for the rules):
+    termination by ``"separation"``, ``"object_speed"`` or ``"lost_contact"``, named in every
+    agent's ``info["termination_reason"]`` (``""`` on other steps); truncation after
+    ``round(episode_seconds / control_dt)`` steps (PettingZoo's ``max_cycles``). After that
+    step ``agents`` is empty until ``reset``. Stepping a done agent of the AEC env with an
+    action other than ``None`` raises ``ValueError`` (and changes nothing).
 
     ## Arguments
 
     ```python
-    from cotransport_env import cotransport_v0
-    env = cotransport_v0.parallel_env(n_robots=4, dim=3, observe_others=True)
-    env = cotransport_v0.env(command="paper", start="paper")  # AEC
+    from cotransport_env import cotransport_v1
+    env = cotransport_v1.parallel_env(n_robots=4, dim=3, observe_others=True)
+    env = cotransport_v1.env(command="paper", start="paper")  # AEC
     ```
 
     Every field of :class:`~cotransport_env.config.TransportConfig` is a keyword, as in
-    ``gymnasium.make("CoTransport-v0", ...)`` (or ``config=TransportConfig(...)``); an unknown
+    ``gymnasium.make("CoTransport-v1", ...)`` (or ``config=TransportConfig(...)``); an unknown
     keyword raises ``TypeError``. In addition:
 
     | Parameter          | Type        | Default | Description                                   |
     |--------------------|-------------|---------|-----------------------------------------------|
     | ``observe_others`` | bool        | False   | add the other robots' ``p_j - p_o``           |
-    | ``render_mode``    | str or None | None    | "rgb_array" or "human", as ``CoTransport-v0`` |
+    | ``render_mode``    | str or None | None    | "rgb_array" or "human", as ``CoTransport-v1`` |
 
     ## Version History
 
+    - v1: an episode ends only when it does not track the command: the lost-contact rule
+      counts only steps with no robot in contact *and* ``|v_o - v_c| >= tracking_tolerance``
+      (v0 counted every step without contact, so an object coasting at a constant command
+      with the robots 2 mm behind it was "lost" after 5 s with the full termination penalty);
+      ``info["termination_reason"]`` names the rule; ``max_object_speed`` must exceed the
+      command's speed bound plus ``tracking_tolerance``. ``cotransport_v0`` is still
+      importable (``tracking_tolerance=0`` gives v0's rule exactly).
     - v0: initial release.
     """
 
     # Rendering is the team env's (cotransport_env/rendering.py): render_mode is passed through.
     metadata = {
-        "name": "cotransport_v0",
+        "name": "cotransport_v1",
         "is_parallelizable": True,
         "render_modes": list(RENDER_MODES),
         "render_fps": 20,

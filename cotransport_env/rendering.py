@@ -266,7 +266,7 @@ class Renderer:
         view_width: float = DEFAULT_VIEW_WIDTH,
         trail_seconds: float = DEFAULT_TRAIL_SECONDS,
         fps: float | None = None,
-        caption: str = "CoTransport-v0",
+        caption: str = "CoTransport-v1",
     ):
         if not isinstance(config, TransportConfig):
             raise TypeError(f"config must be a TransportConfig, got {type(config).__name__}")

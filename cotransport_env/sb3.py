@@ -1,6 +1,6 @@
 """Stable-Baselines3 ``VecEnv`` adapters over the batched core (import needs SB3 installed).
 
-- :class:`CoTransportSB3VecEnv`: ``CoTransport-v0`` copies as one SB3 ``VecEnv``.
+- :class:`CoTransportSB3VecEnv`: ``CoTransport-v1`` copies as one SB3 ``VecEnv``.
 - :class:`CoTransportMultiAgentSB3VecEnv`: the PettingZoo env's agents of ``K`` copies flattened
   into a batch of ``K * N`` for parameter-sharing PPO (row ``k * N + i`` is robot ``i`` of copy
   ``k``).
@@ -119,7 +119,7 @@ class _BatchedSB3VecEnv(VecEnv):
 
 
 class CoTransportSB3VecEnv(_BatchedSB3VecEnv):
-    """``num_envs`` copies of ``CoTransport-v0`` as a Stable-Baselines3 ``VecEnv``.
+    """``num_envs`` copies of ``CoTransport-v1`` as a Stable-Baselines3 ``VecEnv``.
 
     ```python
     from stable_baselines3 import PPO

@@ -18,11 +18,11 @@ __all__ = ["CoTransportVectorEnv"]
 
 
 class CoTransportVectorEnv(VectorEnv):
-    """``num_envs`` copies of ``CoTransport-v0`` stepped together by one batched core.
+    """``num_envs`` copies of ``CoTransport-v1`` stepped together by one batched core.
 
     ```python
     import gymnasium as gym
-    envs = gym.make_vec("cotransport_env:CoTransport-v0", num_envs=1024,
+    envs = gym.make_vec("cotransport_env:CoTransport-v1", num_envs=1024,
                         vectorization_mode="vector_entry_point", n_robots=4, dim=3)
     ```
 
@@ -33,7 +33,7 @@ class CoTransportVectorEnv(VectorEnv):
 
     Seeding: ``reset(seed=s)`` seeds sub-env ``k`` with ``s + k`` (a list gives one seed per
     sub-env), exactly as :class:`gymnasium.vector.SyncVectorEnv` seeds its copies, so sub-env
-    ``k`` reproduces a single ``CoTransport-v0`` reset with seed ``s + k``, step for step and
+    ``k`` reproduces a single ``CoTransport-v1`` reset with seed ``s + k``, step for step and
     across episode boundaries (each sub-env draws from its own generator).
 
     Autoreset (``autoreset_mode``, also in ``metadata["autoreset_mode"]``):
@@ -116,7 +116,7 @@ class CoTransportVectorEnv(VectorEnv):
         if render_mode is not None:
             # Frames are composed here; only the tiled result goes to a window.
             self._renderers = [
-                Renderer(config, "rgb_array", caption=f"CoTransport-v0 [{k}]")
+                Renderer(config, "rgb_array", caption=f"CoTransport-v1 [{k}]")
                 for k in self.render_indices
             ]
             self._window = Renderer(config, "human", fps=self.metadata["render_fps"])

@@ -93,7 +93,7 @@ def test_user_defined_command_drives_the_env():
 
             return CommandBounds(1.0, 1.0, 0.8)
 
-    env = gym.make("cotransport_env:CoTransport-v0", command=Ramp())
+    env = gym.make("cotransport_env:CoTransport-v1", command=Ramp())
     env.reset(seed=0)
     _, _, _, _, info = env.step(env.action_space.sample() * 0)
     np.testing.assert_allclose(info["command_velocity"], [np.tanh(0.05), 0.0])

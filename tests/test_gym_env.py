@@ -1,4 +1,4 @@
-"""CoTransport-v0: API checks, seeding, rewards, termination, bad actions, pickling."""
+"""CoTransport-v1: API checks, seeding, rewards, termination, bad actions, pickling."""
 
 import pickle
 import subprocess
@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from cotransport_env import CoTransportEnv, TransportConfig
 
-ENV_ID = "cotransport_env:CoTransport-v0"
+ENV_ID = "cotransport_env:CoTransport-v1"
 
 
 def rollout(env, seed, steps, action_seed=0):
@@ -54,7 +54,7 @@ def test_sb3_check_env_without_warnings(kwargs):
 def test_registered_on_import_and_make_without_prior_import():
     code = (
         "import gymnasium as gym\n"
-        "env = gym.make('cotransport_env:CoTransport-v0', n_robots=4, dim=3, control_dt=0.01,"
+        "env = gym.make('cotransport_env:CoTransport-v1', n_robots=4, dim=3, control_dt=0.01,"
         " command='paper')\n"
         "o, _ = env.reset(seed=0)\n"
         "assert o.shape == (4 * 3 + 12,), o.shape\n"
@@ -64,7 +64,7 @@ def test_registered_on_import_and_make_without_prior_import():
     assert out.stdout.strip() == "ok"
     import cotransport_env  # noqa: F401
 
-    assert gym.make("CoTransport-v0").unwrapped.config == TransportConfig()
+    assert gym.make("CoTransport-v1").unwrapped.config == TransportConfig()
 
 
 def test_unknown_keyword_raises_type_error():

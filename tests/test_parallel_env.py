@@ -1,4 +1,4 @@
-"""cotransport_v0 (PettingZoo): API tests, equivalence with CoTransport-v0, bad actions, the
+"""cotransport_v1 (PettingZoo): API tests, equivalence with CoTransport-v1, bad actions, the
 per-agent observation function and the decentralised QP controller."""
 
 import types
@@ -12,7 +12,7 @@ from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 import cotransport_env
 from baselines.qp_controller import DecentralizedQPController, QPController
-from cotransport_env import CoTransportEnv, ObsLayout, cotransport_v0
+from cotransport_env import CoTransportEnv, ObsLayout, cotransport_v1
 from cotransport_env.parallel_env import AgentObsLayout, CoTransportParallelEnv, agent_observations
 
 # (dim, N) from 2 to 8 robots, N >= dim + 1; 1D N=4 has repeated directions (+1, -1, +1, -1).
@@ -46,13 +46,13 @@ def check_agent_obs(obs, single_obs, env: CoTransportParallelEnv):
 def test_pettingzoo_parallel_and_aec_api_tests_without_warnings(kwargs, observe_others):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        parallel_api_test(cotransport_v0.parallel_env(observe_others=observe_others, **kwargs), 500)
-        api_test(cotransport_v0.env(observe_others=observe_others, **kwargs), 100)
+        parallel_api_test(cotransport_v1.parallel_env(observe_others=observe_others, **kwargs), 500)
+        api_test(cotransport_v1.env(observe_others=observe_others, **kwargs), 100)
 
 
 def test_pettingzoo_seed_test_and_seeds_matter():
-    parallel_seed_test(lambda: cotransport_v0.parallel_env(dim=3, n_robots=4), 200)
-    env = cotransport_v0.parallel_env()
+    parallel_seed_test(lambda: cotransport_v1.parallel_env(dim=3, n_robots=4), 200)
+    env = cotransport_v1.parallel_env()
     a = env.reset(seed=1)[0]["robot_0"]
     b = env.reset(seed=2)[0]["robot_0"]
     c = env.reset(seed=1)[0]["robot_0"]
@@ -64,10 +64,10 @@ def test_pettingzoo_max_cycles_test_via_episode_seconds():
     # PettingZoo's max_cycles is episode_seconds / control_dt here.
     dt = 0.05
     mod = types.SimpleNamespace(
-        parallel_env=lambda max_cycles: cotransport_v0.parallel_env(
+        parallel_env=lambda max_cycles: cotransport_v1.parallel_env(
             episode_seconds=max_cycles * dt
         ),
-        env=lambda max_cycles: cotransport_v0.env(episode_seconds=max_cycles * dt),
+        env=lambda max_cycles: cotransport_v1.env(episode_seconds=max_cycles * dt),
     )
     max_cycles_test(mod)
 
@@ -76,7 +76,7 @@ def test_pettingzoo_max_cycles_test_via_episode_seconds():
 
 
 def test_truncation_after_episode_steps_empties_agents():
-    env = cotransport_v0.parallel_env(episode_seconds=1.0, control_dt=0.05)
+    env = cotransport_v1.parallel_env(episode_seconds=1.0, control_dt=0.05)
     env.reset(seed=0)
     zero = {a: np.zeros(2, np.float32) for a in env.possible_agents}
     for _ in range(19):
@@ -96,7 +96,7 @@ def test_truncation_after_episode_steps_empties_agents():
 def test_termination_matches_single_env_and_empties_agents():
     # Every robot drives straight away from the object: separation termination.
     kw = {"dim": 2, "n_robots": 3}
-    env, single = cotransport_v0.parallel_env(**kw), CoTransportEnv(**kw)
+    env, single = cotransport_v1.parallel_env(**kw), CoTransportEnv(**kw)
     obs, _ = env.reset(seed=4)
     single.reset(seed=4)
     away = {a: env.config.direction_matrix[i] for i, a in enumerate(env.possible_agents)}
@@ -114,14 +114,14 @@ def test_termination_matches_single_env_and_empties_agents():
     assert env.state_space.contains(env.state())
 
 
-# ---------------------------------------------------------------- equivalence with CoTransport-v0
+# ---------------------------------------------------------------- equivalence with CoTransport-v1
 
 
 @pytest.mark.parametrize("observe_others", [False, True])
 @pytest.mark.parametrize(("dim", "n"), SHAPES)
 def test_matches_single_env_step_for_step(dim, n, observe_others):
     kw = {"dim": dim, "n_robots": n, "action_penalty": 0.1, "penetration_penalty": 1.0}
-    env = cotransport_v0.parallel_env(observe_others=observe_others, **kw)
+    env = cotransport_v1.parallel_env(observe_others=observe_others, **kw)
     single = CoTransportEnv(**kw)
     agents = env.possible_agents
     assert agents == [f"robot_{i}" for i in range(n)]
@@ -155,7 +155,7 @@ def test_matches_single_env_step_for_step(dim, n, observe_others):
 
 
 def test_spaces_are_cached_per_agent_and_finite():
-    env = cotransport_v0.parallel_env(dim=3, n_robots=4, observe_others=True)
+    env = cotransport_v1.parallel_env(dim=3, n_robots=4, observe_others=True)
     spaces_ = [env.observation_space(a) for a in env.possible_agents]
     for a, space in zip(env.possible_agents, spaces_, strict=True):
         assert env.observation_space(a) is space
@@ -174,30 +174,30 @@ def test_spaces_are_cached_per_agent_and_finite():
 
 
 def test_metadata_module_alias_and_aec_wrapping():
-    assert cotransport_env.parallel_env is cotransport_v0.parallel_env
-    assert cotransport_env.env is cotransport_v0.env
-    assert cotransport_env.raw_env is cotransport_v0.raw_env is CoTransportParallelEnv
-    env = cotransport_v0.parallel_env(control_dt=0.01)
-    assert env.metadata["name"] == "cotransport_v0" and env.metadata["is_parallelizable"]
+    assert cotransport_env.parallel_env is cotransport_v1.parallel_env
+    assert cotransport_env.env is cotransport_v1.env
+    assert cotransport_env.raw_env is cotransport_v1.raw_env is CoTransportParallelEnv
+    env = cotransport_v1.parallel_env(control_dt=0.01)
+    assert env.metadata["name"] == "cotransport_v1" and env.metadata["is_parallelizable"]
     assert env.metadata["render_fps"] == 100 and env.metadata["render_modes"] == [
         "human",
         "rgb_array",
     ]
-    aec = cotransport_v0.env()
+    aec = cotransport_v1.env()
     assert isinstance(aec.env, OrderEnforcingWrapper)  # inside our per-agent action check
     assert isinstance(aec.unwrapped, CoTransportParallelEnv)
 
 
 def test_bad_config_and_calls_before_reset():
     with pytest.raises(TypeError, match="unknown config keyword"):
-        cotransport_v0.parallel_env(n_robot=3)
+        cotransport_v1.parallel_env(n_robot=3)
     with pytest.raises(ValueError, match="n_robots"):
-        cotransport_v0.parallel_env(n_robots=2, dim=2)
+        cotransport_v1.parallel_env(n_robots=2, dim=2)
     with pytest.raises(TypeError, match="observe_others must be a bool"):
-        cotransport_v0.parallel_env(observe_others="yes")
+        cotransport_v1.parallel_env(observe_others="yes")
     with pytest.raises(ValueError, match="render_mode"):
-        cotransport_v0.parallel_env(render_mode="ascii")
-    env = cotransport_v0.parallel_env()
+        cotransport_v1.parallel_env(render_mode="ascii")
+    env = cotransport_v1.parallel_env()
     assert env.agents == []
     with pytest.raises(RuntimeError, match="reset"):
         env.step({a: np.zeros(2) for a in env.possible_agents})
@@ -224,7 +224,7 @@ def _good(env):
     ],
 )
 def test_bad_actions_raise_and_leave_state_untouched(change, error, match):
-    env, ref = cotransport_v0.parallel_env(), cotransport_v0.parallel_env()
+    env, ref = cotransport_v1.parallel_env(), cotransport_v1.parallel_env()
     env.reset(seed=3)
     ref.reset(seed=3)
     env.step(_good(env))
@@ -245,7 +245,7 @@ def test_bad_actions_raise_and_leave_state_untouched(change, error, match):
 
 
 def test_actions_not_a_dict_and_out_of_range_clipped():
-    env, ref = cotransport_v0.parallel_env(), cotransport_v0.parallel_env()
+    env, ref = cotransport_v1.parallel_env(), cotransport_v1.parallel_env()
     env.reset(seed=0)
     ref.reset(seed=0)
     with pytest.raises(TypeError, match="dict"):
@@ -258,7 +258,7 @@ def test_actions_not_a_dict_and_out_of_range_clipped():
 
 
 def test_aec_bad_action_names_agent_and_cycle_can_be_completed():
-    aec = cotransport_v0.env()
+    aec = cotransport_v1.env()
     aec.reset(seed=0)
     aec.step(np.zeros(2, np.float32))
     aec.step(np.zeros(2, np.float32))
@@ -271,7 +271,7 @@ def test_aec_bad_action_names_agent_and_cycle_can_be_completed():
 
 
 def test_aec_bad_action_of_a_first_agent_is_rejected_at_once():
-    aec = cotransport_v0.env()
+    aec = cotransport_v1.env()
     aec.reset(seed=0)
     with pytest.raises(ValueError, match="'robot_0'"):
         aec.step(np.array([np.nan, 0.0]))
@@ -342,7 +342,7 @@ def test_agent_observations_rejects_bad_shapes():
     ],
 )
 def test_decentralized_controller_reproduces_centralized(kwargs, solver, batched):
-    env = cotransport_v0.parallel_env(observe_others=True, **kwargs)
+    env = cotransport_v1.parallel_env(observe_others=True, **kwargs)
     single = CoTransportEnv(**kwargs)
     central = QPController.from_env(single, solver=solver)
     policy = DecentralizedQPController.from_env(env, solver=solver)
@@ -365,8 +365,8 @@ def test_decentralized_controller_reproduces_centralized(kwargs, solver, batched
 
 
 def test_decentralized_predict_api(rng):
-    env = cotransport_v0.parallel_env(dim=3, n_robots=5)
-    policy = DecentralizedQPController.from_env(cotransport_v0.env(dim=3, n_robots=5))
+    env = cotransport_v1.parallel_env(dim=3, n_robots=5)
+    policy = DecentralizedQPController.from_env(cotransport_v1.env(dim=3, n_robots=5))
     obs, _ = env.reset(seed=0)
     for _ in range(5):
         obs, *_ = env.step({a: rng.uniform(-0.3, 0.3, 3) for a in env.agents})
@@ -384,5 +384,5 @@ def test_decentralized_predict_api(rng):
     foreign[policy.layout.contact_direction] = [1.0, 0.0, 0.0]
     with pytest.raises(ValueError, match="matches no robot"):
         policy.predict(foreign)
-    with pytest.raises(TypeError, match="not a cotransport_v0"):
+    with pytest.raises(TypeError, match="not a cotransport_v1"):
         DecentralizedQPController.from_env(CoTransportEnv())

@@ -135,7 +135,7 @@ def test_works_through_sb3_evaluate_policy():
 
     def venv():
         v = DummyVecEnv(
-            [lambda: Monitor(gym.make("cotransport_env:CoTransport-v0", command="constant"))]
+            [lambda: Monitor(gym.make("cotransport_env:CoTransport-v1", command="constant"))]
         )
         v.seed(0)  # both policies see the same episodes
         return v

@@ -24,7 +24,7 @@ from cotransport_env.rendering import (
     tile_frames,
 )
 
-ENV_ID = "cotransport_env:CoTransport-v0"
+ENV_ID = "cotransport_env:CoTransport-v1"
 CFG2 = TransportConfig()
 
 
@@ -346,7 +346,7 @@ def test_gymnasium_record_video_writes_an_mp4(tmp_path):
     import cotransport_env  # noqa: F401
 
     env = RecordVideo(
-        gym.make("CoTransport-v0", render_mode="rgb_array", episode_seconds=1.0),
+        gym.make("CoTransport-v1", render_mode="rgb_array", episode_seconds=1.0),
         str(tmp_path / "videos"),  # a fresh folder: RecordVideo warns when it exists
         episode_trigger=lambda episode: True,
         disable_logger=True,

@@ -115,7 +115,7 @@ def test_evaluation_suite_is_deterministic_and_disjoint_from_training_seeds():
     m = summarize(a)
     assert m["episodes"] == 5 and m["episodes_lost"] == 0
     # Each batched episode equals the same episode played alone in a single env.
-    env = gym.make("cotransport_env:CoTransport-v0", config=config)
+    env = gym.make("cotransport_env:CoTransport-v1", config=config)
     obs, _ = env.reset(seed=seeds[2])
     errs = []
     for _ in range(config.episode_steps):

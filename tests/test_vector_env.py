@@ -17,7 +17,7 @@ def _actions(rng, k, size, scale=1.2):
 
 def test_make_vec_returns_native_vector_env():
     envs = gym.make_vec(
-        "cotransport_env:CoTransport-v0",
+        "cotransport_env:CoTransport-v1",
         num_envs=8,
         vectorization_mode="vector_entry_point",
         n_robots=4,
@@ -28,11 +28,11 @@ def test_make_vec_returns_native_vector_env():
     assert envs.observation_space.shape == (8, 4 * 3 + 12)
     assert envs.action_space.shape == (8, 12)
     assert envs.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
-    single = gym.make("cotransport_env:CoTransport-v0", n_robots=4, dim=3)
+    single = gym.make("cotransport_env:CoTransport-v1", n_robots=4, dim=3)
     assert envs.single_observation_space == single.observation_space
     assert envs.single_action_space == single.action_space
     with pytest.raises(TypeError, match="unknown config keyword"):
-        gym.make_vec("CoTransport-v0", num_envs=2, vectorization_mode="vector_entry_point", foo=1)
+        gym.make_vec("CoTransport-v1", num_envs=2, vectorization_mode="vector_entry_point", foo=1)
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"dim": 3, "n_robots": 5}, {"dim": 1, "n_robots": 3}])

@@ -16,7 +16,7 @@ import argparse
 import gymnasium as gym
 import numpy as np
 
-import cotransport_env  # noqa: F401  (registers CoTransport-v0)
+import cotransport_env  # noqa: F401  (registers CoTransport-v1)
 from baselines.qp_controller import QPController
 
 
@@ -39,7 +39,7 @@ def main(argv=None) -> dict[str, dict[str, float]]:
     parser.add_argument("--no-compare", action="store_true", help="only the rollout summary")
     args = parser.parse_args(argv)
 
-    env = gym.make("CoTransport-v0")
+    env = gym.make("CoTransport-v1")
     rng = np.random.default_rng(args.seed)
     qp = QPController.from_env(env)
     policies = {
