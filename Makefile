@@ -31,10 +31,11 @@ test: $(VENV)/.test
 	$(PY) -m pytest -q
 
 # Regenerates the checked-in models (about 35 min on 2 cores): tuned gains, then one run per mode.
+# The checked-in files are replaced explicitly: --write-configs (tuned gains), --overwrite (runs).
 train: $(VENV)/.demo
-	$(PY) -m training.gain_search
+	$(PY) -m training.gain_search --write-configs
 	for mode in single multi residual; do \
-		$(PY) -m training.train_ppo --mode $$mode --seed 0 --out training/models/$$mode --no-progress-bar || exit 1; \
+		$(PY) -m training.train_ppo --mode $$mode --seed 0 --out training/models/$$mode --overwrite --no-progress-bar || exit 1; \
 		rm -rf training/models/$$mode/checkpoints; \
 	done
 

@@ -16,19 +16,18 @@ from training.residual import ResidualActionWrapper, ResidualVecEnv
 def _tiny(mode, tmp_path, **kw):
     from training.train_ppo import Args, main
 
-    args = Args(
-        mode=mode,
-        seed=1,
-        out=tmp_path / mode,
-        total_timesteps=256,
-        n_envs=4,
-        eval_freq=128,
-        checkpoint_freq=128,
-        progress_bar=False,
-        env_kwargs=json.dumps({"episode_seconds": 1.0}),
-        **kw,
-    )
-    return main(args)
+    options = {
+        "mode": mode,
+        "seed": 1,
+        "out": tmp_path / mode,
+        "total_timesteps": 256,
+        "n_envs": 4,
+        "eval_freq": 128,
+        "checkpoint_freq": 128,
+        "progress_bar": False,
+        "env_kwargs": json.dumps({"episode_seconds": 1.0}),
+    }
+    return main(Args(**{**options, **kw}))
 
 
 @pytest.mark.parametrize("mode", ["single", "residual", "multi"])
@@ -59,14 +58,16 @@ def test_training_smoke_per_mode(mode, tmp_path, monkeypatch):
     assert env.action_space.contains(act)
     batch = np.stack([obs, obs])
     np.testing.assert_allclose(policy.predict(batch)[0][0], act, atol=1e-6)
-    # Resume from a checkpoint continues the step count.
-    ckpt = sorted((out / "checkpoints").glob("rl_model_*_steps.zip"))[-1]
-    out2 = _tiny(mode, tmp_path / "resumed", config=cfg, resume=ckpt)
-    summary = json.loads((out2 / "train_summary.json").read_text())
-    assert summary["env_steps"] > 256
     first = json.loads((out / "train_summary.json").read_text())
     rows = 3 if mode == "multi" else 1  # multi: SB3 counts one step per robot
     assert first["sb3_timesteps"] == first["env_steps"] * rows and first["env_steps"] >= 256
+    # Resume from a checkpoint continues the step count in the run's own folder, up to the
+    # new total budget.
+    ckpt = sorted((out / "checkpoints").glob("rl_model_*_steps.zip"))[-1]
+    out2 = _tiny(mode, tmp_path, config=cfg, resume=ckpt, total_timesteps=512)
+    assert out2 == out
+    summary = json.loads((out2 / "train_summary.json").read_text())
+    assert summary["env_steps"] >= 512
 
 
 def test_zero_residual_reproduces_the_baseline_exactly():

@@ -10,20 +10,24 @@ and (with ``--random``) a random policy. Writes ``results.md`` and ``results.csv
 policy: mean return, mean / steady-state / 95th-percentile tracking error with 95% CIs over
 episodes, episodes lost), ``tracking_error_paper.png`` (error over time per policy on the
 paper's scenario) and ``trajectories_paper.png`` (object paths side by side).
+
+Every argument is checked and every run loaded before anything is evaluated or written: a bad
+option, a run folder that cannot be loaded (missing, corrupted or old-format files) or missing
+tuned gains is an error naming it (exit status 2), never a silently smaller table. Without
+tuned gains for the control period, pass ``--gains FILE`` (e.g. from ``training.gain_search``)
+or ``--no-tuned``.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import json
 from pathlib import Path
 
 import numpy as np
 
 from baselines.qp_controller import PAPER_GAINS, QPController
 from training.evaluation import evaluate_policy_on, evaluation_suite, summarize
-from training.gain_search import tuned_gains_path
 from training.policies import RandomPolicy, ZeroPolicy, load_run
 
 COLUMNS = [
@@ -40,22 +44,44 @@ COLUMNS = [
 ]
 
 
-def tuned_gains(control_dt: float) -> dict | None:
-    path = tuned_gains_path(control_dt)
-    if not path.exists():
-        return None
-    data = json.loads(path.read_text())
-    return {"velocity_gain": data["velocity_gain"], "position_gain": data["position_gain"]}
+def tuned_gains(control_dt: float, path: Path | None = None) -> dict:
+    """The tuned QP gains for ``control_dt``: ``path``, or the checked-in
+    ``training/configs/tuned_gains*.json``; ``ValueError`` naming the file if it is missing,
+    unreadable or tuned for another control period."""
+    from training.train_ppo import load_gains
+
+    try:
+        return load_gains(path, control_dt)
+    except ValueError as exc:
+        if path is not None:
+            raise
+        raise ValueError(f"{exc}; or leave the tuned baseline out with --no-tuned") from None
 
 
-def build_policies(config, runs, control_dt: float, include_random: bool) -> dict:
+_UNSET = object()
+
+
+def build_policies(config, runs, control_dt: float, include_random: bool, gains=_UNSET) -> dict:
+    """The policies of the table, in order. ``gains``: the tuned QP gains, ``None`` to leave
+    the tuned baseline out (default: :func:`tuned_gains`). A run that cannot be loaded raises
+    ``ValueError`` naming it."""
     policies = {"QP, paper gains (set 1)": QPController(config, **PAPER_GAINS[1])}
-    gains = tuned_gains(control_dt)
+    if gains is _UNSET:
+        gains = tuned_gains(control_dt)
     if gains is not None:
         label = f"QP, tuned gains (k_v={gains['velocity_gain']:g}, k_p={gains['position_gain']:g})"
         policies[label] = QPController(config, **gains)
     for run in runs:
-        policy = load_run(run)
+        try:
+            policy = load_run(run)
+        except (OSError, KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"--runs {run}: {exc}") from None
+        shape = (policy.config.n_robots, policy.config.dim)
+        if shape != (config.n_robots, config.dim):
+            raise ValueError(
+                f"--runs {run}: trained with n_robots={shape[0]}, dim={shape[1]}; the suite has "
+                f"n_robots={config.n_robots}, dim={config.dim}"
+            )
         name = Path(run).name
         label = f"PPO {policy.mode}" + ("" if name == policy.mode else f" ({name})")
         if abs(policy.config.control_dt - control_dt) > 1e-12:
@@ -67,10 +93,11 @@ def build_policies(config, runs, control_dt: float, include_random: bool) -> dic
     return policies
 
 
-def run_comparison(runs, control_dt: float, n_random: int, include_random: bool):
+def run_comparison(runs, control_dt: float, n_random: int, include_random: bool, policies=None):
     suite = evaluation_suite(control_dt=control_dt, n_random=n_random)
     config = suite.groups["random"][0]
-    policies = build_policies(config, runs, control_dt, include_random)
+    if policies is None:
+        policies = build_policies(config, runs, control_dt, include_random)
     rows, paper_runs = [], {}
     for name, policy in policies.items():
         results = [evaluate_policy_on(policy, cfg, seeds) for cfg, seeds in suite.groups.values()]
@@ -169,26 +196,82 @@ def write_plots(paper_runs, out: Path) -> None:
     plt.close(fig)
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
+    return value
+
+
+_positive_int.__name__ = "integer >= 1"
+
+
+def shipped_runs() -> list[Path]:
+    """The checked-in runs (``training/models/*``), single, multi, residual first."""
+    models = Path(__file__).resolve().parent / "models"
+    order = {"single": 0, "multi": 1, "residual": 2}
+    return sorted(
+        (p for p in models.glob("*") if (p / "args.json").exists()),
+        key=lambda p: (order.get(p.name, 3), p.name),
+    )
+
+
 def main(argv=None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=Path, nargs="*", default=None,
-                        help="training run folders (default: the checked-in training/models/*)")  # fmt: skip
-    parser.add_argument("--control-dt", type=float, default=0.05)
-    parser.add_argument("--episodes", type=int, default=24, help="random episodes in the suite")
+                        help="training run folders (default: the checked-in training/models/*; "
+                        "none after --runs: no trained policy)")  # fmt: skip
+    parser.add_argument("--control-dt", type=float, default=0.05, help="control period (s)")
+    parser.add_argument("--episodes", type=_positive_int, default=24,
+                        help="random episodes in the suite")  # fmt: skip
+    tuned = parser.add_mutually_exclusive_group()
+    tuned.add_argument("--gains", type=Path, default=None,
+                       help="tuned QP gains JSON (default: the checked-in "
+                       "training/configs/tuned_gains*.json for --control-dt)")  # fmt: skip
+    tuned.add_argument("--no-tuned", action="store_true", help="leave the tuned QP baseline out")
     parser.add_argument("--random", action="store_true", help="also evaluate a random policy")
     parser.add_argument("--no-plots", action="store_true")
-    parser.add_argument("--out", type=Path, default=Path("outputs/compare"))
+    parser.add_argument("--out", type=Path, default=Path("outputs/compare"),
+                        help="folder for the tables and plots (default: outputs/compare)")  # fmt: skip
     args = parser.parse_args(argv)
+
+    # Everything is checked and loaded before the first episode runs or a file is written.
+    try:
+        suite = evaluation_suite(control_dt=args.control_dt, n_random=args.episodes)
+    except (TypeError, ValueError) as exc:
+        parser.error(f"--control-dt {args.control_dt}: {exc}")
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} exists and is not a folder")
     runs = args.runs
     if runs is None:
-        models = Path(__file__).resolve().parent / "models"
-        order = {"single": 0, "multi": 1, "residual": 2}
-        runs = sorted(
-            (p for p in models.glob("*") if (p / "args.json").exists()),
-            key=lambda p: (order.get(p.name, 3), p.name),
-        )
-    args.out.mkdir(parents=True, exist_ok=True)
-    rows, paper_runs = run_comparison(runs, args.control_dt, args.episodes, args.random)
+        runs = shipped_runs()
+        if not runs:
+            parser.error(
+                f"no trained runs in {Path(__file__).resolve().parent / 'models'} (the shipped "
+                "models are missing); name runs with --runs, or pass --runs alone for none"
+            )
+    for run in runs:
+        if not run.is_dir():
+            parser.error(f"--runs {run}: no such folder")
+    if not args.no_plots:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            parser.error(
+                "the plots need matplotlib: pip install 'cotransport-env[plot]', or pass --no-plots"
+            )
+    config = suite.groups["random"][0]
+    try:
+        gains = None if args.no_tuned else tuned_gains(args.control_dt, args.gains)
+        policies = build_policies(config, runs, args.control_dt, args.random, gains=gains)
+    except ValueError as exc:
+        parser.error(str(exc))
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        parser.error(f"--out {args.out}: {exc}")
+
+    rows, paper_runs = run_comparison(runs, args.control_dt, args.episodes, args.random, policies)
     title = (
         f"python -m training.compare --control-dt {args.control_dt} --episodes {args.episodes}: "
         f"paper scenario + {args.episodes} seeded random episodes"

@@ -1,19 +1,24 @@
 """Tune the QP baseline's gains (k_v, k_p) for a control period, on the training distribution.
 
-    python -m training.gain_search [--control-dt 0.05] [--episodes 64] [--out training/configs/tuned_gains.json]
+    python -m training.gain_search [--control-dt 0.05] [--episodes 64] [--out PATH | --write-configs]
 
 The paper's gains (k_v = 0.5, k_p = 1) are conservative for a sampled-data loop. This grid
 search evaluates the controller on ``--episodes`` episodes of the default task with seeds
 ``GAIN_SEARCH_SEED + k`` (never the evaluation suite's seeds) and picks the pair with the lowest
 mean tracking error among those that lose no episode; a finer grid around the winner follows.
-The result (and the whole table) is written as JSON.
+The result (and the whole table) is written as JSON, atomically, to ``--out`` (default
+``outputs/gain_search/tuned_gains[_dt<control_dt>].json``). The checked-in files that
+``training.compare`` and residual training read, ``training/configs/tuned_gains*.json``, are
+written only when asked: ``--write-configs`` (or that path given as ``--out``). Every argument
+is checked before the search starts.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
-import json
+import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +28,7 @@ from cotransport_env import TransportConfig
 from training.evaluation import GAIN_SEARCH_SEED, evaluate_policy_on, summarize
 
 COARSE_KV = [0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0]
+DEFAULT_OUT_DIR = Path("outputs/gain_search")
 
 
 def tuned_gains_path(control_dt: float) -> Path:
@@ -77,20 +83,86 @@ def search(control_dt: float, episodes: int) -> dict:
     }
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
+    return value
+
+
+_positive_int.__name__ = "integer >= 1"
+
+
+def _output_path(parser, args) -> Path:
+    """Where the result goes; ``parser.error`` for a place it cannot go (checked before the
+    search, so that a long search never ends in a failed write)."""
+    checked_in = tuned_gains_path(args.control_dt)
+    if args.write_configs:
+        out = checked_in
+    elif args.out is not None:
+        out = args.out
+        if not out.parent.is_dir():
+            parser.error(f"--out {out}: folder {out.parent} does not exist")
+    else:
+        out = DEFAULT_OUT_DIR / checked_in.name
+    if out.is_dir():
+        parser.error(f"--out {out} is a folder; give a file name")
+    folder = out.parent
+    while not folder.exists():  # the default folder is created after the search
+        folder = folder.parent
+    if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+        parser.error(f"--out {out}: {folder} is not a writable folder")
+    if out.exists() and not os.access(out, os.W_OK):
+        parser.error(f"--out {out} is not writable")
+    return out
+
+
+def _strict_json(value):
+    """NaN and infinity (a CI over one episode, a steady window no episode reached) as
+    ``null``: the file stays standard JSON."""
+    if isinstance(value, dict):
+        return {k: _strict_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_strict_json(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--control-dt", type=float, default=0.05)
-    parser.add_argument("--episodes", type=int, default=64)
-    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--control-dt", type=float, default=0.05, help="control period (s)")
+    parser.add_argument("--episodes", type=_positive_int, default=64,
+                        help="episodes per gain pair, from the training distribution")  # fmt: skip
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--out", type=Path, default=None,
+                       help=f"result JSON (default {DEFAULT_OUT_DIR}/tuned_gains*.json)")  # fmt: skip
+    where.add_argument("--write-configs", action="store_true",
+                       help="write the checked-in training/configs/tuned_gains*.json that compare "
+                       "and residual training read")  # fmt: skip
     args = parser.parse_args(argv)
+    try:
+        TransportConfig(control_dt=args.control_dt)
+    except (TypeError, ValueError) as exc:
+        parser.error(f"--control-dt: {exc}")
+    out = _output_path(parser, args)
+
     result = search(args.control_dt, args.episodes)
-    out = args.out or tuned_gains_path(args.control_dt)
-    out.write_text(json.dumps(result, indent=2) + "\n")
+    from training.runs import atomic_write_json
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out, _strict_json(result))
     print(
         f"control_dt={args.control_dt}: k_v={result['velocity_gain']}, k_p={result['position_gain']}"
         f" mean |v_o - v_c| {result['mean_tracking_error']:.4f} (paper gains "
         f"{result['paper_gains_mean_tracking_error']:.4f}) -> {out}"
     )
+    if out.resolve() != tuned_gains_path(args.control_dt).resolve():
+        print(
+            "(compare and residual training read the checked-in "
+            f"{tuned_gains_path(args.control_dt)}; use these gains with --gains {out}, or write "
+            "that file with --write-configs)"
+        )
     return result
 
 

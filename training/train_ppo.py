@@ -8,18 +8,50 @@ Modes: ``single`` (one policy moves all robots, CoTransport-v0), ``multi`` (para
 PPO: every robot of every copy is one row of the batch, through the agent-flattening adapter),
 ``residual`` (the action is the tuned QP baseline's action plus a learned residual that starts
 at zero). Hyperparameters come from ``training/configs/<mode>.json``; command-line values
-override them. Each run writes into ``--out``: ``args.json``, ``final_model.zip``,
-``best_model.zip``, ``vecnormalize.pkl`` (final) and ``vecnormalize_best.pkl`` (with the best
-model), ``evaluations.npz`` and ``eval_log.csv`` (EvalCallback's log), ``checkpoints/``.
+override them.
+
+Run folders. ``--out`` belongs to one run: a non-empty folder is refused unless
+``--overwrite``, which empties it (only a folder with an ``args.json``, i.e. a run folder) once
+every argument has been checked. Nothing is written before every argument, file and optional
+package has been checked. A run writes ``args.json`` (the run record: arguments,
+hyperparameters, the env config as data, gains), the policy as safe files for
+``training.policies.load_run`` (``best`` and ``final``), ``final_model.zip`` /
+``best_model.zip`` with ``vecnormalize.pkl`` / ``vecnormalize_best.pkl`` (stable-baselines3's
+zips and pickles, kept only for ``--resume``: they execute code when loaded, so resume only your
+own runs), ``evaluations.npz`` and ``eval_log.csv`` (the seeded evaluations), ``checkpoints/``
+and ``train_summary.json``. Every file is written atomically (temporary file, then rename).
+
+Resume. ``--resume <run>/checkpoints/rl_model_<n>_steps.zip`` (or ``<run>/final_model.zip``,
+``<run>/best_model.zip``) continues in that run's own folder (``--out`` omitted or the same
+folder). The new invocation must match the run record: mode, seed, observe_others, the env
+config, the gains and every hyperparameter except the budget ``total_timesteps`` (which must
+exceed the steps already done: it is the run's total, not an increment) and ``eval_freq``;
+a mismatch is refused naming the field. Evaluations and checkpoints recorded after the
+checkpoint's step belong to the abandoned continuation and are dropped (a best model found
+there is chosen again among the new evaluations). ``args.json`` gets a ``resumed_from`` entry.
+
+Ctrl-C (SIGINT) stops training cleanly: the final model and statistics are saved,
+``train_summary.json`` says ``"interrupted": true``, and the exit status is 130.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
+import importlib.util
+import io
 import json
+import math
+import os
+import pickle
+import re
+import shutil
+import signal
+import sys
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,30 +61,51 @@ CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 # training envs' (seed + k) and from the comparison suite's (training.evaluation).
 EVAL_ENV_SEED = 10_000
 MODES = ("single", "multi", "residual")
+MAX_SEED = 2**31 - 1
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for a Ctrl-C
+
+# Hyperparameters a config file may set (keys starting with "_" are comments).
+REQUIRED_HP = (
+    "n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate", "gamma", "gae_lambda",
+    "clip_range", "ent_coef", "max_grad_norm", "net_arch", "log_std_init", "total_timesteps",
+    "eval_freq", "n_eval_episodes",
+)  # fmt: skip
+OPTIONAL_HP = ("residual_scale", "lr_schedule")
+# What may change when a run is resumed; every other hyperparameter must match the record.
+RESUME_MAY_CHANGE = ("total_timesteps", "eval_freq")
+CHECKPOINT_RE = re.compile(r"rl_model_(\d+)_steps\.zip")
 
 
 @dataclass
 class Args:
     """Options of ``train_ppo``; each field's ``help`` is its ``--help`` text."""
 
-    mode: str = field(default="single", metadata={"help": f"one of {MODES}"})
-    seed: int = field(default=0, metadata={"help": "seed of PPO and of the training envs"})
+    mode: str = field(default="single", metadata={"help": "what is trained", "choices": MODES})
+    seed: int = field(
+        default=0, metadata={"help": f"seed of PPO and of the training envs (0..{MAX_SEED})"}
+    )
     out: Path | None = field(
-        default=None, metadata={"help": "run folder (default runs/<mode>-<seed>)"}
+        default=None,
+        metadata={"help": "run folder (default runs/<mode>-<seed>; with --resume: its run)"},
+    )
+    overwrite: bool = field(
+        default=False, metadata={"help": "empty a non-empty run folder --out before training"}
     )
     config: Path | None = field(
         default=None,
         metadata={"help": "hyperparameter JSON (default training/configs/<mode>.json)"},
     )
     total_timesteps: int | None = field(
-        default=None, metadata={"help": "env-steps to train (override the config)"}
+        default=None,
+        metadata={"help": "env-steps to train, the run's total (override the config)"},
     )
     n_envs: int | None = field(
         default=None, metadata={"help": "parallel env copies (override the config)"}
     )
     control_dt: float = field(default=0.05, metadata={"help": "env control period (s)"})
     env_kwargs: str = field(
-        default="{}", metadata={"help": "JSON of further TransportConfig keywords"}
+        default="{}",
+        metadata={"help": "JSON object of further TransportConfig fields (not control_dt)"},
     )
     observe_others: bool = field(
         default=False, metadata={"help": "multi mode: agents also see the other robots"}
@@ -60,23 +113,53 @@ class Args:
     gains: Path | None = field(
         default=None,
         metadata={
-            "help": "residual mode: QP gains JSON (default training/configs/tuned_gains.json)"
+            "help": "residual mode: QP gains JSON (default: the tuned gains for --control-dt, "
+            "training/configs/tuned_gains*.json)"
         },
     )
     resume: Path | None = field(
-        default=None, metadata={"help": "checkpoint .zip to continue from (stats beside it)"}
+        default=None,
+        metadata={
+            "help": "checkpoint .zip of one of your own runs to continue (stats beside it; "
+            "trusted input: it is unpickled)"
+        },
     )
     progress_bar: bool = field(default=True, metadata={"help": "SB3's progress bar"})
     tensorboard: bool = field(default=False, metadata={"help": "log to <out>/tb"})
-    eval_freq: int | None = field(default=None, metadata={"help": "env-steps between evals"})
+    eval_freq: int | None = field(
+        default=None, metadata={"help": "env-steps between evals (override the config)"}
+    )
+    n_eval_episodes: int | None = field(
+        default=None, metadata={"help": "episodes per evaluation (override the config)"}
+    )
     checkpoint_freq: int = field(
         default=100_000, metadata={"help": "env-steps between checkpoints"}
     )
-    verbose: int = field(default=0, metadata={"help": "SB3 verbosity"})
+    verbose: int = field(default=0, metadata={"help": "SB3 verbosity", "choices": (0, 1, 2)})
 
 
-def parse_args(argv=None) -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+# Options that must be whole numbers >= 1 when given.
+POSITIVE_INT_OPTIONS = (
+    "total_timesteps", "n_envs", "eval_freq", "n_eval_episodes", "checkpoint_freq",
+)  # fmt: skip
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
+    return value
+
+
+_positive_int.__name__ = "integer >= 1"  # argparse's "invalid <name> value" message
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0],
+        epilog="Run folders, resuming and Ctrl-C: see the module docstring "
+        "(python -c 'import training.train_ppo as t; help(t)').",
+    )
     for f in dataclasses.fields(Args):
         flag = "--" + f.name.replace("_", "-")
         if isinstance(f.default, bool):
@@ -93,40 +176,445 @@ def parse_args(argv=None) -> Args:
             ),
             str,
         )
-        parser.add_argument(flag, type=conv, default=f.default,
+        if f.name in POSITIVE_INT_OPTIONS:
+            conv = _positive_int
+        kwargs = {"choices": f.metadata["choices"]} if "choices" in f.metadata else {}
+        parser.add_argument(flag, type=conv, default=f.default, **kwargs,
                             help=f"{f.metadata['help']} (default: {f.default})")  # fmt: skip
-    ns = parser.parse_args(argv)
-    return Args(**vars(ns))
+    return parser
+
+
+def parse_args(argv=None) -> Args:
+    return Args(**vars(build_parser().parse_args(argv)))
+
+
+# ---------------------------------------------------------------------------------- records
+
+
+def _runs():
+    """``training.runs``: atomic writes, the policy export, the run record."""
+    from training import runs
+
+    return runs
+
+
+def _json_roundtrip(value):
+    return json.loads(json.dumps(value))
+
+
+# ------------------------------------------------------------------------------- validation
+
+
+@dataclass
+class Resume:
+    checkpoint: Path
+    stats: Path
+    run_dir: Path
+    record: dict
+    sb3_steps: int  # the checkpoint's num_timesteps (rows for multi)
+
+
+@dataclass
+class Plan:
+    """Everything a run needs, checked; nothing has been written yet."""
+
+    args: Args
+    hp: dict[str, Any]
+    config: Any  # TransportConfig
+    record: dict  # args.json (training.runs.make_record)
+    gains: dict[str, float] | None
+    out: Path
+    rows_per_step: int
+    resume: Resume | None
+    empty_out: bool  # --overwrite of a non-empty run folder
+
+
+def _int_at_least(name: str, value, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if value < low:
+        raise ValueError(f"{name} must be >= {low}, got {value}")
+    return value
+
+
+def _finite(name: str, value, low=None, high=None, low_open=False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    value = float(value)
+    ok = math.isfinite(value)
+    if ok and low is not None:
+        ok = value > low if low_open else value >= low
+    if ok and high is not None:
+        ok = value <= high
+    if not ok:
+        lo = "" if low is None else f"{'>' if low_open else '>='} {low}"
+        hi = "" if high is None else f"<= {high}"
+        bounds = " and ".join(b for b in (lo, hi) if b)
+        raise ValueError(f"{name} must be a finite number{' ' + bounds if bounds else ''}, got {value!r}")  # fmt: skip
+    return value
+
+
+def _read_json_object(path: Path, what: str) -> dict:
+    if not path.is_file():
+        raise ValueError(f"{what}: no such file {path}")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{what}: cannot read {path} as JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{what}: {path} must hold a JSON object, got {type(data).__name__}")
+    return data
 
 
 def load_hyperparameters(args: Args) -> dict[str, Any]:
-    path = args.config or CONFIG_DIR / f"{args.mode}.json"
-    hp = {k: v for k, v in json.loads(Path(path).read_text()).items() if not k.startswith("_")}
-    if args.total_timesteps is not None:
-        hp["total_timesteps"] = args.total_timesteps
-    if args.n_envs is not None:
-        hp["n_envs"] = args.n_envs
-    if args.eval_freq is not None:
-        hp["eval_freq"] = args.eval_freq
+    """The config file's hyperparameters with the command-line overrides, checked."""
+    path = Path(args.config) if args.config is not None else CONFIG_DIR / f"{args.mode}.json"
+    what = "--config" if args.config is not None else f"hyperparameters of mode {args.mode!r}"
+    raw = _read_json_object(path, what)
+    hp = {k: v for k, v in raw.items() if not k.startswith("_")}
+    unknown = sorted(set(hp) - set(REQUIRED_HP) - set(OPTIONAL_HP))
+    if unknown:
+        raise ValueError(
+            f"{path}: unknown hyperparameter(s) {unknown}; known: "
+            f"{sorted(REQUIRED_HP + OPTIONAL_HP)} (keys starting with '_' are comments)"
+        )
+    for name in ("total_timesteps", "n_envs", "eval_freq", "n_eval_episodes"):
+        value = getattr(args, name)
+        if value is not None:
+            hp[name] = _int_at_least(f"--{name.replace('_', '-')}", value, 1)
+    missing = [k for k in REQUIRED_HP if k not in hp]
+    if args.mode == "residual" and "residual_scale" not in hp:
+        missing.append("residual_scale")
+    if missing:
+        raise ValueError(f"{path}: missing hyperparameter(s) {missing}")
+    _check_hyperparameters(hp, path)
     return hp
 
 
+def _check_hyperparameters(hp: dict, path: Path) -> None:
+    def where(name):
+        return f"{name} (from {path} or its option)"
+
+    for name in ("n_envs", "n_steps", "n_epochs", "total_timesteps", "eval_freq"):
+        _int_at_least(where(name), hp[name], 1)
+    _int_at_least(where("n_eval_episodes"), hp["n_eval_episodes"], 1)
+    _int_at_least(where("batch_size"), hp["batch_size"], 2)  # SB3 needs > 1
+    _finite(where("learning_rate"), hp["learning_rate"], 0, low_open=True)
+    _finite(where("gamma"), hp["gamma"], 0, 1, low_open=True)
+    _finite(where("gae_lambda"), hp["gae_lambda"], 0, 1)
+    _finite(where("clip_range"), hp["clip_range"], 0, low_open=True)
+    _finite(where("ent_coef"), hp["ent_coef"], 0)
+    _finite(where("max_grad_norm"), hp["max_grad_norm"], 0, low_open=True)
+    _finite(where("log_std_init"), hp["log_std_init"])
+    if "residual_scale" in hp:
+        _finite(where("residual_scale"), hp["residual_scale"], 0, low_open=True)
+    schedule = hp.get("lr_schedule", "constant")
+    if schedule not in ("constant", "linear"):
+        raise ValueError(f"{where('lr_schedule')} must be 'constant' or 'linear', got {schedule!r}")
+
+    def layers(value):
+        return isinstance(value, list) and all(
+            isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in value
+        )
+
+    arch = hp["net_arch"]
+    if not (layers(arch) or (isinstance(arch, dict) and set(arch) == {"pi", "vf"}
+                             and all(layers(v) for v in arch.values()))):  # fmt: skip
+        raise ValueError(
+            f"{where('net_arch')} must be a list of layer sizes >= 1 or "
+            f'{{"pi": [...], "vf": [...]}}, got {arch!r}'
+        )
+
+
 def env_config(args: Args):
+    """The run's ``TransportConfig``: ``--control-dt`` plus ``--env-kwargs``. ``ValueError``
+    names what is wrong (bad JSON, an unknown field, control_dt given twice, a bad value)."""
     from cotransport_env import TransportConfig
+    from cotransport_env.commands import VelocityCommand
 
+    text = args.env_kwargs
     try:
-        extra = json.loads(args.env_kwargs)
+        extra = json.loads(text) if isinstance(text, str) else text
     except json.JSONDecodeError as exc:
-        raise ValueError(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}") from exc
+        raise ValueError(f"--env-kwargs must be a JSON object, got {text!r} ({exc})") from None
     if not isinstance(extra, dict):
-        raise ValueError(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}")
-    return TransportConfig.from_kwargs(control_dt=args.control_dt, **extra)
+        raise ValueError(f"--env-kwargs must be a JSON object, got {text!r}")
+    names = TransportConfig.field_names()
+    unknown = sorted(set(extra) - set(names))
+    if unknown:
+        raise ValueError(
+            f"--env-kwargs: unknown TransportConfig field(s) {unknown}; valid: {list(names)}"
+        )
+    if "control_dt" in extra:
+        raise ValueError(
+            "--env-kwargs must not set control_dt: give it with --control-dt "
+            f"(got --control-dt {args.control_dt} and control_dt={extra['control_dt']!r})"
+        )
+    if isinstance(extra.get("command"), dict):  # a command record, as args.json holds it
+        extra["command"] = VelocityCommand.from_record(extra["command"])
+    try:
+        return TransportConfig.from_kwargs(control_dt=args.control_dt, **extra)
+    except TypeError as exc:
+        raise ValueError(f"env config: {exc}") from None
+    except ValueError as exc:
+        raise ValueError(f"env config: {exc}") from None
 
 
-def load_gains(path: Path | None) -> dict[str, float]:
-    path = path or CONFIG_DIR / "tuned_gains.json"
-    data = json.loads(Path(path).read_text())
-    return {k: float(data[k]) for k in ("velocity_gain", "position_gain")}
+def load_gains(path: Path | None, control_dt: float | None = None) -> dict[str, float]:
+    """``velocity_gain``/``position_gain`` from a gains JSON (default: the checked-in tuned
+    gains for ``control_dt``). A file that records another ``control_dt`` is refused."""
+    from training.gain_search import tuned_gains_path
+
+    dt = 0.05 if control_dt is None else control_dt
+    if path is None:
+        path = tuned_gains_path(dt)
+        if not path.is_file():
+            raise ValueError(
+                f"no tuned gains for control_dt={dt:g} ({path} is missing); make them with "
+                f"`python -m training.gain_search --control-dt {dt:g} --write-configs` or pass "
+                "--gains FILE"
+            )
+        what = "tuned gains"
+    else:
+        what = "--gains"
+    data = _read_json_object(Path(path), what)
+    gains = {}
+    for key in ("velocity_gain", "position_gain"):
+        if key not in data:
+            raise ValueError(f"{what}: {path} has no {key!r}")
+        gains[key] = _finite(f"{what} {key} in {path}", data[key], 0, low_open=True)
+    if control_dt is not None and "control_dt" in data:
+        tuned = _finite(f"{what} control_dt in {path}", data["control_dt"], 0, low_open=True)
+        if abs(tuned - control_dt) > 1e-12 * max(1.0, control_dt):
+            raise ValueError(
+                f"{what}: {path} holds gains tuned for control_dt={tuned:g}, this run uses "
+                f"control_dt={control_dt:g}"
+            )
+    return gains
+
+
+def _have_module(name: str) -> bool:
+    return importlib.util.find_spec(name) is not None
+
+
+def _check_imports(args: Args) -> None:
+    needs = [("stable_baselines3", "stable-baselines3"), ("torch", "torch")]
+    if args.progress_bar:
+        needs += [("tqdm", "tqdm (for --progress-bar)"), ("rich", "rich (for --progress-bar)")]
+    if args.tensorboard:
+        needs.append(("tensorboard", "tensorboard (for --tensorboard)"))
+    missing = [what for module, what in needs if not _have_module(module)]
+    if missing:
+        hint = " (or pass --no-progress-bar)" if any("progress" in m for m in missing) else ""
+        raise ValueError(
+            f"missing package(s): {', '.join(missing)}; install the train extra: "
+            f"pip install 'cotransport-env[train]'{hint}"
+        )
+
+
+def _check_writable_folder(out: Path, what: str) -> None:
+    """``out`` is a folder or can be created as one."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{what} {out} exists and is not a folder")
+    parent = out
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"{what} {out}: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{what} {out}: {parent} is not writable")
+
+
+def _stats_beside(checkpoint: Path) -> Path:
+    """The normalisation statistics saved with a model: ``rl_model_<n>_steps.zip`` next to
+    ``rl_model_vecnormalize_<n>_steps.pkl``, ``final_model.zip`` with ``vecnormalize.pkl``,
+    ``best_model.zip`` with ``vecnormalize_best.pkl``."""
+    m = CHECKPOINT_RE.fullmatch(checkpoint.name)
+    if m:
+        name = f"rl_model_vecnormalize_{m.group(1)}_steps.pkl"
+    elif checkpoint.name == "final_model.zip":
+        name = "vecnormalize.pkl"
+    elif checkpoint.name == "best_model.zip":
+        name = "vecnormalize_best.pkl"
+    else:
+        raise ValueError(
+            f"--resume: {checkpoint} is not a model this script saves (rl_model_<n>_steps.zip, "
+            "final_model.zip or best_model.zip)"
+        )
+    stats = checkpoint.with_name(name)
+    if not stats.is_file():
+        raise ValueError(f"--resume: normalisation statistics {stats} not found")
+    return stats
+
+
+def _zip_num_timesteps(path: Path) -> int:
+    """The step count stored in an SB3 model zip (its JSON ``data`` member; nothing is
+    unpickled)."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            data = json.loads(z.read("data"))
+        steps = data["num_timesteps"]
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"--resume: {path} is not a stable-baselines3 model zip ({exc})") from None
+    if not isinstance(steps, int) or steps < 0:
+        raise ValueError(f"--resume: {path} records no step count")
+    return steps
+
+
+def _find_resume(args: Args) -> Resume:
+    ckpt = Path(args.resume)
+    if not ckpt.is_file():
+        raise ValueError(f"--resume: no such checkpoint {ckpt}")
+    stats = _stats_beside(ckpt)
+    parent = ckpt.resolve().parent
+    candidates = [parent.parent] if parent.name == "checkpoints" else []
+    candidates.append(parent)
+    run_dir = next((d for d in candidates if (d / "args.json").is_file()), None)
+    if run_dir is not None:
+        if args.out is not None and Path(args.out).resolve() != run_dir:
+            raise ValueError(
+                f"--resume continues in the checkpoint's own run folder {run_dir}; "
+                f"omit --out or pass that folder (got --out {args.out})"
+            )
+    elif args.out is not None and (Path(args.out) / "args.json").is_file():
+        run_dir = Path(args.out).resolve()  # a loose checkpoint resumed into its run folder
+    else:
+        raise ValueError(
+            f"--resume: {ckpt} is not inside a run folder (no args.json beside it or above "
+            "checkpoints/), and --out is not one; the run record is needed to check the "
+            "resumed run matches"
+        )
+    try:
+        record = _runs().read_record(run_dir)
+    except ValueError as exc:
+        raise ValueError(f"--resume: {exc}") from None
+    return Resume(ckpt, stats, run_dir, record, _zip_num_timesteps(ckpt))
+
+
+def _compare_with_record(plan: Plan) -> None:
+    """Refuse a resumed invocation that differs from the run record (only the budget and
+    the evaluation frequency may change)."""
+    res = plan.resume
+    old = res.record
+    where = res.run_dir / "args.json"
+    old_args = old.get("args", {})
+    diffs = []
+
+    def check(name, recorded, now):
+        if _json_roundtrip(recorded) != _json_roundtrip(now):
+            diffs.append(f"{name}: recorded {recorded!r}, now {now!r}")
+
+    new = plan.record
+    for name in ("env_id", "mode", "observe_others", "gains", "residual_scale"):
+        check(name, old.get(name), new[name])
+    check("seed", old_args.get("seed"), plan.args.seed)
+    recorded_env = old.get("env_config")
+    recorded_env = recorded_env if isinstance(recorded_env, dict) else {}
+    for name in sorted(set(recorded_env) | set(new["env_config"])):
+        check(f"env config {name}", recorded_env.get(name), new["env_config"].get(name))
+    old_hp = dict(old.get("hyperparameters") or {})
+    new_hp = dict(plan.hp)
+    for hp in (old_hp, new_hp):
+        hp.setdefault("lr_schedule", "constant")
+    for name in sorted(set(old_hp) | set(new_hp)):
+        if name not in RESUME_MAY_CHANGE:
+            check(f"hyperparameter {name}", old_hp.get(name), new_hp.get(name))
+    if diffs:
+        raise ValueError(
+            f"--resume: the invocation differs from the run being resumed ({where}); only "
+            f"{' and '.join(RESUME_MAY_CHANGE)} may change:\n  " + "\n  ".join(diffs)
+        )
+    done = res.sb3_steps // plan.rows_per_step
+    if plan.hp["total_timesteps"] <= done:
+        raise ValueError(
+            f"--resume: {res.checkpoint} is at {done} env-steps and total_timesteps="
+            f"{plan.hp['total_timesteps']} is the run's total budget, so nothing is left to "
+            "train; pass a larger --total-timesteps"
+        )
+
+
+def prepare(args: Args) -> Plan:
+    """Check every argument, read every input file; write nothing. ``ValueError`` says what
+    is wrong."""
+    if args.mode not in MODES:
+        raise ValueError(f"--mode must be one of {MODES}, got {args.mode!r}")
+    _int_at_least("--seed", args.seed, 0)
+    if args.seed > MAX_SEED:
+        raise ValueError(f"--seed must be <= {MAX_SEED}, got {args.seed}")
+    _int_at_least("--checkpoint-freq", args.checkpoint_freq, 1)
+    if args.verbose not in (0, 1, 2):
+        raise ValueError(f"--verbose must be 0, 1 or 2, got {args.verbose!r}")
+    if args.observe_others and args.mode != "multi":
+        raise ValueError("--observe-others applies to --mode multi only")
+    if args.gains is not None and args.mode != "residual":
+        raise ValueError("--gains applies to --mode residual only")
+    _check_imports(args)
+    hp = load_hyperparameters(args)
+    config = env_config(args)
+    gains, gains_source = None, None
+    if args.mode == "residual":
+        try:
+            gains = load_gains(args.gains, config.control_dt)
+        except ValueError as exc:
+            raise ValueError(f"residual mode: {exc}") from None
+        gains_source = str(args.gains) if args.gains is not None else "tuned"
+        from baselines.qp_controller import QPController
+
+        try:
+            QPController(config, **gains)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"gains: {exc}") from None
+    try:
+        record = _runs().make_record(
+            mode=args.mode,
+            config=config,
+            args=vars(args),
+            hyperparameters=hp,
+            gains=gains,
+            observe_others=args.observe_others,
+            residual_scale=hp.get("residual_scale"),
+            gains_source=gains_source,
+        )
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"the run cannot be recorded: {exc}") from None
+    rows = config.n_robots if args.mode == "multi" else 1
+    if hp["n_steps"] * hp["n_envs"] * rows < 2:
+        raise ValueError("n_steps * n_envs must be >= 2 (PPO normalises advantages over it)")
+
+    resume = None
+    if args.resume is not None:
+        if args.overwrite:
+            raise ValueError(
+                "--overwrite cannot be combined with --resume (a resumed run continues in its "
+                "own folder)"
+            )
+        resume = _find_resume(args)
+        out = resume.run_dir
+    else:
+        out = Path(args.out) if args.out is not None else Path(f"runs/{args.mode}-{args.seed}")
+    _check_writable_folder(out, "--out")
+    empty_out = False
+    if resume is None and out.is_dir() and any(out.iterdir()):
+        if not args.overwrite:
+            raise ValueError(
+                f"--out {out} is not empty; a run folder holds one run: pick another folder, "
+                "pass --overwrite to replace the run in it, or --resume one of its checkpoints"
+            )
+        if not (out / "args.json").is_file():
+            raise ValueError(
+                f"--overwrite: {out} is not a training run folder (no args.json); refusing to "
+                "empty it"
+            )
+        if Path.cwd().resolve().is_relative_to(out.resolve()):
+            raise ValueError(f"--overwrite: {out} contains the working directory")
+        empty_out = True
+    plan = Plan(args, hp, config, record, gains, out, rows, resume, empty_out)
+    if resume is not None:
+        _compare_with_record(plan)
+    return plan
+
+
+# --------------------------------------------------------------------------------- training
 
 
 def make_venv(args: Args, hp: dict, config, n_envs: int, gains: dict | None):
@@ -145,46 +633,139 @@ def make_venv(args: Args, hp: dict, config, n_envs: int, gains: dict | None):
     return venv
 
 
-def main(args: Args) -> Path:
+@dataclass
+class Outcome:
+    out: Path
+    interrupted: bool
+    summary: dict
+
+
+def _model_bytes(model) -> bytes:
+    buf = io.BytesIO()
+    model.save(buf)
+    return buf.getvalue()
+
+
+def _save_sb3(model, venv, out: Path, model_name: str, stats_name: str) -> None:
+    """SB3's zip and the VecNormalize pickle (what ``VecNormalize.save`` writes), atomically;
+    the statistics first, so a model file always has its statistics beside it."""
+    runs = _runs()
+    runs.atomic_write_bytes(out / stats_name, pickle.dumps(venv))
+    runs.atomic_write_bytes(out / model_name, _model_bytes(model))
+
+
+class _History:
+    """The seeded evaluations of a run (``evaluations.npz``, ``eval_log.csv``)."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.timesteps: list[int] = []
+        self.results: list[list[float]] = []
+        self.lengths: list[list[int]] = []
+
+    def load(self) -> None:
+        import numpy as np
+
+        path = self.out / "evaluations.npz"
+        if not path.is_file():
+            return
+        with np.load(path, allow_pickle=False) as data:
+            self.timesteps = [int(t) for t in data["timesteps"]]
+            self.results = [list(map(float, r)) for r in data["results"]]
+            self.lengths = [list(map(int, n)) for n in data["ep_lengths"]]
+
+    def truncate(self, sb3_steps: int) -> tuple[bool, float]:
+        """Drop the evaluations after ``sb3_steps``. Returns whether the best one was
+        dropped, and the best mean return kept."""
+        import numpy as np
+
+        means = [float(np.mean(r)) for r in self.results]
+        best_dropped = bool(means) and self.timesteps[int(np.argmax(means))] > sb3_steps
+        keep = [i for i, t in enumerate(self.timesteps) if t <= sb3_steps]
+        self.timesteps = [self.timesteps[i] for i in keep]
+        self.results = [self.results[i] for i in keep]
+        self.lengths = [self.lengths[i] for i in keep]
+        kept = [means[i] for i in keep]
+        return best_dropped, (max(kept) if kept and not best_dropped else -np.inf)
+
+    def append(self, timestep: int, returns, lengths) -> None:
+        self.timesteps.append(int(timestep))
+        self.results.append([float(r) for r in returns])
+        self.lengths.append([int(n) for n in lengths])
+
+    def write(self) -> None:
+        import numpy as np
+
+        runs = _runs()
+        buf = io.BytesIO()
+        np.savez(
+            buf,
+            timesteps=np.asarray(self.timesteps, dtype=np.int64),
+            results=np.asarray(self.results, dtype=np.float64),
+            ep_lengths=np.asarray(self.lengths, dtype=np.int64),
+        )
+        runs.atomic_write_bytes(self.out / "evaluations.npz", buf.getvalue())
+        text = io.StringIO()
+        w = csv.writer(text, lineterminator="\n")
+        w.writerow(["timesteps", "mean_return", "std_return", "mean_length"])
+        for t, r, n in zip(self.timesteps, self.results, self.lengths, strict=True):
+            w.writerow([t, float(np.mean(r)), float(np.std(r)), float(np.mean(n))])
+        runs.atomic_write_text(self.out / "eval_log.csv", text.getvalue())
+
+
+def _drop_later_checkpoints(out: Path, sb3_steps: int) -> None:
+    folder = out / "checkpoints"
+    if not folder.is_dir():
+        return
+    for path in folder.iterdir():
+        m = re.fullmatch(r"rl_model_(?:vecnormalize_)?(\d+)_steps\.(?:zip|pkl)", path.name)
+        if m and int(m.group(1)) > sb3_steps:
+            path.unlink()
+
+
+def _empty_folder(out: Path) -> None:
+    for path in out.iterdir():
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
+
+
+def train(plan: Plan) -> Outcome:
+    """Run a prepared plan: build everything, then write the run folder and train."""
+    import numpy as np
     import torch
 
     torch.set_num_threads(1)  # two threads on two cores oversubscribe them, up to 10x slower
     from stable_baselines3 import PPO
-    from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
-    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize, sync_envs_normalization
 
     from training.residual import zero_init_policy
 
-    if args.mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {args.mode!r}")
-    hp = load_hyperparameters(args)
-    config = env_config(args)
-    gains = load_gains(args.gains) if args.mode == "residual" else None
-    out = Path(args.out or f"runs/{args.mode}-{args.seed}")
-    out.mkdir(parents=True, exist_ok=True)
-    record = {
-        "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
-        "hyperparameters": hp,
-        "env_config": {k: repr(v) for k, v in config.to_kwargs().items()},
-        "gains": gains,
-    }
-    (out / "args.json").write_text(json.dumps(record, indent=2) + "\n")
+    args, hp, config, out, gains = plan.args, plan.hp, plan.config, plan.out, plan.gains
+    resume, rows = plan.resume, plan.rows_per_step
+    runs = _runs()
+    tb_log = str(out / "tb") if args.tensorboard else None
 
+    # Everything that can fail is built before the first byte is written.
     venv = VecMonitor(make_venv(args, hp, config, hp["n_envs"], gains))
-    eval_venv = VecMonitor(make_venv(args, hp, config, min(hp["n_eval_episodes"], 8), gains))
-    if args.resume is not None:
-        stats = _stats_beside(Path(args.resume))
-        venv = VecNormalize.load(str(stats), venv)
-        eval_venv = VecNormalize.load(str(stats), eval_venv)
+    # Multi mode: every evaluation row (agent of a copy) plays exactly one episode.
+    n_eval_envs = hp["n_eval_episodes"] if args.mode == "multi" else min(hp["n_eval_episodes"], 8)
+    eval_venv = VecMonitor(make_venv(args, hp, config, n_eval_envs, gains))
+    if resume is not None:
+        venv = VecNormalize.load(str(resume.stats), venv)
+        eval_venv = VecNormalize.load(str(resume.stats), eval_venv)
     else:
         venv = VecNormalize(venv, gamma=hp["gamma"])
         eval_venv = VecNormalize(eval_venv, gamma=hp["gamma"])
     eval_venv.training = False
     eval_venv.norm_reward = False
     venv.seed(args.seed)
-
-    if args.resume is not None:
-        model = PPO.load(str(args.resume), env=venv, device="cpu")
+    if resume is not None:
+        model = PPO.load(str(resume.checkpoint), env=venv, device="cpu",
+                         verbose=args.verbose, tensorboard_log=tb_log)  # fmt: skip
     else:
         model = PPO(
             "MlpPolicy",
@@ -202,67 +783,153 @@ def main(args: Args) -> Path:
             seed=args.seed,
             device="cpu",
             verbose=args.verbose,
-            tensorboard_log=str(out / "tb") if args.tensorboard else None,
+            tensorboard_log=tb_log,
         )
         if args.mode == "residual":
             zero_init_policy(model)
 
-    class SaveStatsOnBest(BaseCallback):
+    # The run folder.
+    if plan.empty_out:
+        _empty_folder(out)
+    out.mkdir(parents=True, exist_ok=True)
+    record = dict(plan.record)
+    history = _History(out)
+    best_score, best_valid = -np.inf, False
+    if resume is not None:
+        history.load()
+        best_dropped, best_score = history.truncate(resume.sb3_steps)
+        best_valid = bool(history.timesteps) and not best_dropped
+        _drop_later_checkpoints(out, resume.sb3_steps)
+        record["resumed_from"] = [
+            *resume.record.get("resumed_from", []),
+            {
+                "checkpoint": str(resume.checkpoint),
+                "env_steps": resume.sb3_steps // rows,
+                "best_chosen_again": bool(best_dropped),
+            },
+        ]
+    runs.write_record(out, record)
+    if resume is not None:
+        history.write()
+
+    def save_best(model, raise_after=True):
+        with _sigint_deferred(raise_after):
+            _save_sb3(model, venv, out, "best_model.zip", "vecnormalize_best.pkl")
+            runs.export_policy(model, venv, out, "best")
+
+    # Budgets and frequencies are in env-steps (steps of the team). In multi mode SB3 counts
+    # one step per batch row (copies x robots), so they are scaled by the number of robots.
+    # Evaluations and checkpoints fall on multiples of their period in the run's step count
+    # (the same steps whether or not the run was resumed in between).
+    class Periodic(BaseCallback):
+        def __init__(self, period: int):
+            super().__init__()
+            self.period = period
+
+        def _on_training_start(self) -> None:
+            self.last = self.model.num_timesteps // self.period
+
         def _on_step(self) -> bool:
-            venv.save(str(out / "vecnormalize_best.pkl"))
+            now = self.num_timesteps // self.period
+            if now > self.last:
+                self.last = now
+                self.fire()
             return True
 
-    class SeededEvalCallback(EvalCallback):
+    class Evaluation(Periodic):
         """Every evaluation plays the same seeded episodes, so that the best-model choice
         compares policies, not episodes."""
 
-        def _on_step(self) -> bool:
-            if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
-                self.eval_env.seed(EVAL_ENV_SEED + args.seed)
-            return super()._on_step()
+        def __init__(self, period: int):
+            super().__init__(period)
+            # valid: best_model.zip is the model of the evaluation scoring self.best
+            self.best, self.valid = best_score, best_valid
 
-    # Budgets and frequencies are in env-steps (steps of the team). In multi mode SB3 counts
-    # one step per batch row (copies x robots), so they are scaled by the number of robots,
-    # and every evaluation row (agent of a copy) plays exactly one episode.
-    rows_per_step = config.n_robots if args.mode == "multi" else 1
-    batch = venv.num_envs // rows_per_step
-    n_eval = eval_venv.num_envs if args.mode == "multi" else hp["n_eval_episodes"]
-    eval_cb = SeededEvalCallback(
-        eval_venv,
-        callback_on_new_best=SaveStatsOnBest(),
-        n_eval_episodes=n_eval,
-        eval_freq=max(1, hp["eval_freq"] // batch),
-        log_path=str(out),
-        best_model_save_path=str(out),
-        deterministic=True,
-        verbose=args.verbose,
-    )
-    ckpt_cb = CheckpointCallback(
-        save_freq=max(1, args.checkpoint_freq // batch),
-        save_path=str(out / "checkpoints"),
-        save_vecnormalize=True,
-    )
+        def fire(self) -> None:
+            sync_envs_normalization(self.training_env, eval_venv)
+            eval_venv.seed(EVAL_ENV_SEED + args.seed)
+            returns, lengths = evaluate_policy(
+                self.model, eval_venv, n_eval_episodes=eval_venv.num_envs if args.mode == "multi"
+                else hp["n_eval_episodes"], deterministic=True, return_episode_rewards=True,
+            )  # fmt: skip
+            history.append(self.num_timesteps, returns, lengths)
+            with _sigint_deferred():
+                history.write()
+            mean = float(np.mean(returns))
+            self.logger.record("eval/mean_reward", mean)
+            self.logger.record("eval/mean_ep_length", float(np.mean(lengths)))
+            self.logger.dump(self.num_timesteps)
+            if args.verbose >= 1:
+                print(f"Eval num_timesteps={self.num_timesteps}, episode_reward={mean:.2f}")
+            if mean > self.best:
+                self.best, self.valid = mean, True
+                save_best(self.model)
+
+    class Checkpoint(Periodic):
+        def fire(self) -> None:
+            folder = out / "checkpoints"
+            folder.mkdir(exist_ok=True)
+            n = self.num_timesteps
+            with _sigint_deferred():
+                _save_sb3(self.model, venv, folder, f"rl_model_{n}_steps.zip",
+                          f"rl_model_vecnormalize_{n}_steps.pkl")  # fmt: skip
+
+    eval_cb = Evaluation(hp["eval_freq"] * rows)
+    callbacks = [eval_cb, Checkpoint(args.checkpoint_freq * rows)]
+    budget = hp["total_timesteps"] * rows
     t0 = time.perf_counter()
-    model.learn(
-        total_timesteps=hp["total_timesteps"] * rows_per_step,
-        callback=[eval_cb, ckpt_cb],
-        progress_bar=args.progress_bar,
-        reset_num_timesteps=args.resume is None,
-    )
+    interrupted = False
+    try:
+        model.learn(
+            total_timesteps=budget - model.num_timesteps if resume is not None else budget,
+            callback=callbacks,
+            progress_bar=args.progress_bar,
+            reset_num_timesteps=resume is None,
+        )
+    except KeyboardInterrupt:
+        interrupted = True
     wall = time.perf_counter() - t0
-    model.save(str(out / "final_model.zip"))
-    venv.save(str(out / "vecnormalize.pkl"))
-    if not (out / "best_model.zip").exists():  # no evaluation ran (very short run)
-        model.save(str(out / "best_model.zip"))
-        venv.save(str(out / "vecnormalize_best.pkl"))
-    _write_eval_log(out)
-    summary = {
-        "env_steps": int(model.num_timesteps) // rows_per_step,
-        "sb3_timesteps": int(model.num_timesteps),
-        "wall_seconds": wall,
-    }
-    (out / "train_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    return out
+
+    # A second Ctrl-C must not cut the saving short: it is ignored (and counted).
+    with _sigint_deferred(raise_after=False) as caught:
+        _save_sb3(model, venv, out, "final_model.zip", "vecnormalize.pkl")
+        runs.export_policy(model, venv, out, "final")
+        if not eval_cb.valid:  # no evaluation ran (a very short or early-stopped run)
+            save_best(model, raise_after=False)
+        summary = {
+            "env_steps": int(model.num_timesteps) // rows,
+            "sb3_timesteps": int(model.num_timesteps),
+            "total_timesteps": hp["total_timesteps"],
+            "wall_seconds": wall,
+            "interrupted": interrupted or bool(caught),
+        }
+        runs.atomic_write_text(out / "train_summary.json", json.dumps(summary, indent=2) + "\n")
+    interrupted = summary["interrupted"]
+    return Outcome(out, interrupted, summary)
+
+
+@contextlib.contextmanager
+def _sigint_deferred(raise_after: bool = True):
+    """Hold a Ctrl-C until the files being written are complete, then raise it (or, with
+    ``raise_after=False``, only record it in the yielded list)."""
+    caught: list[bool] = []
+    try:
+        previous = signal.signal(signal.SIGINT, lambda *_: caught.append(True))
+    except ValueError:  # not the main thread: signals go elsewhere
+        yield caught
+        return
+    try:
+        yield caught
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught and raise_after:
+        raise KeyboardInterrupt
+
+
+def main(args: Args) -> Path:
+    """Check ``args`` (``ValueError`` before anything is written), train, return the run
+    folder."""
+    return train(prepare(args)).out
 
 
 def _learning_rate(hp: dict):
@@ -276,35 +943,24 @@ def _learning_rate(hp: dict):
     raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {schedule!r}")
 
 
-def _stats_beside(checkpoint: Path) -> Path:
-    """CheckpointCallback saves ``rl_model_<n>_steps.zip`` next to
-    ``rl_model_vecnormalize_<n>_steps.pkl``."""
-    if not checkpoint.exists():
-        raise ValueError(f"--resume: no such checkpoint {checkpoint}")
-    name = checkpoint.name.replace("rl_model_", "rl_model_vecnormalize_").replace(".zip", ".pkl")
-    stats = checkpoint.with_name(name)
-    if not stats.exists():
-        raise ValueError(f"--resume: normalisation statistics {stats} not found")
-    return stats
-
-
-def _write_eval_log(out: Path) -> None:
-    import numpy as np
-
-    path = out / "evaluations.npz"
-    if not path.exists():
-        return
-    data = np.load(path)
-    with open(out / "eval_log.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["timesteps", "mean_return", "std_return", "mean_length"])
-        for t, r, n in zip(data["timesteps"], data["results"], data["ep_lengths"], strict=True):
-            w.writerow([int(t), float(np.mean(r)), float(np.std(r)), float(np.mean(n))])
-
-
-def cli() -> None:
-    """Console-script entry point (``cotransport-train``)."""
-    print(main(parse_args()))
+def cli(argv=None) -> None:
+    """Console-script entry point (``cotransport-train``): exit status 2 on a bad argument
+    (nothing written), 130 after Ctrl-C (the run saved and marked interrupted)."""
+    parser = build_parser()
+    args = Args(**vars(parser.parse_args(argv)))
+    try:
+        plan = prepare(args)
+    except (ValueError, TypeError) as exc:
+        parser.error(str(exc))
+    outcome = train(plan)
+    print(outcome.out)
+    if outcome.interrupted:
+        print(
+            f"interrupted after {outcome.summary['env_steps']} env-steps; the final model is "
+            f"saved in {outcome.out} (train_summary.json: interrupted)",
+            file=sys.stderr,
+        )
+        sys.exit(EXIT_INTERRUPTED)
 
 
 if __name__ == "__main__":
