@@ -265,16 +265,19 @@ def test_render_script_rejects_bad_policy_and_suffix(tmp_path):
         main(["--out", str(tmp_path / "a.avi")])
 
 
-def test_render_script_loads_an_sb3_model(tmp_path):
+def test_render_script_refuses_a_bare_sb3_model(tmp_path):
+    # A stable-baselines3 zip is code (cloudpickle): the script plays run folders only
+    # (tests/test_safe_loading.py renders one).
     from stable_baselines3 import PPO
 
     from training.render import main
 
     model = PPO("MlpPolicy", CoTransportEnv(), n_steps=64, batch_size=64, device="cpu", seed=0)
-    model.save(tmp_path / "ppo")  # writes ppo.zip; both spellings must load
+    model.save(tmp_path / "ppo")  # writes ppo.zip; both spellings are refused
     for policy in (tmp_path / "ppo.zip", tmp_path / "ppo"):
-        summary = main(["--policy", str(policy), "--out", str(tmp_path / "p.gif"), "--steps", "2"])
-        assert summary["frames"] == 3
+        with pytest.raises(ValueError, match=r"is code.*training\.convert_run"):
+            main(["--policy", str(policy), "--out", str(tmp_path / "p.gif"), "--steps", "2"])
+    assert not (tmp_path / "p.gif").exists()
 
 
 def test_render_script_mp4_without_writer_suggests_gif(tmp_path, monkeypatch):

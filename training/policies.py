@@ -3,21 +3,23 @@
 - :func:`load_run` turns a training run folder into a policy that applies the run's
   ``VecNormalize`` observation statistics (and, for residual runs, adds the QP baseline's
   action; for multi-agent runs, splits the observation per agent and stacks the actions).
+  It reads only JSON and ``.npz`` data (``training.runs``): no pickle, no SB3 zip, and neither
+  torch nor stable-baselines3 is imported; the network runs in numpy.
 - :class:`ZeroPolicy`, :class:`RandomPolicy`; the QP controller is
   :class:`baselines.qp_controller.QPController`.
 """
 
 from __future__ import annotations
 
-import json
-import pickle
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 
 from cotransport_env import TransportConfig
+from training import runs
 
-__all__ = ["RandomPolicy", "RunPolicy", "ZeroPolicy", "load_run"]
+__all__ = ["RandomPolicy", "RunPolicy", "ZeroPolicy", "compose", "load_run"]
 
 
 class ZeroPolicy:
@@ -45,86 +47,121 @@ class RandomPolicy:
         return self.rng.uniform(-1, 1, shape).astype(np.float32), None
 
 
-class RunPolicy:
-    """A trained PPO run as a policy on CoTransport-v0 observations (batched or single)."""
+def compose(base: np.ndarray, residual: np.ndarray, scale: float) -> np.ndarray:
+    """``clip(base + scale * residual, -1, 1)`` as float32 (the env's action dtype): the
+    residual policy's action (``training.residual`` trains with the same function)."""
+    return np.clip(base + scale * np.asarray(residual, dtype=np.float64), -1.0, 1.0).astype(
+        np.float32
+    )
 
-    def __init__(self, model, obs_rms, clip_obs: float, epsilon: float, mode: str, config,
-                 gains=None, residual_scale=None, observe_others=False):  # fmt: skip
-        self.model = model
-        self.obs_rms = obs_rms
-        self.clip_obs = clip_obs
-        self.epsilon = epsilon
+
+class RunPolicy:
+    """A trained PPO run as a policy on the single-agent observations of its env config
+    (one observation or a batch), with SB3's ``predict`` protocol.
+
+    ``predict(obs, deterministic=True)`` is what SB3's ``model.predict`` returns for the
+    normalised observation: the Gaussian's mean clipped to the action bounds;
+    ``deterministic=False`` samples ``mean + exp(log_std) * N(0, 1)`` (then clipped) from the
+    policy's own generator (``seed`` here or :meth:`seed`). Attributes: ``mode``, ``config``
+    (the recorded ``TransportConfig``), ``record`` (the run record), ``env_id``, ``actor``
+    (:class:`training.runs.MlpActor`), ``normalize`` (:class:`training.runs.ObsNormalization`).
+    """
+
+    def __init__(self, actor: runs.MlpActor, normalize: runs.ObsNormalization, mode: str,
+                 config: TransportConfig, gains=None, residual_scale=None,
+                 observe_others: bool = False, record: dict | None = None,
+                 seed: int | None = None):  # fmt: skip
+        self.actor = actor
+        self.normalize = normalize
         self.mode = mode
         self.config = config
+        self.record = record or {}
+        self.env_id = self.record.get("env_id")
         self.observe_others = observe_others
+        self.obs_size = runs.expected_sizes(config, "single")[0]
         self.base = None
+        self.residual_scale = residual_scale
         if mode == "residual":
             from baselines.qp_controller import QPController
 
             self.base = QPController(config, **gains)
-            self.residual_scale = residual_scale
+        self.rng = np.random.default_rng(seed)
 
-    def _normalize(self, obs: np.ndarray) -> np.ndarray:
-        if self.obs_rms is None:
-            return obs
-        z = (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon)
-        return np.clip(z, -self.clip_obs, self.clip_obs)
+    def seed(self, seed: int | None = None) -> None:
+        """Reseed the generator of ``predict(..., deterministic=False)``."""
+        self.rng = np.random.default_rng(seed)
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         obs = np.asarray(observation, dtype=np.float64)
         single = obs.ndim == 1
         obs2 = obs[None] if single else obs
+        if obs2.ndim != 2 or obs2.shape[1] != self.obs_size:
+            raise ValueError(
+                f"observation must have shape ({self.obs_size},) or (batch, {self.obs_size}) "
+                f"(the run's env: n_robots={self.config.n_robots}, dim={self.config.dim}), got "
+                f"{obs.shape}"
+            )
         if self.mode == "multi":
             from cotransport_env.parallel_env import agent_observations
 
             per_agent = agent_observations(obs2, self.config, observe_others=self.observe_others)
             flat = per_agent.reshape(-1, per_agent.shape[-1])
-            act, _ = self.model.predict(self._normalize(flat), deterministic=deterministic)
-            act = np.clip(act, -1, 1).reshape(obs2.shape[0], -1)
+            act = self.actor.act(self.normalize(flat), deterministic, self.rng)
+            act = act.reshape(obs2.shape[0], -1)
         else:
-            act, _ = self.model.predict(self._normalize(obs2), deterministic=deterministic)
-            act = np.clip(act, -1, 1)
+            act = self.actor.act(self.normalize(obs2), deterministic, self.rng)
             if self.base is not None:
-                from training.residual import compose
-
                 base, _ = self.base.predict(obs2)
                 act = compose(base, act, self.residual_scale)
         act = act.astype(np.float32)
         return (act[0] if single else act), None
 
 
-def load_run(run_dir: str | Path, best: bool = True) -> RunPolicy:
-    """Load ``best_model.zip`` (or ``final_model.zip``) and its normalisation statistics."""
-    from stable_baselines3 import PPO
+def load_run(
+    run_dir: str | Path,
+    best: bool = True,
+    *,
+    allow_env_id: str | Iterable[str] = (),
+    seed: int | None = None,
+) -> RunPolicy:
+    """The policy of a training run folder: ``policy_best.npz`` (or ``policy_final.npz``
+    with ``best=False``) with its normalisation statistics, on the env config recorded in
+    ``args.json`` (``TransportConfig.from_record``, never today's defaults).
 
+    Reads only JSON and ``.npz`` files (``np.load(..., allow_pickle=False)``); nothing in the
+    folder is executed. ``ValueError`` naming the file for a missing, corrupted or old-format
+    file (old runs: ``python -m training.convert_run``), and for a run the current package
+    cannot reproduce: another env id (unless named in ``allow_env_id``, which then warns),
+    an unknown or missing config field, or observation/action sizes of the record, the weights
+    or the statistics that differ from what today's env gives for the recorded config.
+    ``seed`` seeds the generator of stochastic actions.
+    """
     run_dir = Path(run_dir)
-    record_path = run_dir / "args.json"
-    if not record_path.exists():
-        raise ValueError(f"{run_dir} is not a training run folder (no args.json)")
-    record = json.loads(record_path.read_text())
-    args, hp = record["args"], record["hyperparameters"]
-    model_path = run_dir / ("best_model.zip" if best else "final_model.zip")
-    stats_path = run_dir / ("vecnormalize_best.pkl" if best else "vecnormalize.pkl")
-    model = PPO.load(str(model_path), device="cpu")
-    obs_rms, clip_obs, eps = None, 10.0, 1e-8
-    if stats_path.exists():
-        with open(stats_path, "rb") as f:
-            vn = pickle.load(f)
-        if vn.norm_obs:
-            obs_rms, clip_obs, eps = vn.obs_rms, vn.clip_obs, vn.epsilon
-    from training.train_ppo import Args, env_config
-
-    config = env_config(
-        Args(control_dt=float(args["control_dt"]), env_kwargs=args.get("env_kwargs", "{}"))
-    )
+    record = runs.read_record(run_dir)
+    config = runs.record_config(record, run_dir, allow_env_id=allow_env_id)
+    tag = "best" if best else "final"
+    actor = runs.read_policy(run_dir, tag)
+    normalize = runs.read_normalization(run_dir, tag)
+    sizes = (record["obs_size"], record["action_size"])
+    path = runs.policy_path(run_dir, tag)
+    if (actor.obs_size, actor.action_size) != sizes:
+        raise ValueError(
+            f"{path}: the network maps {actor.obs_size} inputs to {actor.action_size} actions; "
+            f"the run's env and mode give {sizes[0]} and {sizes[1]}"
+        )
+    if normalize.size is not None and normalize.size != sizes[0]:
+        raise ValueError(
+            f"{runs.normalization_path(run_dir, tag)}: statistics for {normalize.size} "
+            f"observation entries, the run's env and mode give {sizes[0]}"
+        )
     return RunPolicy(
-        model,
-        obs_rms,
-        clip_obs,
-        eps,
-        args["mode"],
+        actor,
+        normalize,
+        record["mode"],
         config,
-        gains=record.get("gains"),
-        residual_scale=hp.get("residual_scale"),
-        observe_others=bool(args.get("observe_others", False)),
+        gains=record["gains"],
+        residual_scale=record["residual_scale"],
+        observe_others=record["observe_others"],
+        record=record,
+        seed=seed,
     )

@@ -1,11 +1,15 @@
-"""Roll out a policy in CoTransport-v0 and write the rendered episode as a GIF (or MP4).
+"""Roll out a policy in CoTransport-v1 and write the rendered episode as a GIF (or MP4).
 
     python -m training.render --policy qp --out rollout.gif [--seed 0] [--steps N] [--fps F]
         [--command paper --start paper --control-dt 0.02 ...]
 
 ``--policy`` is ``qp`` (the paper's controller, parameter set 1), ``zero`` (robots stand
-still), ``random`` (uniform actions) or the path of a stable-baselines3 PPO ``.zip``. Every
-field of ``TransportConfig`` is an option (``--n-robots 4 --dim 3``). The rollout runs one
+still), ``random`` (uniform actions) or a training run folder (``training.policies.load_run``:
+data files only, played on the run's recorded env config). A bare stable-baselines3 ``.zip``
+is not accepted: it is code (cloudpickle) and carries no normalisation statistics; convert
+its run folder with ``python -m training.convert_run`` (trusted input). Every field of
+``TransportConfig`` is an option (``--n-robots 4 --dim 3``; for a run, they change its
+recorded config). The rollout runs one
 episode (or ``--steps`` control steps, whichever ends first) and keeps every k-th frame so that
 the video plays in real time at about ``--fps``. GIFs are written with Pillow (no ffmpeg);
 ``.mp4`` needs imageio with its ffmpeg plugin.
@@ -22,7 +26,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from cotransport_env.config import TransportConfig
+from cotransport_env.config import ENV_ID, TransportConfig
 
 POLICIES = ("qp", "zero", "random")
 VIDEO_SUFFIXES = (".gif", ".mp4")
@@ -30,15 +34,15 @@ DEFAULT_FPS = 25.0
 
 
 def make_policy(
-    name_or_path: str, env: gym.Env, seed: int = 0
+    name_or_path: str, env: gym.Env, seed: int = 0, allow_env_id: str | tuple = ()
 ) -> Callable[[np.ndarray], np.ndarray]:
-    """An ``observation -> action`` function for ``env`` from a policy name or a model path.
+    """An ``observation -> action`` function for ``env`` from a policy name or a run folder.
 
     Names: ``qp``, ``zero``, ``random`` (seeded with ``seed``); a training run folder (with
-    ``args.json``, from ``training.train_ppo``) is loaded with ``training.policies.load_run``,
-    which applies its observation normalisation (and the baseline, for residual runs); any
-    other path is loaded as a bare stable-baselines3 PPO model (``PPO.load``, deterministic
-    actions). Raises ``ValueError`` for a name that is neither a known policy nor a file.
+    ``args.json``, from ``training.train_ppo``) is loaded with ``training.policies.load_run``
+    (data files only; ``allow_env_id`` as there), which applies its observation normalisation
+    (and the baseline, for residual runs). Raises ``ValueError`` for anything else, a
+    stable-baselines3 ``.zip`` included (it is code, see the module docstring).
     """
     shape = env.action_space.shape
     if name_or_path == "qp":
@@ -52,22 +56,37 @@ def make_policy(
     if name_or_path == "random":
         rng = np.random.default_rng(seed)
         return lambda obs: rng.uniform(-1.0, 1.0, shape).astype(np.float32)
+    return _run_action_fn(_load_run_arg(name_or_path, allow_env_id), env, name_or_path)
+
+
+def _run_action_fn(run, env: gym.Env, name: str) -> Callable[[np.ndarray], np.ndarray]:
+    expected = env.observation_space.shape
+    if expected != (run.obs_size,):
+        raise ValueError(
+            f"--policy {name}: the run takes observations of shape ({run.obs_size},), the env "
+            f"gives {expected} (n_robots, dim: keep the run's own config)"
+        )
+    return lambda obs: run.predict(obs)[0]
+
+
+def _load_run_arg(name_or_path: str, allow_env_id=()):
+    """``load_run`` of a ``--policy`` path, or ``ValueError`` saying what is accepted."""
     path = Path(name_or_path)
-    if (path / "args.json").is_file():
+    if path.is_dir() and (path / "args.json").is_file():
         from training.policies import load_run
 
-        run = load_run(path)
-        return lambda obs: run.predict(obs)[0]
-    # PPO.load appends ".zip" itself, so "runs/ppo" names "runs/ppo.zip".
-    if not (path.is_file() or path.with_name(path.name + ".zip").is_file()):
+        return load_run(path, allow_env_id=allow_env_id)
+    if path.suffix in (".zip", ".pkl") or path.with_name(path.name + ".zip").is_file():
         raise ValueError(
-            f"--policy must be one of {POLICIES} or the path of a stable-baselines3 PPO .zip; "
-            f"{name_or_path!r} is neither"
+            f"--policy must be one of {POLICIES} or a training run folder; {name_or_path!r} is "
+            "a stable-baselines3 zip or pickle, which is code and is not loaded here (it runs "
+            "whatever it holds). Pass its run folder; an old run folder is converted, if you "
+            "trust its files, with: python -m training.convert_run RUN_DIR"
         )
-    from stable_baselines3 import PPO
-
-    model = PPO.load(path, device="cpu")
-    return lambda obs: model.predict(obs, deterministic=True)[0]
+    raise ValueError(
+        f"--policy must be one of {POLICIES} or a training run folder (with args.json); "
+        f"{name_or_path!r} is neither"
+    )
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: float) -> None:
@@ -151,7 +170,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--policy",
         default="qp",
-        help=f"one of {', '.join(POLICIES)} or the path of a stable-baselines3 PPO .zip",
+        help=f"one of {', '.join(POLICIES)} or a training run folder (played on its recorded "
+        "env config). Bare stable-baselines3 .zip files are refused: they are code; convert a "
+        "run with python -m training.convert_run",
+    )
+    parser.add_argument(
+        "--allow-env-id",
+        action="append",
+        default=[],
+        metavar="ENV_ID",
+        help="accept a run trained on this older env id (e.g. CoTransport-v0), with a warning",
     )
     parser.add_argument(
         "--out", type=Path, default=Path("rollout.gif"), help="video file (.gif or .mp4)"
@@ -186,9 +214,18 @@ def main(argv: list[str] | None = None) -> dict:
     _check_writer(args.out)
     env_kwargs = {name: getattr(args, name) for name in config_names if hasattr(args, name)}
 
-    env = gym.make("cotransport_env:CoTransport-v0", render_mode="rgb_array", **env_kwargs)
+    run = None
+    if args.policy in POLICIES:
+        env = gym.make(f"cotransport_env:{ENV_ID}", render_mode="rgb_array", **env_kwargs)
+    else:  # a run: its recorded config, with the options given on top
+        run = _load_run_arg(args.policy, args.allow_env_id)
+        config = run.config.replace(**env_kwargs)
+        env = gym.make(f"cotransport_env:{ENV_ID}", render_mode="rgb_array", config=config)
     try:
-        policy = make_policy(args.policy, env, seed=args.seed)
+        if run is None:
+            policy = make_policy(args.policy, env, seed=args.seed)
+        else:
+            policy = _run_action_fn(run, env, args.policy)
         env_fps = env.metadata["render_fps"]
         stride = max(1, round(env_fps / args.fps))
         fps = env_fps / stride

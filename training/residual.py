@@ -11,23 +11,16 @@ policy's action mean, so at the start of training the deterministic policy *is* 
 from __future__ import annotations
 
 import gymnasium as gym
-import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from cotransport_env.config import check_positive
+from training.policies import compose  # one definition for training and loading
 
 __all__ = ["ResidualActionWrapper", "ResidualVecEnv", "zero_init_policy"]
 
 
 def _check_scale(scale: float) -> float:
     return check_positive("residual scale", scale)
-
-
-def compose(base: np.ndarray, residual: np.ndarray, scale: float) -> np.ndarray:
-    """``clip(base + scale * residual, -1, 1)`` as float32 (the env's action dtype)."""
-    return np.clip(base + scale * np.asarray(residual, dtype=np.float64), -1.0, 1.0).astype(
-        np.float32
-    )
 
 
 class ResidualActionWrapper(gym.Wrapper):
