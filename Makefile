@@ -30,13 +30,15 @@ test: $(VENV)/.test
 	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q
 
+# The shipped runs keep only their data files (the zips and pickles are code, for --resume of
+# one's own runs; the wheel ships none, tests/test_packaging.py checks it).
 # Regenerates the checked-in models (about 35 min on 2 cores): tuned gains, then one run per mode.
 # The checked-in files are replaced explicitly: --write-configs (tuned gains), --overwrite (runs).
 train: $(VENV)/.demo
 	$(PY) -m training.gain_search --write-configs
 	for mode in single multi residual; do \
 		$(PY) -m training.train_ppo --mode $$mode --seed 0 --out training/models/$$mode --overwrite --no-progress-bar || exit 1; \
-		rm -rf training/models/$$mode/checkpoints; \
+		rm -rf training/models/$$mode/checkpoints training/models/$$mode/*.zip training/models/$$mode/*.pkl; \
 	done
 
 lint: $(VENV)/.test
@@ -63,4 +65,4 @@ bench: $(BENCH_VENV)/.ok
 	$(BENCH_VENV)/bin/python -m benchmarks.throughput
 
 clean:
-	rm -rf $(VENV) $(BENCH_VENV) build *.egg-info
+	rm -rf $(VENV) $(BENCH_VENV) build dist *.egg-info

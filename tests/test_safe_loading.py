@@ -84,6 +84,14 @@ def _observations(config, n=64, seed=0):
     return obs
 
 
+def _copy_run(folder, dest, keep=lambda name: True):
+    dest.mkdir()
+    for p in folder.iterdir():
+        if keep(p.name):
+            (dest / p.name).write_bytes(p.read_bytes())
+    return dest
+
+
 def _edit_record(folder, **changes):
     path = Path(folder) / "args.json"
     record = json.loads(path.read_text())
@@ -230,10 +238,7 @@ def test_loading_compare_and_render_execute_nothing_from_a_run_folder(tmp_path):
 
 def test_a_pickle_inside_an_npz_is_refused_not_run(tmp_path, single_run):
     folder, _, _ = single_run
-    run = tmp_path / "run"
-    run.mkdir()
-    for p in folder.iterdir():
-        (run / p.name).write_bytes(p.read_bytes())
+    run = _copy_run(folder, tmp_path / "run")
     marker = tmp_path / "PAYLOAD_RAN"
     with np.load(run / "policy_best.npz") as f:
         arrays = {k: f[k] for k in f.files}
@@ -278,9 +283,13 @@ for mode in {SHIPPED!r}:
     assert out.stdout.split() == [w for m in SHIPPED for w in (m, m, "ok")]
 
 
-def test_shipped_runs_have_only_a_best_policy_and_best_false_names_the_file():
+def test_best_false_without_a_final_policy_names_the_missing_file(single_run, tmp_path):
+    # What the shipped runs are when they keep only their best model.
+    folder, _, _ = single_run
+    run = _copy_run(folder, tmp_path / "run", keep=lambda name: "final" not in name)
+    load_run(run)
     with pytest.raises(ValueError, match=r"policy_final\.npz is missing"):
-        load_run(REPO / "training" / "models" / "single", best=False, allow_env_id="CoTransport-v0")
+        load_run(run, best=False)
 
 
 # ----------------------------------------------------------------------------- the record
@@ -342,10 +351,7 @@ def test_record_round_trip_and_layout(tmp_path):
 )
 def test_bad_records_are_refused_naming_args_json(single_run, tmp_path, change, message):
     folder, _, _ = single_run
-    run = tmp_path / "run"
-    run.mkdir()
-    for p in folder.iterdir():
-        (run / p.name).write_bytes(p.read_bytes())
+    run = _copy_run(folder, tmp_path / "run")
     _edit_record(run, **change)
     with pytest.raises(ValueError, match=message) as info:
         load_run(run)
@@ -363,10 +369,7 @@ def test_bad_records_are_refused_naming_args_json(single_run, tmp_path, change, 
 )
 def test_configs_this_package_cannot_rebuild_are_refused(single_run, tmp_path, edit, message):
     folder, _, _ = single_run
-    run = tmp_path / "run"
-    run.mkdir()
-    for p in folder.iterdir():
-        (run / p.name).write_bytes(p.read_bytes())
+    run = _copy_run(folder, tmp_path / "run")
     record = json.loads((run / "args.json").read_text())
     edit(record["env_config"])
     (run / "args.json").write_text(json.dumps(record))
@@ -400,10 +403,7 @@ def test_weights_for_another_observation_size_are_refused_not_broadcast(tmp_path
 
 def test_an_older_env_id_loads_only_when_allowed_and_then_warns(single_run, tmp_path):
     folder, _, _ = single_run
-    run = tmp_path / "run"
-    run.mkdir()
-    for p in folder.iterdir():
-        (run / p.name).write_bytes(p.read_bytes())
+    run = _copy_run(folder, tmp_path / "run")
     _edit_record(run, env_id="CoTransport-v0")
     with pytest.raises(ValueError, match=r"trained on CoTransport-v0, this package is"):
         load_run(run)
@@ -418,10 +418,7 @@ def test_an_older_env_id_loads_only_when_allowed_and_then_warns(single_run, tmp_
 @pytest.mark.parametrize("damage", ["missing", "garbage", "truncated"])
 def test_missing_or_corrupted_files_are_named(single_run, tmp_path, target, damage):
     folder, _, _ = single_run
-    run = tmp_path / "run"
-    run.mkdir()
-    for p in folder.iterdir():
-        (run / p.name).write_bytes(p.read_bytes())
+    run = _copy_run(folder, tmp_path / "run")
     path = run / target
     if damage == "missing":
         path.unlink()
