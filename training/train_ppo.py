@@ -788,29 +788,30 @@ def train(plan: Plan) -> Outcome:
         if args.mode == "residual":
             zero_init_policy(model)
 
-    # The run folder.
-    if plan.empty_out:
-        _empty_folder(out)
-    out.mkdir(parents=True, exist_ok=True)
-    record = dict(plan.record)
-    history = _History(out)
-    best_score, best_valid = -np.inf, False
-    if resume is not None:
-        history.load()
-        best_dropped, best_score = history.truncate(resume.sb3_steps)
-        best_valid = bool(history.timesteps) and not best_dropped
-        _drop_later_checkpoints(out, resume.sb3_steps)
-        record["resumed_from"] = [
-            *resume.record.get("resumed_from", []),
-            {
-                "checkpoint": str(resume.checkpoint),
-                "env_steps": resume.sb3_steps // rows,
-                "best_chosen_again": bool(best_dropped),
-            },
-        ]
-    runs.write_record(out, record)
-    if resume is not None:
-        history.write()
+    # The run folder (a Ctrl-C here is held until it is set up, then ends the run).
+    with _sigint_deferred(raise_after=False) as setup_interrupted:
+        if plan.empty_out:
+            _empty_folder(out)
+        out.mkdir(parents=True, exist_ok=True)
+        record = dict(plan.record)
+        history = _History(out)
+        best_score, best_valid = -np.inf, False
+        if resume is not None:
+            history.load()
+            best_dropped, best_score = history.truncate(resume.sb3_steps)
+            best_valid = bool(history.timesteps) and not best_dropped
+            _drop_later_checkpoints(out, resume.sb3_steps)
+            record["resumed_from"] = [
+                *resume.record.get("resumed_from", []),
+                {
+                    "checkpoint": str(resume.checkpoint),
+                    "env_steps": resume.sb3_steps // rows,
+                    "best_chosen_again": bool(best_dropped),
+                },
+            ]
+        runs.write_record(out, record)
+        if resume is not None:
+            history.write()
 
     def save_best(model, raise_after=True):
         with _sigint_deferred(raise_after):
@@ -878,14 +879,15 @@ def train(plan: Plan) -> Outcome:
     callbacks = [eval_cb, Checkpoint(args.checkpoint_freq * rows)]
     budget = hp["total_timesteps"] * rows
     t0 = time.perf_counter()
-    interrupted = False
+    interrupted = bool(setup_interrupted)
     try:
-        model.learn(
-            total_timesteps=budget - model.num_timesteps if resume is not None else budget,
-            callback=callbacks,
-            progress_bar=args.progress_bar,
-            reset_num_timesteps=resume is None,
-        )
+        if not interrupted:
+            model.learn(
+                total_timesteps=budget - model.num_timesteps if resume is not None else budget,
+                callback=callbacks,
+                progress_bar=args.progress_bar,
+                reset_num_timesteps=resume is None,
+            )
     except KeyboardInterrupt:
         interrupted = True
     wall = time.perf_counter() - t0
