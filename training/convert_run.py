@@ -184,7 +184,8 @@ def convert_run(run_dir: str | Path, out: str | Path | None = None) -> Path:
         elif out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
             raise ValueError(f"--out {out_dir} exists and is not an empty folder")
     # Everything is written to a staging folder first, checked, then moved in.
-    stage = out_dir.parent / f".{out_dir.name}.convert-tmp"
+    absolute = out_dir.resolve()
+    stage = absolute.parent / f".{absolute.name}.convert-tmp"
     if stage.exists():
         shutil.rmtree(stage)
     stage.mkdir(parents=True)
