@@ -441,3 +441,16 @@ def test_compare_cli_exits_with_an_error_on_a_corrupted_run(tmp_path):
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "args.json" in proc.stderr
     assert not (tmp_path / "results").exists()
+
+
+def test_compare_names_a_run_of_another_env_id_and_accepts_it_when_told(base, tmp_path, capsys):
+    old = tmp_path / "old"
+    shutil.copytree(base[0], old)
+    record = json.loads((old / "args.json").read_text())
+    record["env_id"] = "CoTransport-v0"
+    _write(old / "args.json", record)
+    argv = ["--runs", str(old), "--episodes", "1", "--no-plots", "--out", str(tmp_path / "c")]
+    _refused(capsys, argv, "CoTransport-v0", entry=compare.main)
+    with pytest.warns(UserWarning, match="CoTransport-v0"):
+        rows = compare.main([*argv, "--allow-env-id", "CoTransport-v0"])
+    assert "PPO single (old), trained on CoTransport-v0" in [r["policy"] for r in rows]

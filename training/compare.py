@@ -29,6 +29,7 @@ import numpy as np
 from baselines.qp_controller import PAPER_GAINS, QPController
 from training.evaluation import evaluate_policy_on, evaluation_suite, summarize
 from training.policies import RandomPolicy, ZeroPolicy, load_run
+from training.runs import current_env_id
 
 COLUMNS = [
     "policy",
@@ -61,10 +62,11 @@ def tuned_gains(control_dt: float, path: Path | None = None) -> dict:
 _UNSET = object()
 
 
-def build_policies(config, runs, control_dt: float, include_random: bool, gains=_UNSET) -> dict:
+def build_policies(config, runs, control_dt: float, include_random: bool, gains=_UNSET,
+                   allow_env_id=()) -> dict:  # fmt: skip
     """The policies of the table, in order. ``gains``: the tuned QP gains, ``None`` to leave
     the tuned baseline out (default: :func:`tuned_gains`). A run that cannot be loaded raises
-    ``ValueError`` naming it."""
+    ``ValueError`` naming it; ``allow_env_id`` as in :func:`training.policies.load_run`."""
     policies = {"QP, paper gains (set 1)": QPController(config, **PAPER_GAINS[1])}
     if gains is _UNSET:
         gains = tuned_gains(control_dt)
@@ -73,19 +75,21 @@ def build_policies(config, runs, control_dt: float, include_random: bool, gains=
         policies[label] = QPController(config, **gains)
     for run in runs:
         try:
-            policy = load_run(run)
+            policy = load_run(run, allow_env_id=allow_env_id)
         except (OSError, KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"--runs {run}: {exc}") from None
+            raise ValueError(f"run {run}: {exc}") from None
         shape = (policy.config.n_robots, policy.config.dim)
         if shape != (config.n_robots, config.dim):
             raise ValueError(
-                f"--runs {run}: trained with n_robots={shape[0]}, dim={shape[1]}; the suite has "
+                f"run {run}: trained with n_robots={shape[0]}, dim={shape[1]}; the suite has "
                 f"n_robots={config.n_robots}, dim={config.dim}"
             )
         name = Path(run).name
         label = f"PPO {policy.mode}" + ("" if name == policy.mode else f" ({name})")
         if abs(policy.config.control_dt - control_dt) > 1e-12:
             label += f", trained at dt={policy.config.control_dt:g}"
+        if policy.env_id != current_env_id():
+            label += f", trained on {policy.env_id}"
         policies[label] = policy
     policies["zero"] = ZeroPolicy(config)
     if include_random:
@@ -230,6 +234,9 @@ def main(argv=None) -> list[dict]:
                        "training/configs/tuned_gains*.json for --control-dt)")  # fmt: skip
     tuned.add_argument("--no-tuned", action="store_true", help="leave the tuned QP baseline out")
     parser.add_argument("--random", action="store_true", help="also evaluate a random policy")
+    parser.add_argument("--allow-env-id", action="append", default=[], metavar="ENV_ID",
+                        help="also evaluate runs trained on this older env id (their rows say "
+                        "so; repeatable)")  # fmt: skip
     parser.add_argument("--no-plots", action="store_true")
     parser.add_argument("--out", type=Path, default=Path("outputs/compare"),
                         help="folder for the tables and plots (default: outputs/compare)")  # fmt: skip
@@ -263,7 +270,8 @@ def main(argv=None) -> list[dict]:
     config = suite.groups["random"][0]
     try:
         gains = None if args.no_tuned else tuned_gains(args.control_dt, args.gains)
-        policies = build_policies(config, runs, args.control_dt, args.random, gains=gains)
+        policies = build_policies(config, runs, args.control_dt, args.random, gains=gains,
+                                  allow_env_id=args.allow_env_id)  # fmt: skip
     except ValueError as exc:
         parser.error(str(exc))
     try:
