@@ -29,7 +29,7 @@ from cotransport_env.parallel_env import (
 )
 from cotransport_env.sim import TERMINATION_REASONS, ObsLayout, TransportSim
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "COMMANDS",
