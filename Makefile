@@ -32,10 +32,12 @@ test: $(VENV)/.test
 
 # The shipped runs keep only their data files (the zips and pickles are code, for --resume of
 # one's own runs; the wheel ships none, tests/test_packaging.py checks it).
-# Regenerates the checked-in models (about 35 min on 2 cores): tuned gains, then one run per mode.
+# Regenerates the checked-in models (about 45 min on 2 cores): tuned gains for 0.05 s and 0.01 s,
+# then one run per mode.
 # The checked-in files are replaced explicitly: --write-configs (tuned gains), --overwrite (runs).
 train: $(VENV)/.demo
 	$(PY) -m training.gain_search --write-configs
+	$(PY) -m training.gain_search --control-dt 0.01 --write-configs
 	for mode in single multi residual; do \
 		$(PY) -m training.train_ppo --mode $$mode --seed 0 --out training/models/$$mode --overwrite --no-progress-bar || exit 1; \
 		rm -rf training/models/$$mode/checkpoints training/models/$$mode/*.zip training/models/$$mode/*.pkl; \
