@@ -16,6 +16,7 @@ batch axis), ``bounds`` and either ``sample(rng, dim)`` or, for fast batched res
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,13 +45,18 @@ class CommandBounds:
 
 def _check_range(name: str, value) -> tuple[float, float]:
     """Accept a positive number or a ``(low, high)`` pair with ``0 < low <= high``."""
-    if np.isscalar(value):
-        lo = hi = float(value)
-    else:
-        pair = tuple(value)
-        if len(pair) != 2:
-            raise ValueError(f"{name} must be a number or a (low, high) pair, got {value!r}")
-        lo, hi = float(pair[0]), float(pair[1])
+    try:
+        if np.isscalar(value):
+            lo = hi = float(value)
+        else:
+            pair = tuple(value)
+            if len(pair) != 2:
+                raise ValueError
+            lo, hi = float(pair[0]), float(pair[1])
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"{name} must be a number or a (low, high) pair of numbers, got {value!r}"
+        ) from None
     if not (np.isfinite(lo) and np.isfinite(hi) and 0.0 < lo <= hi):
         raise ValueError(f"{name} must satisfy 0 < low <= high < inf, got {value!r}")
     return lo, hi
@@ -186,13 +192,34 @@ class VelocityCommand(abc.ABC):
             raise ValueError(
                 f"unknown command {record['name']!r} in record; known: {sorted(COMMANDS)}"
             )
-        try:
+        try:  # arguments left out take the family's defaults
             command = cls(**params)
         except TypeError as exc:
             raise ValueError(f"bad arguments for command {record['name']!r}: {exc}") from None
-        if command.to_record() != {"name": cls.name, **{k: _plain(v) for k, v in params.items()}}:
-            raise ValueError(f"command record {record!r} does not round-trip")
+        written = command.to_record()
+        changed = sorted(k for k in params if written[k] != _plain(params[k]))
+        if changed:
+            raise ValueError(
+                f"command record {record!r}: {changed} do not survive a round trip "
+                f"(they become {[written[k] for k in changed]})"
+            )
         return command
+
+    def checked_bounds(self) -> CommandBounds:
+        """:meth:`bounds` after checking it is three finite numbers >= 0 (``ValueError``
+        naming the class otherwise): the env derives its observation space from them and
+        checks user commands against them."""
+        b = self.bounds()
+        name = type(self).__name__
+        if not isinstance(b, CommandBounds):
+            raise ValueError(f"{name}.bounds() must return a CommandBounds, got {b!r}")
+        for label in ("speed", "accel", "jerk"):
+            x = getattr(b, label)
+            if isinstance(x, bool) or not isinstance(x, int | float | np.integer | np.floating):
+                raise ValueError(f"{name}.bounds().{label} must be a number, got {x!r}")
+            if not (math.isfinite(x) and x >= 0):
+                raise ValueError(f"{name}.bounds().{label} must be finite and >= 0, got {x!r}")
+        return b
 
     def __repr__(self) -> str:
         fields = ", ".join(f"{k}={v!r}" for k, v in vars(self).items() if not k.startswith("_"))
@@ -456,10 +483,14 @@ def _plain(value):
     return float(value)
 
 
-def make_command(command: str | VelocityCommand) -> VelocityCommand:
-    """Resolve a command name (one of :data:`COMMANDS`) or pass an instance through."""
+def make_command(command: str | dict | VelocityCommand) -> VelocityCommand:
+    """Resolve a command name (one of :data:`COMMANDS`), a command record
+    (``{"name": ..., <arguments>}``, see :meth:`VelocityCommand.to_record`) or pass an
+    instance through."""
     if isinstance(command, VelocityCommand):
         return command
+    if isinstance(command, dict):
+        return VelocityCommand.from_record(command)
     if isinstance(command, str):
         try:
             return COMMANDS[command]()
@@ -469,6 +500,7 @@ def make_command(command: str | VelocityCommand) -> VelocityCommand:
                 "(or pass a VelocityCommand instance)"
             ) from None
     raise TypeError(
-        f"command must be a name in {sorted(COMMANDS)} or a VelocityCommand, "
+        f"command must be a name in {sorted(COMMANDS)}, a command record dict or a "
+        "VelocityCommand, "
         f"got {type(command).__name__}"
     )

@@ -38,6 +38,9 @@ MAX_ROBOTS = 64
 # the episode length must stay finite floats (1e200 m/s overflowed mid-episode).
 MAX_MAGNITUDE = 1e9
 MAX_EPISODE_STEPS = 10**9
+# RK4 substeps per control step: more means a control_dt or contact_gain far outside the
+# model's range (one step would take seconds).
+MAX_SUBSTEPS = 10_000
 
 
 def check_positive(name: str, value) -> float:
@@ -159,7 +162,13 @@ class TransportConfig:
         if self.contact_directions is None:
             dirs = default_contact_directions(self.n_robots, self.dim)
         else:
-            dirs = np.asarray(self.contact_directions, dtype=float)
+            try:
+                dirs = np.asarray(self.contact_directions, dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"contact_directions must be an (n_robots, dim) = ({self.n_robots}, "
+                    f"{self.dim}) array of numbers, got {self.contact_directions!r}"
+                ) from None
             if dirs.shape != (self.n_robots, self.dim):
                 raise ValueError(
                     f"contact_directions must have shape (n_robots, dim) = "
@@ -198,6 +207,12 @@ class TransportConfig:
                     UserWarning,
                     stacklevel=3,
                 )
+        if n_sub > MAX_SUBSTEPS:
+            raise ValueError(
+                f"control_dt={self.control_dt} needs {n_sub} RK4 substeps for contact_gain="
+                f"{self.contact_gain} and n_robots={self.n_robots}; at most {MAX_SUBSTEPS} are "
+                "supported (use a smaller control_dt or contact_gain)"
+            )
         set_("n_substeps", int(n_sub))
         steps = round(self.episode_seconds / self.control_dt)
         if steps < 1:
@@ -215,6 +230,13 @@ class TransportConfig:
 
         set_("command", make_command(self.command))
         self.command.validate(self.dim)
+        v_max = self.command.checked_bounds().speed
+        if not v_max < self.max_robot_speed:
+            raise ValueError(
+                f"the command's speed bound {v_max:g} ({type(self.command).__name__}.bounds()."
+                f"speed) must be below max_robot_speed={self.max_robot_speed:g}: robots slower "
+                "than the command cannot keep pushing the object"
+            )
         if self.start not in START_MODES:
             raise ValueError(f"start must be one of {START_MODES}, got {self.start!r}")
         if self.start == "paper" and (self.dim, self.n_robots) != (2, 3):
@@ -243,7 +265,6 @@ class TransportConfig:
             )
         # No rule may end an episode that tracks well: an object within tracking_tolerance of
         # the command moves at most at the command's speed bound plus the tolerance.
-        v_max = self.command.bounds().speed
         if not self.max_object_speed > v_max + self.tracking_tolerance:
             raise ValueError(
                 f"max_object_speed={self.max_object_speed} must exceed the command's speed bound "
@@ -299,6 +320,8 @@ class TransportConfig:
             elif name == "contact_directions":
                 value = [list(row) for row in value]
             record[name] = value
+        # Derived, recorded so that a later change of the default substep rule is caught.
+        record["n_substeps"] = self.n_substeps
         return record
 
     @classmethod
@@ -308,6 +331,8 @@ class TransportConfig:
         if not isinstance(record, dict):
             raise ValueError(f"a config record must be a dict, got {type(record).__name__}")
         names = set(cls.field_names())
+        record = dict(record)
+        n_substeps = record.pop("n_substeps", None)  # optional: older records lack it
         unknown, missing = sorted(set(record) - names), sorted(names - set(record))
         if unknown or missing:
             raise ValueError(
@@ -316,12 +341,17 @@ class TransportConfig:
             )
         kwargs = dict(record)
         kwargs["command"] = VelocityCommand.from_record(record["command"])
-        if kwargs["contact_directions"] is not None:
-            kwargs["contact_directions"] = tuple(tuple(r) for r in kwargs["contact_directions"])
         try:
-            return cls(**kwargs)
+            config = cls(**kwargs)
         except TypeError as exc:
             raise ValueError(f"bad value in config record: {exc}") from exc
+        if n_substeps is not None and n_substeps != config.n_substeps:
+            raise ValueError(
+                f"config record says n_substeps={n_substeps!r}, but this version derives "
+                f"{config.n_substeps} from it (the default physics_dt rule changed): the "
+                "recorded physics cannot be reproduced"
+            )
+        return config
 
     def to_kwargs(self) -> dict:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
@@ -334,7 +364,16 @@ class TransportConfig:
     def resolve(cls, config: TransportConfig | None, kwargs: dict) -> TransportConfig:
         """What every env constructor accepts: ``config=TransportConfig(...)`` or keywords."""
         if config is not None and kwargs:
-            raise TypeError("pass either config=TransportConfig(...) or keywords, not both")
+            hint = ""
+            if set(kwargs) == set(V0_OVERRIDES):
+                hint = (
+                    " (CoTransport-v0 sets tracking_tolerance=0.0 itself: for a config object "
+                    "use CoTransport-v1 with config=TransportConfig(..., tracking_tolerance=0.0))"
+                )
+            raise TypeError(
+                "pass either config=TransportConfig(...) or keywords, not both; got keywords "
+                f"{sorted(kwargs)}{hint}"
+            )
         if config is None:
             return cls.from_kwargs(**kwargs)
         if not isinstance(config, TransportConfig):

@@ -7,7 +7,6 @@ import warnings
 
 from cotransport_env.config import V0_OVERRIDES
 from cotransport_env.parallel_env import env as _env
-from cotransport_env.parallel_env import parallel_env as _parallel_env
 from cotransport_env.parallel_env import raw_env as _raw_env
 
 __all__ = ["env", "parallel_env", "raw_env"]
@@ -30,7 +29,7 @@ def _v0(kwargs: dict) -> dict:
 
 def parallel_env(**kwargs):
     """v0's parallel env (see the module docstring)."""
-    return _parallel_env(**_v0(kwargs))
+    return raw_env(**kwargs)
 
 
 def env(**kwargs):
@@ -38,6 +37,10 @@ def env(**kwargs):
     return _env(**_v0(kwargs))
 
 
-def raw_env(**kwargs):
-    """v0's parallel env class, instantiated (see the module docstring)."""
-    return _raw_env(**_v0(kwargs))
+class raw_env(_raw_env):
+    """v0's parallel env class (see the module docstring)."""
+
+    metadata = {**_raw_env.metadata, "name": "cotransport_v0"}
+
+    def __init__(self, **kwargs):
+        super().__init__(**_v0(kwargs))

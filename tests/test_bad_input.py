@@ -26,6 +26,15 @@ from cotransport_env.gym_env import CoTransportEnv
         (dict(episode_seconds=1e8, control_dt=0.01), "episode_seconds"),
         # far too coarse for the contact springs: energy x8.9 in one episode before
         (dict(physics_dt=0.05, contact_gain=3000.0), "physics_dt"),
+        # 31.6M substeps per step
+        (dict(control_dt=1e6, episode_seconds=1e6), "substeps"),
+        # a command faster than the robots can push
+        (
+            dict(command=ConstantCommand(speed=(20.0, 30.0)), max_object_speed=100.0),
+            "max_robot_speed",
+        ),
+        (dict(contact_directions=5), "contact_directions"),
+        (dict(contact_directions=[[1, 0], [0, 1], "ab"]), "contact_directions"),
     ],
 )
 def test_impossible_configs_are_refused_naming_the_field(kwargs, field):
@@ -71,6 +80,30 @@ def test_config_records_round_trip_through_json(name):
     assert again == cfg
     assert again.contact_directions == cfg.contact_directions
     assert again.command == cfg.command
+
+
+def test_records_check_the_derived_substep_and_commands_fill_defaults():
+    rec = TransportConfig().to_record()
+    assert rec["n_substeps"] == 2
+    with pytest.raises(ValueError, match="n_substeps=3"):
+        TransportConfig.from_record({**rec, "n_substeps": 3})
+    old = {k: v for k, v in rec.items() if k != "n_substeps"}  # older records lack it
+    assert TransportConfig.from_record(old) == TransportConfig()
+    assert TransportConfig(command={"name": "constant"}).command == ConstantCommand()
+    assert TransportConfig(command={"name": "circle", "radius": [2, 3]}).command == CircleCommand(
+        radius=(2.0, 3.0)
+    )
+    with pytest.raises(ValueError, match="speed must be a number"):
+        CircleCommand(speed="fast")
+
+
+def test_bounds_of_a_user_command_are_checked():
+    class BadBounds(Broken):
+        def bounds(self):
+            return CommandBounds(1.0, float("nan"), 0.0)
+
+    with pytest.raises(ValueError, match=r"BadBounds.bounds\(\).accel"):
+        TransportConfig(command=BadBounds("ok"))
 
 
 def test_config_records_refuse_unknown_missing_and_custom():

@@ -125,13 +125,10 @@ def test_lost_contact_fires_exactly_when_the_rule_says():
         t_ref = lost_step_reference(
             rec["err"][:, k], rec["pen"][:, k], config.tracking_tolerance, config.lost_contact_steps
         )
+        assert t_ref is not None  # the rule is exercised in every episode
         ended = np.flatnonzero(rec["term"][:, k])
-        if t_ref is None:
-            assert ended.size == 0 or rec["reason"][ended[0], k] != "lost_contact"
-        else:
-            assert ended.size and ended[0] == t_ref
-            assert rec["reason"][t_ref, k] == "lost_contact"
-    assert rec["term"].any(axis=0).all()  # the reference fired in every episode
+        assert ended.size and ended[0] == t_ref
+        assert rec["reason"][t_ref, k] == "lost_contact"
 
 
 def test_each_rule_is_named_and_the_reason_is_empty_otherwise():
@@ -241,3 +238,15 @@ def test_aec_dead_agent_with_an_action_is_a_value_error_and_the_env_survives():
     aec.step(None)  # the correct call still works afterwards
     aec.reset(seed=1)
     aec.step(np.zeros(aec.action_space(aec.agent_selection).shape, np.float32))
+
+
+def test_the_v0_pettingzoo_module_is_v1_with_v0s_rule():
+    from cotransport_env import cotransport_v0
+
+    assert isinstance(cotransport_v0.raw_env, type)
+    with pytest.warns(UserWarning, match="out of date"):
+        par = cotransport_v0.parallel_env()
+    assert isinstance(par, cotransport_v0.raw_env)
+    assert par.metadata["name"] == "cotransport_v0"
+    assert par.config == TransportConfig(tracking_tolerance=0.0)
+    assert cotransport_v1.parallel_env().config.tracking_tolerance == 0.1
