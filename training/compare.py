@@ -11,17 +11,30 @@ policy: mean return, mean / steady-state / 95th-percentile tracking error with 9
 episodes, episodes lost), ``tracking_error_paper.png`` (error over time per policy on the
 paper's scenario) and ``trajectories_paper.png`` (object paths side by side).
 
+Every policy is played on the suite's env config and scored with the suite's reward, whatever
+a run was trained with. A run's recorded config (``args.json``) is compared with the suite's
+field by field (:func:`config_differences`): a field that gives an action, an observation or
+the physics its meaning (:data:`MUST_MATCH`, and the physics substep) must be the same, or the
+run is refused naming the field and both values; a field of the training task that the suite
+sets for everyone (:data:`SUITE_SETS`: control period, command, start, noise, episode length,
+termination and penalty settings) may differ, and then the run's row label says so (``PPO
+single, trained at dt=0.05, trained with tracking_tolerance=0 (here 0.1)``). Two runs whose
+labels would be the same are told apart by the path given; one folder given twice is refused.
+
 Every argument is checked and every run loaded before anything is evaluated or written: a bad
 option, a run folder that cannot be loaded (missing, corrupted or old-format files) or missing
 tuned gains is an error naming it (exit status 2), never a silently smaller table. Without
-tuned gains for the control period, pass ``--gains FILE`` (e.g. from ``training.gain_search``)
-or ``--no-tuned``.
+``--runs`` the table has exactly the shipped runs (:data:`SHIPPED_RUNS` in
+``training/models/``); one that is missing or incomplete is an error naming the missing file.
+Without tuned gains for the control period, pass ``--gains FILE`` (e.g. from
+``training.gain_search``) or ``--no-tuned``.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import math
 from pathlib import Path
 
 import numpy as np
@@ -61,35 +74,167 @@ def tuned_gains(control_dt: float, path: Path | None = None) -> dict:
 
 _UNSET = object()
 
+#: ``TransportConfig.to_record()`` fields that give an action (``max_robot_speed`` scales it),
+#: an observation (its layout) or the physics (contact geometry and stiffness, the directions
+#: ``l_i`` that multi-agent observations and the residual's QP base use) their meaning: a run
+#: is evaluated only on a suite with the same values. Any field in neither tuple (a field a
+#: later version adds) must match too. ``physics_dt``/``n_substeps``: see
+#: :func:`config_differences`.
+MUST_MATCH = ("n_robots", "dim", "robot_radius", "object_radius", "contact_gain",
+              "contact_directions", "max_robot_speed")  # fmt: skip
+#: Fields of the training task that the suite sets for every policy: a run trained with other
+#: values is played with the suite's (e.g. the 0.01 s table plays the 0.05 s runs at 0.01 s)
+#: and its row label names each difference.
+SUITE_SETS = ("control_dt", "episode_seconds", "command", "start", "start_position_noise",
+              "start_velocity_noise", "max_separation", "max_object_speed",
+              "lost_contact_seconds", "tracking_tolerance", "action_penalty",
+              "penetration_penalty", "termination_penalty")  # fmt: skip
+_PHYSICS_STEP = ("physics_dt", "n_substeps")
+#: The runs of the default table, in this order, in ``training/models/`` (:func:`shipped_runs`).
+SHIPPED_RUNS = ("single", "multi", "residual")
+#: What a shipped run folder must hold (what ``load_run`` reads).
+SHIPPED_FILES = ("args.json", "policy_best.npz", "normalization_best.npz")
+MODELS_DIR = Path(__file__).resolve().parent / "models"
+
+
+def _same(a, b) -> bool:
+    """Record values equal (numbers to 1e-9 relative: a recomputed default may differ in the
+    last bit)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple) and isinstance(b, list | tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if _number(a) and _number(b):
+        return math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12)
+    return type(a) is type(b) and a == b
+
+
+def _number(x) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+def _fmt(value) -> str:
+    """A record value, short: ``0.05``, ``circle(speed=[0.5, 1], radius=[1.5, 5])``."""
+    if isinstance(value, dict):
+        args = ", ".join(f"{k}={_fmt(v)}" for k, v in value.items() if k != "name")
+        name = str(value.get("name", ""))
+        return f"{name}({args})" if args else name
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_fmt(v) for v in value) + "]"
+    if isinstance(value, float):
+        return f"{value:.10g}"
+    return str(value)
+
+
+def config_differences(trained, suite) -> dict[str, tuple]:
+    """How a run's recorded config ``trained`` differs from the suite's ``suite`` (both
+    ``TransportConfig``), compared field by field on their ``to_record()`` dicts:
+    ``{field: (trained value, suite value)}`` for the fields the suite sets for everyone
+    (:data:`SUITE_SETS`), in record order.
+
+    ``ValueError`` naming the field and both values for any other difference
+    (:data:`MUST_MATCH`, unknown fields, a key one record lacks) and for another physics
+    substep: at the same ``control_dt`` both must integrate with the same ``n_substeps``; at
+    another ``control_dt`` (whose default substep differs with it) ``physics_dt`` must be the
+    same (``None`` in both: each period's default substep, chosen by the same accuracy rule).
+    """
+    a, b = trained.to_record(), suite.to_record()
+    differences = {}
+    for name in dict.fromkeys([*a, *b]):
+        if name in _PHYSICS_STEP:
+            continue
+        if name not in a or name not in b:
+            raise ValueError(
+                f"the run's config record {'lacks' if name not in a else 'has'} the field "
+                f"{name!r} (the suite's {'has' if name in b else 'lacks'} it)"
+            )
+        if _same(a[name], b[name]):
+            continue
+        if name not in SUITE_SETS:
+            raise ValueError(
+                f"trained with {name}={_fmt(a[name])}, the suite has {name}={_fmt(b[name])}: "
+                f"{name} changes what the policy's actions, observations or physics mean, so "
+                "its numbers on this suite would be wrong (evaluate it on a suite with its "
+                f"{name})"
+            )
+        differences[name] = (a[name], b[name])
+    if "control_dt" not in differences:
+        if trained.n_substeps != suite.n_substeps:
+            raise ValueError(
+                f"trained with n_substeps={trained.n_substeps} (physics_dt="
+                f"{_fmt(trained.physics_dt)}), the suite has n_substeps={suite.n_substeps} "
+                f"(physics_dt={_fmt(suite.physics_dt)}) at control_dt={_fmt(suite.control_dt)}: "
+                "another physics substep is other physics"
+            )
+    elif not _same(a.get("physics_dt"), b.get("physics_dt")):
+        raise ValueError(
+            f"trained with physics_dt={_fmt(a.get('physics_dt'))}, the suite has physics_dt="
+            f"{_fmt(b.get('physics_dt'))}: another physics substep is other physics"
+        )
+    return differences
+
+
+def _run_label(run: Path, policy, differences: dict, by_path: bool) -> str:
+    name = Path(run).name
+    if by_path:
+        label = f"PPO {policy.mode} ({run})"
+    else:
+        label = f"PPO {policy.mode}" + ("" if name == policy.mode else f" ({name})")
+    if "control_dt" in differences:
+        label += f", trained at dt={_fmt(differences['control_dt'][0])}"
+    if policy.env_id != current_env_id():
+        label += f", trained on {policy.env_id}"
+    others = [f"{k}={_fmt(a)} (here {_fmt(b)})" for k, (a, b) in differences.items()
+              if k != "control_dt"]  # fmt: skip
+    if others:
+        label += ", trained with " + ", ".join(others)
+    return label
+
 
 def build_policies(config, runs, control_dt: float, include_random: bool, gains=_UNSET,
                    allow_env_id=()) -> dict:  # fmt: skip
-    """The policies of the table, in order. ``gains``: the tuned QP gains, ``None`` to leave
-    the tuned baseline out (default: :func:`tuned_gains`). A run that cannot be loaded raises
-    ``ValueError`` naming it; ``allow_env_id`` as in :func:`training.policies.load_run`."""
+    """The policies of the table, in order, all to be played on ``config`` (the suite's) and
+    scored with its reward. ``gains``: the tuned QP gains, ``None`` to leave the tuned
+    baseline out (default: :func:`tuned_gains`). ``allow_env_id`` as in
+    :func:`training.policies.load_run`.
+
+    A run is compared with ``config`` by :func:`config_differences`; its row label says how it
+    was trained where that differs (``, trained at dt=0.05``, ``, trained with
+    tracking_tolerance=0 (here 0.1)``, ``, trained on CoTransport-v0``). Runs whose labels
+    would be the same get the path given instead of the folder name (``PPO single (a/single)``,
+    ``PPO single (b/single)``). ``ValueError`` naming the run for a run that cannot be loaded,
+    one whose config must match and does not, and one folder given twice."""
     policies = {"QP, paper gains (set 1)": QPController(config, **PAPER_GAINS[1])}
     if gains is _UNSET:
         gains = tuned_gains(control_dt)
     if gains is not None:
         label = f"QP, tuned gains (k_v={gains['velocity_gain']:g}, k_p={gains['position_gain']:g})"
         policies[label] = QPController(config, **gains)
+    loaded, seen = [], {}
     for run in runs:
+        run = Path(run)
+        key = run.resolve()
+        if key in seen:
+            raise ValueError(f"run {run}: the same folder as run {seen[key]}, given twice")
+        seen[key] = run
         try:
             policy = load_run(run, allow_env_id=allow_env_id)
         except (OSError, KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"run {run}: {exc}") from None
-        shape = (policy.config.n_robots, policy.config.dim)
-        if shape != (config.n_robots, config.dim):
-            raise ValueError(
-                f"run {run}: trained with n_robots={shape[0]}, dim={shape[1]}; the suite has "
-                f"n_robots={config.n_robots}, dim={config.dim}"
-            )
-        name = Path(run).name
-        label = f"PPO {policy.mode}" + ("" if name == policy.mode else f" ({name})")
-        if abs(policy.config.control_dt - control_dt) > 1e-12:
-            label += f", trained at dt={policy.config.control_dt:g}"
-        if policy.env_id != current_env_id():
-            label += f", trained on {policy.env_id}"
+        try:
+            differences = config_differences(policy.config, config)
+        except ValueError as exc:
+            raise ValueError(f"run {run}: {exc}") from None
+        loaded.append((run, policy, differences))
+    labels = [_run_label(run, p, d, by_path=False) for run, p, d in loaded]
+    clash = {label for label in labels if labels.count(label) > 1}
+    labels = [
+        _run_label(run, p, d, by_path=True) if label in clash else label
+        for (run, p, d), label in zip(loaded, labels, strict=True)
+    ]
+    for (run, policy, _), label in zip(loaded, labels, strict=True):
+        if label in policies:  # not reached by paths that differ; never overwrite a row
+            raise ValueError(f"run {run}: two rows would be labelled {label!r}")
         policies[label] = policy
     policies["zero"] = ZeroPolicy(config)
     if include_random:
@@ -148,8 +293,9 @@ def write_tables(rows, out: Path, title: str) -> None:
         return f"{mean:{fmt}} ± {ci:{fmt}}" if np.isfinite(ci) else f"{mean:{fmt}}"
 
     for r in rows:
+        name = r["policy"].replace("|", "\\|")  # a path in a label must not split the row
         lines.append(
-            f"| {r['policy']} | {pm(r['mean_tracking_error'], r['mean_tracking_error_ci95'], '.4f')}"
+            f"| {name} | {pm(r['mean_tracking_error'], r['mean_tracking_error_ci95'], '.4f')}"
             f" | {pm(r['steady_tracking_error'], r['steady_tracking_error_ci95'], '.4f')}"
             f" | {r['p95_tracking_error']:.4f} | {pm(r['mean_return'], r['mean_return_ci95'], '.1f')}"
             f" | {r['episodes_lost']}/{r['episodes']} |"
@@ -210,21 +356,30 @@ def _positive_int(text: str) -> int:
 _positive_int.__name__ = "integer >= 1"
 
 
-def shipped_runs() -> list[Path]:
-    """The checked-in runs (``training/models/*``), single, multi, residual first."""
-    models = Path(__file__).resolve().parent / "models"
-    order = {"single": 0, "multi": 1, "residual": 2}
-    return sorted(
-        (p for p in models.glob("*") if (p / "args.json").exists()),
-        key=lambda p: (order.get(p.name, 3), p.name),
-    )
+def shipped_runs(models: Path | None = None) -> list[Path]:
+    """The runs of the default table: exactly :data:`SHIPPED_RUNS` in ``models`` (default
+    :data:`MODELS_DIR`, ``training/models/``), in that order. ``ValueError`` naming the first
+    missing file (:data:`SHIPPED_FILES`) of a missing or incomplete one: the table never
+    shrinks silently."""
+    models = MODELS_DIR if models is None else Path(models)
+    found = [models / name for name in SHIPPED_RUNS]
+    for run in found:
+        for name in SHIPPED_FILES:
+            if not (run / name).is_file():
+                raise ValueError(
+                    f"the shipped run {run} is incomplete: {run / name} is missing (the default "
+                    f"table has exactly the runs {list(SHIPPED_RUNS)} of {models}); reinstall "
+                    "the package or restore the file, or name runs with --runs (--runs alone "
+                    "for none)"
+                )
+    return found
 
 
 def main(argv=None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=Path, nargs="*", default=None,
-                        help="training run folders (default: the checked-in training/models/*; "
-                        "none after --runs: no trained policy)")  # fmt: skip
+                        help="training run folders (default: the shipped training/models/"
+                        "{single,multi,residual}; none after --runs: no trained policy)")  # fmt: skip
     parser.add_argument("--control-dt", type=float, default=0.05, help="control period (s)")
     parser.add_argument("--episodes", type=_positive_int, default=24,
                         help="random episodes in the suite")  # fmt: skip
@@ -251,12 +406,10 @@ def main(argv=None) -> list[dict]:
         parser.error(f"--out {args.out} exists and is not a folder")
     runs = args.runs
     if runs is None:
-        runs = shipped_runs()
-        if not runs:
-            parser.error(
-                f"no trained runs in {Path(__file__).resolve().parent / 'models'} (the shipped "
-                "models are missing); name runs with --runs, or pass --runs alone for none"
-            )
+        try:
+            runs = shipped_runs()
+        except ValueError as exc:
+            parser.error(str(exc))
     for run in runs:
         if not run.is_dir():
             parser.error(f"--runs {run}: no such folder")

@@ -5,7 +5,8 @@
 **Trusted input only**: this unpickles the run's ``best_model.zip``/``final_model.zip`` and
 ``vecnormalize*.pkl``, which can run any code. Convert only your own runs (or runs from someone
 you trust); the result is safe to share and load: ``policy_<tag>.npz``,
-``normalization_<tag>.npz`` and a format-1 ``args.json`` (see ``training.runs``).
+``normalization_<tag>.npz`` (both with the ``export_stamp`` that pairs them, from the zip's
+``num_timesteps``) and a format-1 ``args.json`` (see ``training.runs``).
 
 Without ``--out`` the safe files are written into RUN_DIR beside the old ones (the zips and
 pickles stay, for ``train_ppo --resume``); ``args.json`` is replaced by the new record, which
@@ -195,6 +196,7 @@ def convert_run(run_dir: str | Path, out: str | Path | None = None) -> Path:
             runs.export_policy(model, vecnormalize, stage, tag)
             actor = runs.read_policy(stage, tag)
             normalize = runs.read_normalization(stage, tag)
+            runs.check_same_export(stage, tag, actor, normalize)
             checks[tag] = err = _check_against_sb3(model, vecnormalize, actor, normalize)
             if not err <= TOLERANCE:
                 raise ValueError(f"{tag}: the numpy policy differs from SB3's by {err:.3g}")

@@ -133,8 +133,10 @@ def load_run(
     file (old runs: ``python -m training.convert_run``), and for a run the current package
     cannot reproduce: another env id (unless named in ``allow_env_id``, which then warns),
     an unknown or missing config field, or observation/action sizes of the record, the weights
-    or the statistics that differ from what today's env gives for the recorded config.
-    ``seed`` seeds the generator of stochastic actions.
+    or the statistics that differ from what today's env gives for the recorded config, and for
+    a policy and statistics file that are not from one export (their export stamps differ
+    or are missing: :func:`training.runs.check_same_export`; e.g. a run read while
+    training writes it). ``seed`` seeds the generator of stochastic actions.
     """
     run_dir = Path(run_dir)
     record = runs.read_record(run_dir)
@@ -154,6 +156,9 @@ def load_run(
             f"{runs.normalization_path(run_dir, tag)}: statistics for {normalize.size} "
             f"observation entries, the run's env and mode give {sizes[0]}"
         )
+    # Two files, each atomic: check they come from one export (not a new policy with the
+    # statistics of the previous best, as a read during training could see).
+    runs.check_same_export(run_dir, tag, actor, normalize)
     return RunPolicy(
         actor,
         normalize,

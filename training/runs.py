@@ -17,6 +17,12 @@ A run folder written by ``training.train_ppo`` holds two kinds of files.
 what ``load_run`` uses by default) or ``final`` (the end of training). Every ``.npz`` is read
 with ``np.load(..., allow_pickle=False)`` and every ``.json`` with ``json``.
 
+Each file is replaced atomically, but a policy and its statistics are two files: a reader
+running while training exports a new best could pair the new policy with the old statistics.
+So both files of one export carry the same ``export_stamp`` (JSON: SB3's ``num_timesteps``
+at the export and a random ``export_id``), and :func:`check_same_export` (which ``load_run``
+calls) refuses a pair whose stamps differ, or a file without one.
+
 **Code** (trusted input, written for ``--resume`` only): ``best_model.zip``,
 ``final_model.zip``, ``checkpoints/*.zip`` (stable-baselines3 zips, which hold cloudpickled
 objects) and ``vecnormalize*.pkl`` (pickles). Unpickling runs whatever the file says, so
@@ -33,8 +39,10 @@ The run record, ``args.json`` (format 1; the writer is ``training.train_ppo`` th
                      :data:`cotransport_env.ENV_ID` then)
 ``mode``             ``"single"``, ``"multi"`` or ``"residual"``
 ``env_config``       ``TransportConfig.to_record()`` of the training env: every field,
-                     the command as data; ``load_run`` rebuilds the config from it with
-                     ``TransportConfig.from_record``, never from today's defaults
+                     the command as data (and whatever derived keys ``to_record`` adds,
+                     e.g. ``n_substeps``, passed through as they are); ``load_run``
+                     rebuilds the config from it with ``TransportConfig.from_record``,
+                     never from today's defaults
 ``observe_others``   multi mode: whether agents see the other robots (else ``false``)
 ``gains``            residual mode: ``{"velocity_gain", "position_gain"}`` of the base QP
                      controller (else ``null``)
@@ -80,6 +88,7 @@ __all__ = [
     "atomic_write_npz",
     "atomic_write_text",
     "atomic_writer",
+    "check_same_export",
     "current_env_id",
     "expected_sizes",
     "export_policy",
@@ -96,6 +105,8 @@ __all__ = [
 FORMAT_VERSION = 1
 TAGS = ("best", "final")
 RECORD_NAME = "args.json"
+# The key of the stamp that ties policy_<tag>.npz to its normalization_<tag>.npz.
+STAMP_KEY = "export_stamp"
 # Runs written before format 1 (no "format_version") were all trained on this env.
 OLD_FORMAT_ENV_ID = "CoTransport-v0"
 MODES = ("single", "multi", "residual")
@@ -397,7 +408,8 @@ def export_policy(model, vecnormalize, out_dir: str | Path, tag: str) -> tuple[P
     """Write ``policy_<tag>.npz`` and ``normalization_<tag>.npz`` (atomically) for an SB3
     ``PPO`` ``model`` and its ``VecNormalize`` (or ``None``: no normalisation).
 
-    Only what this package trains is supported: ``MlpPolicy`` (``ActorCriticPolicy`` with the
+    Both files get the same ``export_stamp`` (``model.num_timesteps`` and a random
+    ``export_id``; see :func:`check_same_export`). Only what this package trains is supported: ``MlpPolicy`` (``ActorCriticPolicy`` with the
     flatten feature extractor) on a 1-D ``Box`` observation, ``Box`` actions with a diagonal
     Gaussian (no gSDE, no squashing), a policy network of ``Linear`` layers with ``Tanh``
     activations (shared or separate ``net_arch``); anything else is a ``ValueError`` naming
@@ -408,6 +420,14 @@ def export_policy(model, vecnormalize, out_dir: str | Path, tag: str) -> tuple[P
     arrays = _actor_arrays(model)
     norm = _normalization_arrays(vecnormalize, arrays["_obs_size"])
     del arrays["_obs_size"]
+    # One stamp in both files: a reader pairs them only if they come from this export.
+    steps = getattr(model, "num_timesteps", 0)
+    if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 0:
+        raise ValueError(f"model.num_timesteps must be an int >= 0, got {steps!r}")
+    stamp = np.array(json.dumps({"num_timesteps": int(steps), "export_id": secrets.token_hex(8)}))
+    arrays[STAMP_KEY] = norm[STAMP_KEY] = stamp
+    # The arrays must describe the architecture exactly: check by reading them back.
+    MlpActor.from_arrays({k: np.asarray(v) for k, v in arrays.items()}, "export")
     p, n = policy_path(out_dir, tag), normalization_path(out_dir, tag)
     atomic_write_npz(p, **arrays)
     atomic_write_npz(n, **norm)
@@ -493,10 +513,6 @@ def _actor_arrays(model) -> dict:
     }
     arrays["architecture"] = np.array(json.dumps(architecture))
     arrays["_obs_size"] = int(obs_space.shape[0])
-    # The arrays must describe the architecture exactly: check by reading them back.
-    MlpActor.from_arrays(
-        {k: np.asarray(v) for k, v in arrays.items() if k != "_obs_size"}, "export"
-    )
     return arrays
 
 
@@ -544,11 +560,39 @@ def _load_npz(path: Path, what: str) -> dict[str, np.ndarray]:
         raise ValueError(f"{path} cannot be read as plain .npz data ({what}): {exc}") from None
 
 
+def _read_stamp(data: dict[str, np.ndarray], source) -> dict:
+    """The ``export_stamp`` of one file's arrays; ``ValueError`` naming ``source``."""
+    a = data.get(STAMP_KEY)
+    if a is None:
+        raise ValueError(
+            f"{source}: no {STAMP_KEY} (written before a policy and its statistics were "
+            "stamped as one export): export the run again (training.runs.export_policy, from "
+            "its own SB3 zip and VecNormalize) or retrain it"
+        )
+    try:
+        if a.dtype.kind != "U" or a.shape != ():
+            raise ValueError("not a string")
+        stamp = json.loads(str(a))
+        steps, export_id = stamp["num_timesteps"], stamp["export_id"]
+    except (ValueError, TypeError, KeyError) as exc:
+        raise ValueError(
+            f"{source}: {STAMP_KEY} must be a JSON object with num_timesteps and export_id ({exc})"
+        ) from None
+    if set(stamp) != {"num_timesteps", "export_id"} or not (
+        isinstance(steps, int) and not isinstance(steps, bool) and steps >= 0
+        and isinstance(export_id, str) and export_id
+    ):  # fmt: skip
+        raise ValueError(f"{source}: bad {STAMP_KEY} {stamp!r}")
+    return stamp
+
+
 class MlpActor:
     """The actor of an SB3 ``MlpPolicy`` in numpy: ``tanh`` hidden layers, a linear mean,
     a state-independent ``log_std``; float32 like the torch original."""
 
-    def __init__(self, hidden, action, log_std, low, high, architecture: dict):
+    def __init__(self, hidden, action, log_std, low, high, architecture: dict,
+                 stamp: dict | None = None):  # fmt: skip
+        self.stamp = stamp  # the export_stamp of its file (check_same_export)
         self.hidden = hidden  # [(W, b)], W of shape (out, in) as in torch.nn.Linear
         self.action = action
         self.log_std = log_std
@@ -592,6 +636,8 @@ class MlpActor:
         expected = {f"hidden_{k}_{p}" for k in range(len(net)) for p in ("weight", "bias")}
         expected |= {"action_weight", "action_bias", "log_std", "action_low", "action_high"}
         expected.add("architecture")
+        stamp = _read_stamp(data, source)
+        expected.add(STAMP_KEY)
         if set(data) != expected:
             fail(
                 f"arrays {sorted(set(data) - expected)} unexpected, {sorted(expected - set(data))} "
@@ -619,7 +665,7 @@ class MlpActor:
         low, high = arr("action_low", (m,)), arr("action_high", (m,))
         if not np.all(low < high):
             fail("action_low must be below action_high")
-        return cls(layers, action, arr("log_std", (m,)), low, high, arch)
+        return cls(layers, action, arr("log_std", (m,)), low, high, arch, stamp)
 
     def mean(self, obs: np.ndarray) -> np.ndarray:
         """The Gaussian's mean for ``(B, obs_size)`` inputs (the network output, unclipped)."""
@@ -644,7 +690,9 @@ class ObsNormalization:
     """``VecNormalize``'s observation normalisation: ``clip((obs - mean) / sqrt(var + eps),
     -clip_obs, clip_obs)`` in float64, returned as float32 (as SB3 does)."""
 
-    def __init__(self, mean=None, var=None, clip_obs: float = 10.0, epsilon: float = 1e-8):
+    def __init__(self, mean=None, var=None, clip_obs: float = 10.0, epsilon: float = 1e-8,
+                 stamp: dict | None = None):  # fmt: skip
+        self.stamp = stamp  # the export_stamp of its file (check_same_export)
         self.mean, self.var = mean, var
         self.clip_obs, self.epsilon = clip_obs, epsilon
         self.scale = None if var is None else np.sqrt(var + epsilon)
@@ -666,11 +714,12 @@ class ObsNormalization:
         def fail(msg):
             raise ValueError(f"{source}: {msg}")
 
+        stamp = _read_stamp(data, source)
         norm = data.get("norm_obs")
         if norm is None or norm.shape != () or norm.dtype != bool:
             fail("norm_obs must be a boolean")
         if not bool(norm):
-            return cls()
+            return cls(stamp=stamp)
 
         def scalar(key):
             a = data.get(key)
@@ -688,7 +737,7 @@ class ObsNormalization:
         if mean.shape != var.shape or np.any(var < 0):
             fail("obs_mean and obs_var must have one shape, obs_var >= 0")
         return cls(mean.astype(np.float64), var.astype(np.float64), scalar("clip_obs"),
-                   scalar("epsilon"))  # fmt: skip
+                   scalar("epsilon"), stamp)  # fmt: skip
 
 
 def read_policy(run_dir: str | Path, tag: str = "best") -> MlpActor:
@@ -702,3 +751,22 @@ def read_normalization(run_dir: str | Path, tag: str = "best") -> ObsNormalizati
     """The observation normalisation of ``normalization_<tag>.npz``."""
     path = normalization_path(run_dir, tag)
     return ObsNormalization.from_arrays(_load_npz(path, f"the {tag} policy's statistics"), path)
+
+
+def check_same_export(
+    run_dir: str | Path, tag: str, actor: MlpActor, normalize: ObsNormalization
+) -> None:
+    """``ValueError`` naming both files unless ``actor`` (read from ``policy_<tag>.npz``) and
+    ``normalize`` (from ``normalization_<tag>.npz``) carry the same ``export_stamp``, i.e.
+    were written by one :func:`export_policy` call (not a new policy with the statistics of
+    an older export, as a read during training can see)."""
+    p, n = policy_path(run_dir, tag), normalization_path(run_dir, tag)
+    for path, stamp in ((p, actor.stamp), (n, normalize.stamp)):
+        if stamp is None:
+            raise ValueError(f"{path}: no {STAMP_KEY}, so it cannot be paired with {p} / {n}")
+    if actor.stamp != normalize.stamp:
+        raise ValueError(
+            f"{p} (export {actor.stamp}) and {n} (export {normalize.stamp}) are not from the same "
+            "export: the policy and its statistics do not belong together (was the run being "
+            "written, e.g. by a training still running? load it again once it is done)"
+        )
