@@ -453,4 +453,7 @@ def test_compare_names_a_run_of_another_env_id_and_accepts_it_when_told(base, tm
     _refused(capsys, argv, "CoTransport-v0", entry=compare.main)
     with pytest.warns(UserWarning, match="CoTransport-v0"):
         rows = compare.main([*argv, "--allow-env-id", "CoTransport-v0"])
-    assert "PPO single (old), trained on CoTransport-v0" in [r["policy"] for r in rows]
+    label = (
+        "PPO single (old), trained on CoTransport-v0, trained with episode_seconds=0.25 (here 20)"
+    )
+    assert label in [r["policy"] for r in rows]
