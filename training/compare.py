@@ -35,6 +35,8 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import shlex
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -433,9 +435,11 @@ def main(argv=None) -> list[dict]:
         parser.error(f"--out {args.out}: {exc}")
 
     rows, paper_runs = run_comparison(runs, args.control_dt, args.episodes, args.random, policies)
+    given = sys.argv[1:] if argv is None else list(argv)
     title = (
-        f"python -m training.compare --control-dt {args.control_dt} --episodes {args.episodes}: "
-        f"paper scenario + {args.episodes} seeded random episodes"
+        f"python -m training.compare {shlex.join(str(a) for a in given)}".rstrip()
+        + f" (control_dt {args.control_dt:g}): paper scenario + {args.episodes} seeded random "
+        "episodes"
     )
     write_tables(rows, args.out, title)
     if not args.no_plots:
