@@ -1,5 +1,6 @@
-"""The training command lines: run folders, argument checks, resume, Ctrl-C, gain search output,
-comparison errors. Every training run here is tiny (64 env-steps, 2 envs)."""
+"""The training command lines: run folders, argument checks, resume, Ctrl-C and SIGTERM, gain
+search output, comparison and rendering errors. Every training run here is tiny (64 env-steps,
+2 envs)."""
 
 import json
 import math
@@ -8,12 +9,16 @@ import signal
 import subprocess
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from training import compare, gain_search, train_ppo
+import cotransport_env
+from training import compare, gain_search, render, train_ppo
+
+README = Path(__file__).resolve().parents[1] / "README.md"
 
 TINY_HP = {
     "n_envs": 2, "n_steps": 16, "batch_size": 32, "n_epochs": 1, "learning_rate": 3e-4,
@@ -76,7 +81,8 @@ def _refused(capsys, argv, *fragments, entry=None):
 
 def test_non_empty_run_folder_is_refused_unless_overwrite_which_empties_it(run, tmp_path, capsys):
     folder, hp = run
-    (folder / "stale.txt").write_text("from an older run")
+    stale = folder / "checkpoints" / "rl_model_4096_steps.zip"  # from an older, longer run
+    shutil.copy(folder / "checkpoints" / "rl_model_32_steps.zip", stale)
     before = _snapshot(folder)
     gains = _write(tmp_path / "gains.json", {"velocity_gain": 4.0, "position_gain": 5.0})
     second = _argv(hp, folder, "--mode", "residual", "--control-dt", "0.1", "--gains", str(gains))
@@ -92,7 +98,7 @@ def test_non_empty_run_folder_is_refused_unless_overwrite_which_empties_it(run, 
     assert (other / "mine.txt").read_text() == "keep"
 
     train_ppo.cli([*second, "--overwrite"])
-    assert not (folder / "stale.txt").exists()
+    assert not stale.exists()
     assert not (folder / "evaluations.npz").exists()  # the old run's log went with it
     record = json.loads((folder / "args.json").read_text())
     assert record["mode"] == "residual" and record["env_config"]["control_dt"] == 0.1
@@ -164,6 +170,59 @@ def test_every_argument_is_checked_before_anything_is_written(
     into = [*extra] if "--resume" in extra else [*extra, "--overwrite"]
     _refused(capsys, [*_argv(hp, None if "--out" in extra else folder), *into], fragment)
     assert _snapshot(folder) == before
+
+
+def test_overwrite_empties_only_a_folder_that_train_ppo_wrote(run, tmp_path, capsys):
+    folder, hp = run
+    # Any file named args.json does not make a run folder.
+    proj = tmp_path / "proj"
+    proj.mkdir()
+    _write(proj / "args.json", {"lr": 0.1})
+    _write(proj / "thesis.tex", "x")
+    before = _snapshot(proj)
+    _refused(capsys, _argv(hp, proj, "--overwrite"), "not a training run folder", "args.json")
+    assert _snapshot(proj) == before
+
+    # A run folder holding files a run never writes: refused, naming them.
+    _write(folder / "notes.txt", "mine")
+    (folder / "plots").mkdir()
+    _write(folder / "checkpoints" / "keep.md", "mine too")
+    before = _snapshot(folder)
+    _refused(capsys, _argv(hp, folder, "--overwrite"), "does not write", "notes.txt", "plots/",
+             "checkpoints/keep.md")  # fmt: skip
+    assert _snapshot(folder) == before
+
+    # A record of the old format (before format_version), as train_ppo wrote it, is a run's.
+    old = tmp_path / "old"
+    old.mkdir()
+    _write(old / "args.json", {"args": {"mode": "single", "seed": 0}, "hyperparameters": TINY_HP,
+                               "env_config": {"n_robots": "3"}, "gains": None})  # fmt: skip
+    shutil.copy(folder / "final_model.zip", old)
+    plan = train_ppo.prepare(train_ppo.parse_args(_argv(hp, old, "--overwrite")))
+    assert plan.empty_out and plan.out == old and (old / "final_model.zip").is_file()
+
+
+@pytest.mark.parametrize("option", ["--config", "--gains"])
+def test_overwrite_never_deletes_the_runs_own_inputs(run, capsys, option):
+    folder, hp = run
+    if option == "--config":
+        inside = shutil.copy(hp, folder / "my_hp.json")
+        argv = _argv(inside, folder, "--overwrite")
+    else:
+        inside = _write(folder / "my_gains.json", {"velocity_gain": 4.0, "position_gain": 5.0})
+        argv = _argv(hp, folder, "--mode", "residual", "--gains", str(inside), "--overwrite")
+    before = _snapshot(folder)
+    _refused(capsys, argv, option, "inside --out")
+    assert _snapshot(folder) == before
+
+
+def test_an_out_folder_that_cannot_be_created_is_a_usage_error(tmp_path, capsys):
+    hp = _write(tmp_path / "hp.json", TINY_HP)
+    # /proc accepts no new entries, whatever the permissions say (and root passes os.access).
+    err = _refused(capsys, _argv(hp, Path("/proc/cotransport-run")), "--out", "/proc")
+    assert "Traceback" not in err
+    assert not Path("/proc/cotransport-run").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["hp.json"]  # no probe left behind
 
 
 def test_main_raises_value_error_for_a_bad_argument(tmp_path):
@@ -258,6 +317,76 @@ def test_resume_continues_in_its_run_folder_up_to_the_budget(run, tmp_path, caps
     assert load_run(folder).mode == load_run(folder, best=False).mode == "single"
 
 
+def _rewrite_zip_data(path: Path, change) -> None:
+    """Apply ``change`` to the JSON data member of an SB3 zip (the rest copied as it is)."""
+    with zipfile.ZipFile(path) as z:
+        members = {n: z.read(n) for n in z.namelist()}
+    data = json.loads(members["data"])
+    change(data)
+    members["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(path, "w") as z:
+        for name, content in members.items():
+            z.writestr(name, content)
+
+
+def test_resume_checks_the_checkpoint_itself_not_only_the_invocation(base, tmp_path, capsys):
+    src, hp = base  # run A: net [8], gamma 0.98, control_dt 0.05
+    tiny2 = _write(tmp_path / "tiny2.json", {**TINY_HP, "net_arch": [16], "gamma": 0.9})
+    run_b, run_c = tmp_path / "runB", tmp_path / "runC"
+    train_ppo.cli(_argv(tiny2, run_b, "--control-dt", "0.1"))
+    train_ppo.cli(_argv(hp, run_c, "--control-dt", "0.1"))  # A's hyperparameters, another dt
+    loose = tmp_path / "loose"
+    loose.mkdir()
+    for name in ("rl_model_32_steps.zip", "rl_model_vecnormalize_32_steps.pkl"):
+        shutil.copy(src / "checkpoints" / name, loose)
+    ckpt = str(loose / "rl_model_32_steps.zip")
+    for folder, config, fragments in (
+        (run_b, tiny2, ("gamma: checkpoint 0.98, run 0.9", "net_arch: checkpoint [8], run [16]")),
+        (run_c, hp, ("run_id",)),  # the data agree: the run id tells the runs apart
+    ):
+        before = _snapshot(folder)
+        argv = _argv(config, folder, "--control-dt", "0.1", "--resume", ckpt,
+                     "--total-timesteps", "128")  # fmt: skip
+        _refused(capsys, argv, "not a checkpoint of the run", *fragments)
+        assert _snapshot(folder) == before
+
+    # A run from before run ids: its own checkpoint (no id, the same data) still resumes, and a
+    # checkpoint carrying an id is not one of its own.
+    old = tmp_path / "old"
+    shutil.copytree(src, old)
+    record = json.loads((old / "args.json").read_text())
+    del record["run_id"]
+    _write(old / "args.json", record)
+    own = old / "checkpoints" / "rl_model_32_steps.zip"
+    argv = _argv(hp, None, "--resume", str(own), "--total-timesteps", "128")
+    _refused(capsys, argv, "run_id")
+    _rewrite_zip_data(own, lambda data: data.pop(train_ppo.RUN_ID_ATTRIBUTE))
+    assert train_ppo.prepare(train_ppo.parse_args(argv)).out == old.resolve()
+
+
+def test_the_docs_say_exactly_which_options_a_resume_may_change(run, monkeypatch):
+    folder, hp = run
+    monkeypatch.setattr(train_ppo, "_have_module", lambda name: True)  # --tensorboard's import
+    ckpt = folder / "checkpoints" / "rl_model_32_steps.zip"
+    argv = _argv(hp, None, "--resume", str(ckpt), "--total-timesteps", "128")
+    changes = {
+        "--total-timesteps": ["--total-timesteps", "256"], "--eval-freq": ["--eval-freq", "64"],
+        "--checkpoint-freq": ["--checkpoint-freq", "64"], "--progress-bar": ["--progress-bar"],
+        "--tensorboard": ["--tensorboard"], "--verbose": ["--verbose", "1"],
+    }  # fmt: skip
+    assert tuple(changes) == train_ppo.RESUME_MAY_CHANGE_OPTIONS
+    for extra in changes.values():  # accepted (the other options: RESUME_MISMATCHES)
+        train_ppo.prepare(train_ppo.parse_args([*argv, *extra]))
+    text = README.read_text()
+    section = text[text.index("## Training PPO") : text.index("### Files you can trust")]
+    (bullet,) = [b for b in section.split("\n- ") if b.startswith("`--resume")]
+    doc = train_ppo.__doc__
+    for option in changes:
+        assert f"`{option}`" in bullet and f"``{option}``" in doc, option
+    assert "Only the budget" not in bullet
+    assert cotransport_env.ENV_ID in doc and "CoTransport-v0" not in doc
+
+
 def test_resume_multi_mode_counts_env_steps(tmp_path):
     hp = _write(tmp_path / "hp.json", TINY_HP)
     out = tmp_path / "multi"
@@ -293,7 +422,7 @@ def test_ctrl_c_saves_the_run_marks_it_interrupted_and_exits_130(tmp_path):
     assert proc.returncode == 130, stderr
     assert "Traceback" not in stderr and "interrupted" in stderr
     summary = json.loads((out / "train_summary.json").read_text())
-    assert summary["interrupted"] is True
+    assert summary["interrupted"] is True and summary["signal"] == "SIGINT"
     assert 32 <= summary["env_steps"] < int(budget)
     for name in ("final_model.zip", "vecnormalize.pkl", "policy_final.npz",
                  "normalization_final.npz", "policy_best.npz", "best_model.zip"):  # fmt: skip
@@ -311,6 +440,38 @@ def test_ctrl_c_saves_the_run_marks_it_interrupted_and_exits_130(tmp_path):
                         "--total-timesteps", str(done + 32)))  # fmt: skip
     resumed = json.loads((out / "train_summary.json").read_text())
     assert resumed["interrupted"] is False and resumed["env_steps"] >= done + 32
+
+
+def test_sigterm_saves_the_run_marks_it_interrupted_and_exits_143(tmp_path):
+    hp = _write(tmp_path / "hp.json", TINY_HP)
+    out = tmp_path / "run"
+    # What `timeout` or a scheduler sends; the child starts with SIGTERM's default action.
+    code = (
+        "import signal, sys; signal.signal(signal.SIGTERM, signal.SIG_DFL); "
+        "from training.train_ppo import cli; cli(sys.argv[1:])"
+    )
+    budget = "20000"  # far more than the test lets it do
+    argv = _argv(hp, out, "--total-timesteps", budget, "--checkpoint-freq", budget)
+    proc = subprocess.Popen([sys.executable, "-c", code, *argv], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    while proc.poll() is None and not (out / "evaluations.npz").exists():
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate()
+    assert proc.returncode == 143, stderr
+    assert "Traceback" not in stderr and "SIGTERM" in stderr
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["interrupted"] is True and summary["signal"] == "SIGTERM"
+    assert 32 <= summary["env_steps"] < int(budget)
+    for name in ("final_model.zip", "vecnormalize.pkl", "policy_final.npz",
+                 "normalization_final.npz", "policy_best.npz", "best_model.zip"):  # fmt: skip
+        assert (out / name).is_file(), name
+    assert not list(out.glob(".*tmp"))
+    from training.policies import load_run
+
+    for best in (True, False):
+        action, _ = load_run(out, best=best).predict(np.zeros((1, 14)))
+        assert action.shape == (1, 6) and np.all(np.isfinite(action))
 
 
 def test_the_training_cli_reports_a_bad_argument_without_traceback(tmp_path):
@@ -457,3 +618,54 @@ def test_compare_names_a_run_of_another_env_id_and_accepts_it_when_told(base, tm
         "PPO single (old), trained on CoTransport-v0, trained with episode_seconds=0.25 (here 20)"
     )
     assert label in [r["policy"] for r in rows]
+
+
+# ------------------------------------------------------------------------------- render
+
+
+def _v0_copy(base, tmp_path) -> Path:
+    old = tmp_path / "old"
+    shutil.copytree(base[0], old)
+    record = json.loads((old / "args.json").read_text())
+    record["env_id"] = "CoTransport-v0"
+    _write(old / "args.json", record)
+    return old
+
+
+@pytest.mark.parametrize(
+    ("argv", "fragments"),
+    [
+        (["--policy", "{old}"], ("CoTransport-v0", "--allow-env-id")),
+        (["--policy", "{tmp}/missing"], ("--policy", "missing")),
+        (["--policy", "{run}", "--n-robots", "4"], ("--n-robots 4", "n_robots=3", "args.json")),
+        (["--policy", "{run}", "--control-dt", "0.1"], ("--control-dt", "control_dt=0.05")),
+        (["--policy", "{run}", "--max-separation", "9"], ("--max-separation", "max_separation")),
+        (["--n-robots", "1"], ("n_robots",)),
+        (["--out", "{tmp}/a.avi"], ("--out",)),
+        (["--out", "/proc/cotransport/a.gif"], ("--out", "/proc")),
+        (["--seed", "-1"], ("--seed",)),
+    ],
+)
+def test_render_reports_bad_arguments_as_usage_errors(base, tmp_path, capsys, argv, fragments):
+    names = {"{old}": str(_v0_copy(base, tmp_path)), "{run}": str(base[0]), "{tmp}": str(tmp_path)}
+    for key, value in names.items():
+        argv = [a.replace(key, value) for a in argv]
+    if "--out" not in argv:
+        argv += ["--out", str(tmp_path / "r.gif")]
+    err = _refused(capsys, [*argv, "--steps", "2"], *fragments, entry=render.cli)
+    assert "Traceback" not in err
+    assert not (tmp_path / "r.gif").exists()
+
+
+def test_render_plays_a_run_on_its_config_with_only_the_scenario_changed(base, tmp_path):
+    out = tmp_path / "r.gif"
+    # The scenario options pick the episode; a value equal to the recorded one is no conflict.
+    argv = ["--policy", str(base[0]), "--out", str(out), "--steps", "2", "--command", "paper",
+            "--start", "paper", "--episode-seconds", "1", "--n-robots", "3"]  # fmt: skip
+    assert render.cli(argv)["steps"] == 2 and out.is_file()
+    with pytest.warns(UserWarning, match="CoTransport-v0"):
+        render.cli(["--policy", str(_v0_copy(base, tmp_path)), "--allow-env-id", "CoTransport-v0",
+                    "--out", str(out), "--steps", "1"])  # fmt: skip
+    proc = subprocess.run([sys.executable, "-m", "training.render", "--policy", "missing"],
+                          cwd=tmp_path, capture_output=True, text=True)  # fmt: skip
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "--policy" in proc.stderr

@@ -7,12 +7,20 @@
 still), ``random`` (uniform actions) or a training run folder (``training.policies.load_run``:
 data files only, played on the run's recorded env config). A bare stable-baselines3 ``.zip``
 is not accepted: it is code (cloudpickle) and carries no normalisation statistics; convert
-its run folder with ``python -m training.convert_run`` (trusted input). Every field of
-``TransportConfig`` is an option (``--n-robots 4 --dim 3``; for a run, they change its
-recorded config). The rollout runs one
-episode (or ``--steps`` control steps, whichever ends first) and keeps every k-th frame so that
-the video plays in real time at about ``--fps``. GIFs are written with Pillow (no ffmpeg);
-``.mp4`` needs imageio with its ffmpeg plugin.
+its run folder with ``python -m training.convert_run`` (trusted input). Every scalar field of
+``TransportConfig`` is an option (``--n-robots 4 --dim 3``). A run is played on its recorded
+config: with a run folder only the scenario options (:data:`SCENARIO_FIELDS`: ``--command``,
+``--start``, ``--episode-seconds``, ``--start-position-noise``, ``--start-velocity-noise``)
+may change it, and any other config option that contradicts the record is refused naming
+the field (robots, physics, timing and episode-end rules are what the policy was trained
+on). The rollout runs one episode (or ``--steps`` control steps, whichever ends first) and
+keeps every k-th frame so that the video plays in real time at about ``--fps``. GIFs are
+written with Pillow (no ffmpeg); ``.mp4`` needs imageio with its ffmpeg plugin.
+
+On the command line (:func:`cli`, ``python -m training.render``) every bad argument is a
+usage error: exit status 2 and a message naming the option, never a traceback, and nothing
+is rolled out or written. :func:`main` raises ``ValueError`` (or gymnasium's
+``DependencyNotInstalled``) instead.
 """
 
 from __future__ import annotations
@@ -29,6 +37,11 @@ import numpy as np
 from cotransport_env.config import ENV_ID, TransportConfig
 
 POLICIES = ("qp", "zero", "random")
+# The config fields that pick the episodes shown, not the robots, physics, timing or rules: the
+# only ones that may differ from a run's recorded config.
+SCENARIO_FIELDS = (
+    "command", "start", "episode_seconds", "start_position_noise", "start_velocity_noise",
+)  # fmt: skip
 VIDEO_SUFFIXES = (".gif", ".mp4")
 DEFAULT_FPS = 25.0
 
@@ -202,8 +215,36 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> dict:
-    """Run the script; returns a summary (path, frames, fps, steps, mean tracking error)."""
+def _option(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _run_config(run, env_kwargs: dict, policy: str) -> TransportConfig:
+    """The run's recorded config with the scenario options applied; ``ValueError`` naming
+    the first other option that contradicts the record."""
+    path = Path(policy) / "args.json"
+    for name, value in env_kwargs.items():
+        recorded = getattr(run.config, name)
+        if name not in SCENARIO_FIELDS and value != recorded:
+            raise ValueError(
+                f"{_option(name)} {value}: the run {policy} was trained with {name}={recorded!r} "
+                f"({path}); a run is played on its recorded config, and only the scenario "
+                f"options {', '.join(map(_option, SCENARIO_FIELDS))} may differ from it"
+            )
+    scenario = {k: v for k, v in env_kwargs.items() if k in SCENARIO_FIELDS}
+    try:
+        return run.config.replace(**scenario)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"environment options on the run's config: {exc}") from None
+
+
+@dataclasses.dataclass
+class _Rollout:
+    env: gym.Env
+    policy: Callable[[np.ndarray], np.ndarray]
+
+
+def _parse(argv) -> tuple[argparse.ArgumentParser, argparse.Namespace, list[str]]:
     parser = build_parser()
     config_names = _config_options(parser)
     args = parser.parse_args(argv)
@@ -211,21 +252,45 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error(f"--steps must be >= 1, got {args.steps}")
     if not (math.isfinite(args.fps) and args.fps > 0):
         parser.error(f"--fps must be a finite number > 0, got {args.fps}")
-    _check_writer(args.out)
-    env_kwargs = {name: getattr(args, name) for name in config_names if hasattr(args, name)}
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    return parser, args, config_names
 
+
+def _prepare(args: argparse.Namespace, config_names: list[str]) -> _Rollout:
+    """Check every argument and build the env and the policy; ``ValueError`` (or
+    ``DependencyNotInstalled``) says what is wrong. Nothing is written."""
+    from training.train_ppo import check_output_folder
+
+    _check_writer(args.out)
+    if args.out.is_dir():
+        raise ValueError(f"--out {args.out} is a folder; name the video file")
+    check_output_folder(args.out.parent, "--out")
+    env_kwargs = {name: getattr(args, name) for name in config_names if hasattr(args, name)}
     run = None
     if args.policy in POLICIES:
-        env = gym.make(f"cotransport_env:{ENV_ID}", render_mode="rgb_array", **env_kwargs)
-    else:  # a run: its recorded config, with the options given on top
+        try:
+            config = TransportConfig.from_kwargs(**env_kwargs)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"environment options: {exc}") from None
+    else:  # a run: its recorded config, only the scenario changed
         run = _load_run_arg(args.policy, args.allow_env_id)
-        config = run.config.replace(**env_kwargs)
-        env = gym.make(f"cotransport_env:{ENV_ID}", render_mode="rgb_array", config=config)
+        config = _run_config(run, env_kwargs, args.policy)
+    env = gym.make(f"cotransport_env:{ENV_ID}", render_mode="rgb_array", config=config)
     try:
         if run is None:
             policy = make_policy(args.policy, env, seed=args.seed)
         else:
             policy = _run_action_fn(run, env, args.policy)
+    except BaseException:
+        env.close()
+        raise
+    return _Rollout(env, policy)
+
+
+def _roll_out(rollout: _Rollout, args: argparse.Namespace) -> dict:
+    env, policy = rollout.env, rollout.policy
+    try:
         env_fps = env.metadata["render_fps"]
         stride = max(1, round(env_fps / args.fps))
         fps = env_fps / stride
@@ -260,5 +325,24 @@ def main(argv: list[str] | None = None) -> dict:
     return summary
 
 
+def main(argv: list[str] | None = None) -> dict:
+    """Run the script; returns a summary (path, frames, fps, steps, mean tracking error).
+    A bad argument raises ``ValueError`` (``DependencyNotInstalled`` for a missing writer);
+    :func:`cli` turns them into usage errors."""
+    _, args, config_names = _parse(argv)
+    return _roll_out(_prepare(args, config_names), args)
+
+
+def cli(argv: list[str] | None = None) -> dict:
+    """Command-line entry point (``python -m training.render``): every bad argument exits with
+    status 2 and a message naming the option, before anything is rolled out or written."""
+    parser, args, config_names = _parse(argv)
+    try:
+        rollout = _prepare(args, config_names)
+    except (ValueError, TypeError, gym.error.DependencyNotInstalled) as exc:
+        parser.error(str(exc))
+    return _roll_out(rollout, args)
+
+
 if __name__ == "__main__":
-    main()
+    cli()

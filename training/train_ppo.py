@@ -4,34 +4,46 @@
     cotransport-train --mode residual --total-timesteps 200000
     cotransport-train --mode multi --resume runs/multi-0/checkpoints/rl_model_100000_steps.zip
 
-Modes: ``single`` (one policy moves all robots, CoTransport-v0), ``multi`` (parameter-sharing
-PPO: every robot of every copy is one row of the batch, through the agent-flattening adapter),
-``residual`` (the action is the tuned QP baseline's action plus a learned residual that starts
-at zero). Hyperparameters come from ``training/configs/<mode>.json``; command-line values
-override them.
+Modes: ``single`` (one policy moves all robots, the Gymnasium env ``cotransport_env.ENV_ID``,
+CoTransport-v1), ``multi`` (parameter-sharing PPO: every robot of every copy is one row of the
+batch, through the agent-flattening adapter), ``residual`` (the action is the tuned QP
+baseline's action plus a learned residual that starts at zero). Hyperparameters come from
+``training/configs/<mode>.json``; command-line values override them.
 
 Run folders. ``--out`` belongs to one run: a non-empty folder is refused unless
-``--overwrite``, which empties it (only a folder with an ``args.json``, i.e. a run folder) once
-every argument has been checked. Nothing is written before every argument, file and optional
-package has been checked. A run writes ``args.json`` (the run record: arguments,
-hyperparameters, the env config as data, gains), the policy as safe files for
-``training.policies.load_run`` (``best`` and ``final``), ``final_model.zip`` /
-``best_model.zip`` with ``vecnormalize.pkl`` / ``vecnormalize_best.pkl`` (stable-baselines3's
+``--overwrite``, which empties it once every argument has been checked, and only a folder
+``train_ppo`` wrote: its ``args.json`` is a run record (``training.runs.read_record``, or the
+old format) and it holds nothing a run does not write (anything else is listed in the error);
+nor is it emptied when ``--config`` or ``--gains`` lies inside it. Nothing is written before
+every argument, file and optional package has been checked, and ``--out`` has been tried
+(a folder that cannot be created is a usage error). A run writes ``args.json`` (the run
+record: arguments, hyperparameters, the env config as data, gains, a ``run_id``), the policy
+as safe files for ``training.policies.load_run`` (``best`` and ``final``), ``final_model.zip``
+/ ``best_model.zip`` with ``vecnormalize.pkl`` / ``vecnormalize_best.pkl`` (stable-baselines3's
 zips and pickles, kept only for ``--resume``: they execute code when loaded, so resume only your
-own runs), ``evaluations.npz`` and ``eval_log.csv`` (the seeded evaluations), ``checkpoints/``
-and ``train_summary.json``. Every file is written atomically (temporary file, then rename).
+own runs), ``evaluations.npz`` and ``eval_log.csv`` (the seeded evaluations), ``checkpoints/``,
+``tb/`` (``--tensorboard``) and ``train_summary.json``. Every file is written atomically
+(temporary file, then rename).
 
 Resume. ``--resume <run>/checkpoints/rl_model_<n>_steps.zip`` (or ``<run>/final_model.zip``,
 ``<run>/best_model.zip``) continues in that run's own folder (``--out`` omitted or the same
-folder). The new invocation must match the run record: mode, seed, observe_others, the env
-config, the gains and every hyperparameter except the budget ``total_timesteps`` (which must
-exceed the steps already done: it is the run's total, not an increment) and ``eval_freq``;
-a mismatch is refused naming the field. Evaluations and checkpoints recorded after the
+folder; ``--overwrite`` is refused). The new invocation must match the run record: mode, seed,
+observe_others, the env config, the gains and every hyperparameter; only
+``--total-timesteps`` (the run's total, not an increment: it must exceed the steps already
+done), ``--eval-freq``, ``--checkpoint-freq``, ``--progress-bar``, ``--tensorboard`` and
+``--verbose`` may differ (``--config`` and ``--gains`` may name other files holding the same
+values). The checkpoint itself must be one of that run's: its JSON ``data`` member (read
+without unpickling anything) must hold the run's hyperparameters, seed, network and
+observation/action sizes, and the run's ``run_id``, which every model zip of the run carries.
+A mismatch is refused naming the field. Evaluations and checkpoints recorded after the
 checkpoint's step belong to the abandoned continuation and are dropped (a best model found
 there is chosen again among the new evaluations). ``args.json`` gets a ``resumed_from`` entry.
 
-Ctrl-C (SIGINT) stops training cleanly: the final model and statistics are saved,
-``train_summary.json`` says ``"interrupted": true``, and the exit status is 130.
+Ctrl-C (SIGINT) and SIGTERM (``timeout``, a scheduler) stop training cleanly: the final model
+and statistics are saved (a second signal during the save is held), ``train_summary.json``
+says ``"interrupted": true`` and ``"signal": "SIGINT"`` or ``"SIGTERM"``, and the exit status
+is 128 + the signal number (130, 143). A signal before the run folder is written ends the
+command with that status and writes nothing.
 """
 
 from __future__ import annotations
@@ -47,9 +59,12 @@ import math
 import os
 import pickle
 import re
+import secrets
 import shutil
 import signal
 import sys
+import tempfile
+import threading
 import time
 import zipfile
 from dataclasses import dataclass, field
@@ -62,7 +77,11 @@ CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 EVAL_ENV_SEED = 10_000
 MODES = ("single", "multi", "residual")
 MAX_SEED = 2**31 - 1
-EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for a Ctrl-C
+# Signals that stop training cleanly (the run saved, marked interrupted); the exit status is
+# 128 + the signal number, what shells report: 130 for a Ctrl-C, 143 for SIGTERM.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+EXIT_INTERRUPTED = 128 + signal.SIGINT
+EXIT_TERMINATED = 128 + signal.SIGTERM
 
 # Hyperparameters a config file may set (keys starting with "_" are comments).
 REQUIRED_HP = (
@@ -73,7 +92,29 @@ REQUIRED_HP = (
 OPTIONAL_HP = ("residual_scale", "lr_schedule")
 # What may change when a run is resumed; every other hyperparameter must match the record.
 RESUME_MAY_CHANGE = ("total_timesteps", "eval_freq")
+# The options a resumed invocation may change (the rest is compared with the run record).
+RESUME_MAY_CHANGE_OPTIONS = (
+    "--total-timesteps", "--eval-freq", "--checkpoint-freq", "--progress-bar", "--tensorboard",
+    "--verbose",
+)  # fmt: skip
 CHECKPOINT_RE = re.compile(r"rl_model_(\d+)_steps\.zip")
+# Every model zip of a run carries the run's id (``args.json`` ``run_id``) in its JSON data, as
+# this attribute of the PPO model: ``--resume`` checks that a checkpoint is one of the run's.
+RUN_ID_ATTRIBUTE = "cotransport_run_id"
+# What a run writes into its folder: ``--overwrite`` empties a folder holding nothing else.
+RUN_FILES = frozenset({
+    "args.json", "train_summary.json", "evaluations.npz", "eval_log.csv", "final_model.zip",
+    "best_model.zip", "vecnormalize.pkl", "vecnormalize_best.pkl", "policy_best.npz",
+    "policy_final.npz", "normalization_best.npz", "normalization_final.npz",
+})  # fmt: skip
+CHECKPOINT_FILE_RE = re.compile(r"rl_model_(?:vecnormalize_)?(\d+)_steps\.(?:zip|pkl)")
+TENSORBOARD_DIR_RE = re.compile(r"PPO_\d+")
+TENSORBOARD_FILE_RE = re.compile(r"events\.out\.tfevents\..+")
+# training.runs.atomic_writer's temporary files (left behind only by a killed process).
+TEMP_FILE_RE = re.compile(r"\..+\.\d+\.[0-9a-f]{8}\.tmp")
+# Keys of an old-format run record (before format_version) that train_ppo wrote.
+OLD_RECORD_KEYS = frozenset({"args", "hyperparameters", "env_config"})
+OLD_RECORD_OPTIONAL_KEYS = frozenset({"gains", "resumed_from"})
 
 
 @dataclass
@@ -212,6 +253,7 @@ class Resume:
     run_dir: Path
     record: dict
     sb3_steps: int  # the checkpoint's num_timesteps (rows for multi)
+    data: dict  # the checkpoint's JSON data member (nothing unpickled)
 
 
 @dataclass
@@ -412,17 +454,113 @@ def _check_imports(args: Args) -> None:
         )
 
 
-def _check_writable_folder(out: Path, what: str) -> None:
-    """``out`` is a folder or can be created as one."""
+def check_output_folder(out: Path, what: str) -> None:
+    """``out`` is a folder files can be written into, or one that can be created: tried, not
+    guessed (permissions, read-only or virtual file systems such as ``/proc``), by creating
+    and removing a temporary file in ``out`` or a temporary folder in its nearest existing
+    parent. ``ValueError`` naming ``what`` otherwise; nothing is left behind."""
+    out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"{what} {out} exists and is not a folder")
     parent = out
-    while not parent.exists():
+    while not parent.exists() and parent != parent.parent:
         parent = parent.parent
     if not parent.is_dir():
         raise ValueError(f"{what} {out}: {parent} is not a folder")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise ValueError(f"{what} {out}: {parent} is not writable")
+    try:
+        if parent == out:
+            fd, probe = tempfile.mkstemp(prefix=".train_ppo-probe-", dir=out)
+            os.close(fd)
+            os.unlink(probe)
+        else:
+            os.rmdir(tempfile.mkdtemp(prefix=".train_ppo-probe-", dir=parent))
+    except OSError as exc:
+        doing = "write files in" if parent == out else f"create a folder in {parent} for"
+        raise ValueError(f"{what} {out}: cannot {doing} it ({exc.strerror or exc})") from None
+
+
+def _old_format_record(path: Path) -> bool:
+    """Whether ``path`` is an ``args.json`` of the old format (before ``format_version``) as
+    train_ppo wrote it: the keys args, hyperparameters, env_config (and gains)."""
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return (
+        isinstance(record, dict)
+        and OLD_RECORD_KEYS <= set(record) <= OLD_RECORD_KEYS | OLD_RECORD_OPTIONAL_KEYS
+        and all(isinstance(record[k], dict) for k in OLD_RECORD_KEYS)
+        and record["args"].get("mode") in MODES
+    )
+
+
+def _foreign_files(out: Path) -> list[str]:
+    """The entries of ``out`` that a training run does not write (relative paths)."""
+    foreign = []
+
+    def allowed(path: Path, parts: tuple[str, ...]) -> bool:
+        name = parts[-1]
+        if TEMP_FILE_RE.fullmatch(name) and not path.is_dir():
+            return True
+        if len(parts) == 1:
+            if path.is_dir() and not path.is_symlink():
+                return name in ("checkpoints", "tb")
+            return name in RUN_FILES
+        if parts[0] == "checkpoints":
+            return (
+                len(parts) == 2 and bool(CHECKPOINT_FILE_RE.fullmatch(name)) and not path.is_dir()
+            )
+        if parts[0] == "tb":
+            if len(parts) == 2:
+                return bool(TENSORBOARD_DIR_RE.fullmatch(name)) and path.is_dir()
+            return len(parts) == 3 and bool(TENSORBOARD_FILE_RE.fullmatch(name))
+        return False
+
+    def walk(folder: Path, prefix: tuple[str, ...]) -> None:
+        for path in sorted(folder.iterdir()):
+            parts = (*prefix, path.name)
+            if not allowed(path, parts):
+                foreign.append("/".join(parts) + ("/" if path.is_dir() else ""))
+            elif path.is_dir() and not path.is_symlink():
+                walk(path, parts)
+
+    walk(out, ())
+    return foreign
+
+
+def _check_overwritable(out: Path, inputs: list[tuple[str, Path]]) -> None:
+    """``--overwrite`` empties only a folder train_ppo wrote (a run record, nothing a run does
+    not write), and never one holding the run's own inputs."""
+    resolved = out.resolve()
+    for what, path in inputs:
+        if path is not None and Path(path).resolve().is_relative_to(resolved):
+            raise ValueError(
+                f"--overwrite would delete {what} {path}: it lies inside --out {out}, which "
+                "--overwrite empties; move it out of the run folder first"
+            )
+    path = out / "args.json"
+    try:
+        _runs().read_record(out)
+    except ValueError as exc:
+        if not _old_format_record(path):
+            reason = str(exc)
+            with contextlib.suppress(OSError, UnicodeDecodeError, json.JSONDecodeError):
+                record = json.loads(path.read_text(encoding="utf-8"))
+                if not (isinstance(record, dict) and "format_version" in record):
+                    reason = (
+                        f"{path} is neither a run record (format_version) nor one of the old "
+                        f"format (keys {sorted(OLD_RECORD_KEYS)})"
+                    )
+            raise ValueError(
+                f"--overwrite: {out} is not a training run folder ({reason}); refusing to empty it"
+            ) from None
+    foreign = _foreign_files(out)
+    if foreign:
+        shown = ", ".join(foreign[:10]) + (f" and {len(foreign) - 10} more" if len(foreign) > 10 else "")  # fmt: skip
+        raise ValueError(
+            f"--overwrite: {out} holds files a training run does not write: {shown}; refusing "
+            "to empty it (move them elsewhere, or delete them, first)"
+        )
 
 
 def _stats_beside(checkpoint: Path) -> Path:
@@ -447,18 +585,104 @@ def _stats_beside(checkpoint: Path) -> Path:
     return stats
 
 
-def _zip_num_timesteps(path: Path) -> int:
-    """The step count stored in an SB3 model zip (its JSON ``data`` member; nothing is
-    unpickled)."""
+def _zip_data(path: Path) -> dict:
+    """The JSON ``data`` member of an SB3 model zip, as JSON (cloudpickled values stay
+    base64 text: nothing is unpickled)."""
     try:
         with zipfile.ZipFile(path) as z:
             data = json.loads(z.read("data"))
-        steps = data["num_timesteps"]
     except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
         raise ValueError(f"--resume: {path} is not a stable-baselines3 model zip ({exc})") from None
-    if not isinstance(steps, int) or steps < 0:
+    if not isinstance(data, dict):
+        raise ValueError(f"--resume: {path} is not a stable-baselines3 model zip (bad data)")
+    return data
+
+
+def _zip_num_timesteps(path: Path, data: dict | None = None) -> int:
+    """The step count stored in an SB3 model zip (its JSON ``data`` member; nothing is
+    unpickled)."""
+    steps = (_zip_data(path) if data is None else data).get("num_timesteps")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
         raise ValueError(f"--resume: {path} records no step count")
     return steps
+
+
+_MISSING = object()
+
+
+def _serialized(value) -> bool:
+    """Whether a ``data`` value is one SB3 cloudpickled (a function, a space, ...)."""
+    return isinstance(value, dict) and ":serialized:" in value
+
+
+def _space_shape(value):
+    shape = value.get("_shape", _MISSING) if isinstance(value, dict) else _MISSING
+    return shape
+
+
+def _schedule_constant(value):
+    """The value of a ``ConstantSchedule(val=...)`` as SB3 writes it in ``data`` (readable
+    text beside the pickle), or ``_MISSING`` when the text says nothing readable."""
+    text = value.get("value_schedule") if isinstance(value, dict) else None
+    m = re.fullmatch(r"ConstantSchedule\(val=([^)]*)\)", text) if isinstance(text, str) else None
+    if m is None:
+        return _MISSING
+    try:
+        return float(m.group(1))
+    except ValueError:
+        return _MISSING
+
+
+def _compare_with_checkpoint(plan: Plan) -> None:
+    """Refuse a checkpoint that is not one of the resumed run's: its JSON data (what
+    ``PPO.load`` restores: hyperparameters, seed, network, spaces) must be the run's, and it
+    must carry the run's id. Nothing is unpickled."""
+    res, hp, record = plan.resume, plan.hp, plan.record
+    data = res.data
+    diffs = []
+
+    def check(name, in_zip, run):
+        if in_zip is _MISSING:
+            diffs.append(f"{name}: the checkpoint records none, the run has {run!r}")
+        elif _json_roundtrip(in_zip) != _json_roundtrip(run):
+            diffs.append(f"{name}: checkpoint {in_zip!r}, run {run!r}")
+
+    for name in ("n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "ent_coef",
+                 "max_grad_norm"):  # fmt: skip
+        check(name, data.get(name, _MISSING), hp[name])
+    # SB3 counts one env per batch row: copies x robots in multi mode.
+    check("n_envs (batch rows)", data.get("n_envs", _MISSING), hp["n_envs"] * plan.rows_per_step)
+    check("seed", data.get("seed", _MISSING), plan.args.seed)
+    kwargs = data.get("policy_kwargs", _MISSING)
+    if isinstance(kwargs, dict) and not _serialized(kwargs):
+        check("net_arch", kwargs.get("net_arch", _MISSING), hp["net_arch"])
+        check("log_std_init", kwargs.get("log_std_init", _MISSING), hp["log_std_init"])
+        extra = sorted(set(kwargs) - {"net_arch", "log_std_init"})
+        if extra:
+            diffs.append(f"policy_kwargs: the checkpoint has {extra}, this script sets none")
+    else:
+        check("policy_kwargs", _MISSING, {"net_arch": hp["net_arch"]})
+    lr = data.get("learning_rate", _MISSING)
+    if hp.get("lr_schedule", "constant") == "constant":
+        check("learning_rate", "a schedule" if _serialized(lr) else lr, hp["learning_rate"])
+    elif not _serialized(lr):
+        diffs.append(f"lr_schedule: checkpoint a constant learning_rate {lr!r}, run 'linear'")
+    clip = _schedule_constant(data.get("clip_range"))
+    if clip is not _MISSING:  # readable in the SB3 versions that write ConstantSchedule
+        check("clip_range", clip, hp["clip_range"])
+    check("observation size", _space_shape(data.get("observation_space")), [record["obs_size"]])
+    check("action size", _space_shape(data.get("action_space")), [record["action_size"]])
+    run_id, zip_id = record.get("run_id"), data.get(RUN_ID_ATTRIBUTE)
+    if run_id != zip_id:
+        diffs.append(
+            f"run_id: checkpoint {zip_id!r}, run {run_id!r} (every model zip of a run carries "
+            "its run_id: this one was saved by another run)"
+        )
+    if diffs:
+        raise ValueError(
+            f"--resume: {res.checkpoint} is not a checkpoint of the run being resumed "
+            f"({res.run_dir / 'args.json'}); its JSON data differs:\n  " + "\n  ".join(diffs)
+        )
 
 
 def _find_resume(args: Args) -> Resume:
@@ -488,7 +712,8 @@ def _find_resume(args: Args) -> Resume:
         record = _runs().read_record(run_dir)
     except ValueError as exc:
         raise ValueError(f"--resume: {exc}") from None
-    return Resume(ckpt, stats, run_dir, record, _zip_num_timesteps(ckpt))
+    data = _zip_data(ckpt)
+    return Resume(ckpt, stats, run_dir, record, _zip_num_timesteps(ckpt, data), data)
 
 
 def _compare_with_record(plan: Plan) -> None:
@@ -522,7 +747,7 @@ def _compare_with_record(plan: Plan) -> None:
     if diffs:
         raise ValueError(
             f"--resume: the invocation differs from the run being resumed ({where}); only "
-            f"{' and '.join(RESUME_MAY_CHANGE)} may change:\n  " + "\n  ".join(diffs)
+            f"{', '.join(RESUME_MAY_CHANGE_OPTIONS)} may change:\n  " + "\n  ".join(diffs)
         )
     done = res.sb3_steps // plan.rows_per_step
     if plan.hp["total_timesteps"] <= done:
@@ -592,7 +817,11 @@ def prepare(args: Args) -> Plan:
         out = resume.run_dir
     else:
         out = Path(args.out) if args.out is not None else Path(f"runs/{args.mode}-{args.seed}")
-    _check_writable_folder(out, "--out")
+    check_output_folder(out, "--out")
+    if resume is None:
+        record["run_id"] = secrets.token_hex(8)
+    elif "run_id" in resume.record:  # a run started before run ids has none
+        record["run_id"] = resume.record["run_id"]
     empty_out = False
     if resume is None and out.is_dir() and any(out.iterdir()):
         if not args.overwrite:
@@ -600,17 +829,22 @@ def prepare(args: Args) -> Plan:
                 f"--out {out} is not empty; a run folder holds one run: pick another folder, "
                 "pass --overwrite to replace the run in it, or --resume one of its checkpoints"
             )
-        if not (out / "args.json").is_file():
-            raise ValueError(
-                f"--overwrite: {out} is not a training run folder (no args.json); refusing to "
-                "empty it"
-            )
         if Path.cwd().resolve().is_relative_to(out.resolve()):
             raise ValueError(f"--overwrite: {out} contains the working directory")
+        inputs = [("--config" if args.config is not None else "the hyperparameter file",
+                   Path(args.config) if args.config is not None
+                   else CONFIG_DIR / f"{args.mode}.json")]  # fmt: skip
+        if args.mode == "residual":
+            from training.gain_search import tuned_gains_path
+
+            inputs.append(("--gains", Path(args.gains)) if args.gains is not None
+                          else ("the tuned gains", tuned_gains_path(config.control_dt)))  # fmt: skip
+        _check_overwritable(out, inputs)
         empty_out = True
     plan = Plan(args, hp, config, record, gains, out, rows, resume, empty_out)
     if resume is not None:
         _compare_with_record(plan)
+        _compare_with_checkpoint(plan)
     return plan
 
 
@@ -638,6 +872,67 @@ class Outcome:
     out: Path
     interrupted: bool
     summary: dict
+    signal: int | None = None  # the signal that stopped training (SIGINT, SIGTERM)
+
+
+class Stopped(KeyboardInterrupt):
+    """Training was stopped by ``signum`` (SIGINT or SIGTERM). A ``KeyboardInterrupt``, so
+    that what handles a Ctrl-C handles a SIGTERM the same way. Raised out of :func:`train`
+    only before the run folder is written."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = int(signum)
+
+
+class _StopSignals:
+    """SIGINT and SIGTERM during :func:`train`: while ``raising``, the first one raises
+    :class:`Stopped` (training ends, the run is saved); otherwise, or inside :meth:`held`,
+    it is recorded in ``caught`` and acted on afterwards. Only the default handlers are
+    replaced (Python's Ctrl-C handler, SIGTERM's default action); an ignored signal stays
+    ignored, and off the main thread nothing changes (signals go to the main thread)."""
+
+    def __init__(self):
+        self.raising = False
+        self.caught: list[int] = []
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopSignals:
+        if threading.current_thread() is not threading.main_thread():
+            return self
+        defaults = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL}
+        for signum in STOP_SIGNALS:
+            if signal.getsignal(signum) is defaults[signum]:
+                self._previous[signum] = signal.signal(signum, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous.clear()
+
+    def _handler(self, signum, _frame) -> None:
+        self.caught.append(int(signum))
+        if self.raising:
+            self.raising = False  # one raise: a second signal does not cut the handling short
+            raise Stopped(signum)
+
+    def first(self) -> int | None:
+        return self.caught[0] if self.caught else None
+
+    @contextlib.contextmanager
+    def held(self):
+        """Hold a signal until the files being written are complete, then raise it if it
+        would have been raised without the hold."""
+        was, self.raising = self.raising, False
+        n = len(self.caught)
+        try:
+            yield
+        finally:
+            self.raising = was
+        if was and len(self.caught) > n:
+            self.raising = False
+            raise Stopped(self.caught[n])
 
 
 def _model_bytes(model) -> bytes:
@@ -732,7 +1027,18 @@ def _empty_folder(out: Path) -> None:
 
 
 def train(plan: Plan) -> Outcome:
-    """Run a prepared plan: build everything, then write the run folder and train."""
+    """Run a prepared plan: build everything, then write the run folder and train. SIGINT
+    and SIGTERM end training cleanly (module docstring); before the run folder is written
+    they raise :class:`Stopped` and nothing is written."""
+    with _StopSignals() as stops:
+        return _train(plan, stops)
+
+
+def _train(plan: Plan, stops: _StopSignals) -> Outcome:
+    # Until the run folder is written a signal ends the command at once (nothing to save).
+    stops.raising = True
+    if stops.caught:
+        raise Stopped(stops.caught[0])
     import numpy as np
     import torch
 
@@ -787,9 +1093,12 @@ def train(plan: Plan) -> Outcome:
         )
         if args.mode == "residual":
             zero_init_policy(model)
+    if "run_id" in plan.record:  # saved in every model zip's JSON data (see --resume)
+        setattr(model, RUN_ID_ATTRIBUTE, plan.record["run_id"])
 
-    # The run folder (a Ctrl-C here is held until it is set up, then ends the run).
-    with _sigint_deferred(raise_after=False) as setup_interrupted:
+    # The run folder (a signal here is held until it is set up, then ends the run).
+    stops.raising = False
+    with stops.held():
         if plan.empty_out:
             _empty_folder(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -813,8 +1122,8 @@ def train(plan: Plan) -> Outcome:
         if resume is not None:
             history.write()
 
-    def save_best(model, raise_after=True):
-        with _sigint_deferred(raise_after):
+    def save_best(model):
+        with stops.held():
             _save_sb3(model, venv, out, "best_model.zip", "vecnormalize_best.pkl")
             runs.export_policy(model, venv, out, "best")
 
@@ -854,7 +1163,7 @@ def train(plan: Plan) -> Outcome:
                 else hp["n_eval_episodes"], deterministic=True, return_episode_rewards=True,
             )  # fmt: skip
             history.append(self.num_timesteps, returns, lengths)
-            with _sigint_deferred():
+            with stops.held():
                 history.write()
             mean = float(np.mean(returns))
             self.logger.record("eval/mean_reward", mean)
@@ -871,7 +1180,7 @@ def train(plan: Plan) -> Outcome:
             folder = out / "checkpoints"
             folder.mkdir(exist_ok=True)
             n = self.num_timesteps
-            with _sigint_deferred():
+            with stops.held():
                 _save_sb3(self.model, venv, folder, f"rl_model_{n}_steps.zip",
                           f"rl_model_vecnormalize_{n}_steps.pkl")  # fmt: skip
 
@@ -879,53 +1188,44 @@ def train(plan: Plan) -> Outcome:
     callbacks = [eval_cb, Checkpoint(args.checkpoint_freq * rows)]
     budget = hp["total_timesteps"] * rows
     t0 = time.perf_counter()
-    interrupted = bool(setup_interrupted)
+    interrupted = False
     try:
-        if not interrupted:
-            model.learn(
-                total_timesteps=budget - model.num_timesteps if resume is not None else budget,
-                callback=callbacks,
-                progress_bar=args.progress_bar,
-                reset_num_timesteps=resume is None,
-            )
-    except KeyboardInterrupt:
+        stops.raising = True
+        if stops.caught:  # held while the run folder was set up
+            raise Stopped(stops.caught[0])
+        model.learn(
+            total_timesteps=budget - model.num_timesteps if resume is not None else budget,
+            callback=callbacks,
+            progress_bar=args.progress_bar,
+            reset_num_timesteps=resume is None,
+        )
+        stops.raising = False
+    except KeyboardInterrupt as exc:  # Stopped, or a Ctrl-C through a handler left in place
         interrupted = True
+        if not isinstance(exc, Stopped) and not stops.caught:
+            stops.caught.append(int(signal.SIGINT))
+    finally:
+        stops.raising = False
     wall = time.perf_counter() - t0
 
-    # A second Ctrl-C must not cut the saving short: it is ignored (and counted).
-    with _sigint_deferred(raise_after=False) as caught:
+    # A second signal must not cut the saving short: it is held (and recorded).
+    with stops.held():
         _save_sb3(model, venv, out, "final_model.zip", "vecnormalize.pkl")
         runs.export_policy(model, venv, out, "final")
         if not eval_cb.valid:  # no evaluation ran (a very short or early-stopped run)
-            save_best(model, raise_after=False)
+            save_best(model)
+        interrupted = interrupted or bool(stops.caught)
+        signum = stops.first() if interrupted else None
         summary = {
             "env_steps": int(model.num_timesteps) // rows,
             "sb3_timesteps": int(model.num_timesteps),
             "total_timesteps": hp["total_timesteps"],
             "wall_seconds": wall,
-            "interrupted": interrupted or bool(caught),
+            "interrupted": interrupted,
+            "signal": None if signum is None else signal.Signals(signum).name,
         }
         runs.atomic_write_text(out / "train_summary.json", json.dumps(summary, indent=2) + "\n")
-    interrupted = summary["interrupted"]
-    return Outcome(out, interrupted, summary)
-
-
-@contextlib.contextmanager
-def _sigint_deferred(raise_after: bool = True):
-    """Hold a Ctrl-C until the files being written are complete, then raise it (or, with
-    ``raise_after=False``, only record it in the yielded list)."""
-    caught: list[bool] = []
-    try:
-        previous = signal.signal(signal.SIGINT, lambda *_: caught.append(True))
-    except ValueError:  # not the main thread: signals go elsewhere
-        yield caught
-        return
-    try:
-        yield caught
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    if caught and raise_after:
-        raise KeyboardInterrupt
+    return Outcome(out, interrupted, summary, signum)
 
 
 def main(args: Args) -> Path:
@@ -947,22 +1247,28 @@ def _learning_rate(hp: dict):
 
 def cli(argv=None) -> None:
     """Console-script entry point (``cotransport-train``): exit status 2 on a bad argument
-    (nothing written), 130 after Ctrl-C (the run saved and marked interrupted)."""
+    (nothing written), 128 + the signal number after SIGINT (130) or SIGTERM (143), the run
+    saved and marked interrupted."""
     parser = build_parser()
     args = Args(**vars(parser.parse_args(argv)))
     try:
         plan = prepare(args)
     except (ValueError, TypeError) as exc:
         parser.error(str(exc))
-    outcome = train(plan)
+    try:
+        outcome = train(plan)
+    except Stopped as exc:  # before the run folder was written
+        print(f"{exc} before training started; nothing was written", file=sys.stderr)
+        sys.exit(128 + exc.signum)
     print(outcome.out)
     if outcome.interrupted:
+        name = outcome.summary.get("signal") or "a signal"
         print(
-            f"interrupted after {outcome.summary['env_steps']} env-steps; the final model is "
-            f"saved in {outcome.out} (train_summary.json: interrupted)",
+            f"interrupted ({name}) after {outcome.summary['env_steps']} env-steps; the final "
+            f"model is saved in {outcome.out} (train_summary.json: interrupted)",
             file=sys.stderr,
         )
-        sys.exit(EXIT_INTERRUPTED)
+        sys.exit(128 + (outcome.signal or signal.SIGINT))
 
 
 if __name__ == "__main__":
