@@ -339,6 +339,11 @@ class TransportConfig:
                 f"config record does not match this version's TransportConfig: unknown fields "
                 f"{unknown}, missing fields {missing}"
             )
+        if record["contact_directions"] is None:  # to_record always writes them out
+            raise ValueError(
+                "config record has contact_directions=None: a record names its directions, "
+                "or today's defaults would silently stand in for them"
+            )
         kwargs = dict(record)
         kwargs["command"] = VelocityCommand.from_record(record["command"])
         try:

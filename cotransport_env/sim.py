@@ -149,6 +149,10 @@ class TransportSim:
         self.time = np.zeros(b)
         self.steps = np.zeros(b, dtype=np.int64)
         self.lost_steps = np.zeros(b, dtype=np.int64)
+        # A subclass of a built-in family is user code too.
+        self._check_command = type(self.command) not in _BUILTIN_COMMANDS
+        if self._check_command:
+            self._check_sizes(d)
         self.command_params = np.zeros((b, self.command.param_size(d)))
         self.command_vel = np.zeros((b, d))
         self.command_acc = np.zeros((b, d))
@@ -159,8 +163,6 @@ class TransportSim:
             )
         self._lost_steps = cfg.lost_contact_steps
         self._tolerance = cfg.tracking_tolerance
-        # A subclass of a built-in family is user code too.
-        self._check_command = type(self.command) not in _BUILTIN_COMMANDS
         self._no_codes = np.zeros(b, dtype=np.int8)
         self._no_codes.flags.writeable = False
         self._term_scale = -cfg.termination_penalty * cfg.command_bounds.speed
@@ -228,10 +230,8 @@ class TransportSim:
             params = command.from_uniforms(u[:, k_start:], d)
             if self._check_command:
                 params = self._checked_params(params, m, p_size)
-        t0 = np.zeros(m)
-        v, dv, ddv = self.command.evaluate(t0, params, d)
-        if self._check_command:  # before anything is written: a bad command changes nothing
-            v, dv = self._checked_output(v, dv, ddv, t0)
+        # Before anything is written: a bad user command changes nothing.
+        v, dv = self._evaluate(np.zeros(m), params)
         if cfg.start == "paper":
             self.robot_pos[idx] = PAPER_ROBOT_START
             self.object_pos[idx] = PAPER_OBJECT_START
@@ -259,6 +259,25 @@ class TransportSim:
     # ------------------------------------------------------------------ user commands
     def _fail(self, what: str) -> None:
         raise ValueError(f"{type(self.command).__name__} (the env's VelocityCommand) {what}")
+
+    def _evaluate(self, t: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``v_c, dv_c`` at ``t``; for a user command checked (see :meth:`_checked_output`)."""
+        out = self.command.evaluate(t, params, self.config.dim)
+        if not self._check_command:
+            return out[0], out[1]
+        if not isinstance(out, tuple | list) or len(out) != 3:
+            self._fail(f"evaluate() must return (v_c, dv_c, ddv_c), got {type(out).__name__}")
+        return self._checked_output(*out, t)
+
+    def _check_sizes(self, dim: int) -> None:
+        for name, value, optional in (
+            ("param_size", self.command.param_size(dim), False),
+            ("n_uniforms", self.command.n_uniforms(dim), True),
+        ):
+            if optional and value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
+                self._fail(f"{name}({dim}) must be an int >= 0, got {value!r}")
 
     def _checked_sample(self, p, size: int) -> np.ndarray:
         try:
@@ -321,9 +340,7 @@ class TransportSim:
         cfg = self.config
         steps = self.steps + 1
         time = steps * cfg.control_dt
-        v, dv, ddv = self.command.evaluate(time, self.command_params, cfg.dim)
-        if self._check_command:  # before the state moves: a bad command changes nothing
-            v, dv = self._checked_output(v, dv, ddv, time)
+        v, dv = self._evaluate(time, self.command_params)  # before the state moves
         self.robot_pos, self.object_pos, self.object_vel = step_zoh(
             self.robot_pos,
             self.object_pos,

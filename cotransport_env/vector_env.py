@@ -304,20 +304,20 @@ class CoTransportVectorEnv(VectorEnv):
         info["reward_action"] = res.reward_action
         info["reward_penetration"] = res.reward_penetration
         info["reward_termination"] = res.reward_termination
-        info["termination_reason"] = res.termination_reason
+        # Reset rows describe their new episode's start, as reset() does: reason "", present.
+        info["termination_reason"] = np.where(reset_rows, "", res.termination_reason)
         return self._masked(info, rows=~reset_rows, only_rewards=True)
 
     def _masked(self, info: dict, rows: np.ndarray | None = None, only_rewards=False) -> dict:
         """Add Gymnasium's ``"_key"`` masks (which sub-envs carry ``key``): ``rows`` for every
-        key (or, with ``only_rewards``, for the keys only a step produces: the reward terms and
-        ``termination_reason``), all sub-envs otherwise. Values outside the mask are zeroed
-        (``""`` for the reason) so that nothing stale is reported."""
+        key (or, with ``only_rewards``, for the reward terms only), all sub-envs otherwise.
+        Values outside the mask are zeroed (``""`` for the reason) so that nothing stale is
+        reported."""
         everyone = np.ones(self.num_envs, dtype=bool)
         out = {}
         for key, value in info.items():
             mask = everyone
-            step_only = key.startswith("reward_") or key == "termination_reason"
-            if rows is not None and (not only_rewards or step_only):
+            if rows is not None and (not only_rewards or key.startswith("reward_")):
                 mask = rows
                 fill = "" if value.dtype == object else 0.0
                 value = np.where(mask.reshape((-1,) + (1,) * (value.ndim - 1)), value, fill)

@@ -191,3 +191,39 @@ def test_built_in_commands_skip_the_checks_and_a_subclass_does_not():
         pass
 
     assert TransportSim(TransportConfig(command=MyCircle()))._check_command
+
+
+class BadSizes(Broken):
+    def __init__(self, which: str):
+        super().__init__("ok")
+        self.which = which
+
+    def param_size(self, dim):
+        return -1 if self.which == "param_size" else 1
+
+    def n_uniforms(self, dim):
+        return 2.5 if self.which == "n_uniforms" else None
+
+    def evaluate(self, t, params, dim):
+        if self.which == "evaluate":
+            return None
+        return super().evaluate(t, params, dim)
+
+
+@pytest.mark.parametrize(
+    ("which", "message"),
+    [
+        ("param_size", "param_size\\(2\\) must be an int >= 0, got -1"),
+        ("n_uniforms", "n_uniforms\\(2\\) must be an int >= 0, got 2.5"),
+        ("evaluate", "must return \\(v_c, dv_c, ddv_c\\), got NoneType"),
+    ],
+)
+def test_bad_sizes_or_outputs_of_a_user_command_are_named(which, message):
+    with pytest.raises(ValueError, match=f"BadSizes .*{message}"):
+        CoTransportEnv(command=BadSizes(which)).reset(seed=0)
+
+
+def test_a_record_without_contact_directions_is_refused():
+    rec = TransportConfig().to_record()
+    with pytest.raises(ValueError, match="contact_directions=None"):
+        TransportConfig.from_record({**rec, "contact_directions": None})

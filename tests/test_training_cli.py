@@ -669,3 +669,11 @@ def test_render_plays_a_run_on_its_config_with_only_the_scenario_changed(base, t
     proc = subprocess.run([sys.executable, "-m", "training.render", "--policy", "missing"],
                           cwd=tmp_path, capture_output=True, text=True)  # fmt: skip
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and "--policy" in proc.stderr
+
+
+def test_a_rollout_buffer_too_large_for_memory_is_refused_before_anything(tmp_path):
+    out = tmp_path / "run"
+    args = train_ppo.Args(out=out, n_envs=99_999_999_999, progress_bar=False)
+    with pytest.raises(ValueError, match="rollout rows"):
+        train_ppo.main(args)
+    assert not out.exists()

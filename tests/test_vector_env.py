@@ -49,6 +49,7 @@ def test_sub_env_equals_single_env_across_episode_boundaries(kwargs):
     size = vec.single_action_space.shape[0]
     done = [False] * k
     boundaries = 0
+    reasons = set()
     for _ in range(steps):
         acts = _actions(rng, k, size)
         obs, rew, term, trunc, info = vec.step(acts)
@@ -65,8 +66,13 @@ def test_sub_env_equals_single_env_across_episode_boundaries(kwargs):
             assert info["tracking_error"][i] == pytest.approx(inf["tracking_error"], abs=1e-12)
             for key in ("reward_tracking", "reward_termination"):
                 assert info["_" + key][i] == (key in inf)
+            # the reason: the same str, present in every row (as SyncVectorEnv gives it)
+            assert info["termination_reason"][i] == inf["termination_reason"]
+            assert info["_termination_reason"][i]
+            reasons.add(inf["termination_reason"])
             done[i] = te or tr
     assert boundaries >= 2 * k  # the comparison really crossed episode ends
+    assert len(reasons) >= 2  # "" and at least one rule
 
 
 def test_seeding_rules():

@@ -44,7 +44,7 @@ import numpy as np
 from baselines.qp_controller import PAPER_GAINS, QPController
 from training.evaluation import evaluate_policy_on, evaluation_suite, summarize
 from training.policies import RandomPolicy, ZeroPolicy, load_run
-from training.runs import current_env_id
+from training.runs import check_output_folder, current_env_id
 
 COLUMNS = [
     "policy",
@@ -429,10 +429,11 @@ def main(argv=None) -> list[dict]:
                                   allow_env_id=args.allow_env_id)  # fmt: skip
     except ValueError as exc:
         parser.error(str(exc))
-    try:
+    try:  # tried, not guessed: a folder that cannot be written fails now, not after the suite
+        check_output_folder(args.out, "--out")
         args.out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        parser.error(f"--out {args.out}: {exc}")
+    except (OSError, ValueError) as exc:
+        parser.error(str(exc) if isinstance(exc, ValueError) else f"--out {args.out}: {exc}")
 
     rows, paper_runs = run_comparison(runs, args.control_dt, args.episodes, args.random, policies)
     given = sys.argv[1:] if argv is None else list(argv)

@@ -260,7 +260,7 @@ def _parse(argv) -> tuple[argparse.ArgumentParser, argparse.Namespace, list[str]
 def _prepare(args: argparse.Namespace, config_names: list[str]) -> _Rollout:
     """Check every argument and build the env and the policy; ``ValueError`` (or
     ``DependencyNotInstalled``) says what is wrong. Nothing is written."""
-    from training.train_ppo import check_output_folder
+    from training.runs import check_output_folder
 
     _check_writer(args.out)
     if args.out.is_dir():

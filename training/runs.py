@@ -9,7 +9,9 @@ A run folder written by ``training.train_ppo`` holds two kinds of files.
 ``args.json``               the run record (below)
 ``policy_<tag>.npz``        the actor's weights as plain float arrays, and its architecture
 ``normalization_<tag>.npz`` ``VecNormalize``'s statistics saved with that policy
-``evaluations.npz``         ``EvalCallback``'s log (plain arrays); ``eval_log.csv`` the same
+``evaluations.npz``         ``EvalCallback``'s log (plain arrays); ``eval_log.csv`` the same;
+                            their ``timesteps`` count SB3 steps (agent-steps in multi mode,
+                            ``N`` per env-step), the options count env-steps
 ``train_summary.json``      env-steps and wall time
 ==========================  ===========================================================
 
@@ -70,6 +72,7 @@ import json
 import math
 import os
 import secrets
+import tempfile
 import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -88,6 +91,7 @@ __all__ = [
     "atomic_write_npz",
     "atomic_write_text",
     "atomic_writer",
+    "check_output_folder",
     "check_same_export",
     "current_env_id",
     "expected_sizes",
@@ -770,3 +774,28 @@ def check_same_export(
             "export: the policy and its statistics do not belong together (was the run being "
             "written, e.g. by a training still running? load it again once it is done)"
         )
+
+
+def check_output_folder(out: Path, what: str) -> None:
+    """``out`` is a folder files can be written into, or one that can be created: tried, not
+    guessed (permissions, read-only or virtual file systems such as ``/proc``), by creating
+    and removing a temporary file in ``out`` or a temporary folder in its nearest existing
+    parent. ``ValueError`` naming ``what`` otherwise; nothing is left behind."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{what} {out} exists and is not a folder")
+    parent = out
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"{what} {out}: {parent} is not a folder")
+    try:
+        if parent == out:
+            fd, probe = tempfile.mkstemp(prefix=".cotransport-probe-", dir=out)
+            os.close(fd)
+            os.unlink(probe)
+        else:
+            os.rmdir(tempfile.mkdtemp(prefix=".cotransport-probe-", dir=parent))
+    except OSError as exc:
+        doing = "write files in" if parent == out else f"create a folder in {parent} for"
+        raise ValueError(f"{what} {out}: cannot {doing} it ({exc.strerror or exc})") from None

@@ -56,14 +56,12 @@ import importlib.util
 import io
 import json
 import math
-import os
 import pickle
 import re
 import secrets
 import shutil
 import signal
 import sys
-import tempfile
 import threading
 import time
 import zipfile
@@ -71,12 +69,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from training.runs import check_output_folder
+
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 # The training-time evaluation env's seeds (EVAL_ENV_SEED + seed + k): disjoint from the
 # training envs' (seed + k) and from the comparison suite's (training.evaluation).
 EVAL_ENV_SEED = 10_000
 MODES = ("single", "multi", "residual")
 MAX_SEED = 2**31 - 1
+MAX_ROLLOUT_ROWS = 2**22
 # Signals that stop training cleanly (the run saved, marked interrupted); the exit status is
 # 128 + the signal number, what shells report: 130 for a Ctrl-C, 143 for SIGTERM.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -341,6 +342,14 @@ def _check_hyperparameters(hp: dict, path: Path) -> None:
         _int_at_least(where(name), hp[name], 1)
     _int_at_least(where("n_eval_episodes"), hp["n_eval_episodes"], 1)
     _int_at_least(where("batch_size"), hp["batch_size"], 2)  # SB3 needs > 1
+    # The rollout buffer holds n_envs * n_steps rows (times N robots in multi mode) of
+    # observations, actions and values: past this it no longer fits a workstation's memory
+    # (and numpy fails mid-setup with a MemoryError traceback).
+    if hp["n_envs"] * hp["n_steps"] > MAX_ROLLOUT_ROWS:
+        raise ValueError(
+            f"{where('n_envs')} x {where('n_steps')} = {hp['n_envs'] * hp['n_steps']} rollout "
+            f"rows; at most {MAX_ROLLOUT_ROWS} are supported"
+        )
     _finite(where("learning_rate"), hp["learning_rate"], 0, low_open=True)
     _finite(where("gamma"), hp["gamma"], 0, 1, low_open=True)
     _finite(where("gae_lambda"), hp["gae_lambda"], 0, 1)
@@ -452,31 +461,6 @@ def _check_imports(args: Args) -> None:
             f"missing package(s): {', '.join(missing)}; install the train extra: "
             f"pip install 'cotransport-env[train]'{hint}"
         )
-
-
-def check_output_folder(out: Path, what: str) -> None:
-    """``out`` is a folder files can be written into, or one that can be created: tried, not
-    guessed (permissions, read-only or virtual file systems such as ``/proc``), by creating
-    and removing a temporary file in ``out`` or a temporary folder in its nearest existing
-    parent. ``ValueError`` naming ``what`` otherwise; nothing is left behind."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"{what} {out} exists and is not a folder")
-    parent = out
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir():
-        raise ValueError(f"{what} {out}: {parent} is not a folder")
-    try:
-        if parent == out:
-            fd, probe = tempfile.mkstemp(prefix=".train_ppo-probe-", dir=out)
-            os.close(fd)
-            os.unlink(probe)
-        else:
-            os.rmdir(tempfile.mkdtemp(prefix=".train_ppo-probe-", dir=parent))
-    except OSError as exc:
-        doing = "write files in" if parent == out else f"create a folder in {parent} for"
-        raise ValueError(f"{what} {out}: cannot {doing} it ({exc.strerror or exc})") from None
 
 
 def _old_format_record(path: Path) -> bool:
@@ -1172,8 +1156,11 @@ def _train(plan: Plan, stops: _StopSignals) -> Outcome:
             if args.verbose >= 1:
                 print(f"Eval num_timesteps={self.num_timesteps}, episode_reward={mean:.2f}")
             if mean > self.best:
-                self.best, self.valid = mean, True
-                save_best(self.model)
+                # One held block: a signal between the flag and the save must not leave a run
+                # whose "valid" best was never written.
+                with stops.held():
+                    save_best(self.model)
+                    self.best, self.valid = mean, True
 
     class Checkpoint(Periodic):
         def fire(self) -> None:
