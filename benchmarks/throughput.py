@@ -117,9 +117,18 @@ def vmas_case(k: int):
 
 
 def mpe2_case():
-    from mpe2 import simple_spread_v3
+    import importlib
 
-    env = simple_spread_v3.parallel_env(N=3, continuous_actions=True, max_cycles=10**9)
+    # mpe2 1.2 renamed simple_spread_v3 to simple_spread_v4 (same task); take whichever is there.
+    for version in ("v4", "v3"):
+        try:
+            simple_spread = importlib.import_module(f"mpe2.simple_spread_{version}")
+            break
+        except ImportError:
+            continue
+    else:
+        raise ImportError("mpe2 has neither simple_spread_v4 nor simple_spread_v3")
+    env = simple_spread.parallel_env(N=3, continuous_actions=True, max_cycles=10**9)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     acts = [
