@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import cotransport_env
-from training import compare, gain_search, render, train_ppo
+from training import compare, gain_search, render, train_checks, train_ppo
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -247,8 +247,8 @@ def test_main_raises_value_error_for_a_bad_argument(tmp_path):
 def test_a_missing_optional_package_is_named_before_anything_is_written(
     tmp_path, capsys, monkeypatch, option, module, fragment
 ):
-    real = train_ppo._have_module
-    monkeypatch.setattr(train_ppo, "_have_module", lambda name: name != module and real(name))
+    real = train_checks._have_module
+    monkeypatch.setattr(train_checks, "_have_module", lambda name: name != module and real(name))
     hp = _write(tmp_path / "hp.json", TINY_HP)
     _refused(capsys, [*_argv(hp, tmp_path / "run"), option], module, fragment)
     assert not (tmp_path / "run").exists()
@@ -311,7 +311,7 @@ def test_resume_continues_in_its_run_folder_up_to_the_budget(run, tmp_path, caps
     steps = sorted(int(p.name.split("_")[2]) for p in (folder / "checkpoints").glob("rl_model_*_steps.zip"))  # fmt: skip
     assert steps == [32, 64, 96, 128]
     # A checkpoint of the resumed part is a model of the resumed run (its step count).
-    assert train_ppo._zip_num_timesteps(folder / "checkpoints" / "rl_model_96_steps.zip") == 96
+    assert train_checks._zip_num_timesteps(folder / "checkpoints" / "rl_model_96_steps.zip") == 96
     from training.policies import load_run
 
     assert load_run(folder).mode == load_run(folder, best=False).mode == "single"
@@ -366,7 +366,7 @@ def test_resume_checks_the_checkpoint_itself_not_only_the_invocation(base, tmp_p
 
 def test_the_docs_say_exactly_which_options_a_resume_may_change(run, monkeypatch):
     folder, hp = run
-    monkeypatch.setattr(train_ppo, "_have_module", lambda name: True)  # --tensorboard's import
+    monkeypatch.setattr(train_checks, "_have_module", lambda name: True)  # --tensorboard's import
     ckpt = folder / "checkpoints" / "rl_model_32_steps.zip"
     argv = _argv(hp, None, "--resume", str(ckpt), "--total-timesteps", "128")
     changes = {
@@ -402,12 +402,24 @@ def test_resume_multi_mode_counts_env_steps(tmp_path):
 # --------------------------------------------------------------------------------- Ctrl-C
 
 
-def test_ctrl_c_saves_the_run_marks_it_interrupted_and_exits_130(tmp_path):
+@pytest.mark.parametrize(
+    ("signum", "handler", "status"),
+    [
+        # Ctrl-C: the child gets Python's usual handler even where this process ignores SIGINT.
+        (signal.SIGINT, "signal.default_int_handler", 130),
+        # What `timeout` or a scheduler sends; the child starts with SIGTERM's default action.
+        (signal.SIGTERM, "signal.SIG_DFL", 143),
+    ],
+    ids=["SIGINT", "SIGTERM"],
+)
+def test_a_stop_signal_saves_the_run_marks_it_interrupted_and_exits_128_plus_it(
+    tmp_path, signum, handler, status
+):
     hp = _write(tmp_path / "hp.json", TINY_HP)
     out = tmp_path / "run"
-    # The child gets Python's usual Ctrl-C handler even where this process ignores SIGINT.
+    name = signal.Signals(signum).name
     code = (
-        "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+        f"import signal, sys; signal.signal(signal.{name}, {handler}); "
         "from training.train_ppo import cli; cli(sys.argv[1:])"
     )
     budget = "20000"  # far more than the test lets it do
@@ -417,16 +429,16 @@ def test_ctrl_c_saves_the_run_marks_it_interrupted_and_exits_130(tmp_path):
     # The first evaluation's log shows that training has started.
     while proc.poll() is None and not (out / "evaluations.npz").exists():
         time.sleep(0.01)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signum)
     stdout, stderr = proc.communicate()
-    assert proc.returncode == 130, stderr
-    assert "Traceback" not in stderr and "interrupted" in stderr
+    assert proc.returncode == status, stderr
+    assert "Traceback" not in stderr and "interrupted" in stderr and name in stderr
     summary = json.loads((out / "train_summary.json").read_text())
-    assert summary["interrupted"] is True and summary["signal"] == "SIGINT"
+    assert summary["interrupted"] is True and summary["signal"] == name
     assert 32 <= summary["env_steps"] < int(budget)
-    for name in ("final_model.zip", "vecnormalize.pkl", "policy_final.npz",
+    for file in ("final_model.zip", "vecnormalize.pkl", "policy_final.npz",
                  "normalization_final.npz", "policy_best.npz", "best_model.zip"):  # fmt: skip
-        assert (out / name).is_file(), name
+        assert (out / file).is_file(), file
     assert not list(out.glob(".*tmp"))  # no half-written file left behind
     from training.policies import load_run
 
@@ -440,38 +452,6 @@ def test_ctrl_c_saves_the_run_marks_it_interrupted_and_exits_130(tmp_path):
                         "--total-timesteps", str(done + 32)))  # fmt: skip
     resumed = json.loads((out / "train_summary.json").read_text())
     assert resumed["interrupted"] is False and resumed["env_steps"] >= done + 32
-
-
-def test_sigterm_saves_the_run_marks_it_interrupted_and_exits_143(tmp_path):
-    hp = _write(tmp_path / "hp.json", TINY_HP)
-    out = tmp_path / "run"
-    # What `timeout` or a scheduler sends; the child starts with SIGTERM's default action.
-    code = (
-        "import signal, sys; signal.signal(signal.SIGTERM, signal.SIG_DFL); "
-        "from training.train_ppo import cli; cli(sys.argv[1:])"
-    )
-    budget = "20000"  # far more than the test lets it do
-    argv = _argv(hp, out, "--total-timesteps", budget, "--checkpoint-freq", budget)
-    proc = subprocess.Popen([sys.executable, "-c", code, *argv], cwd=tmp_path,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
-    while proc.poll() is None and not (out / "evaluations.npz").exists():
-        time.sleep(0.01)
-    proc.send_signal(signal.SIGTERM)
-    stdout, stderr = proc.communicate()
-    assert proc.returncode == 143, stderr
-    assert "Traceback" not in stderr and "SIGTERM" in stderr
-    summary = json.loads((out / "train_summary.json").read_text())
-    assert summary["interrupted"] is True and summary["signal"] == "SIGTERM"
-    assert 32 <= summary["env_steps"] < int(budget)
-    for name in ("final_model.zip", "vecnormalize.pkl", "policy_final.npz",
-                 "normalization_final.npz", "policy_best.npz", "best_model.zip"):  # fmt: skip
-        assert (out / name).is_file(), name
-    assert not list(out.glob(".*tmp"))
-    from training.policies import load_run
-
-    for best in (True, False):
-        action, _ = load_run(out, best=best).predict(np.zeros((1, 14)))
-        assert action.shape == (1, 6) and np.all(np.isfinite(action))
 
 
 def test_the_training_cli_reports_a_bad_argument_without_traceback(tmp_path):

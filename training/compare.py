@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from baselines.qp_controller import PAPER_GAINS, QPController
+from training.cli import positive_int
 from training.evaluation import evaluate_policy_on, evaluation_suite, summarize
 from training.policies import RandomPolicy, ZeroPolicy, load_run
 from training.runs import check_output_folder, current_env_id
@@ -348,16 +349,6 @@ def write_plots(paper_runs, out: Path) -> None:
     plt.close(fig)
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
-    return value
-
-
-_positive_int.__name__ = "integer >= 1"
-
-
 def shipped_runs(models: Path | None = None) -> list[Path]:
     """The runs of the default table: exactly :data:`SHIPPED_RUNS` in ``models`` (default
     :data:`MODELS_DIR`, ``training/models/``), in that order. ``ValueError`` naming the first
@@ -383,7 +374,7 @@ def main(argv=None) -> list[dict]:
                         help="training run folders (default: the shipped training/models/"
                         "{single,multi,residual}; none after --runs: no trained policy)")  # fmt: skip
     parser.add_argument("--control-dt", type=float, default=0.05, help="control period (s)")
-    parser.add_argument("--episodes", type=_positive_int, default=24,
+    parser.add_argument("--episodes", type=positive_int, default=24,
                         help="random episodes in the suite")  # fmt: skip
     tuned = parser.add_mutually_exclusive_group()
     tuned.add_argument("--gains", type=Path, default=None,

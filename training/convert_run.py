@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import ast
-import json
 import pickle
 import shutil
 import warnings
@@ -155,15 +154,7 @@ def convert_run(run_dir: str | Path, out: str | Path | None = None) -> Path:
     import cotransport_env
 
     run_dir = Path(run_dir)
-    record_path = run_dir / runs.RECORD_NAME
-    if not record_path.is_file():
-        raise ValueError(f"{run_dir} is not a training run folder ({record_path} is missing)")
-    try:
-        old = json.loads(record_path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{record_path} is not valid JSON: {exc}") from None
-    if not isinstance(old, dict):
-        raise ValueError(f"{record_path}: a run record must be a JSON object")
+    old, record_path = runs.read_record_json(run_dir)
     if "format_version" in old:
         raise ValueError(f"{record_path} is already format {old['format_version']}: nothing to do")
     try:

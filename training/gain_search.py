@@ -25,6 +25,7 @@ import numpy as np
 
 from baselines.qp_controller import QPController
 from cotransport_env import TransportConfig
+from training.cli import positive_int
 from training.evaluation import GAIN_SEARCH_SEED, evaluate_policy_on, summarize
 
 COARSE_KV = [0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0]
@@ -83,16 +84,6 @@ def search(control_dt: float, episodes: int) -> dict:
     }
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
-    return value
-
-
-_positive_int.__name__ = "integer >= 1"
-
-
 def _output_path(parser, args) -> Path:
     """Where the result goes; ``parser.error`` for a place it cannot go (checked before the
     search, so that a long search never ends in a failed write)."""
@@ -132,7 +123,7 @@ def _strict_json(value):
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--control-dt", type=float, default=0.05, help="control period (s)")
-    parser.add_argument("--episodes", type=_positive_int, default=64,
+    parser.add_argument("--episodes", type=positive_int, default=64,
                         help="episodes per gain pair, from the training distribution")  # fmt: skip
     where = parser.add_mutually_exclusive_group()
     where.add_argument("--out", type=Path, default=None,

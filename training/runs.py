@@ -102,6 +102,7 @@ __all__ = [
     "read_normalization",
     "read_policy",
     "read_record",
+    "read_record_json",
     "record_config",
     "write_record",
 ]
@@ -285,6 +286,15 @@ def write_record(out_dir: str | Path, record: dict) -> Path:
 def read_record(run_dir: str | Path) -> dict:
     """The run record of ``run_dir``; ``ValueError`` naming the file if it is missing, not
     JSON, an older format or incomplete."""
+    record, path = read_record_json(run_dir)
+    _check_record(record, path)
+    return record
+
+
+def read_record_json(run_dir: str | Path) -> tuple[dict, Path]:
+    """The JSON object in ``run_dir/args.json`` and that file's path, of any format (an old
+    one included: ``training.convert_run`` reads those); ``ValueError`` naming the folder or
+    the file if either is missing, or the file is not JSON or not a JSON object."""
     run_dir = Path(run_dir)
     path = run_dir / RECORD_NAME
     if not run_dir.is_dir():
@@ -295,8 +305,9 @@ def read_record(run_dir: str | Path) -> dict:
         record = json.loads(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path} is not valid JSON (corrupted run record?): {exc}") from None
-    _check_record(record, path)
-    return record
+    if not isinstance(record, dict):
+        raise ValueError(f"{path}: a run record must be a JSON object, got {type(record).__name__}")
+    return record, path
 
 
 def _check_record(record, path: Path) -> None:

@@ -44,78 +44,90 @@ and statistics are saved (a second signal during the save is held), ``train_summ
 says ``"interrupted": true`` and ``"signal": "SIGINT"`` or ``"SIGTERM"``, and the exit status
 is 128 + the signal number (130, 143). A signal before the run folder is written ends the
 command with that status and writes nothing.
+
+Code layout: this file holds the command line (:class:`Args`, :func:`cli`, :func:`main`) and
+the training loop (:func:`train`); the checks run before anything is written (:func:`prepare`,
+which returns a :class:`Plan`) are in ``training.train_checks``, the signal handling in
+``training.stop_signals``.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import csv
 import dataclasses
-import importlib.util
 import io
 import json
-import math
 import pickle
-import re
-import secrets
 import shutil
 import signal
 import sys
-import threading
 import time
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
-from training.runs import check_output_folder
+from training import runs
+from training.cli import positive_int
+from training.stop_signals import (
+    EXIT_INTERRUPTED,
+    EXIT_TERMINATED,
+    STOP_SIGNALS,
+    Stopped,
+    StopSignals,
+)
+from training.train_checks import (
+    CHECKPOINT_FILE_RE,
+    CONFIG_DIR,
+    MAX_SEED,
+    MODES,
+    OPTIONAL_HP,
+    REQUIRED_HP,
+    RESUME_MAY_CHANGE,
+    RESUME_MAY_CHANGE_OPTIONS,
+    RUN_ID_ATTRIBUTE,
+    Plan,
+    Resume,
+    env_config,
+    load_gains,
+    load_hyperparameters,
+    prepare,
+)
 
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+# The public names, some defined in training.train_checks and training.stop_signals.
+__all__ = [
+    "CONFIG_DIR",
+    "EVAL_ENV_SEED",
+    "EXIT_INTERRUPTED",
+    "EXIT_TERMINATED",
+    "MAX_SEED",
+    "MODES",
+    "OPTIONAL_HP",
+    "REQUIRED_HP",
+    "RESUME_MAY_CHANGE",
+    "RESUME_MAY_CHANGE_OPTIONS",
+    "RUN_ID_ATTRIBUTE",
+    "STOP_SIGNALS",
+    "Args",
+    "Outcome",
+    "Plan",
+    "Resume",
+    "Stopped",
+    "build_parser",
+    "cli",
+    "env_config",
+    "load_gains",
+    "load_hyperparameters",
+    "main",
+    "make_venv",
+    "parse_args",
+    "prepare",
+    "train",
+]
+
+
 # The training-time evaluation env's seeds (EVAL_ENV_SEED + seed + k): disjoint from the
 # training envs' (seed + k) and from the comparison suite's (training.evaluation).
 EVAL_ENV_SEED = 10_000
-MODES = ("single", "multi", "residual")
-MAX_SEED = 2**31 - 1
-MAX_ROLLOUT_ROWS = 2**22
-# Signals that stop training cleanly (the run saved, marked interrupted); the exit status is
-# 128 + the signal number, what shells report: 130 for a Ctrl-C, 143 for SIGTERM.
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-EXIT_INTERRUPTED = 128 + signal.SIGINT
-EXIT_TERMINATED = 128 + signal.SIGTERM
-
-# Hyperparameters a config file may set (keys starting with "_" are comments).
-REQUIRED_HP = (
-    "n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate", "gamma", "gae_lambda",
-    "clip_range", "ent_coef", "max_grad_norm", "net_arch", "log_std_init", "total_timesteps",
-    "eval_freq", "n_eval_episodes",
-)  # fmt: skip
-OPTIONAL_HP = ("residual_scale", "lr_schedule")
-# What may change when a run is resumed; every other hyperparameter must match the record.
-RESUME_MAY_CHANGE = ("total_timesteps", "eval_freq")
-# The options a resumed invocation may change (the rest is compared with the run record).
-RESUME_MAY_CHANGE_OPTIONS = (
-    "--total-timesteps", "--eval-freq", "--checkpoint-freq", "--progress-bar", "--tensorboard",
-    "--verbose",
-)  # fmt: skip
-CHECKPOINT_RE = re.compile(r"rl_model_(\d+)_steps\.zip")
-# Every model zip of a run carries the run's id (``args.json`` ``run_id``) in its JSON data, as
-# this attribute of the PPO model: ``--resume`` checks that a checkpoint is one of the run's.
-RUN_ID_ATTRIBUTE = "cotransport_run_id"
-# What a run writes into its folder: ``--overwrite`` empties a folder holding nothing else.
-RUN_FILES = frozenset({
-    "args.json", "train_summary.json", "evaluations.npz", "eval_log.csv", "final_model.zip",
-    "best_model.zip", "vecnormalize.pkl", "vecnormalize_best.pkl", "policy_best.npz",
-    "policy_final.npz", "normalization_best.npz", "normalization_final.npz",
-})  # fmt: skip
-CHECKPOINT_FILE_RE = re.compile(r"rl_model_(?:vecnormalize_)?(\d+)_steps\.(?:zip|pkl)")
-TENSORBOARD_DIR_RE = re.compile(r"PPO_\d+")
-TENSORBOARD_FILE_RE = re.compile(r"events\.out\.tfevents\..+")
-# training.runs.atomic_writer's temporary files (left behind only by a killed process).
-TEMP_FILE_RE = re.compile(r"\..+\.\d+\.[0-9a-f]{8}\.tmp")
-# Keys of an old-format run record (before format_version) that train_ppo wrote.
-OLD_RECORD_KEYS = frozenset({"args", "hyperparameters", "env_config"})
-OLD_RECORD_OPTIONAL_KEYS = frozenset({"gains", "resumed_from"})
 
 
 @dataclass
@@ -186,16 +198,6 @@ POSITIVE_INT_OPTIONS = (
 )  # fmt: skip
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
-    return value
-
-
-_positive_int.__name__ = "integer >= 1"  # argparse's "invalid <name> value" message
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         description=__doc__.splitlines()[0],
@@ -219,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
             str,
         )
         if f.name in POSITIVE_INT_OPTIONS:
-            conv = _positive_int
+            conv = positive_int
         kwargs = {"choices": f.metadata["choices"]} if "choices" in f.metadata else {}
         parser.add_argument(flag, type=conv, default=f.default, **kwargs,
                             help=f"{f.metadata['help']} (default: {f.default})")  # fmt: skip
@@ -228,608 +230,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def parse_args(argv=None) -> Args:
     return Args(**vars(build_parser().parse_args(argv)))
-
-
-# ---------------------------------------------------------------------------------- records
-
-
-def _runs():
-    """``training.runs``: atomic writes, the policy export, the run record."""
-    from training import runs
-
-    return runs
-
-
-def _json_roundtrip(value):
-    return json.loads(json.dumps(value))
-
-
-# ------------------------------------------------------------------------------- validation
-
-
-@dataclass
-class Resume:
-    checkpoint: Path
-    stats: Path
-    run_dir: Path
-    record: dict
-    sb3_steps: int  # the checkpoint's num_timesteps (rows for multi)
-    data: dict  # the checkpoint's JSON data member (nothing unpickled)
-
-
-@dataclass
-class Plan:
-    """Everything a run needs, checked; nothing has been written yet."""
-
-    args: Args
-    hp: dict[str, Any]
-    config: Any  # TransportConfig
-    record: dict  # args.json (training.runs.make_record)
-    gains: dict[str, float] | None
-    out: Path
-    rows_per_step: int
-    resume: Resume | None
-    empty_out: bool  # --overwrite of a non-empty run folder
-
-
-def _int_at_least(name: str, value, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ValueError(f"{name} must be an integer, got {value!r}")
-    if value < low:
-        raise ValueError(f"{name} must be >= {low}, got {value}")
-    return value
-
-
-def _finite(name: str, value, low=None, high=None, low_open=False) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    value = float(value)
-    ok = math.isfinite(value)
-    if ok and low is not None:
-        ok = value > low if low_open else value >= low
-    if ok and high is not None:
-        ok = value <= high
-    if not ok:
-        lo = "" if low is None else f"{'>' if low_open else '>='} {low}"
-        hi = "" if high is None else f"<= {high}"
-        bounds = " and ".join(b for b in (lo, hi) if b)
-        raise ValueError(f"{name} must be a finite number{' ' + bounds if bounds else ''}, got {value!r}")  # fmt: skip
-    return value
-
-
-def _read_json_object(path: Path, what: str) -> dict:
-    if not path.is_file():
-        raise ValueError(f"{what}: no such file {path}")
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{what}: cannot read {path} as JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{what}: {path} must hold a JSON object, got {type(data).__name__}")
-    return data
-
-
-def load_hyperparameters(args: Args) -> dict[str, Any]:
-    """The config file's hyperparameters with the command-line overrides, checked."""
-    path = Path(args.config) if args.config is not None else CONFIG_DIR / f"{args.mode}.json"
-    what = "--config" if args.config is not None else f"hyperparameters of mode {args.mode!r}"
-    raw = _read_json_object(path, what)
-    hp = {k: v for k, v in raw.items() if not k.startswith("_")}
-    unknown = sorted(set(hp) - set(REQUIRED_HP) - set(OPTIONAL_HP))
-    if unknown:
-        raise ValueError(
-            f"{path}: unknown hyperparameter(s) {unknown}; known: "
-            f"{sorted(REQUIRED_HP + OPTIONAL_HP)} (keys starting with '_' are comments)"
-        )
-    for name in ("total_timesteps", "n_envs", "eval_freq", "n_eval_episodes"):
-        value = getattr(args, name)
-        if value is not None:
-            hp[name] = _int_at_least(f"--{name.replace('_', '-')}", value, 1)
-    missing = [k for k in REQUIRED_HP if k not in hp]
-    if args.mode == "residual" and "residual_scale" not in hp:
-        missing.append("residual_scale")
-    if missing:
-        raise ValueError(f"{path}: missing hyperparameter(s) {missing}")
-    _check_hyperparameters(hp, path)
-    return hp
-
-
-def _check_hyperparameters(hp: dict, path: Path) -> None:
-    def where(name):
-        return f"{name} (from {path} or its option)"
-
-    for name in ("n_envs", "n_steps", "n_epochs", "total_timesteps", "eval_freq"):
-        _int_at_least(where(name), hp[name], 1)
-    _int_at_least(where("n_eval_episodes"), hp["n_eval_episodes"], 1)
-    _int_at_least(where("batch_size"), hp["batch_size"], 2)  # SB3 needs > 1
-    # The rollout buffer holds n_envs * n_steps rows (times N robots in multi mode) of
-    # observations, actions and values: past this it no longer fits a workstation's memory
-    # (and numpy fails mid-setup with a MemoryError traceback).
-    if hp["n_envs"] * hp["n_steps"] > MAX_ROLLOUT_ROWS:
-        raise ValueError(
-            f"{where('n_envs')} x {where('n_steps')} = {hp['n_envs'] * hp['n_steps']} rollout "
-            f"rows; at most {MAX_ROLLOUT_ROWS} are supported"
-        )
-    _finite(where("learning_rate"), hp["learning_rate"], 0, low_open=True)
-    _finite(where("gamma"), hp["gamma"], 0, 1, low_open=True)
-    _finite(where("gae_lambda"), hp["gae_lambda"], 0, 1)
-    _finite(where("clip_range"), hp["clip_range"], 0, low_open=True)
-    _finite(where("ent_coef"), hp["ent_coef"], 0)
-    _finite(where("max_grad_norm"), hp["max_grad_norm"], 0, low_open=True)
-    _finite(where("log_std_init"), hp["log_std_init"])
-    if "residual_scale" in hp:
-        _finite(where("residual_scale"), hp["residual_scale"], 0, low_open=True)
-    schedule = hp.get("lr_schedule", "constant")
-    if schedule not in ("constant", "linear"):
-        raise ValueError(f"{where('lr_schedule')} must be 'constant' or 'linear', got {schedule!r}")
-
-    def layers(value):
-        return isinstance(value, list) and all(
-            isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in value
-        )
-
-    arch = hp["net_arch"]
-    if not (layers(arch) or (isinstance(arch, dict) and set(arch) == {"pi", "vf"}
-                             and all(layers(v) for v in arch.values()))):  # fmt: skip
-        raise ValueError(
-            f"{where('net_arch')} must be a list of layer sizes >= 1 or "
-            f'{{"pi": [...], "vf": [...]}}, got {arch!r}'
-        )
-
-
-def env_config(args: Args):
-    """The run's ``TransportConfig``: ``--control-dt`` plus ``--env-kwargs``. ``ValueError``
-    names what is wrong (bad JSON, an unknown field, control_dt given twice, a bad value)."""
-    from cotransport_env import TransportConfig
-    from cotransport_env.commands import VelocityCommand
-
-    text = args.env_kwargs
-    try:
-        extra = json.loads(text) if isinstance(text, str) else text
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"--env-kwargs must be a JSON object, got {text!r} ({exc})") from None
-    if not isinstance(extra, dict):
-        raise ValueError(f"--env-kwargs must be a JSON object, got {text!r}")
-    names = TransportConfig.field_names()
-    unknown = sorted(set(extra) - set(names))
-    if unknown:
-        raise ValueError(
-            f"--env-kwargs: unknown TransportConfig field(s) {unknown}; valid: {list(names)}"
-        )
-    if "control_dt" in extra:
-        raise ValueError(
-            "--env-kwargs must not set control_dt: give it with --control-dt "
-            f"(got --control-dt {args.control_dt} and control_dt={extra['control_dt']!r})"
-        )
-    if isinstance(extra.get("command"), dict):  # a command record, as args.json holds it
-        extra["command"] = VelocityCommand.from_record(extra["command"])
-    try:
-        return TransportConfig.from_kwargs(control_dt=args.control_dt, **extra)
-    except TypeError as exc:
-        raise ValueError(f"env config: {exc}") from None
-    except ValueError as exc:
-        raise ValueError(f"env config: {exc}") from None
-
-
-def load_gains(path: Path | None, control_dt: float | None = None) -> dict[str, float]:
-    """``velocity_gain``/``position_gain`` from a gains JSON (default: the checked-in tuned
-    gains for ``control_dt``). A file that records another ``control_dt`` is refused."""
-    from training.gain_search import tuned_gains_path
-
-    dt = 0.05 if control_dt is None else control_dt
-    if path is None:
-        path = tuned_gains_path(dt)
-        if not path.is_file():
-            raise ValueError(
-                f"no tuned gains for control_dt={dt:g} ({path} is missing); make them with "
-                f"`python -m training.gain_search --control-dt {dt:g} --write-configs` or pass "
-                "--gains FILE"
-            )
-        what = "tuned gains"
-    else:
-        what = "--gains"
-    data = _read_json_object(Path(path), what)
-    gains = {}
-    for key in ("velocity_gain", "position_gain"):
-        if key not in data:
-            raise ValueError(f"{what}: {path} has no {key!r}")
-        gains[key] = _finite(f"{what} {key} in {path}", data[key], 0, low_open=True)
-    if control_dt is not None and "control_dt" in data:
-        tuned = _finite(f"{what} control_dt in {path}", data["control_dt"], 0, low_open=True)
-        if abs(tuned - control_dt) > 1e-12 * max(1.0, control_dt):
-            raise ValueError(
-                f"{what}: {path} holds gains tuned for control_dt={tuned:g}, this run uses "
-                f"control_dt={control_dt:g}"
-            )
-    return gains
-
-
-def _have_module(name: str) -> bool:
-    return importlib.util.find_spec(name) is not None
-
-
-def _check_imports(args: Args) -> None:
-    needs = [("stable_baselines3", "stable-baselines3"), ("torch", "torch")]
-    if args.progress_bar:
-        needs += [("tqdm", "tqdm (for --progress-bar)"), ("rich", "rich (for --progress-bar)")]
-    if args.tensorboard:
-        needs.append(("tensorboard", "tensorboard (for --tensorboard)"))
-    missing = [what for module, what in needs if not _have_module(module)]
-    if missing:
-        hint = " (or pass --no-progress-bar)" if any("progress" in m for m in missing) else ""
-        raise ValueError(
-            f"missing package(s): {', '.join(missing)}; install the train extra: "
-            f"pip install 'cotransport-env[train]'{hint}"
-        )
-
-
-def _old_format_record(path: Path) -> bool:
-    """Whether ``path`` is an ``args.json`` of the old format (before ``format_version``) as
-    train_ppo wrote it: the keys args, hyperparameters, env_config (and gains)."""
-    try:
-        record = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        return False
-    return (
-        isinstance(record, dict)
-        and OLD_RECORD_KEYS <= set(record) <= OLD_RECORD_KEYS | OLD_RECORD_OPTIONAL_KEYS
-        and all(isinstance(record[k], dict) for k in OLD_RECORD_KEYS)
-        and record["args"].get("mode") in MODES
-    )
-
-
-def _foreign_files(out: Path) -> list[str]:
-    """The entries of ``out`` that a training run does not write (relative paths)."""
-    foreign = []
-
-    def allowed(path: Path, parts: tuple[str, ...]) -> bool:
-        name = parts[-1]
-        if TEMP_FILE_RE.fullmatch(name) and not path.is_dir():
-            return True
-        if len(parts) == 1:
-            if path.is_dir() and not path.is_symlink():
-                return name in ("checkpoints", "tb")
-            return name in RUN_FILES
-        if parts[0] == "checkpoints":
-            return (
-                len(parts) == 2 and bool(CHECKPOINT_FILE_RE.fullmatch(name)) and not path.is_dir()
-            )
-        if parts[0] == "tb":
-            if len(parts) == 2:
-                return bool(TENSORBOARD_DIR_RE.fullmatch(name)) and path.is_dir()
-            return len(parts) == 3 and bool(TENSORBOARD_FILE_RE.fullmatch(name))
-        return False
-
-    def walk(folder: Path, prefix: tuple[str, ...]) -> None:
-        for path in sorted(folder.iterdir()):
-            parts = (*prefix, path.name)
-            if not allowed(path, parts):
-                foreign.append("/".join(parts) + ("/" if path.is_dir() else ""))
-            elif path.is_dir() and not path.is_symlink():
-                walk(path, parts)
-
-    walk(out, ())
-    return foreign
-
-
-def _check_overwritable(out: Path, inputs: list[tuple[str, Path]]) -> None:
-    """``--overwrite`` empties only a folder train_ppo wrote (a run record, nothing a run does
-    not write), and never one holding the run's own inputs."""
-    resolved = out.resolve()
-    for what, path in inputs:
-        if path is not None and Path(path).resolve().is_relative_to(resolved):
-            raise ValueError(
-                f"--overwrite would delete {what} {path}: it lies inside --out {out}, which "
-                "--overwrite empties; move it out of the run folder first"
-            )
-    path = out / "args.json"
-    try:
-        _runs().read_record(out)
-    except ValueError as exc:
-        if not _old_format_record(path):
-            reason = str(exc)
-            with contextlib.suppress(OSError, UnicodeDecodeError, json.JSONDecodeError):
-                record = json.loads(path.read_text(encoding="utf-8"))
-                if not (isinstance(record, dict) and "format_version" in record):
-                    reason = (
-                        f"{path} is neither a run record (format_version) nor one of the old "
-                        f"format (keys {sorted(OLD_RECORD_KEYS)})"
-                    )
-            raise ValueError(
-                f"--overwrite: {out} is not a training run folder ({reason}); refusing to empty it"
-            ) from None
-    foreign = _foreign_files(out)
-    if foreign:
-        shown = ", ".join(foreign[:10]) + (f" and {len(foreign) - 10} more" if len(foreign) > 10 else "")  # fmt: skip
-        raise ValueError(
-            f"--overwrite: {out} holds files a training run does not write: {shown}; refusing "
-            "to empty it (move them elsewhere, or delete them, first)"
-        )
-
-
-def _stats_beside(checkpoint: Path) -> Path:
-    """The normalisation statistics saved with a model: ``rl_model_<n>_steps.zip`` next to
-    ``rl_model_vecnormalize_<n>_steps.pkl``, ``final_model.zip`` with ``vecnormalize.pkl``,
-    ``best_model.zip`` with ``vecnormalize_best.pkl``."""
-    m = CHECKPOINT_RE.fullmatch(checkpoint.name)
-    if m:
-        name = f"rl_model_vecnormalize_{m.group(1)}_steps.pkl"
-    elif checkpoint.name == "final_model.zip":
-        name = "vecnormalize.pkl"
-    elif checkpoint.name == "best_model.zip":
-        name = "vecnormalize_best.pkl"
-    else:
-        raise ValueError(
-            f"--resume: {checkpoint} is not a model this script saves (rl_model_<n>_steps.zip, "
-            "final_model.zip or best_model.zip)"
-        )
-    stats = checkpoint.with_name(name)
-    if not stats.is_file():
-        raise ValueError(f"--resume: normalisation statistics {stats} not found")
-    return stats
-
-
-def _zip_data(path: Path) -> dict:
-    """The JSON ``data`` member of an SB3 model zip, as JSON (cloudpickled values stay
-    base64 text: nothing is unpickled)."""
-    try:
-        with zipfile.ZipFile(path) as z:
-            data = json.loads(z.read("data"))
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"--resume: {path} is not a stable-baselines3 model zip ({exc})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"--resume: {path} is not a stable-baselines3 model zip (bad data)")
-    return data
-
-
-def _zip_num_timesteps(path: Path, data: dict | None = None) -> int:
-    """The step count stored in an SB3 model zip (its JSON ``data`` member; nothing is
-    unpickled)."""
-    steps = (_zip_data(path) if data is None else data).get("num_timesteps")
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
-        raise ValueError(f"--resume: {path} records no step count")
-    return steps
-
-
-_MISSING = object()
-
-
-def _serialized(value) -> bool:
-    """Whether a ``data`` value is one SB3 cloudpickled (a function, a space, ...)."""
-    return isinstance(value, dict) and ":serialized:" in value
-
-
-def _space_shape(value):
-    shape = value.get("_shape", _MISSING) if isinstance(value, dict) else _MISSING
-    return shape
-
-
-def _schedule_constant(value):
-    """The value of a ``ConstantSchedule(val=...)`` as SB3 writes it in ``data`` (readable
-    text beside the pickle), or ``_MISSING`` when the text says nothing readable."""
-    text = value.get("value_schedule") if isinstance(value, dict) else None
-    m = re.fullmatch(r"ConstantSchedule\(val=([^)]*)\)", text) if isinstance(text, str) else None
-    if m is None:
-        return _MISSING
-    try:
-        return float(m.group(1))
-    except ValueError:
-        return _MISSING
-
-
-def _compare_with_checkpoint(plan: Plan) -> None:
-    """Refuse a checkpoint that is not one of the resumed run's: its JSON data (what
-    ``PPO.load`` restores: hyperparameters, seed, network, spaces) must be the run's, and it
-    must carry the run's id. Nothing is unpickled."""
-    res, hp, record = plan.resume, plan.hp, plan.record
-    data = res.data
-    diffs = []
-
-    def check(name, in_zip, run):
-        if in_zip is _MISSING:
-            diffs.append(f"{name}: the checkpoint records none, the run has {run!r}")
-        elif _json_roundtrip(in_zip) != _json_roundtrip(run):
-            diffs.append(f"{name}: checkpoint {in_zip!r}, run {run!r}")
-
-    for name in ("n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "ent_coef",
-                 "max_grad_norm"):  # fmt: skip
-        check(name, data.get(name, _MISSING), hp[name])
-    # SB3 counts one env per batch row: copies x robots in multi mode.
-    check("n_envs (batch rows)", data.get("n_envs", _MISSING), hp["n_envs"] * plan.rows_per_step)
-    check("seed", data.get("seed", _MISSING), plan.args.seed)
-    kwargs = data.get("policy_kwargs", _MISSING)
-    if isinstance(kwargs, dict) and not _serialized(kwargs):
-        check("net_arch", kwargs.get("net_arch", _MISSING), hp["net_arch"])
-        check("log_std_init", kwargs.get("log_std_init", _MISSING), hp["log_std_init"])
-        extra = sorted(set(kwargs) - {"net_arch", "log_std_init"})
-        if extra:
-            diffs.append(f"policy_kwargs: the checkpoint has {extra}, this script sets none")
-    else:
-        check("policy_kwargs", _MISSING, {"net_arch": hp["net_arch"]})
-    lr = data.get("learning_rate", _MISSING)
-    if hp.get("lr_schedule", "constant") == "constant":
-        check("learning_rate", "a schedule" if _serialized(lr) else lr, hp["learning_rate"])
-    elif not _serialized(lr):
-        diffs.append(f"lr_schedule: checkpoint a constant learning_rate {lr!r}, run 'linear'")
-    clip = _schedule_constant(data.get("clip_range"))
-    if clip is not _MISSING:  # readable in the SB3 versions that write ConstantSchedule
-        check("clip_range", clip, hp["clip_range"])
-    check("observation size", _space_shape(data.get("observation_space")), [record["obs_size"]])
-    check("action size", _space_shape(data.get("action_space")), [record["action_size"]])
-    run_id, zip_id = record.get("run_id"), data.get(RUN_ID_ATTRIBUTE)
-    if run_id != zip_id:
-        diffs.append(
-            f"run_id: checkpoint {zip_id!r}, run {run_id!r} (every model zip of a run carries "
-            "its run_id: this one was saved by another run)"
-        )
-    if diffs:
-        raise ValueError(
-            f"--resume: {res.checkpoint} is not a checkpoint of the run being resumed "
-            f"({res.run_dir / 'args.json'}); its JSON data differs:\n  " + "\n  ".join(diffs)
-        )
-
-
-def _find_resume(args: Args) -> Resume:
-    ckpt = Path(args.resume)
-    if not ckpt.is_file():
-        raise ValueError(f"--resume: no such checkpoint {ckpt}")
-    stats = _stats_beside(ckpt)
-    parent = ckpt.resolve().parent
-    candidates = [parent.parent] if parent.name == "checkpoints" else []
-    candidates.append(parent)
-    run_dir = next((d for d in candidates if (d / "args.json").is_file()), None)
-    if run_dir is not None:
-        if args.out is not None and Path(args.out).resolve() != run_dir:
-            raise ValueError(
-                f"--resume continues in the checkpoint's own run folder {run_dir}; "
-                f"omit --out or pass that folder (got --out {args.out})"
-            )
-    elif args.out is not None and (Path(args.out) / "args.json").is_file():
-        run_dir = Path(args.out).resolve()  # a loose checkpoint resumed into its run folder
-    else:
-        raise ValueError(
-            f"--resume: {ckpt} is not inside a run folder (no args.json beside it or above "
-            "checkpoints/), and --out is not one; the run record is needed to check the "
-            "resumed run matches"
-        )
-    try:
-        record = _runs().read_record(run_dir)
-    except ValueError as exc:
-        raise ValueError(f"--resume: {exc}") from None
-    data = _zip_data(ckpt)
-    return Resume(ckpt, stats, run_dir, record, _zip_num_timesteps(ckpt, data), data)
-
-
-def _compare_with_record(plan: Plan) -> None:
-    """Refuse a resumed invocation that differs from the run record (only the budget and
-    the evaluation frequency may change)."""
-    res = plan.resume
-    old = res.record
-    where = res.run_dir / "args.json"
-    old_args = old.get("args", {})
-    diffs = []
-
-    def check(name, recorded, now):
-        if _json_roundtrip(recorded) != _json_roundtrip(now):
-            diffs.append(f"{name}: recorded {recorded!r}, now {now!r}")
-
-    new = plan.record
-    for name in ("env_id", "mode", "observe_others", "gains", "residual_scale"):
-        check(name, old.get(name), new[name])
-    check("seed", old_args.get("seed"), plan.args.seed)
-    recorded_env = old.get("env_config")
-    recorded_env = recorded_env if isinstance(recorded_env, dict) else {}
-    for name in sorted(set(recorded_env) | set(new["env_config"])):
-        check(f"env config {name}", recorded_env.get(name), new["env_config"].get(name))
-    old_hp = dict(old.get("hyperparameters") or {})
-    new_hp = dict(plan.hp)
-    for hp in (old_hp, new_hp):
-        hp.setdefault("lr_schedule", "constant")
-    for name in sorted(set(old_hp) | set(new_hp)):
-        if name not in RESUME_MAY_CHANGE:
-            check(f"hyperparameter {name}", old_hp.get(name), new_hp.get(name))
-    if diffs:
-        raise ValueError(
-            f"--resume: the invocation differs from the run being resumed ({where}); only "
-            f"{', '.join(RESUME_MAY_CHANGE_OPTIONS)} may change:\n  " + "\n  ".join(diffs)
-        )
-    done = res.sb3_steps // plan.rows_per_step
-    if plan.hp["total_timesteps"] <= done:
-        raise ValueError(
-            f"--resume: {res.checkpoint} is at {done} env-steps and total_timesteps="
-            f"{plan.hp['total_timesteps']} is the run's total budget, so nothing is left to "
-            "train; pass a larger --total-timesteps"
-        )
-
-
-def prepare(args: Args) -> Plan:
-    """Check every argument, read every input file; write nothing. ``ValueError`` says what
-    is wrong."""
-    if args.mode not in MODES:
-        raise ValueError(f"--mode must be one of {MODES}, got {args.mode!r}")
-    _int_at_least("--seed", args.seed, 0)
-    if args.seed > MAX_SEED:
-        raise ValueError(f"--seed must be <= {MAX_SEED}, got {args.seed}")
-    _int_at_least("--checkpoint-freq", args.checkpoint_freq, 1)
-    if args.verbose not in (0, 1, 2):
-        raise ValueError(f"--verbose must be 0, 1 or 2, got {args.verbose!r}")
-    if args.observe_others and args.mode != "multi":
-        raise ValueError("--observe-others applies to --mode multi only")
-    if args.gains is not None and args.mode != "residual":
-        raise ValueError("--gains applies to --mode residual only")
-    _check_imports(args)
-    hp = load_hyperparameters(args)
-    config = env_config(args)
-    gains, gains_source = None, None
-    if args.mode == "residual":
-        try:
-            gains = load_gains(args.gains, config.control_dt)
-        except ValueError as exc:
-            raise ValueError(f"residual mode: {exc}") from None
-        gains_source = str(args.gains) if args.gains is not None else "tuned"
-        from baselines.qp_controller import QPController
-
-        try:
-            QPController(config, **gains)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"gains: {exc}") from None
-    try:
-        record = _runs().make_record(
-            mode=args.mode,
-            config=config,
-            args=vars(args),
-            hyperparameters=hp,
-            gains=gains,
-            observe_others=args.observe_others,
-            residual_scale=hp.get("residual_scale"),
-            gains_source=gains_source,
-        )
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"the run cannot be recorded: {exc}") from None
-    rows = config.n_robots if args.mode == "multi" else 1
-    if hp["n_steps"] * hp["n_envs"] * rows < 2:
-        raise ValueError("n_steps * n_envs must be >= 2 (PPO normalises advantages over it)")
-
-    resume = None
-    if args.resume is not None:
-        if args.overwrite:
-            raise ValueError(
-                "--overwrite cannot be combined with --resume (a resumed run continues in its "
-                "own folder)"
-            )
-        resume = _find_resume(args)
-        out = resume.run_dir
-    else:
-        out = Path(args.out) if args.out is not None else Path(f"runs/{args.mode}-{args.seed}")
-    check_output_folder(out, "--out")
-    if resume is None:
-        record["run_id"] = secrets.token_hex(8)
-    elif "run_id" in resume.record:  # a run started before run ids has none
-        record["run_id"] = resume.record["run_id"]
-    empty_out = False
-    if resume is None and out.is_dir() and any(out.iterdir()):
-        if not args.overwrite:
-            raise ValueError(
-                f"--out {out} is not empty; a run folder holds one run: pick another folder, "
-                "pass --overwrite to replace the run in it, or --resume one of its checkpoints"
-            )
-        if Path.cwd().resolve().is_relative_to(out.resolve()):
-            raise ValueError(f"--overwrite: {out} contains the working directory")
-        inputs = [("--config" if args.config is not None else "the hyperparameter file",
-                   Path(args.config) if args.config is not None
-                   else CONFIG_DIR / f"{args.mode}.json")]  # fmt: skip
-        if args.mode == "residual":
-            from training.gain_search import tuned_gains_path
-
-            inputs.append(("--gains", Path(args.gains)) if args.gains is not None
-                          else ("the tuned gains", tuned_gains_path(config.control_dt)))  # fmt: skip
-        _check_overwritable(out, inputs)
-        empty_out = True
-    plan = Plan(args, hp, config, record, gains, out, rows, resume, empty_out)
-    if resume is not None:
-        _compare_with_record(plan)
-        _compare_with_checkpoint(plan)
-    return plan
 
 
 # --------------------------------------------------------------------------------- training
@@ -859,66 +259,6 @@ class Outcome:
     signal: int | None = None  # the signal that stopped training (SIGINT, SIGTERM)
 
 
-class Stopped(KeyboardInterrupt):
-    """Training was stopped by ``signum`` (SIGINT or SIGTERM). A ``KeyboardInterrupt``, so
-    that what handles a Ctrl-C handles a SIGTERM the same way. Raised out of :func:`train`
-    only before the run folder is written."""
-
-    def __init__(self, signum: int):
-        super().__init__(signal.Signals(signum).name)
-        self.signum = int(signum)
-
-
-class _StopSignals:
-    """SIGINT and SIGTERM during :func:`train`: while ``raising``, the first one raises
-    :class:`Stopped` (training ends, the run is saved); otherwise, or inside :meth:`held`,
-    it is recorded in ``caught`` and acted on afterwards. Only the default handlers are
-    replaced (Python's Ctrl-C handler, SIGTERM's default action); an ignored signal stays
-    ignored, and off the main thread nothing changes (signals go to the main thread)."""
-
-    def __init__(self):
-        self.raising = False
-        self.caught: list[int] = []
-        self._previous: dict[int, Any] = {}
-
-    def __enter__(self) -> _StopSignals:
-        if threading.current_thread() is not threading.main_thread():
-            return self
-        defaults = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL}
-        for signum in STOP_SIGNALS:
-            if signal.getsignal(signum) is defaults[signum]:
-                self._previous[signum] = signal.signal(signum, self._handler)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for signum, handler in self._previous.items():
-            signal.signal(signum, handler)
-        self._previous.clear()
-
-    def _handler(self, signum, _frame) -> None:
-        self.caught.append(int(signum))
-        if self.raising:
-            self.raising = False  # one raise: a second signal does not cut the handling short
-            raise Stopped(signum)
-
-    def first(self) -> int | None:
-        return self.caught[0] if self.caught else None
-
-    @contextlib.contextmanager
-    def held(self):
-        """Hold a signal until the files being written are complete, then raise it if it
-        would have been raised without the hold."""
-        was, self.raising = self.raising, False
-        n = len(self.caught)
-        try:
-            yield
-        finally:
-            self.raising = was
-        if was and len(self.caught) > n:
-            self.raising = False
-            raise Stopped(self.caught[n])
-
-
 def _model_bytes(model) -> bytes:
     buf = io.BytesIO()
     model.save(buf)
@@ -928,7 +268,6 @@ def _model_bytes(model) -> bytes:
 def _save_sb3(model, venv, out: Path, model_name: str, stats_name: str) -> None:
     """SB3's zip and the VecNormalize pickle (what ``VecNormalize.save`` writes), atomically;
     the statistics first, so a model file always has its statistics beside it."""
-    runs = _runs()
     runs.atomic_write_bytes(out / stats_name, pickle.dumps(venv))
     runs.atomic_write_bytes(out / model_name, _model_bytes(model))
 
@@ -975,7 +314,6 @@ class _History:
     def write(self) -> None:
         import numpy as np
 
-        runs = _runs()
         buf = io.BytesIO()
         np.savez(
             buf,
@@ -997,7 +335,7 @@ def _drop_later_checkpoints(out: Path, sb3_steps: int) -> None:
     if not folder.is_dir():
         return
     for path in folder.iterdir():
-        m = re.fullmatch(r"rl_model_(?:vecnormalize_)?(\d+)_steps\.(?:zip|pkl)", path.name)
+        m = CHECKPOINT_FILE_RE.fullmatch(path.name)
         if m and int(m.group(1)) > sb3_steps:
             path.unlink()
 
@@ -1014,11 +352,11 @@ def train(plan: Plan) -> Outcome:
     """Run a prepared plan: build everything, then write the run folder and train. SIGINT
     and SIGTERM end training cleanly (module docstring); before the run folder is written
     they raise :class:`Stopped` and nothing is written."""
-    with _StopSignals() as stops:
+    with StopSignals() as stops:
         return _train(plan, stops)
 
 
-def _train(plan: Plan, stops: _StopSignals) -> Outcome:
+def _train(plan: Plan, stops: StopSignals) -> Outcome:
     # Until the run folder is written a signal ends the command at once (nothing to save).
     stops.raising = True
     if stops.caught:
@@ -1036,7 +374,6 @@ def _train(plan: Plan, stops: _StopSignals) -> Outcome:
 
     args, hp, config, out, gains = plan.args, plan.hp, plan.config, plan.out, plan.gains
     resume, rows = plan.resume, plan.rows_per_step
-    runs = _runs()
     tb_log = str(out / "tb") if args.tensorboard else None
 
     # Everything that can fail is built before the first byte is written.
