@@ -10,6 +10,7 @@ agent. Nothing here knows about an API.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NoReturn
 
 import numpy as np
 
@@ -165,6 +166,11 @@ class TransportSim:
         self._tolerance = cfg.tracking_tolerance
         self._no_codes = np.zeros(b, dtype=np.int8)
         self._no_codes.flags.writeable = False
+        # The reasons of a step where nothing ended (almost every step): built once, shared
+        # read-only like the zero reward terms, instead of an object array per info.
+        self._no_reasons = _REASON_NAMES[self._no_codes]
+        self._no_reasons.flags.writeable = False
+        self._bounds = cfg.command_bounds  # checked by the config (checked_bounds)
         self._term_scale = -cfg.termination_penalty * cfg.command_bounds.speed
         self._radius2 = cfg.contact_radius**2
         self._sep2 = cfg.max_separation**2
@@ -257,7 +263,7 @@ class TransportSim:
         self.command_acc[idx] = dv
 
     # ------------------------------------------------------------------ user commands
-    def _fail(self, what: str) -> None:
+    def _fail(self, what: str) -> NoReturn:
         raise ValueError(f"{type(self.command).__name__} (the env's VelocityCommand) {what}")
 
     def _evaluate(self, t: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -314,7 +320,7 @@ class TransportSim:
                 k = int(np.flatnonzero(bad)[0])
                 self._fail(f"evaluate() returned a non-finite {name} {x[k]} at t={t[k]:g}")
             out.append(x)
-        b = self.command.bounds()
+        b = self._bounds
         for name, x, bound, label in (
             ("|v_c|", out[0], b.speed, "speed"),
             ("|dv_c|", out[1], b.accel, "accel"),
@@ -444,8 +450,8 @@ class TransportSim:
             "command_acceleration": self.command_acc.copy(),
             "penetration": self.penetration() if res is None else res.penetration,
             "time": self.time.copy(),
-            "termination_reason": _REASON_NAMES[self._no_codes]
-            if res is None
+            "termination_reason": self._no_reasons
+            if res is None or res.termination_code is self._no_codes
             else res.termination_reason,
         }
         if res is not None:
