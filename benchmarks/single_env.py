@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 
 import cotransport_env  # noqa: F401  (registers CoTransport-v1)
-from cotransport_env.gym_env import validate_action
+from cotransport_env.checks import validate_action
 
 
 def steps_per_second(env, action, seconds: float) -> float:

@@ -19,15 +19,15 @@ from cotransport_env.commands import (
 )
 from cotransport_env.config import ENV_ID, V0_OVERRIDES, TransportConfig
 from cotransport_env.gym_env import CoTransportEnv
-from cotransport_env.parallel_env import (
-    AgentObsLayout,
+from cotransport_env.pettingzoo_env import (
     CoTransportParallelEnv,
     agent_observations,
     env,
     parallel_env,
     raw_env,
 )
-from cotransport_env.sim import TERMINATION_REASONS, ObsLayout, TransportSim
+from cotransport_env.sim import TransportSim
+from cotransport_env.task import TERMINATION_REASONS, AgentObsLayout, ObsLayout
 
 __version__ = "0.2.0"
 

@@ -1,13 +1,14 @@
 """The previous PettingZoo version, kept so that v0 results can be reproduced: v1's env with
 ``tracking_tolerance=0`` (v0's lost-contact rule: every step without contact counts). Use
 :mod:`cotransport_env.cotransport_v1` for new work; see the Version History of
-:class:`~cotransport_env.parallel_env.CoTransportParallelEnv`."""
+:class:`~cotransport_env.pettingzoo_env.CoTransportParallelEnv`."""
 
 import warnings
 
+from pettingzoo.utils import OrderEnforcingWrapper
+
+from cotransport_env import pettingzoo_env
 from cotransport_env.config import V0_OVERRIDES
-from cotransport_env.parallel_env import env as _env
-from cotransport_env.parallel_env import raw_env as _raw_env
 
 __all__ = ["env", "parallel_env", "raw_env"]
 
@@ -17,7 +18,7 @@ def _v0(kwargs: dict) -> dict:
         "cotransport_v0 is out of date (its lost-contact rule ends episodes that track well); "
         "use cotransport_v1",
         UserWarning,
-        stacklevel=3,
+        stacklevel=4,
     )
     if kwargs.get("config") is not None:
         raise TypeError(
@@ -27,20 +28,26 @@ def _v0(kwargs: dict) -> dict:
     return {**V0_OVERRIDES, **kwargs}
 
 
-def parallel_env(**kwargs):
+class ParallelEnvV0(pettingzoo_env.CoTransportParallelEnv):
     """v0's parallel env (see the module docstring)."""
-    return raw_env(**kwargs)
 
-
-def env(**kwargs):
-    """v0's AEC env (see the module docstring)."""
-    return _env(**_v0(kwargs))
-
-
-class raw_env(_raw_env):
-    """v0's parallel env class (see the module docstring)."""
-
-    metadata = {**_raw_env.metadata, "name": "cotransport_v0"}
+    metadata = {**pettingzoo_env.CoTransportParallelEnv.metadata, "name": "cotransport_v0"}
 
     def __init__(self, **kwargs):
         super().__init__(**_v0(kwargs))
+
+
+def parallel_env(**kwargs) -> ParallelEnvV0:
+    """v0's parallel env (see the module docstring)."""
+    return ParallelEnvV0(**kwargs)
+
+
+class raw_env(pettingzoo_env.raw_env):
+    """v0's AEC env, unwrapped (see the module docstring)."""
+
+    _parallel_class = ParallelEnvV0
+
+
+def env(**kwargs) -> OrderEnforcingWrapper:
+    """v0's AEC env (see the module docstring)."""
+    return OrderEnforcingWrapper(raw_env(**kwargs))

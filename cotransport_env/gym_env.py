@@ -8,28 +8,14 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from cotransport_env import task
+from cotransport_env.checks import as_action, check_render_mode, validate_action
 from cotransport_env.config import TransportConfig
 from cotransport_env.rendering import RENDER_MODES, Renderer
-from cotransport_env.sim import ObsLayout, TransportSim
+from cotransport_env.sim import NonFiniteActionError, ObsLayout, TransportSim
 
+# validate_action is re-exported for older imports (it lives in cotransport_env.checks).
 __all__ = ["CoTransportEnv", "validate_action"]
-
-
-def validate_action(action, shape: tuple[int, ...]) -> np.ndarray:
-    """Return ``action`` as a float array of ``shape`` clipped to [-1, 1].
-
-    Raises ``ValueError`` for a wrong shape or a non-finite entry (the state is not touched),
-    ``TypeError`` for something that is not numeric.
-    """
-    try:
-        arr = np.asarray(action, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"action must be numeric with shape {shape}, got {action!r}") from exc
-    if arr.shape != shape:
-        raise ValueError(f"action must have shape {shape}, got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"action must be finite, got {arr}")
-    return np.clip(arr, -1.0, 1.0)
 
 
 class CoTransportEnv(gym.Env):
@@ -62,38 +48,24 @@ class CoTransportEnv(gym.Env):
     observation lies inside the space. Read it through ``env.unwrapped.layout``
     (an :class:`~cotransport_env.sim.ObsLayout`), never through hard-coded indices.
 
-    | Slice (layout name)  | Size      | Observation                         | Unit   |
-    |----------------------|-----------|-------------------------------------|--------|
-    | ``robot_rel_pos``    | ``N*dim`` | ``p_i - p_o``, robot by robot       | m      |
-    | ``object_vel``       | ``dim``   | object velocity ``v_o``             | m/s    |
-    | ``command_vel``      | ``dim``   | command ``v_c(t)``                  | m/s    |
-    | ``command_acc``      | ``dim``   | command derivative ``dv_c/dt(t)``   | m/s^2  |
-    | ``tracking_error``   | ``dim``   | ``v_o - v_c``                       | m/s    |
+    {{OBSERVATION_TABLE}}
 
     ## Rewards
 
-    At the end of each control step, ``reward = reward_tracking + reward_action +
-    reward_penetration + reward_termination`` with
+    At the end of each control step the reward is the sum of these terms (each one an
+    ``info`` key):
 
-    - ``reward_tracking = -|v_o - v_c|`` (Euclidean norm, m/s);
-    - ``reward_action = -action_penalty * mean(a^2)`` (normalised action, default weight 0);
-    - ``reward_penetration = -penetration_penalty * sum_i pen_i`` (m, default weight 0);
-    - ``reward_termination = -termination_penalty * v_max * (steps left)`` on termination only,
-      where ``v_max`` is the command family's speed bound: losing the object costs what a
-      standing object would pay for the rest of the episode. Without it a negative per-step
-      reward would make losing the object early the best policy.
+    {{REWARD_TERMS}}
 
-    ``info`` holds every term and ``tracking_error`` (``|v_o - v_c|``), ``object_position``,
-    ``object_velocity``, ``command_velocity``, ``command_acceleration``, ``penetration``
-    (per robot, m), ``time`` (s), ``termination_reason`` (str, see Episode End).
+    ``info`` holds every term and (batched over sub-envs in the vector env):
+
+    {{INFO_KEYS}}.
 
     ## Starting State
 
-    ``start="random"`` (default): ``p_o = 0``, ``p_i = l_i (D + D_o) + u_i`` with ``u_i``
-    uniform in the ball of radius ``start_position_noise``, ``v_o`` uniform in the ball of
-    radius ``start_velocity_noise``; a command is drawn from the ``command`` family.
-    ``start="paper"``: Section V's state ``p_1 = [-7, 1]``, ``p_2 = [-9, 1]``,
-    ``p_3 = [-9, -1]``, ``p_o = [-8, 0]``, ``v_o = 0`` (dim 2, N 3 only).
+    A command is drawn from the ``command`` family and the start from ``start``:
+
+    {{STARTS}}
 
     ## Episode End
 
@@ -101,13 +73,7 @@ class CoTransportEnv(gym.Env):
     rule that fired (the first of this list if several did; ``""`` on every other step and at
     reset):
 
-    | Reason             | Rule                                                                  |
-    |--------------------|-----------------------------------------------------------------------|
-    | ``"separation"``   | a robot farther than ``max_separation`` from the object centre: the  |
-    |                    | workspace around the object, which also bounds the observation space |
-    | ``"object_speed"`` | ``|v_o| > max_object_speed`` (the object ran away)                   |
-    | ``"lost_contact"`` | for ``lost_contact_seconds`` in a row, no robot in contact *and*     |
-    |                    | ``|v_o - v_c| >= tracking_tolerance`` (``None`` disables the rule)    |
+    {{TERMINATION_TABLE}}
 
     No rule ends an episode that tracks the command within ``tracking_tolerance`` while the
     robots stay in the workspace: an object coasting at a constant command needs no contact,
@@ -117,11 +83,14 @@ class CoTransportEnv(gym.Env):
 
     ## Arguments
 
-    ```python
-    import gymnasium as gym
-    env = gym.make("cotransport_env:CoTransport-v1", n_robots=4, dim=3, control_dt=0.01)
-    env = gym.make("cotransport_env:CoTransport-v1", command="paper", start="paper")
-    ```
+    >>> import gymnasium as gym
+    >>> env = gym.make("cotransport_env:CoTransport-v1", n_robots=4, dim=3, control_dt=0.01)
+    >>> obs, info = env.reset(seed=0)
+    >>> obs.shape, info["termination_reason"]
+    ((24,), '')
+    >>> env = gym.make("cotransport_env:CoTransport-v1", command="paper", start="paper")
+    >>> env.unwrapped.world_state()["object_pos"]  # before reset: zeros
+    array([0., 0.])
 
     Every field of :class:`~cotransport_env.config.TransportConfig` is a keyword (or pass
     ``config=TransportConfig(...)``); an unknown keyword raises ``TypeError``.
@@ -169,25 +138,18 @@ class CoTransportEnv(gym.Env):
         self, render_mode: str | None = None, config: TransportConfig | None = None, **kwargs
     ):
         config = TransportConfig.resolve(config, kwargs)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode must be one of {self.metadata['render_modes']} or None, "
-                f"got {render_mode!r}"
-            )
-        self.render_mode = render_mode
+        self.render_mode = check_render_mode(render_mode, self.metadata["render_modes"])
         self.config = config
         self.sim = TransportSim(config, batch_size=1)
         self.layout: ObsLayout = self.sim.layout
         self.metadata = {**self.metadata, "render_fps": 1.0 / config.control_dt}
         n, d = config.n_robots, config.dim
         self._action_shape = (n * d,)
+        self._batch_shape = (1, n * d)
         # float32: SB3 warns on float64 action spaces (cast errors in its buffers).
         self.action_space = spaces.Box(-1.0, 1.0, self._action_shape, dtype=np.float32)
         bound = self.sim.observation_bounds()
         self.observation_space = spaces.Box(-bound, bound, dtype=np.float64)
-        self._robot_shape = (1, n, d)
-        self._speed = config.max_robot_speed
-        self._action_weight = config.action_penalty
         self._needs_reset = True
         # Renderer imports pygame; with render_mode=None nothing rendering-related is built.
         self.renderer: Renderer | None = None
@@ -202,14 +164,16 @@ class CoTransportEnv(gym.Env):
             self.renderer.reset(self.sim.object_pos[0])
             if self.render_mode == "human":
                 self.render()
-        return self.sim.observation()[0], self._info(None)
+        return self.sim.observation()[0], self.sim.info_row(0, None)
 
     def step(self, action):
         if self._needs_reset:
             raise RuntimeError("call reset() before step() (and after an episode ends)")
-        a = validate_action(action, self._action_shape)
-        sq = np.array([np.dot(a, a) / a.size]) if self._action_weight else None
-        res = self.sim.step(a.reshape(self._robot_shape) * self._speed, sq)
+        a = as_action(action, self._action_shape)
+        try:
+            res = self.sim.act(a.reshape(self._batch_shape))
+        except NonFiniteActionError:
+            raise ValueError(f"action must be finite, got {a}") from None
         terminated, truncated = bool(res.terminated[0]), bool(res.truncated[0])
         self._needs_reset = terminated or truncated
         if self.renderer is not None:
@@ -217,19 +181,12 @@ class CoTransportEnv(gym.Env):
             if self.render_mode == "human":
                 self.render()
         return (
-            self.sim.observation()[0],
+            res.observation[0],
             float(res.reward[0]),
             terminated,
             truncated,
-            self._info(res),
+            self.sim.info_row(0, res),
         )
-
-    def _info(self, res) -> dict[str, Any]:
-        # Row 0 of the core's batched info; scalars as Python floats, the reason as str.
-        return {
-            k: (str(v[0]) if v.dtype == object else float(v[0])) if v.ndim == 1 else v[0].copy()
-            for k, v in self.sim.info(res).items()
-        }
 
     def render(self) -> np.ndarray | None:
         """The current scene: an ``(H, W, 3)`` uint8 frame for ``"rgb_array"``, ``None`` for
@@ -249,7 +206,10 @@ class CoTransportEnv(gym.Env):
         if self.renderer is not None:
             self.renderer.close()
 
-    @property
-    def state(self) -> dict[str, np.ndarray]:
-        """A copy of the full (absolute) state, for plots and tests."""
-        return self.sim.get_state(0)
+    def world_state(self) -> dict[str, np.ndarray]:
+        """A copy of the world (absolute positions, velocities, time, steps, command
+        parameters; see :meth:`TransportSim.world_state`), for plots and tests."""
+        return self.sim.world_state(0)
+
+
+CoTransportEnv.__doc__ = task.fill_docstring(CoTransportEnv.__doc__)

@@ -149,7 +149,7 @@ class CoTransportMultiAgentSB3VecEnv(_BatchedSB3VecEnv):
     """The PettingZoo env's agents, ``num_copies`` copies, flattened into one SB3 ``VecEnv``.
 
     Batch row ``k * N + i`` is robot ``i`` of copy ``k``: its observation is the per-agent
-    observation of :mod:`cotransport_env.parallel_env` (``observe_others`` as there), its action
+    observation of :mod:`cotransport_env.pettingzoo_env` (``observe_others`` as there), its action
     that robot's normalised velocity, its reward the shared team reward, and all agents of a
     copy end together. One policy trained on it is the parameter-sharing policy.
     """
@@ -161,17 +161,16 @@ class CoTransportMultiAgentSB3VecEnv(_BatchedSB3VecEnv):
         observe_others: bool = False,
         **kwargs,
     ):
-        # The module, not the package's `parallel_env` function of the same name.
-        from cotransport_env.parallel_env import agent_observations, raw_env
+        from cotransport_env.pettingzoo_env import CoTransportParallelEnv, agent_observations
 
-        self._agent_observations, self._raw_env = agent_observations, raw_env
+        self._agent_observations, self._parallel_class = agent_observations, CoTransportParallelEnv
         self.observe_others = bool(observe_others)
         cfg = TransportConfig.resolve(config, kwargs)
         self._n_agents = cfg.n_robots
         super().__init__(num_copies, cfg, {}, batch=num_copies * cfg.n_robots)
 
     def _spaces(self):
-        probe = self._raw_env(config=self.config, observe_others=self.observe_others)
+        probe = self._parallel_class(config=self.config, observe_others=self.observe_others)
         agent = probe.possible_agents[0]
         return probe.observation_space(agent), probe.action_space(agent)
 

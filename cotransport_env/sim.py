@@ -1,116 +1,71 @@
 """TransportSim: the one batched simulation core behind every environment.
 
-It owns the state of ``B`` independent copies of the task, samples their starts and commands
-from one ``numpy.random.Generator`` per copy, steps them with :func:`dynamics.step_zoh`, and
-builds observations, reward terms and end-of-episode flags. The Gymnasium env is this with
-``B = 1``, the vector env with ``B = K``; the PettingZoo env slices the same observation per
-agent. Nothing here knows about an API.
+It owns the state of ``B`` independent copies of the world (robots, object, time, command),
+samples their starts and commands from one ``numpy.random.Generator`` per copy, and steps
+them with :func:`dynamics.step_zoh`. What is observed, rewarded, reported and when an episode
+ends is declared in :mod:`cotransport_env.task`; this module evaluates that declaration. The
+Gymnasium env is this with ``B = 1``, the vector env with ``B = K``; the PettingZoo env slices
+the same observation per agent. Nothing here knows about an API.
+
+:meth:`TransportSim.act` is the step every env calls. It runs the compiled kernel of
+:mod:`cotransport_env.compiled` when that covers the config (built-in command family and
+task, numba installed) and the numpy reference otherwise; ``tests/test_compiled.py`` holds
+the two equal.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import numpy as np
 
-from cotransport_env.commands import COMMANDS, normals_from_uniforms
-from cotransport_env.config import PAPER_OBJECT_START, PAPER_ROBOT_START, TransportConfig
-from cotransport_env.dynamics import (
-    min_over_axis1,
-    penetrations,
-    step_zoh,
+from cotransport_env.commands import COMMANDS
+from cotransport_env.config import TransportConfig
+from cotransport_env.dynamics import min_over_axis1, penetrations, step_zoh
+from cotransport_env.task import (
+    INFO_FIELDS,
+    OBSERVATION,
+    REWARD_TERMS,
+    STARTS,
+    TERMINATION_REASONS,
+    TERMINATION_RULES,
+    ObsLayout,
+    StepContext,
+    observation_limits,
 )
 
 __all__ = ["TERMINATION_REASONS", "ObsLayout", "StepResult", "TransportSim"]
 
-#: The termination rules, in the order ``info["termination_reason"]`` reports them when
-#: several fire on the same step (see ``CoTransportEnv``'s "Episode End").
-TERMINATION_REASONS = ("separation", "object_speed", "lost_contact")
 _REASON_NAMES = np.array(["", *TERMINATION_REASONS], dtype=object)
 _BUILTIN_COMMANDS = tuple(COMMANDS.values())
 
 
-@dataclass(frozen=True)
-class ObsLayout:
-    """Named slices of the flat observation vector (all in the world frame, SI units).
+class NonFiniteActionError(ValueError):
+    """An action with NaN or inf entries; ``rows`` are the copies that have one. Raised by
+    :meth:`TransportSim.act` before anything moves (the envs rephrase it for their API)."""
 
-    ============== ============ ==========================================
-    name           size         content
-    ============== ============ ==========================================
-    robot_rel_pos  N * n        ``p_i - p_o`` for i = 0..N-1, row-major (m)
-    object_vel     n            ``v_o`` (m/s)
-    command_vel    n            ``v_c(t)`` (m/s)
-    command_acc    n            ``dv_c/dt(t)`` (m/s^2)
-    tracking_error n            ``v_o - v_c`` (m/s)
-    ============== ============ ==========================================
-    """
-
-    n_robots: int
-    dim: int
-
-    @property
-    def robot_rel_pos(self) -> slice:
-        return slice(0, self.n_robots * self.dim)
-
-    def _after(self, k: int) -> slice:
-        start = self.n_robots * self.dim + k * self.dim
-        return slice(start, start + self.dim)
-
-    @property
-    def object_vel(self) -> slice:
-        return self._after(0)
-
-    @property
-    def command_vel(self) -> slice:
-        return self._after(1)
-
-    @property
-    def command_acc(self) -> slice:
-        return self._after(2)
-
-    @property
-    def tracking_error(self) -> slice:
-        return self._after(3)
-
-    @property
-    def size(self) -> int:
-        return self.n_robots * self.dim + 4 * self.dim
-
-    names = ("robot_rel_pos", "object_vel", "command_vel", "command_acc", "tracking_error")
-
-    def unpack(self, obs: np.ndarray) -> dict[str, np.ndarray]:
-        """Split observations of shape ``(..., size)`` into named views.
-
-        ``robot_rel_pos`` comes back as ``(..., N, n)``, the others as ``(..., n)``.
-        Raises ``ValueError`` if the last axis is not ``size``.
-        """
-        obs = np.asarray(obs)
-        if obs.ndim == 0 or obs.shape[-1] != self.size:
-            raise ValueError(
-                f"observation must have last axis of length {self.size} "
-                f"(n_robots={self.n_robots}, dim={self.dim}), got shape {obs.shape}"
-            )
-        lead = obs.shape[:-1]
-        out = {name: obs[..., getattr(self, name)] for name in self.names}
-        out["robot_rel_pos"] = out["robot_rel_pos"].reshape(*lead, self.n_robots, self.dim)
-        return out
+    def __init__(self, rows):
+        self.rows = [int(k) for k in rows]
+        super().__init__(f"actions must be finite; copies {self.rows[:10]} are not")
 
 
 @dataclass
 class StepResult:
-    """What one control step produced, batched (``B`` leading)."""
+    """What one control step produced, batched (``B`` leading).
+
+    ``terms`` maps each :data:`~cotransport_env.task.REWARD_TERMS` name to its ``(B,)``
+    values (they add up to ``reward``); ``observation`` is set by :meth:`TransportSim.act`.
+    """
 
     reward: np.ndarray  # (B,)
     terminated: np.ndarray  # (B,) bool
     truncated: np.ndarray  # (B,) bool
-    reward_tracking: np.ndarray
-    reward_action: np.ndarray
-    reward_penetration: np.ndarray
-    reward_termination: np.ndarray
+    terms: dict[str, np.ndarray]
     tracking_error: np.ndarray  # (B,) |v_o - v_c|
     penetration: np.ndarray  # (B, N)
     termination_code: np.ndarray  # (B,) int: 0 none, k: TERMINATION_REASONS[k - 1]
+    observation: np.ndarray | None = None  # (B, layout.size)
 
     @property
     def termination_reason(self) -> np.ndarray:
@@ -162,7 +117,6 @@ class TransportSim:
                 "the observation bounds implied by max_object_speed, max_separation, "
                 "max_robot_speed and the command are not finite; use smaller values"
             )
-        self._lost_steps = cfg.lost_contact_steps
         self._tolerance = cfg.tracking_tolerance
         self._no_codes = np.zeros(b, dtype=np.int8)
         self._no_codes.flags.writeable = False
@@ -171,34 +125,24 @@ class TransportSim:
         self._no_reasons = _REASON_NAMES[self._no_codes]
         self._no_reasons.flags.writeable = False
         self._bounds = cfg.command_bounds  # checked by the config (checked_bounds)
-        self._term_scale = -cfg.termination_penalty * cfg.command_bounds.speed
         self._radius2 = cfg.contact_radius**2
-        self._sep2 = cfg.max_separation**2
-        self._speed2 = cfg.max_object_speed**2
         self._zeros = np.zeros(b)
         self._zeros.flags.writeable = False
+        self._robot_shape = (b, n, d)
+        # Indices, not the fields: a sim must pickle, and the fields hold lambdas.
+        self._obs_slices = tuple(
+            (k, getattr(self.layout, f.name)) for k, f in enumerate(OBSERVATION)
+        )
 
     # ------------------------------------------------------------------ bounds
     def observation_bounds(self) -> np.ndarray:
-        """Per-component bound ``B`` with every observation inside ``[-B, B]``.
-
-        Non-terminal states have ``|p_i - p_o| <= max_separation`` and
-        ``|v_o| <= max_object_speed``; one control step changes ``|v_o|`` by at most
-        ``k_f N (D + D_o) dt`` and the separation by at most ``(max_robot_speed + |v_o|) dt``,
-        so the state returned at termination is still inside these bounds.
-        """
-        cfg = self.config
-        accel_max = cfg.contact_gain * cfg.n_robots * cfg.contact_radius
-        vel = cfg.max_object_speed + accel_max * cfg.control_dt
-        sep = cfg.max_separation + (cfg.max_robot_speed + vel) * cfg.control_dt
-        cb = cfg.command_bounds
+        """Per-component bound ``B`` with every observation inside ``[-B, B]``: each field's
+        entry of :func:`~cotransport_env.task.observation_limits` (see there why the state
+        returned at termination is still inside)."""
+        limits = observation_limits(self.config)
         bound = np.empty(self.layout.size)
-        lay = self.layout
-        bound[lay.robot_rel_pos] = sep
-        bound[lay.object_vel] = vel
-        bound[lay.command_vel] = cb.speed
-        bound[lay.command_acc] = cb.accel
-        bound[lay.tracking_error] = vel + cb.speed
+        for f in OBSERVATION:
+            bound[getattr(self.layout, f.name)] = limits[f.bound]
         # Round up, with a margin against floating-point round-off at the boundary.
         return np.ceil(bound * 1.01 + 1e-6)
 
@@ -216,14 +160,15 @@ class TransportSim:
         """
         cfg = self.config
         idx = np.asarray(indices, dtype=np.intp)
-        m, n, d = idx.size, cfg.n_robots, cfg.dim
+        m, d = idx.size, cfg.dim
         if m == 0:
             return
         command = self.command
         k_cmd = command.n_uniforms(d)
         # Each copy makes one draw from its own generator: the start's uniforms, then the
         # command's; everything is mapped to states and parameters vectorised afterwards.
-        k_start = 0 if cfg.start == "paper" else _even((n + 1) * d) + n + 1
+        start = STARTS[cfg.start]
+        k_start = start.n_uniforms(cfg)
         k_all = k_start + (k_cmd or 0)
         u = np.empty((m, k_all))
         p_size = self.command_params.shape[1]
@@ -238,23 +183,7 @@ class TransportSim:
                 params = self._checked_params(params, m, p_size)
         # Before anything is written: a bad user command changes nothing.
         v, dv = self._evaluate(np.zeros(m), params)
-        if cfg.start == "paper":
-            self.robot_pos[idx] = PAPER_ROBOT_START
-            self.object_pos[idx] = PAPER_OBJECT_START
-            self.object_vel[idx] = 0.0
-        else:
-            # Uniform points in balls: a Gaussian direction and a radius u^(1/dim); rows 0..N-1
-            # are the robots' offsets from the formation, row N the object velocity.
-            k_dir = _even((n + 1) * d)
-            normal = normals_from_uniforms(u[:, :k_dir])[:, : (n + 1) * d].reshape(m, n + 1, d)
-            radius = u[:, k_dir:k_start] ** (1.0 / d)
-            norm = np.sqrt(np.einsum("mkd,mkd->mk", normal, normal))[..., None]
-            ball = normal / np.where(norm > 0.0, norm, 1.0) * radius[..., None]
-            self.object_pos[idx] = 0.0
-            self.robot_pos[idx] = (
-                self.directions * cfg.contact_radius + cfg.start_position_noise * ball[:, :n]
-            )
-            self.object_vel[idx] = cfg.start_velocity_noise * ball[:, n]
+        start.apply(self, idx, u[:, :k_start])
         self.command_params[idx] = params
         self.time[idx] = 0.0
         self.steps[idx] = 0
@@ -337,8 +266,24 @@ class TransportSim:
         return out[0], out[1]
 
     # ------------------------------------------------------------------ step
+    def act(self, actions: np.ndarray) -> StepResult:
+        """One control step from normalised actions ``(B, N * dim)`` float64 (the caller
+        checks the shape): clipped to ``[-1, 1]``, times ``max_robot_speed``, held for
+        ``control_dt``. Returns the step with its observation. A NaN or inf entry raises
+        :class:`NonFiniteActionError` before anything moves."""
+        bad = ~np.isfinite(actions).all(axis=1)
+        if bad.any():
+            raise NonFiniteActionError(np.flatnonzero(bad))
+        a = np.clip(actions, -1.0, 1.0)
+        cfg = self.config
+        sq = (a * a).mean(axis=1) if cfg.action_penalty else None
+        res = self.step(a.reshape(self._robot_shape) * cfg.max_robot_speed, sq)
+        res.observation = self.observation()
+        return res
+
     def step(self, robot_vel: np.ndarray, action_sq: np.ndarray | None = None) -> StepResult:
-        """Advance every copy by one control period with ``robot_vel`` ``(B, N, n)`` held.
+        """Advance every copy by one control period with ``robot_vel`` ``(B, N, n)`` held
+        (the numpy reference; :meth:`act` is the entry point of the envs).
 
         ``action_sq`` is the mean squared normalised action per copy, for the action
         penalty (``None`` when the penalty is off). The caller validates the input.
@@ -371,43 +316,43 @@ class TransportSim:
         # needs no contact, so a policy that tracks well is never "lost".
         self.lost_steps += 1
         self.lost_steps[(min_over_axis1(dist2) < self._radius2) | (err_norm < self._tolerance)] = 0
-
-        speed2 = np.einsum("bd,bd->b", self.object_vel, self.object_vel)
-        # `not (x <= bound)` is also true for NaN.
-        separated = ~(min_over_axis1(dist2, maximum=True) <= self._sep2)
-        too_fast = ~(speed2 <= self._speed2)
-        terminated = separated | too_fast
-        lost = None
-        if self._lost_steps is not None:
-            lost = self.lost_steps >= self._lost_steps
-            terminated |= lost
-        truncated = (self.steps >= cfg.episode_steps) & ~terminated
+        ctx = StepContext(
+            config=cfg,
+            err_norm=err_norm,
+            penetration=pen,
+            dist2=dist2,
+            speed2=np.einsum("bd,bd->b", self.object_vel, self.object_vel),
+            lost_steps=self.lost_steps,
+            steps=steps,
+            action_sq=action_sq,
+        )
+        fired = [rule.fires(ctx) for rule in TERMINATION_RULES]
+        terminated = np.zeros(self.batch_size, dtype=bool)
+        for f in fired:
+            if f is not None:
+                terminated |= f
+        ctx.terminated = terminated
         code = self._no_codes
-        if terminated.any():  # the first rule of TERMINATION_REASONS that fired
+        if terminated.any():  # the first rule of TERMINATION_RULES that fired
             code = np.zeros(self.batch_size, dtype=np.int8)
-            if lost is not None:
-                code[lost] = 3
-            code[too_fast] = 2
-            code[separated] = 1
+            for k in range(len(fired) - 1, -1, -1):
+                if fired[k] is not None:
+                    code[fired[k]] = k + 1
+        truncated = (steps >= cfg.episode_steps) & ~terminated
 
-        r_track = -err_norm
-        zeros = self._zeros
-        r_action = zeros if action_sq is None else -cfg.action_penalty * action_sq
-        r_pen = -cfg.penetration_penalty * pen.sum(axis=1) if cfg.penetration_penalty else zeros
-        if terminated.any():
-            remaining = cfg.episode_steps - self.steps
-            r_term = np.where(terminated, self._term_scale * remaining, 0.0)
-        else:
-            r_term = zeros
-        reward = r_track + r_action + r_pen + r_term
+        terms = {}
+        reward = None
+        for term in REWARD_TERMS:
+            value = term.value(ctx)
+            if value is None:
+                value = self._zeros
+            terms[term.name] = value
+            reward = value if reward is None else reward + value
         return StepResult(
             reward=reward,
             terminated=terminated,
             truncated=truncated,
-            reward_tracking=r_track,
-            reward_action=r_action,
-            reward_penetration=r_pen,
-            reward_termination=r_term,
+            terms=terms,
             tracking_error=err_norm,
             penetration=pen,
             termination_code=code,
@@ -415,16 +360,13 @@ class TransportSim:
 
     # ------------------------------------------------------------------ observation
     def observation(self) -> np.ndarray:
-        """The flat observations ``(B, layout.size)`` (see :class:`ObsLayout`)."""
-        lay = self.layout
-        out = np.empty((self.batch_size, lay.size))
-        out[:, lay.robot_rel_pos] = (self.robot_pos - self.object_pos[:, None, :]).reshape(
-            self.batch_size, -1
-        )
-        out[:, lay.object_vel] = self.object_vel
-        out[:, lay.command_vel] = self.command_vel
-        out[:, lay.command_acc] = self.command_acc
-        out[:, lay.tracking_error] = self.object_vel - self.command_vel
+        """The flat observations ``(B, layout.size)``, the fields of
+        :data:`~cotransport_env.task.OBSERVATION` in :class:`ObsLayout` order."""
+        b = self.batch_size
+        out = np.empty((b, self.layout.size))
+        for k, sl in self._obs_slices:
+            f = OBSERVATION[k]
+            out[:, sl] = f.value(self).reshape(b, -1) if f.per_robot else f.value(self)
         return out
 
     def penetration(self) -> np.ndarray:
@@ -433,37 +375,46 @@ class TransportSim:
             self.robot_pos - self.object_pos[:, None, :], self.config.contact_radius
         )
 
+    def termination_reasons(self, res: StepResult | None) -> np.ndarray:
+        """``(B,)`` str (object) array: the rule that ended each copy in ``res``, ``""`` for
+        none (and at reset)."""
+        if res is None or res.termination_code is self._no_codes:
+            return self._no_reasons
+        return res.termination_reason
+
     def info(self, res: StepResult | None = None) -> dict[str, np.ndarray]:
-        """The batched info arrays every env reports (one builder for all of them).
+        """The batched info arrays every env reports (one builder for all of them): the
+        :data:`~cotransport_env.task.INFO_FIELDS`, and after a step the reward terms.
 
         Without ``res`` (at reset) the reward terms are absent and ``tracking_error`` and
         ``penetration`` are computed from the state; with it they come from the step.
         """
-        err = self.object_vel - self.command_vel
-        info = {
-            "tracking_error": np.sqrt(np.einsum("bd,bd->b", err, err))
-            if res is None
-            else res.tracking_error,
-            "object_position": self.object_pos.copy(),
-            "object_velocity": self.object_vel.copy(),
-            "command_velocity": self.command_vel.copy(),
-            "command_acceleration": self.command_acc.copy(),
-            "penetration": self.penetration() if res is None else res.penetration,
-            "time": self.time.copy(),
-            "termination_reason": self._no_reasons
-            if res is None or res.termination_code is self._no_codes
-            else res.termination_reason,
-        }
+        info = {f.name: f.value(self, res) for f in INFO_FIELDS}
         if res is not None:
-            info["reward_tracking"] = res.reward_tracking
-            info["reward_action"] = res.reward_action
-            info["reward_penetration"] = res.reward_penetration
-            info["reward_termination"] = res.reward_termination
+            info.update(res.terms)
         return info
 
-    # ------------------------------------------------------------------ state copy
-    def get_state(self, index: int) -> dict[str, np.ndarray]:
-        """A copy of copy ``index``'s state (for tests, rendering and checkpoints)."""
+    def info_row(self, index: int, res: StepResult | None = None) -> dict[str, Any]:
+        """Copy ``index``'s entry of :meth:`info`, as the single env reports it: scalars as
+        Python floats, the termination reason as ``str``, arrays of its own."""
+        out = {}
+        for f in INFO_FIELDS:
+            value = f.value(self, res)[index]
+            if f.kind == "scalar":
+                value = float(value)
+            elif f.kind == "str":
+                value = str(value)
+            out[f.name] = value
+        if res is not None:
+            for name, value in res.terms.items():
+                out[name] = float(value[index])
+        return out
+
+    # ------------------------------------------------------------------ world state
+    def world_state(self, index: int) -> dict[str, np.ndarray]:
+        """A copy of copy ``index``'s world: absolute ``robot_pos``, ``object_pos``,
+        ``object_vel``, ``time``, ``steps``, ``command_params`` (for tests, plots and
+        rendering; an observation is what a policy sees, this is what the world is)."""
         return {
             "robot_pos": self.robot_pos[index].copy(),
             "object_pos": self.object_pos[index].copy(),
@@ -472,7 +423,3 @@ class TransportSim:
             "steps": int(self.steps[index]),
             "command_params": self.command_params[index].copy(),
         }
-
-
-def _even(k: int) -> int:
-    return k + (k % 2)

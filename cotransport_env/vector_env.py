@@ -10,9 +10,11 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from cotransport_env.checks import as_action, check_render_mode, is_int
 from cotransport_env.config import TransportConfig
 from cotransport_env.rendering import RENDER_MODES, Renderer, tile_frames
-from cotransport_env.sim import ObsLayout, TransportSim
+from cotransport_env.sim import NonFiniteActionError, ObsLayout, TransportSim
+from cotransport_env.task import REWARD_TERMS
 
 __all__ = ["CoTransportVectorEnv"]
 
@@ -20,11 +22,12 @@ __all__ = ["CoTransportVectorEnv"]
 class CoTransportVectorEnv(VectorEnv):
     """``num_envs`` copies of ``CoTransport-v1`` stepped together by one batched core.
 
-    ```python
-    import gymnasium as gym
-    envs = gym.make_vec("cotransport_env:CoTransport-v1", num_envs=1024,
-                        vectorization_mode="vector_entry_point", n_robots=4, dim=3)
-    ```
+    >>> import gymnasium as gym
+    >>> envs = gym.make_vec("cotransport_env:CoTransport-v1", num_envs=1024,
+    ...                     vectorization_mode="vector_entry_point", n_robots=4, dim=3)
+    >>> obs, infos = envs.reset(seed=0)
+    >>> obs.shape, infos["tracking_error"].shape
+    ((1024, 24), (1024,))
 
     Spaces, reward, info keys, termination and truncation are those of
     :class:`~cotransport_env.gym_env.CoTransportEnv`, batched: observations ``(K, obs_dim)``,
@@ -75,7 +78,7 @@ class CoTransportVectorEnv(VectorEnv):
         **kwargs,
     ):
         config = TransportConfig.resolve(config, kwargs)
-        if not _is_int(num_envs) or num_envs < 1:
+        if not is_int(num_envs) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
         try:
             autoreset_mode = AutoresetMode(autoreset_mode)
@@ -84,11 +87,7 @@ class CoTransportVectorEnv(VectorEnv):
                 f"autoreset_mode must be one of {[m.value for m in AutoresetMode]}, "
                 f"got {autoreset_mode!r}"
             ) from None
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode must be one of {self.metadata['render_modes']} or None, "
-                f"got {render_mode!r}"
-            )
+        check_render_mode(render_mode, self.metadata["render_modes"])
         self.config = config
         self.sim = TransportSim(config, batch_size=num_envs)  # validates num_envs
         self.num_envs = self.sim.batch_size
@@ -107,7 +106,7 @@ class CoTransportVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._action_shape = (self.num_envs, n * d)
-        self._robot_shape = (self.num_envs, n, d)
+        self._reward_keys = frozenset(t.name for t in REWARD_TERMS)
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
         self._ended = np.zeros(self.num_envs, dtype=bool)
         self._needs_reset = True
@@ -138,7 +137,7 @@ class CoTransportVectorEnv(VectorEnv):
         k = self.num_envs
         if seed is None:
             return [None] * k
-        if _is_int(seed):
+        if is_int(seed):
             return [int(seed) + i for i in range(k)]
         try:
             seeds = list(seed)
@@ -148,7 +147,7 @@ class CoTransportVectorEnv(VectorEnv):
             ) from None
         if len(seeds) != k:
             raise ValueError(f"seed list must have num_envs={k} entries, got {len(seeds)}")
-        bad = [s for s in seeds if not (s is None or _is_int(s))]
+        bad = [s for s in seeds if not (s is None or is_int(s))]
         if bad:
             raise TypeError(f"seeds must be ints or None, got {bad[:5]}")
         seeds = [None if s is None else int(s) for s in seeds]
@@ -173,7 +172,7 @@ class CoTransportVectorEnv(VectorEnv):
 
     def reset(self, *, seed=None, options: dict[str, Any] | None = None):
         seeds = self._seeds(seed)
-        if _is_int(seed):
+        if is_int(seed):
             if seed < 0:
                 raise ValueError(f"seed must be >= 0, got {seed}")
             self._np_random, self._np_random_seed = seeding.np_random(int(seed))
@@ -204,15 +203,7 @@ class CoTransportVectorEnv(VectorEnv):
     def _step(self, actions):
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
-        try:
-            a = np.asarray(actions, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise TypeError(f"actions must be numeric with shape {self._action_shape}") from exc
-        if a.shape != self._action_shape:
-            raise ValueError(f"actions must have shape {self._action_shape}, got {a.shape}")
-        if not np.isfinite(a).all():
-            bad = np.flatnonzero(~np.isfinite(a).all(axis=1))
-            raise ValueError(f"actions must be finite; sub-envs {bad[:10].tolist()} are not")
+        a = as_action(actions, self._action_shape, "actions")
         mode = self.autoreset_mode
         pending = self._ended.copy()
         if mode == AutoresetMode.DISABLED and pending.any():
@@ -220,10 +211,10 @@ class CoTransportVectorEnv(VectorEnv):
                 f"sub-envs {np.flatnonzero(pending)[:10].tolist()} ended; with autoreset "
                 "disabled, reset them with reset(options={'reset_mask': mask}) first"
             )
-        a = np.clip(a, -1.0, 1.0)
-        cfg = self.config
-        sq = (a * a).mean(axis=1) if cfg.action_penalty else None
-        res = self.sim.step(a.reshape(self._robot_shape) * cfg.max_robot_speed, sq)
+        try:
+            res = self.sim.act(a)
+        except NonFiniteActionError as exc:
+            raise ValueError(f"actions must be finite; sub-envs {exc.rows[:10]} are not") from None
         reward = res.reward
         terminated, truncated = res.terminated, res.truncated
 
@@ -241,7 +232,7 @@ class CoTransportVectorEnv(VectorEnv):
         ended = terminated | truncated
         if mode == AutoresetMode.SAME_STEP and ended.any():
             step_info = self.sim.info(res)
-            obs = self.sim.observation()
+            obs = res.observation
             final_obs = np.empty(self.num_envs, dtype=object)
             for k in np.flatnonzero(ended):
                 final_obs[k] = obs[k].copy()
@@ -254,7 +245,7 @@ class CoTransportVectorEnv(VectorEnv):
             return self.sim.observation(), reward, terminated, truncated, info
         self._ended = ended
         return (
-            self.sim.observation(),
+            res.observation,
             reward,
             terminated,
             truncated,
@@ -300,10 +291,7 @@ class CoTransportVectorEnv(VectorEnv):
         The state-based keys are recomputed from the current state for every row: for rows
         that were not reset this is the same arithmetic as the step's own (bitwise equal)."""
         info = self.sim.info(None)
-        info["reward_tracking"] = res.reward_tracking
-        info["reward_action"] = res.reward_action
-        info["reward_penetration"] = res.reward_penetration
-        info["reward_termination"] = res.reward_termination
+        info.update(res.terms)
         # Reset rows describe their new episode's start, as reset() does: reason "", present.
         info["termination_reason"] = np.where(reset_rows, "", res.termination_reason)
         return self._masked(info, rows=~reset_rows, only_rewards=True)
@@ -317,7 +305,7 @@ class CoTransportVectorEnv(VectorEnv):
         out = {}
         for key, value in info.items():
             mask = everyone
-            if rows is not None and (not only_rewards or key.startswith("reward_")):
+            if rows is not None and (not only_rewards or key in self._reward_keys):
                 mask = rows
                 fill = "" if value.dtype == object else 0.0
                 value = np.where(mask.reshape((-1,) + (1,) * (value.ndim - 1)), value, fill)
@@ -326,13 +314,9 @@ class CoTransportVectorEnv(VectorEnv):
         return out
 
     # ------------------------------------------------------------------ helpers
-    def sub_env_state(self, index: int) -> dict[str, np.ndarray]:
-        """A copy of sub-env ``index``'s full state (see ``CoTransportEnv.state``)."""
-        return self.sim.get_state(index)
+    def world_state(self, index: int) -> dict[str, np.ndarray]:
+        """A copy of sub-env ``index``'s world (see ``CoTransportEnv.world_state``)."""
+        return self.sim.world_state(index)
 
     def __repr__(self) -> str:
         return f"CoTransportVectorEnv(num_envs={self.num_envs}, {self.config!r})"
-
-
-def _is_int(x) -> bool:
-    return isinstance(x, int | np.integer) and not isinstance(x, bool | np.bool_)

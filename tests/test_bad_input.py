@@ -175,10 +175,10 @@ def test_a_bad_user_command_is_refused_at_the_step_it_fails_and_nothing_moves(fa
     action = np.full(env.action_space.shape, 0.3, np.float32)
     for _ in range(9):  # t = 0.05 .. 0.45 are fine
         obs, *_ = env.step(action)
-    before = env.state
+    before = env.world_state()
     with pytest.raises(ValueError, match="Broken"):
         env.step(action)
-    after = env.state
+    after = env.world_state()
     for key in before:
         np.testing.assert_array_equal(before[key], after[key])
     np.testing.assert_array_equal(env.sim.observation()[0], obs)

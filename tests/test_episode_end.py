@@ -246,7 +246,11 @@ def test_the_v0_pettingzoo_module_is_v1_with_v0s_rule():
     assert isinstance(cotransport_v0.raw_env, type)
     with pytest.warns(UserWarning, match="out of date"):
         par = cotransport_v0.parallel_env()
-    assert isinstance(par, cotransport_v0.raw_env)
+    assert isinstance(par, cotransport_v0.ParallelEnvV0)
+    with pytest.warns(UserWarning, match="out of date"):
+        aec = cotransport_v0.env()
+    assert aec.metadata["name"] == "cotransport_v0"
+    assert aec.unwrapped.config == TransportConfig(tracking_tolerance=0.0)
     assert par.metadata["name"] == "cotransport_v0"
     assert par.config == TransportConfig(tracking_tolerance=0.0)
     assert cotransport_v1.parallel_env().config.tracking_tolerance == 0.1

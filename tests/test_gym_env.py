@@ -89,7 +89,7 @@ def test_observation_layout_matches_state():
     obs, _ = env.reset(seed=1)
     obs, *_ = env.step(env.action_space.sample())
     parts = env.layout.unpack(obs)
-    s = env.state
+    s = env.world_state()
     np.testing.assert_allclose(parts["robot_rel_pos"], s["robot_pos"] - s["object_pos"])
     np.testing.assert_allclose(parts["object_vel"], s["object_vel"])
     v, dv, _ = env.config.command.evaluate(
@@ -105,7 +105,7 @@ def test_observation_layout_matches_state():
 def test_paper_start_is_section_five():
     env = CoTransportEnv(start="paper", command="paper")
     obs, info = env.reset(seed=0)
-    s = env.state
+    s = env.world_state()
     np.testing.assert_array_equal(s["robot_pos"], [[-7, 1], [-9, 1], [-9, -1]])
     np.testing.assert_array_equal(s["object_pos"], [-8, 0])
     np.testing.assert_array_equal(s["object_vel"], [0, 0])
@@ -119,7 +119,7 @@ def test_random_start_respects_theorem_bounds(dim):
     dirs = cfg.direction_matrix
     for seed in range(30):
         env.reset(seed=seed)
-        s = env.state
+        s = env.world_state()
         off = s["robot_pos"] - s["object_pos"] - dirs * cfg.contact_radius
         assert np.linalg.norm(off, axis=1).max() < 0.07
         assert np.linalg.norm(s["object_vel"]) < cfg.start_velocity_noise
@@ -160,10 +160,10 @@ def test_clipping_out_of_range_actions():
 def test_bad_actions_raise_and_leave_state_untouched(bad):
     env = CoTransportEnv()
     env.reset(seed=0)
-    before = env.state
+    before = env.world_state()
     with pytest.raises(ValueError, match="action must"):
         env.step(bad)
-    after = env.state
+    after = env.world_state()
     for k in before:
         np.testing.assert_array_equal(before[k], after[k])
     with pytest.raises(TypeError, match="numeric"):

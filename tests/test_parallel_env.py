@@ -5,15 +5,21 @@ import types
 import warnings
 
 import numpy as np
+import pettingzoo
 import pytest
 from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 from pettingzoo.test.max_cycles_test import max_cycles_test
+from pettingzoo.utils import BaseWrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 import cotransport_env
 from baselines.qp_controller import DecentralizedQPController, QPController
 from cotransport_env import CoTransportEnv, ObsLayout, cotransport_v1
-from cotransport_env.parallel_env import AgentObsLayout, CoTransportParallelEnv, agent_observations
+from cotransport_env.pettingzoo_env import (
+    AgentObsLayout,
+    CoTransportParallelEnv,
+    agent_observations,
+)
 
 # (dim, N) from 2 to 8 robots, N >= dim + 1; 1D N=4 has repeated directions (+1, -1, +1, -1).
 SHAPES = [(1, 2), (1, 4), (2, 3), (2, 4), (2, 8), (3, 4), (3, 5), (3, 8)]
@@ -176,7 +182,20 @@ def test_spaces_are_cached_per_agent_and_finite():
 def test_metadata_module_alias_and_aec_wrapping():
     assert cotransport_env.parallel_env is cotransport_v1.parallel_env
     assert cotransport_env.env is cotransport_v1.env
-    assert cotransport_env.raw_env is cotransport_v1.raw_env is CoTransportParallelEnv
+    assert cotransport_env.raw_env is cotransport_v1.raw_env
+    # PettingZoo's convention (MPE2): raw_env is the AEC env unwrapped, env wraps it, and
+    # parallel_env is the parallel form.
+    aec = cotransport_v1.raw_env(n_robots=4)
+    assert isinstance(aec, pettingzoo.AECEnv) and not isinstance(aec, BaseWrapper)
+    assert isinstance(aec.unwrapped, CoTransportParallelEnv)
+    wrapped = cotransport_v1.env(n_robots=4)
+    assert isinstance(wrapped, OrderEnforcingWrapper) and isinstance(
+        wrapped.env, cotransport_v1.raw_env
+    )
+    assert isinstance(cotransport_v1.parallel_env(), CoTransportParallelEnv)
+    import cotransport_env.pettingzoo_env as module  # a module, not shadowed by a function
+
+    assert module.parallel_env is cotransport_env.parallel_env
     env = cotransport_v1.parallel_env(control_dt=0.01)
     assert env.metadata["name"] == "cotransport_v1" and env.metadata["is_parallelizable"]
     assert env.metadata["render_fps"] == 100 and env.metadata["render_modes"] == [
@@ -184,7 +203,7 @@ def test_metadata_module_alias_and_aec_wrapping():
         "rgb_array",
     ]
     aec = cotransport_v1.env()
-    assert isinstance(aec.env, OrderEnforcingWrapper)  # inside our per-agent action check
+    assert isinstance(aec, OrderEnforcingWrapper)  # around raw_env, which checks each action
     assert isinstance(aec.unwrapped, CoTransportParallelEnv)
 
 
@@ -229,12 +248,12 @@ def test_bad_actions_raise_and_leave_state_untouched(change, error, match):
     ref.reset(seed=3)
     env.step(_good(env))
     ref.step(_good(ref))
-    before = env._team.state
+    before = env._team.world_state()
     bad = _good(env)
     change(bad)
     with pytest.raises(error, match=match):
         env.step(bad)
-    after = env._team.state
+    after = env._team.world_state()
     for k, v in before.items():
         np.testing.assert_array_equal(after[k], v)
     # Nothing consumed: the next good step is the reference env's.
@@ -267,7 +286,7 @@ def test_aec_bad_action_names_agent_and_cycle_can_be_completed():
         aec.step(np.array([np.nan, 0.0]))
     aec.step(np.zeros(2, np.float32))
     assert aec.agent_selection == "robot_0"
-    assert aec.unwrapped._team.state["steps"] == 1
+    assert aec.unwrapped._team.world_state()["steps"] == 1
 
 
 def test_aec_bad_action_of_a_first_agent_is_rejected_at_once():
@@ -279,7 +298,7 @@ def test_aec_bad_action_of_a_first_agent_is_rejected_at_once():
     for _ in range(3):
         aec.step(np.zeros(2, np.float32))
     assert aec.agent_selection == "robot_0"
-    assert aec.unwrapped._team.state["steps"] == 1
+    assert aec.unwrapped._team.world_state()["steps"] == 1
     with pytest.raises(TypeError, match="'robot_0'"):
         aec.step("fast")
 
@@ -359,7 +378,7 @@ def test_decentralized_controller_reproduces_centralized(kwargs, solver, batched
         worst = max(worst, np.abs(env.state() - s_obs).max())
         assert not (s_term or s_trunc)
     assert worst <= 1e-12
-    assert single.unwrapped.state["steps"] == 300
+    assert single.unwrapped.world_state()["steps"] == 300
     # The controller did its job: the object tracks the command.
     assert np.linalg.norm(s_obs[single.layout.tracking_error]) < 0.6
 

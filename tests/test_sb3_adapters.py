@@ -114,7 +114,7 @@ def test_attribute_access_and_bad_actions():
 
 
 def test_multi_agent_adapter_rows_seeds_and_terminal_observations():
-    from cotransport_env.parallel_env import agent_observations
+    from cotransport_env.pettingzoo_env import agent_observations
     from cotransport_env.sb3 import CoTransportMultiAgentSB3VecEnv
 
     venv = CoTransportMultiAgentSB3VecEnv(num_copies=2, **SHORT)

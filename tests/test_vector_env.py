@@ -179,11 +179,11 @@ def test_disabled_autoreset_refuses_to_step_ended_envs():
 def test_bad_actions_raise_before_any_sub_env_moves(bad, exc):
     vec = CoTransportVectorEnv(num_envs=4)
     vec.reset(seed=0)
-    before = [vec.sub_env_state(k) for k in range(4)]
+    before = [vec.world_state(k) for k in range(4)]
     with pytest.raises(exc):
         vec.step(bad)
     for k in range(4):
-        after = vec.sub_env_state(k)
+        after = vec.world_state(k)
         for key in before[k]:
             np.testing.assert_array_equal(before[k][key], after[key])
 

@@ -1,4 +1,9 @@
-"""cotransport_v1: the PettingZoo environment, one agent per robot, on the same core.
+"""The PettingZoo environments, one agent per robot, on the same core.
+
+Laid out as PettingZoo's own environments (MPE2) are: :func:`parallel_env` gives the parallel
+env (:class:`CoTransportParallelEnv`), :class:`raw_env` is the unwrapped AEC env and
+:func:`env` the AEC env wrapped in PettingZoo's ``OrderEnforcingWrapper``. Import them from the
+versioned module, ``from cotransport_env import cotransport_v1``.
 
 The team is the single-agent :class:`~cotransport_env.gym_env.CoTransportEnv` (itself
 :class:`~cotransport_env.sim.TransportSim` with batch 1): this module only splits its action
@@ -7,146 +12,37 @@ construction, so the two cannot drift apart.
 
 Per-agent observations come from one batched function of the single-agent (global)
 observation, :func:`agent_observations`, which the SB3 adapter also uses to flatten
-``copies x agents`` into one batch.
+``copies x agents`` into one batch. Their layout, :class:`AgentObsLayout`, is derived from
+the task declaration (:mod:`cotransport_env.task`).
 """
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
-from pettingzoo.utils import BaseWrapper
-from pettingzoo.utils.conversions import parallel_to_aec
+from pettingzoo.utils import OrderEnforcingWrapper
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
+from cotransport_env import task
+from cotransport_env.checks import as_action, check_render_mode, validate_action
 from cotransport_env.config import TransportConfig
-from cotransport_env.gym_env import CoTransportEnv, validate_action
+from cotransport_env.gym_env import CoTransportEnv
 from cotransport_env.rendering import RENDER_MODES
 from cotransport_env.sim import ObsLayout
+from cotransport_env.task import AgentObsLayout
 
-__all__ = ["AgentObsLayout", "CoTransportParallelEnv", "agent_observations", "env", "parallel_env"]
-
-
-@dataclass(frozen=True)
-class AgentObsLayout:
-    """Named slices of one agent's observation (robot ``i``; world frame, SI units).
-
-    ================= =============== ===================================================
-    name              size            content
-    ================= =============== ===================================================
-    robot_rel_pos     n               ``p_i - p_o``, its own position (m)
-    contact_direction n               ``l_i``, its own (constant) contact direction
-    object_vel        n               ``v_o`` (m/s)
-    command_vel       n               ``v_c(t)`` (m/s)
-    command_acc       n               ``dv_c/dt(t)`` (m/s^2)
-    tracking_error    n               ``v_o - v_c`` (m/s)
-    others_rel_pos    (N - 1) * n     only with ``observe_others``: ``p_j - p_o`` for
-                                      ``j = i+1, i+2, ..., i+N-1`` (mod N), row-major (m)
-    ================= =============== ===================================================
-    """
-
-    n_robots: int
-    dim: int
-    observe_others: bool = False
-
-    def _block(self, k: int) -> slice:
-        return slice(k * self.dim, (k + 1) * self.dim)
-
-    @property
-    def robot_rel_pos(self) -> slice:
-        return self._block(0)
-
-    @property
-    def contact_direction(self) -> slice:
-        return self._block(1)
-
-    @property
-    def object_vel(self) -> slice:
-        return self._block(2)
-
-    @property
-    def command_vel(self) -> slice:
-        return self._block(3)
-
-    @property
-    def command_acc(self) -> slice:
-        return self._block(4)
-
-    @property
-    def tracking_error(self) -> slice:
-        return self._block(5)
-
-    @property
-    def others_rel_pos(self) -> slice:
-        """Empty when ``observe_others`` is off."""
-        return slice(6 * self.dim, self.size)
-
-    @property
-    def size(self) -> int:
-        others = (self.n_robots - 1) * self.dim if self.observe_others else 0
-        return 6 * self.dim + others
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        base = (
-            "robot_rel_pos",
-            "contact_direction",
-            "object_vel",
-            "command_vel",
-            "command_acc",
-            "tracking_error",
-        )
-        return (*base, "others_rel_pos") if self.observe_others else base
-
-    @property
-    def gather_index(self) -> np.ndarray:
-        """``(N, size)`` read-only column indices into the global observation (row ``i`` for
-        robot ``i``; the ``contact_direction`` columns hold 0 and are overwritten)."""
-        return _gather_index(self.n_robots, self.dim, self.observe_others)
-
-    def unpack(self, obs: np.ndarray) -> dict[str, np.ndarray]:
-        """Split agent observations ``(..., size)`` into named views.
-
-        ``others_rel_pos`` comes back as ``(..., N - 1, n)``, the others as ``(..., n)``.
-        Raises ``ValueError`` if the last axis is not ``size``.
-        """
-        obs = np.asarray(obs)
-        if obs.ndim == 0 or obs.shape[-1] != self.size:
-            raise ValueError(
-                f"agent observation must have last axis of length {self.size} (n_robots="
-                f"{self.n_robots}, dim={self.dim}, observe_others={self.observe_others}), "
-                f"got shape {obs.shape}"
-            )
-        out = {name: obs[..., getattr(self, name)] for name in self.names}
-        if self.observe_others:
-            lead = obs.shape[:-1]
-            out["others_rel_pos"] = out["others_rel_pos"].reshape(
-                *lead, self.n_robots - 1, self.dim
-            )
-        return out
-
-
-@functools.lru_cache(maxsize=64)
-def _gather_index(n_robots: int, dim: int, observe_others: bool) -> np.ndarray:
-    glob = ObsLayout(n_robots, dim)
-    lay = AgentObsLayout(n_robots, dim, observe_others)
-    rows = np.arange(n_robots)[:, None]
-    comp = np.arange(dim)
-    idx = np.zeros((n_robots, lay.size), dtype=np.intp)
-    idx[:, lay.robot_rel_pos] = glob.robot_rel_pos.start + rows * dim + comp
-    for name in ("object_vel", "command_vel", "command_acc", "tracking_error"):
-        idx[:, getattr(lay, name)] = np.arange(getattr(glob, name).start, getattr(glob, name).stop)
-    if observe_others:
-        # Robot i sees i+1, i+2, ... cyclically: "the k-th other" means the same relative
-        # neighbour for every agent, which a shared policy needs.
-        others = (rows + np.arange(1, n_robots)) % n_robots  # (N, N-1)
-        idx[:, lay.others_rel_pos] = (others[:, :, None] * dim + comp).reshape(n_robots, -1)
-    idx.flags.writeable = False
-    return idx
+__all__ = [
+    "AgentObsLayout",
+    "CoTransportParallelEnv",
+    "agent_observations",
+    "env",
+    "parallel_env",
+    "raw_env",
+]
 
 
 def agent_observations(
@@ -204,8 +100,9 @@ class CoTransportParallelEnv(ParallelEnv):
     shared policy knows which role it plays. The paper's controller needs only this
     observation (``baselines.qp_controller.DecentralizedQPController``).
 
-    ``parallel_env(**config)`` gives this class, ``env(**config)`` the AEC version
-    (``pettingzoo.utils.conversions.parallel_to_aec``, which adds ``OrderEnforcingWrapper``).
+    ``parallel_env(**config)`` gives this class, ``raw_env(**config)`` the AEC version
+    (PettingZoo's ``parallel_to_aec_wrapper`` of it, checking each agent's action) and
+    ``env(**config)`` that in PettingZoo's ``OrderEnforcingWrapper``.
     PettingZoo's ``ClipOutOfBoundsWrapper`` and ``AssertOutOfBoundsWrapper`` are not applied:
     they warn or assert on out-of-range actions, whereas this env clips them silently and
     raises ``ValueError`` for a wrong shape or NaN/inf. In the AEC env each agent's action is
@@ -225,15 +122,7 @@ class CoTransportParallelEnv(ParallelEnv):
     ``Box(-B, B, (size,), float64)``, translation-invariant, in
     :class:`AgentObsLayout` order (``env.agent_layout``):
 
-    | Slice (layout name)   | Size          | Observation                                  | Unit  |
-    |-----------------------|---------------|----------------------------------------------|-------|
-    | ``robot_rel_pos``     | ``dim``       | ``p_i - p_o``                                | m     |
-    | ``contact_direction`` | ``dim``       | ``l_i`` (constant)                           | -     |
-    | ``object_vel``        | ``dim``       | ``v_o``                                      | m/s   |
-    | ``command_vel``       | ``dim``       | ``v_c(t)``                                   | m/s   |
-    | ``command_acc``       | ``dim``       | ``dv_c/dt(t)``                               | m/s^2 |
-    | ``tracking_error``    | ``dim``       | ``v_o - v_c``                                | m/s   |
-    | ``others_rel_pos``    | ``(N-1)*dim`` | ``p_j - p_o``, ``j = i+1, ..., i+N-1 mod N`` | m     |
+    {{AGENT_OBSERVATION_TABLE}}
 
     The last row only with ``observe_others=True``. ``state()`` is the single-agent
     observation (``state_space`` its Box); :func:`agent_observations` maps it to these.
@@ -248,7 +137,7 @@ class CoTransportParallelEnv(ParallelEnv):
     ## Episode End
 
     As in ``CoTransport-v1``, for all agents at once (see its "Episode End" for the rules):
-    termination by ``"separation"``, ``"object_speed"`` or ``"lost_contact"``, named in every
+    termination by one of the rules of ``cotransport_env.TERMINATION_REASONS``, named in every
     agent's ``info["termination_reason"]`` (``""`` on other steps); truncation after
     ``round(episode_seconds / control_dt)`` steps (PettingZoo's ``max_cycles``). After that
     step ``agents`` is empty until ``reset``. Stepping a done agent of the AEC env with an
@@ -256,11 +145,15 @@ class CoTransportParallelEnv(ParallelEnv):
 
     ## Arguments
 
-    ```python
-    from cotransport_env import cotransport_v1
-    env = cotransport_v1.parallel_env(n_robots=4, dim=3, observe_others=True)
-    env = cotransport_v1.env(command="paper", start="paper")  # AEC
-    ```
+    >>> from cotransport_env import cotransport_v1
+    >>> env = cotransport_v1.parallel_env(n_robots=4, dim=3, observe_others=True)
+    >>> observations, infos = env.reset(seed=0)
+    >>> observations["robot_0"].shape, env.state().shape
+    ((27,), (24,))
+    >>> aec = cotransport_v1.env(command="paper", start="paper")
+    >>> aec.reset(seed=0)
+    >>> aec.agent_selection
+    'robot_0'
 
     Every field of :class:`~cotransport_env.config.TransportConfig` is a keyword, as in
     ``gymnasium.make("CoTransport-v1", ...)`` (or ``config=TransportConfig(...)``); an unknown
@@ -300,11 +193,7 @@ class CoTransportParallelEnv(ParallelEnv):
     ):
         if not isinstance(observe_others, bool | np.bool_):
             raise TypeError(f"observe_others must be a bool, got {type(observe_others).__name__}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode must be one of {self.metadata['render_modes']} or None, "
-                f"got {render_mode!r}"
-            )
+        check_render_mode(render_mode, self.metadata["render_modes"])
         # The team env parses and validates the config exactly as gymnasium.make does.
         self._team = CoTransportEnv(render_mode=render_mode, config=config, **kwargs)
         self.render_mode = render_mode
@@ -357,7 +246,7 @@ class CoTransportParallelEnv(ParallelEnv):
         if not self.agents:
             raise RuntimeError("call reset() before step() (and after an episode ends)")
         flat = self._validate(actions)
-        obs, reward, terminated, truncated, info = self._team.step(flat)
+        obs, reward, terminated, truncated, info = self._team_step(flat)
         observations, infos = self._per_agent(obs, info)
         agents = self.possible_agents
         rewards = dict.fromkeys(agents, reward)
@@ -386,12 +275,24 @@ class CoTransportParallelEnv(ParallelEnv):
         flat = np.empty((len(self.possible_agents), self._action_shape[0]))
         for i, agent in enumerate(self.possible_agents):
             try:
-                flat[i] = validate_action(actions[agent], self._action_shape)
-            except ValueError as exc:
-                raise ValueError(f"invalid action for agent {agent!r}: {exc}") from None
-            except TypeError as exc:
-                raise TypeError(f"invalid action for agent {agent!r}: {exc}") from None
+                flat[i] = as_action(actions[agent], self._action_shape)
+            except (TypeError, ValueError) as exc:
+                raise type(exc)(f"invalid action for agent {agent!r}: {exc}") from None
         return flat.reshape(-1)
+
+    def _team_step(self, flat: np.ndarray):
+        try:
+            return self._team.step(flat)
+        except ValueError:
+            # the team checked finiteness in one go; name the agent
+            bad = np.flatnonzero(~np.isfinite(flat.reshape(len(self.possible_agents), -1)).all(1))
+            if bad.size == 0:
+                raise
+            agent = self.possible_agents[int(bad[0])]
+            raise ValueError(
+                f"invalid action for agent {agent!r}: action must be finite, got "
+                f"{flat.reshape(len(self.possible_agents), -1)[bad[0]]}"
+            ) from None
 
     def _per_agent(self, obs: np.ndarray, info: dict[str, Any]):
         self._state = obs
@@ -415,44 +316,49 @@ class CoTransportParallelEnv(ParallelEnv):
         self._team.close()
 
 
-raw_env = CoTransportParallelEnv
-
-
 def parallel_env(**kwargs) -> CoTransportParallelEnv:
-    """The parallel env (PettingZoo's ``parallel_env``); keywords as :class:`raw_env`."""
+    """The parallel env (PettingZoo's ``parallel_env``); keywords as
+    :class:`CoTransportParallelEnv`."""
     return CoTransportParallelEnv(**kwargs)
 
 
-class _ValidateEachAgent(BaseWrapper):
-    """Checks each agent's action when that agent steps, before the AEC conversion stores it.
+class raw_env(parallel_to_aec_wrapper):
+    """The AEC env, unwrapped (PettingZoo's ``raw_env``): PettingZoo's
+    ``parallel_to_aec_wrapper`` of :class:`CoTransportParallelEnv` (keywords as that class),
+    checking each agent's action when that agent steps.
 
-    ``parallel_to_aec`` only hands the stored actions to the parallel env when the last agent
-    of a cycle steps; a bad action stored by an earlier agent would then fail every later
-    attempt to finish the cycle. Rejecting it at once keeps the cycle recoverable: the same
-    agent can simply step again with a good action.
+    ``parallel_to_aec_wrapper`` hands the stored actions to the parallel env only when the
+    last agent of a cycle steps; a bad action stored by an earlier agent would then fail
+    every later attempt to finish the cycle. Rejecting it at once keeps the cycle
+    recoverable: the same agent can simply step again with a good action.
     """
+
+    _parallel_class = CoTransportParallelEnv
+
+    def __init__(self, **kwargs):
+        super().__init__(self._parallel_class(**kwargs))
 
     def step(self, action) -> None:
         agent = self.agent_selection
         done = self.terminations.get(agent, False) or self.truncations.get(agent, False)
         if done and action is not None:
-            # parallel_to_aec would fail a bare assert here and leave the cycle broken.
+            # parallel_to_aec_wrapper would fail a bare assert here and leave the cycle broken.
             raise ValueError(
                 f"agent {agent!r} is done (terminated or truncated): step it with None, "
                 f"got {action!r}"
             )
         if not done:
-            space = self.action_space(agent)
             try:
-                validate_action(action, space.shape)
-            except ValueError as exc:
-                raise ValueError(f"invalid action for agent {agent!r}: {exc}") from None
-            except TypeError as exc:
-                raise TypeError(f"invalid action for agent {agent!r}: {exc}") from None
-        self.env.step(action)
+                validate_action(action, self.action_space(agent).shape)
+            except (TypeError, ValueError) as exc:
+                raise type(exc)(f"invalid action for agent {agent!r}: {exc}") from None
+        super().step(action)
 
 
-def env(**kwargs):
-    """The AEC env: ``parallel_to_aec(raw_env(**kwargs))`` (with its ``OrderEnforcingWrapper``),
-    wrapped so that each agent's action is checked when that agent steps."""
-    return _ValidateEachAgent(parallel_to_aec(CoTransportParallelEnv(**kwargs)))
+def env(**kwargs) -> OrderEnforcingWrapper:
+    """The AEC env (PettingZoo's ``env``): :class:`raw_env` in PettingZoo's
+    ``OrderEnforcingWrapper``; keywords as :class:`CoTransportParallelEnv`."""
+    return OrderEnforcingWrapper(raw_env(**kwargs))
+
+
+CoTransportParallelEnv.__doc__ = task.fill_docstring(CoTransportParallelEnv.__doc__)

@@ -1,0 +1,582 @@
+"""The task, declared once: what each env observes, rewards, reports and when an episode ends.
+
+The simulation core (:mod:`cotransport_env.sim`) moves the world: robots, object, time, the
+command. This module says what the *task* is, as data:
+
+- :data:`OBSERVATION`: the fields of the single-agent observation, in layout order, each with
+  its shape, unit, meaning, bound and how it is read from the state;
+- :data:`AGENT_CONSTANTS` and :func:`agent_fields`: the per-agent observation of the
+  PettingZoo env, derived from the same fields;
+- :data:`REWARD_TERMS`: the terms that add up to the reward (each an ``info`` key);
+- :data:`TERMINATION_RULES`: the rules that end an episode, in the order
+  ``info["termination_reason"]`` reports them;
+- :data:`INFO_FIELDS`: the other ``info`` keys;
+- :data:`STARTS`: the start distributions (``start=`` of the config).
+
+:class:`Layout` (``ObsLayout``, ``AgentObsLayout``), the observation bounds, the info keys and
+the reference tables in the env docstrings are all derived from these tuples, so adding an
+observation field or a reward term is one entry here (the README's "Adding a term" says how,
+and ``tests/test_task.py`` checks that the derived pieces agree).
+
+The compiled fast path (:mod:`cotransport_env.compiled`) implements this declaration for the
+built-in task; :func:`is_builtin` tells the core whether the declaration is still that one
+(if not, the numpy reference runs).
+"""
+
+from __future__ import annotations
+
+import functools
+import textwrap
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from cotransport_env.dynamics import min_over_axis1
+
+if TYPE_CHECKING:
+    from cotransport_env.config import TransportConfig
+
+__all__ = [
+    "AGENT_CONSTANTS",
+    "INFO_FIELDS",
+    "OBSERVATION",
+    "REWARD_TERMS",
+    "STARTS",
+    "TERMINATION_REASONS",
+    "TERMINATION_RULES",
+    "AgentObsLayout",
+    "InfoField",
+    "Layout",
+    "ObsField",
+    "ObsLayout",
+    "RewardTerm",
+    "StartRule",
+    "StepContext",
+    "TerminationRule",
+    "agent_fields",
+    "info_keys",
+    "observation_limits",
+]
+
+
+# ---------------------------------------------------------------------------- observation
+@dataclass(frozen=True)
+class ObsField:
+    """One named block of an observation vector.
+
+    ``per_robot``: the block is ``(N, dim)``, robot by robot (row-major in the flat vector);
+    otherwise ``(dim,)``. ``bound`` names an entry of :func:`observation_limits` (every
+    component lies in ``[-bound, bound]``). ``value(sim)`` reads the block from a
+    :class:`~cotransport_env.sim.TransportSim`, batched: ``(B, N, dim)`` or ``(B, dim)``.
+    ``others_name``: for a per-robot field, the name of the block of the *other* robots in
+    the per-agent observation (``observe_others=True``).
+    """
+
+    name: str
+    per_robot: bool
+    unit: str
+    meaning: str
+    bound: str
+    value: Callable[[Any], np.ndarray] | None = None
+    others_name: str | None = None
+
+    def size(self, n_robots: int, dim: int) -> int:
+        return n_robots * dim if self.per_robot else dim
+
+
+OBSERVATION: tuple[ObsField, ...] = (
+    ObsField(
+        "robot_rel_pos",
+        True,
+        "m",
+        "``p_i - p_o``, robot by robot",
+        "separation",
+        lambda s: s.robot_pos - s.object_pos[:, None, :],
+        others_name="others_rel_pos",
+    ),
+    ObsField("object_vel", False, "m/s", "object velocity ``v_o``", "object_speed", lambda s: s.object_vel),
+    ObsField("command_vel", False, "m/s", "command ``v_c(t)``", "command_speed", lambda s: s.command_vel),
+    ObsField("command_acc", False, "m/s^2", "command derivative ``dv_c/dt(t)``", "command_accel", lambda s: s.command_acc),
+    ObsField(
+        "tracking_error",
+        False,
+        "m/s",
+        "``v_o - v_c``",
+        "tracking_error",
+        lambda s: s.object_vel - s.command_vel,
+    ),
+)  # fmt: skip
+
+#: Per-agent constants of the PettingZoo observation, placed after the agent's own blocks.
+AGENT_CONSTANTS: tuple[ObsField, ...] = (
+    ObsField("contact_direction", False, "-", "``l_i``, its contact direction (constant)", "direction"),
+)  # fmt: skip
+
+
+def agent_fields(observe_others: bool) -> tuple[tuple[str, ObsField, str], ...]:
+    """The per-agent observation of robot ``i``, in order: ``(name, field, role)`` with role
+    ``"own"`` (row ``i`` of a per-robot field), ``"constant"`` (:data:`AGENT_CONSTANTS`),
+    ``"shared"`` (a team-wide field) or ``"others"`` (rows ``i+1, ..., i+N-1 mod N`` of a
+    per-robot field, only with ``observe_others``)."""
+    out = [(f.name, f, "own") for f in OBSERVATION if f.per_robot]
+    out += [(f.name, f, "constant") for f in AGENT_CONSTANTS]
+    out += [(f.name, f, "shared") for f in OBSERVATION if not f.per_robot]
+    if observe_others:
+        out += [(f.others_name, f, "others") for f in OBSERVATION if f.per_robot]
+    return tuple(out)
+
+
+def observation_limits(cfg: TransportConfig) -> dict[str, float]:
+    """The bound of each kind of observed quantity, so that every observation the env
+    returns lies inside its space.
+
+    Non-terminal states have ``|p_i - p_o| <= max_separation`` and
+    ``|v_o| <= max_object_speed``; one control step changes ``|v_o|`` by at most
+    ``k_f N (D + D_o) dt`` and the separation by at most ``(max_robot_speed + |v_o|) dt``,
+    so the state returned at termination is still inside these bounds.
+    """
+    accel_max = cfg.contact_gain * cfg.n_robots * cfg.contact_radius
+    vel = cfg.max_object_speed + accel_max * cfg.control_dt
+    cb = cfg.command_bounds
+    return {
+        "separation": cfg.max_separation + (cfg.max_robot_speed + vel) * cfg.control_dt,
+        "object_speed": vel,
+        "command_speed": cb.speed,
+        "command_accel": cb.accel,
+        "tracking_error": vel + cb.speed,
+        "direction": 1.0,
+    }
+
+
+class Layout:
+    """Named slices of a flat observation vector, derived from a tuple of fields.
+
+    ``layout.<name>`` is the slice of field ``name``; ``layout.names`` the names in order;
+    ``layout.size`` the length. :meth:`unpack` splits batched observations into named views.
+    """
+
+    def __init__(self, n_robots: int, dim: int, blocks: tuple[tuple[str, int, int], ...]):
+        # blocks: (name, size, rows) with rows > 1 for blocks unpacked as (rows, dim).
+        self.n_robots, self.dim = int(n_robots), int(dim)
+        slices, rows, start = {}, {}, 0
+        for name, size, nrows in blocks:
+            slices[name] = slice(start, start + size)
+            rows[name] = nrows
+            start += size
+        self._slices, self._rows, self.size = slices, rows, start
+        self.names = tuple(slices)
+
+    def __getattr__(self, name: str) -> slice:
+        slices = self.__dict__.get("_slices")
+        if slices is None or name not in slices:
+            raise AttributeError(f"{type(self).__name__} has no field {name!r}")
+        return slices[name]
+
+    def __eq__(self, other) -> bool:
+        return type(self) is type(other) and self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash((type(self), self._key()))
+
+    def _key(self):
+        return (self.n_robots, self.dim, tuple(self._slices.items()), tuple(self._rows.items()))
+
+    def __repr__(self) -> str:
+        fields = ", ".join(f"{k}={s.start}:{s.stop}" for k, s in self._slices.items())
+        return f"{type(self).__name__}(n_robots={self.n_robots}, dim={self.dim}: {fields})"
+
+    def unpack(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """Split observations of shape ``(..., size)`` into named views; blocks of several
+        robots come back as ``(..., rows, dim)``. ``ValueError`` if the last axis is not
+        ``size``."""
+        obs = np.asarray(obs)
+        if obs.ndim == 0 or obs.shape[-1] != self.size:
+            raise ValueError(
+                f"observation must have last axis of length {self.size} ({self!r}), "
+                f"got shape {obs.shape}"
+            )
+        lead = obs.shape[:-1]
+        out = {}
+        for name, sl in self._slices.items():
+            view = obs[..., sl]
+            if self._rows[name] > 1:
+                view = view.reshape(*lead, self._rows[name], self.dim)
+            out[name] = view
+        return out
+
+
+# ---------------------------------------------------------------------------- rewards
+@dataclass
+class StepContext:
+    """What one control step computed, shared by the reward terms and termination rules
+    (all batched, ``B`` leading)."""
+
+    config: TransportConfig
+    err_norm: np.ndarray  # |v_o - v_c| after the step
+    penetration: np.ndarray  # (B, N)
+    dist2: np.ndarray  # (B, N) |p_i - p_o|^2
+    speed2: np.ndarray  # |v_o|^2
+    lost_steps: np.ndarray  # consecutive steps lost (see TransportSim)
+    steps: np.ndarray  # steps taken in the episode
+    action_sq: np.ndarray | None  # mean squared normalised action (None: penalty off)
+    terminated: np.ndarray | None = None  # set once the rules have run
+
+
+@dataclass(frozen=True)
+class RewardTerm:
+    """One term of the reward; ``name`` is its ``info`` key. ``value(ctx)`` returns the
+    batched term, or ``None`` where it is identically zero (its weight is 0, or nothing
+    terminated), which keeps the common step cheap."""
+
+    name: str
+    formula: str
+    value: Callable[[StepContext], np.ndarray | None]
+
+
+def _termination_term(ctx: StepContext) -> np.ndarray | None:
+    if not ctx.terminated.any():
+        return None
+    cfg = ctx.config
+    scale = -cfg.termination_penalty * cfg.command_bounds.speed
+    return np.where(ctx.terminated, scale * (cfg.episode_steps - ctx.steps), 0.0)
+
+
+REWARD_TERMS: tuple[RewardTerm, ...] = (
+    RewardTerm("reward_tracking", "``-|v_o - v_c|`` (Euclidean norm, m/s)", lambda c: -c.err_norm),
+    RewardTerm(
+        "reward_action",
+        "``-action_penalty * mean(a^2)`` (normalised action, default weight 0)",
+        lambda c: None if c.action_sq is None else -c.config.action_penalty * c.action_sq,
+    ),
+    RewardTerm(
+        "reward_penetration",
+        "``-penetration_penalty * sum_i pen_i`` (m, default weight 0)",
+        lambda c: (
+            -c.config.penetration_penalty * c.penetration.sum(axis=1)
+            if c.config.penetration_penalty
+            else None
+        ),
+    ),
+    RewardTerm(
+        "reward_termination",
+        "``-termination_penalty * v_max * (steps left)`` on termination only, where ``v_max`` "
+        "is the command family's speed bound: losing the object costs what a standing object "
+        "would pay for the rest of the episode. Without it a negative per-step reward would "
+        "make losing the object early the best policy",
+        _termination_term,
+    ),
+)
+
+
+# ---------------------------------------------------------------------------- episode end
+@dataclass(frozen=True)
+class TerminationRule:
+    """One rule that ends an episode; ``name`` is what ``info["termination_reason"]`` says.
+    ``fires(ctx)`` returns a bool array, or ``None`` when the rule is switched off by the
+    config. Comparisons are written ``~(x <= bound)`` so that NaN also fires."""
+
+    name: str
+    rule: str
+    fires: Callable[[StepContext], np.ndarray | None]
+
+
+def _lost(ctx: StepContext) -> np.ndarray | None:
+    limit = ctx.config.lost_contact_steps
+    return None if limit is None else ctx.lost_steps >= limit
+
+
+TERMINATION_RULES: tuple[TerminationRule, ...] = (
+    TerminationRule(
+        "separation",
+        "a robot farther than ``max_separation`` from the object centre: the workspace "
+        "around the object, which also bounds the observation space",
+        lambda c: ~(min_over_axis1(c.dist2, maximum=True) <= c.config.max_separation**2),
+    ),
+    TerminationRule(
+        "object_speed",
+        "``|v_o| > max_object_speed`` (the object ran away)",
+        lambda c: ~(c.speed2 <= c.config.max_object_speed**2),
+    ),
+    TerminationRule(
+        "lost_contact",
+        "for ``lost_contact_seconds`` in a row, no robot in contact *and* "
+        "``|v_o - v_c| >= tracking_tolerance`` (``None`` disables the rule)",
+        _lost,
+    ),
+)
+
+#: The termination rules' names, in the order ``info["termination_reason"]`` reports them when
+#: several fire on the same step.
+TERMINATION_REASONS: tuple[str, ...] = tuple(r.name for r in TERMINATION_RULES)
+
+
+# ---------------------------------------------------------------------------- info
+@dataclass(frozen=True)
+class InfoField:
+    """One ``info`` key besides the reward terms. ``per_robot``/``vector``/scalar as the
+    shape (``None`` for a string). ``value(sim, ctx)``: batched, from the state after a
+    reset (``ctx is None``) or a step."""
+
+    name: str
+    kind: str  # "scalar", "vector", "per_robot" or "str"
+    unit: str
+    meaning: str
+    value: Callable[[Any, Any], np.ndarray]
+
+
+def _tracking_error(sim, res) -> np.ndarray:
+    if res is not None:
+        return res.tracking_error
+    err = sim.object_vel - sim.command_vel
+    return np.sqrt(np.einsum("bd,bd->b", err, err))
+
+
+INFO_FIELDS: tuple[InfoField, ...] = (
+    InfoField("tracking_error", "scalar", "m/s", "``|v_o - v_c|``", _tracking_error),
+    InfoField("object_position", "vector", "m", "``p_o``", lambda s, r: s.object_pos.copy()),
+    InfoField("object_velocity", "vector", "m/s", "``v_o``", lambda s, r: s.object_vel.copy()),
+    InfoField("command_velocity", "vector", "m/s", "``v_c(t)``", lambda s, r: s.command_vel.copy()),
+    InfoField("command_acceleration", "vector", "m/s^2", "``dv_c/dt(t)``", lambda s, r: s.command_acc.copy()),
+    InfoField(
+        "penetration", "per_robot", "m", "overlap ``max(D + D_o - |p_i - p_o|, 0)`` per robot",
+        lambda s, r: s.penetration() if r is None else r.penetration,
+    ),
+    InfoField("time", "scalar", "s", "time since the episode started", lambda s, r: s.time.copy()),
+    InfoField(
+        "termination_reason", "str", "-",
+        "the rule that ended the episode (see Episode End), ``\"\"`` on every other step",
+        lambda s, r: s.termination_reasons(r),
+    ),
+)  # fmt: skip
+
+
+def info_keys(step: bool = True) -> tuple[str, ...]:
+    """The ``info`` keys of a step (``step=True``) or of a reset (no reward terms)."""
+    keys = tuple(f.name for f in INFO_FIELDS)
+    return keys + tuple(t.name for t in REWARD_TERMS) if step else keys
+
+
+# ---------------------------------------------------------------------------- reset
+@dataclass(frozen=True)
+class StartRule:
+    """A start distribution (the config's ``start``). ``n_uniforms(cfg)`` uniforms per
+    episode are drawn from the episode's generator (before the command's); ``apply(sim,
+    idx, u)`` writes the start of copies ``idx`` from them, vectorised."""
+
+    name: str
+    description: str
+    n_uniforms: Callable[[TransportConfig], int]
+    apply: Callable[[Any, np.ndarray, np.ndarray], None]
+
+
+def _even(k: int) -> int:
+    return k + (k % 2)
+
+
+def _random_start_uniforms(cfg) -> int:
+    return _even((cfg.n_robots + 1) * cfg.dim) + cfg.n_robots + 1
+
+
+def _random_start(sim, idx: np.ndarray, u: np.ndarray) -> None:
+    # Uniform points in balls: a Gaussian direction and a radius u^(1/dim); rows 0..N-1
+    # are the robots' offsets from the formation, row N the object velocity.
+    from cotransport_env.commands import normals_from_uniforms
+
+    cfg = sim.config
+    m, n, d = idx.size, cfg.n_robots, cfg.dim
+    k_dir = _even((n + 1) * d)
+    normal = normals_from_uniforms(u[:, :k_dir])[:, : (n + 1) * d].reshape(m, n + 1, d)
+    radius = u[:, k_dir:] ** (1.0 / d)
+    norm = np.sqrt(np.einsum("mkd,mkd->mk", normal, normal))[..., None]
+    ball = normal / np.where(norm > 0.0, norm, 1.0) * radius[..., None]
+    sim.object_pos[idx] = 0.0
+    sim.robot_pos[idx] = (
+        sim.directions * cfg.contact_radius + cfg.start_position_noise * ball[:, :n]
+    )
+    sim.object_vel[idx] = cfg.start_velocity_noise * ball[:, n]
+
+
+def _paper_start(sim, idx: np.ndarray, u: np.ndarray) -> None:
+    from cotransport_env.config import PAPER_OBJECT_START, PAPER_ROBOT_START
+
+    sim.robot_pos[idx] = PAPER_ROBOT_START
+    sim.object_pos[idx] = PAPER_OBJECT_START
+    sim.object_vel[idx] = 0.0
+
+
+STARTS: dict[str, StartRule] = {
+    "random": StartRule(
+        "random",
+        "``p_o = 0``, ``p_i = l_i (D + D_o) + u_i`` with ``u_i`` uniform in the ball of radius "
+        "``start_position_noise``, ``v_o`` uniform in the ball of radius "
+        "``start_velocity_noise``",
+        _random_start_uniforms,
+        _random_start,
+    ),
+    "paper": StartRule(
+        "paper",
+        "Section V's state ``p_1 = [-7, 1]``, ``p_2 = [-9, 1]``, ``p_3 = [-9, -1]``, "
+        "``p_o = [-8, 0]``, ``v_o = 0`` (dim 2, N 3 only)",
+        lambda cfg: 0,
+        _paper_start,
+    ),
+}
+
+
+# ---------------------------------------------------------------------------- docs
+def _row(cells, widths) -> str:
+    return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)) + " |"
+
+
+def markdown_table(header: tuple[str, ...], rows: list[tuple[str, ...]], indent: str = "") -> str:
+    """A markdown table with padded columns (for the docstrings)."""
+    widths = [max(len(header[k]), *(len(r[k]) for r in rows)) for k in range(len(header))]
+    lines = [_row(header, widths), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
+    lines += [_row(r, widths) for r in rows]
+    return "\n".join(indent + line for line in lines)
+
+
+def _size_text(f: ObsField, role: str = "team") -> str:
+    if role == "others":
+        return "``(N-1)*dim``"
+    return "``N*dim``" if f.per_robot and role == "team" else "``dim``"
+
+
+def observation_table(indent: str = "") -> str:
+    rows = [(f"``{f.name}``", _size_text(f), f.meaning, f.unit) for f in OBSERVATION]
+    return markdown_table(("Slice (layout name)", "Size", "Observation", "Unit"), rows, indent)
+
+
+def agent_observation_table(indent: str = "") -> str:
+    rows = []
+    for name, f, role in agent_fields(observe_others=True):
+        meaning = f.meaning
+        if role == "own":
+            meaning = meaning.replace(", robot by robot", "") + ", its own"
+        elif role == "others":
+            meaning = (
+                meaning.replace("p_i", "p_j").replace(", robot by robot", "")
+                + ", ``j = i+1, ..., i+N-1 mod N`` (only with ``observe_others=True``)"
+            )
+        rows.append((f"``{name}``", _size_text(f, role), meaning, f.unit))
+    return markdown_table(("Slice (layout name)", "Size", "Observation", "Unit"), rows, indent)
+
+
+def _wrap(text: str, indent: str, bullet: str = "") -> str:
+    return textwrap.fill(
+        text, 96, initial_indent=indent + bullet, subsequent_indent=indent + " " * len(bullet)
+    )
+
+
+def reward_list(indent: str = "") -> str:
+    return "\n".join(_wrap(f"``{t.name}``: {t.formula};", indent, "- ") for t in REWARD_TERMS)
+
+
+def info_list(indent: str = "") -> str:
+    items = [f"``{f.name}`` ({f.meaning}; {f.unit})" for f in INFO_FIELDS]
+    return _wrap(", ".join(items), indent)
+
+
+def termination_table(indent: str = "") -> str:
+    rows = [(f'``"{r.name}"``', r.rule) for r in TERMINATION_RULES]
+    return markdown_table(("Reason", "Rule"), rows, indent)
+
+
+def start_list(indent: str = "") -> str:
+    return "\n".join(
+        _wrap(f'``start="{s.name}"``: {s.description}.', indent, "- ") for s in STARTS.values()
+    )
+
+
+def fill_docstring(doc: str, indent: str = "    ") -> str:
+    """Replace the markers ``{{OBSERVATION_TABLE}}``, ``{{AGENT_OBSERVATION_TABLE}}``,
+    ``{{REWARD_TERMS}}``, ``{{INFO_KEYS}}``, ``{{TERMINATION_TABLE}}`` and ``{{STARTS}}`` in a
+    docstring by the tables derived from this declaration (markers on their own line)."""
+    makers = {
+        "{{OBSERVATION_TABLE}}": observation_table,
+        "{{AGENT_OBSERVATION_TABLE}}": agent_observation_table,
+        "{{REWARD_TERMS}}": reward_list,
+        "{{INFO_KEYS}}": info_list,
+        "{{TERMINATION_TABLE}}": termination_table,
+        "{{STARTS}}": start_list,
+    }
+    for marker, make in makers.items():
+        doc = doc.replace(indent + marker, make(indent))
+    return doc
+
+
+# ---------------------------------------------------------------------------- layouts
+class ObsLayout(Layout):
+    """Named slices of the single-agent observation (world frame, SI units), derived from
+    :data:`OBSERVATION`: ``layout.robot_rel_pos``, ``layout.object_vel``, ... Per-robot
+    blocks unpack as ``(..., N, dim)``.
+
+    >>> lay = ObsLayout(n_robots=3, dim=2)
+    >>> lay.names
+    ('robot_rel_pos', 'object_vel', 'command_vel', 'command_acc', 'tracking_error')
+    >>> lay.size, lay.object_vel
+    (14, slice(6, 8, None))
+    """
+
+    def __init__(self, n_robots: int, dim: int):
+        super().__init__(
+            n_robots,
+            dim,
+            tuple(
+                (f.name, f.size(n_robots, dim), n_robots if f.per_robot else 1) for f in OBSERVATION
+            ),
+        )
+
+
+class AgentObsLayout(Layout):
+    """Named slices of one agent's observation (robot ``i``) in the PettingZoo env, derived
+    from :data:`OBSERVATION` by :func:`agent_fields`: its own row of each per-robot field,
+    the per-agent constants, the team-wide fields, and with ``observe_others`` the other
+    robots' rows (``others_rel_pos``, unpacked as ``(..., N - 1, dim)``).
+
+    >>> AgentObsLayout(3, 2, observe_others=True).names[-2:]
+    ('tracking_error', 'others_rel_pos')
+    """
+
+    def __init__(self, n_robots: int, dim: int, observe_others: bool = False):
+        self.observe_others = bool(observe_others)
+        blocks = []
+        for name, _, role in agent_fields(self.observe_others):
+            rows = n_robots - 1 if role == "others" else 1
+            blocks.append((name, rows * dim, rows if role == "others" else 1))
+        super().__init__(n_robots, dim, tuple(blocks))
+
+    def _key(self):
+        return (*super()._key(), self.observe_others)
+
+    @property
+    def gather_index(self) -> np.ndarray:
+        """``(N, size)`` read-only column indices into the global observation (row ``i`` for
+        robot ``i``; the columns of the per-agent constants hold 0 and are overwritten)."""
+        return _gather_index(self.n_robots, self.dim, self.observe_others)
+
+
+@functools.lru_cache(maxsize=64)
+def _gather_index(n_robots: int, dim: int, observe_others: bool) -> np.ndarray:
+    glob = ObsLayout(n_robots, dim)
+    lay = AgentObsLayout(n_robots, dim, observe_others)
+    rows = np.arange(n_robots)[:, None]
+    comp = np.arange(dim)
+    # Robot i sees i+1, i+2, ... cyclically: "the k-th other" means the same relative
+    # neighbour for every agent, which a shared policy needs.
+    others = (rows + np.arange(1, n_robots)) % n_robots  # (N, N-1)
+    idx = np.zeros((n_robots, lay.size), dtype=np.intp)
+    for name, f, role in agent_fields(observe_others):
+        if role == "constant":
+            continue
+        src, dst = getattr(glob, f.name), getattr(lay, name)
+        if role == "own":
+            idx[:, dst] = src.start + rows * dim + comp
+        elif role == "shared":
+            idx[:, dst] = np.arange(src.start, src.stop)
+        elif role == "others":
+            idx[:, dst] = (src.start + others[:, :, None] * dim + comp).reshape(n_robots, -1)
+    idx.flags.writeable = False
+    return idx
