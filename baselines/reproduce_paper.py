@@ -23,9 +23,18 @@ import numpy as np
 from baselines.qp_controller import PAPER_GAINS, QPController
 from cotransport_env import CoTransportEnv, TransportConfig
 
-__all__ = ["Metrics", "cli", "main", "paper_config", "simulate", "summarize"]
+__all__ = [
+    "PAPER_STEADY_FROM_SECONDS",
+    "Metrics",
+    "cli",
+    "main",
+    "paper_config",
+    "simulate",
+    "summarize_paper_run",
+]
 
-SETTLE_SECONDS = 40.0  # steady-state window: t >= 40 s of a 60 s run (3 laps of the circle)
+#: The paper run's steady-state window: t >= 40 s of the 60 s run (3 laps of the circle).
+PAPER_STEADY_FROM_SECONDS = 40.0
 
 
 def paper_config(control_dt: float = 0.001, seconds: float = 60.0, **changes) -> TransportConfig:
@@ -81,7 +90,7 @@ def simulate(config: TransportConfig, controller: QPController, seed: int = 0) -
 
 @dataclass
 class Metrics:
-    """Summary of one run (errors in m/s and m; steady state is t >= SETTLE_SECONDS)."""
+    """Summary of one run (errors in m/s and m; steady state is t >= PAPER_STEADY_FROM_SECONDS)."""
 
     control_dt: float
     velocity_gain: float
@@ -95,9 +104,11 @@ class Metrics:
     steady_mean_contacts: float
 
 
-def summarize(run: dict, config: TransportConfig, controller: QPController) -> Metrics:
+def summarize_paper_run(run: dict, config: TransportConfig, controller: QPController) -> Metrics:
+    """The :class:`Metrics` of one :func:`simulate` run: its steady state is
+    t >= :data:`PAPER_STEADY_FROM_SECONDS` (the second half of a shorter run)."""
     t = run["t"]
-    ss = t >= SETTLE_SECONDS - 1e-9
+    ss = t >= PAPER_STEADY_FROM_SECONDS - 1e-9
     if not ss.any():
         ss = t >= 0.5 * t[-1]
     return Metrics(
@@ -118,7 +129,7 @@ def run_set(param_set: int, control_dt: float, seconds: float, regularization: f
     config = paper_config(control_dt, seconds)
     ctrl = QPController(config, regularization=regularization, **PAPER_GAINS[param_set])
     run = simulate(config, ctrl)
-    return run, summarize(run, config, ctrl)
+    return run, summarize_paper_run(run, config, ctrl)
 
 
 # ---------------------------------------------------------------------------------- figures

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from baselines.qp_controller import PAPER_GAINS, QPController
-from baselines.reproduce_paper import paper_config, simulate, summarize
+from baselines.reproduce_paper import paper_config, simulate, summarize_paper_run
 from cotransport_env import CoTransportEnv
 
 # Section V at control_dt = 0.005 s over 60 s (the reproduction's control_dt table gives the
@@ -23,7 +23,7 @@ def paper_runs():
         cfg = paper_config(control_dt=0.005, seconds=60.0)
         ctrl = QPController(cfg, **PAPER_GAINS[ps])
         run = simulate(cfg, ctrl)
-        out[ps] = (run, summarize(run, cfg, ctrl))
+        out[ps] = (run, summarize_paper_run(run, cfg, ctrl))
     return out
 
 

@@ -9,7 +9,7 @@ import pytest
 from baselines.qp_controller import QPController
 from cotransport_env import CoTransportEnv, TransportConfig
 from cotransport_env.sb3 import CoTransportSB3VecEnv
-from training.evaluation import EVAL_SEED, evaluate_policy_on, evaluation_suite, summarize
+from training.evaluation import EVAL_SEED, evaluate_policy_on, evaluation_suite, summarize_episodes
 from training.residual import ResidualActionWrapper, ResidualVecEnv
 
 
@@ -113,7 +113,7 @@ def test_evaluation_suite_is_deterministic_and_disjoint_from_training_seeds():
     a = evaluate_policy_on(ctrl, config, seeds)
     b = evaluate_policy_on(ctrl, config, seeds)
     np.testing.assert_array_equal(a.tracking_error, b.tracking_error)
-    m = summarize(a)
+    m = summarize_episodes(a)
     assert m["episodes"] == 5 and m["episodes_lost"] == 0
     # Each batched episode equals the same episode played alone in a single env.
     env = gym.make("cotransport_env:CoTransport-v1", config=config)

@@ -43,7 +43,12 @@ import numpy as np
 
 from baselines.qp_controller import PAPER_GAINS, QPController
 from training.cli import positive_int
-from training.evaluation import evaluate_policy_on, evaluation_suite, summarize
+from training.evaluation import (
+    STEADY_FROM_SECONDS,
+    evaluate_policy_on,
+    evaluation_suite,
+    summarize_episodes,
+)
 from training.policies import RandomPolicy, ZeroPolicy, load_run
 from training.runs import check_output_folder, current_env_id
 
@@ -255,7 +260,7 @@ def run_comparison(runs, control_dt: float, n_random: int, include_random: bool,
         results = [evaluate_policy_on(policy, cfg, seeds) for cfg, seeds in suite.groups.values()]
         paper_runs[name] = results[0]
         merged = _concat(results)
-        rows.append({"policy": name, **summarize(merged)})
+        rows.append({"policy": name, **summarize_episodes(merged)})
     return rows, paper_runs
 
 
@@ -286,7 +291,8 @@ def write_tables(rows, out: Path, title: str) -> None:
             w.writerow({k: r[k] for k in COLUMNS})
     lines = [
         f"<!-- {title} -->",
-        "| policy | mean |v_o - v_c| (m/s) | steady (t >= 5 s) | 95th pct | mean return | lost |",
+        "| policy | mean |v_o - v_c| (m/s) | steady (t >= "
+        f"{STEADY_FROM_SECONDS:g} s) | 95th pct | mean return | lost |",
         "|---|---:|---:|---:|---:|---:|",
     ]
 

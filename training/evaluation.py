@@ -25,16 +25,17 @@ from cotransport_env.vector_env import CoTransportVectorEnv
 __all__ = [
     "EVAL_SEED",
     "GAIN_SEARCH_SEED",
-    "SETTLE_SECONDS",
+    "STEADY_FROM_SECONDS",
     "EpisodeResults",
     "evaluate_policy_on",
     "evaluation_suite",
-    "summarize",
+    "summarize_episodes",
 ]
 
 EVAL_SEED = 1_000_000
 GAIN_SEARCH_SEED = 2_000_000
-SETTLE_SECONDS = 5.0  # the steady-state window starts here
+#: The steady-state window of every evaluated episode: t >= 5 s (steps from ``5 / control_dt``).
+STEADY_FROM_SECONDS = 5.0
 
 
 @dataclass
@@ -111,10 +112,11 @@ def _nanmean(x: np.ndarray) -> float:
     return float(x.mean()) if x.size else float("nan")
 
 
-def summarize(res: EpisodeResults) -> dict[str, float]:
-    """Per-policy metrics over episodes: means with 95% CIs over episodes."""
+def summarize_episodes(res: EpisodeResults) -> dict[str, float]:
+    """Per-policy metrics over the episodes of ``res``: means with 95% CIs over episodes;
+    ``steady_*`` over t >= :data:`STEADY_FROM_SECONDS` (NaN for an episode lost before)."""
     err = res.tracking_error
-    settle = round(SETTLE_SECONDS / res.control_dt)
+    settle = round(STEADY_FROM_SECONDS / res.control_dt)
     per_ep_mean = np.nanmean(err, axis=1)
     steady = err[:, settle:] if err.shape[1] > settle else err
     reached = np.isfinite(steady).any(axis=1)  # episodes lost before the window have none

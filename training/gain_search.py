@@ -26,7 +26,7 @@ import numpy as np
 from baselines.qp_controller import QPController
 from cotransport_env import TransportConfig
 from training.cli import positive_int
-from training.evaluation import GAIN_SEARCH_SEED, evaluate_policy_on, summarize
+from training.evaluation import GAIN_SEARCH_SEED, evaluate_policy_on, summarize_episodes
 
 COARSE_KV = [0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0]
 DEFAULT_OUT_DIR = Path("outputs/gain_search")
@@ -47,7 +47,7 @@ def coarse_kp(control_dt: float) -> list[float]:
 
 def score(config: TransportConfig, seeds, kv: float, kp: float) -> dict:
     ctrl = QPController(config, velocity_gain=kv, position_gain=kp)
-    m = summarize(evaluate_policy_on(ctrl, config, seeds))
+    m = summarize_episodes(evaluate_policy_on(ctrl, config, seeds))
     return {"velocity_gain": kv, "position_gain": kp, **m}
 
 
