@@ -29,7 +29,7 @@ import numpy as np
 
 from baselines.qp import EXACT_FASTER_UP_TO, AllocationQP
 from cotransport_env.config import TransportConfig, check_positive
-from cotransport_env.parallel_env import AgentObsLayout
+from cotransport_env.pettingzoo_env import AgentObsLayout
 from cotransport_env.sim import ObsLayout
 
 __all__ = [
@@ -194,7 +194,7 @@ class QPController:
 class DecentralizedQPController:
     """The paper's controller run by each robot on its own agent observation.
 
-    One shared policy for every agent of ``cotransport_v1`` (:mod:`cotransport_env.parallel_env`):
+    One shared policy for every agent of ``cotransport_v1`` (:mod:`cotransport_env.pettingzoo_env`):
     ``s*`` depends only on ``v_o - v_c`` and ``dv_c``, which every agent observes, so each
     agent solves the whole allocation QP, keeps its own ``s_i*`` and tracks its own ideal
     position with :func:`tracking_velocity`, the centralised :class:`QPController`'s formula.

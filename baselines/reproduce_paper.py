@@ -69,7 +69,7 @@ def simulate(config: TransportConfig, controller: QPController, seed: int = 0) -
     rec["contacts"] = []
     while True:
         action, _ = controller.predict(obs)
-        st = env.state
+        st = env.world_state()
         rel = st["robot_pos"] - st["object_pos"]
         p_star = st["object_pos"] + controller.last_ideal_offsets[0]
         rec["t"].append(st["time"])

@@ -102,7 +102,7 @@ class RunPolicy:
                 f"{obs.shape}"
             )
         if self.mode == "multi":
-            from cotransport_env.parallel_env import agent_observations
+            from cotransport_env.pettingzoo_env import agent_observations
 
             per_agent = agent_observations(obs2, self.config, observe_others=self.observe_others)
             flat = per_agent.reshape(-1, per_agent.shape[-1])
