@@ -23,21 +23,11 @@ import numpy as np
 from cotransport_env.commands import COMMANDS
 from cotransport_env.config import TransportConfig
 from cotransport_env.dynamics import min_over_axis1, penetrations, step_zoh
-from cotransport_env.task import (
-    INFO_FIELDS,
-    OBSERVATION,
-    REWARD_TERMS,
-    STARTS,
-    TERMINATION_REASONS,
-    TERMINATION_RULES,
-    ObsLayout,
-    StepContext,
-    observation_limits,
-)
+from cotransport_env import task
+from cotransport_env.task import TERMINATION_REASONS, ObsLayout, StepContext
 
 __all__ = ["TERMINATION_REASONS", "ObsLayout", "StepResult", "TransportSim"]
 
-_REASON_NAMES = np.array(["", *TERMINATION_REASONS], dtype=object)
 _BUILTIN_COMMANDS = tuple(COMMANDS.values())
 
 
@@ -70,7 +60,9 @@ class StepResult:
     @property
     def termination_reason(self) -> np.ndarray:
         """``(B,)`` object array of str: the rule that ended each copy, ``""`` for none."""
-        return _REASON_NAMES[self.termination_code]
+        return np.array(["", *(r.name for r in task.TERMINATION_RULES)], dtype=object)[
+            self.termination_code
+        ]
 
 
 class TransportSim:
@@ -122,7 +114,7 @@ class TransportSim:
         self._no_codes.flags.writeable = False
         # The reasons of a step where nothing ended (almost every step): built once, shared
         # read-only like the zero reward terms, instead of an object array per info.
-        self._no_reasons = _REASON_NAMES[self._no_codes]
+        self._no_reasons = np.full(b, "", dtype=object)
         self._no_reasons.flags.writeable = False
         self._bounds = cfg.command_bounds  # checked by the config (checked_bounds)
         self._radius2 = cfg.contact_radius**2
@@ -131,7 +123,7 @@ class TransportSim:
         self._robot_shape = (b, n, d)
         # Indices, not the fields: a sim must pickle, and the fields hold lambdas.
         self._obs_slices = tuple(
-            (k, getattr(self.layout, f.name)) for k, f in enumerate(OBSERVATION)
+            (k, getattr(self.layout, f.name)) for k, f in enumerate(task.OBSERVATION)
         )
 
     # ------------------------------------------------------------------ bounds
@@ -139,9 +131,9 @@ class TransportSim:
         """Per-component bound ``B`` with every observation inside ``[-B, B]``: each field's
         entry of :func:`~cotransport_env.task.observation_limits` (see there why the state
         returned at termination is still inside)."""
-        limits = observation_limits(self.config)
+        limits = task.observation_limits(self.config)
         bound = np.empty(self.layout.size)
-        for f in OBSERVATION:
+        for f in task.OBSERVATION:
             bound[getattr(self.layout, f.name)] = limits[f.bound]
         # Round up, with a margin against floating-point round-off at the boundary.
         return np.ceil(bound * 1.01 + 1e-6)
@@ -167,7 +159,7 @@ class TransportSim:
         k_cmd = command.n_uniforms(d)
         # Each copy makes one draw from its own generator: the start's uniforms, then the
         # command's; everything is mapped to states and parameters vectorised afterwards.
-        start = STARTS[cfg.start]
+        start = task.STARTS[cfg.start]
         k_start = start.n_uniforms(cfg)
         k_all = k_start + (k_cmd or 0)
         u = np.empty((m, k_all))
@@ -326,14 +318,14 @@ class TransportSim:
             steps=steps,
             action_sq=action_sq,
         )
-        fired = [rule.fires(ctx) for rule in TERMINATION_RULES]
+        fired = [rule.fires(ctx) for rule in task.TERMINATION_RULES]
         terminated = np.zeros(self.batch_size, dtype=bool)
         for f in fired:
             if f is not None:
                 terminated |= f
         ctx.terminated = terminated
         code = self._no_codes
-        if terminated.any():  # the first rule of TERMINATION_RULES that fired
+        if terminated.any():  # the first rule of task.TERMINATION_RULES that fired
             code = np.zeros(self.batch_size, dtype=np.int8)
             for k in range(len(fired) - 1, -1, -1):
                 if fired[k] is not None:
@@ -342,7 +334,7 @@ class TransportSim:
 
         terms = {}
         reward = None
-        for term in REWARD_TERMS:
+        for term in task.REWARD_TERMS:
             value = term.value(ctx)
             if value is None:
                 value = self._zeros
@@ -365,7 +357,7 @@ class TransportSim:
         b = self.batch_size
         out = np.empty((b, self.layout.size))
         for k, sl in self._obs_slices:
-            f = OBSERVATION[k]
+            f = task.OBSERVATION[k]
             out[:, sl] = f.value(self).reshape(b, -1) if f.per_robot else f.value(self)
         return out
 
@@ -389,7 +381,7 @@ class TransportSim:
         Without ``res`` (at reset) the reward terms are absent and ``tracking_error`` and
         ``penetration`` are computed from the state; with it they come from the step.
         """
-        info = {f.name: f.value(self, res) for f in INFO_FIELDS}
+        info = {f.name: f.value(self, res) for f in task.INFO_FIELDS}
         if res is not None:
             info.update(res.terms)
         return info
@@ -398,7 +390,7 @@ class TransportSim:
         """Copy ``index``'s entry of :meth:`info`, as the single env reports it: scalars as
         Python floats, the termination reason as ``str``, arrays of its own."""
         out = {}
-        for f in INFO_FIELDS:
+        for f in task.INFO_FIELDS:
             value = f.value(self, res)[index]
             if f.kind == "scalar":
                 value = float(value)

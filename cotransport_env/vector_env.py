@@ -14,7 +14,7 @@ from cotransport_env.checks import as_action, check_render_mode, is_int
 from cotransport_env.config import TransportConfig
 from cotransport_env.rendering import RENDER_MODES, Renderer, tile_frames
 from cotransport_env.sim import NonFiniteActionError, ObsLayout, TransportSim
-from cotransport_env.task import REWARD_TERMS
+from cotransport_env import task
 
 __all__ = ["CoTransportVectorEnv"]
 
@@ -106,7 +106,7 @@ class CoTransportVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._action_shape = (self.num_envs, n * d)
-        self._reward_keys = frozenset(t.name for t in REWARD_TERMS)
+        self._reward_keys = frozenset(t.name for t in task.REWARD_TERMS)
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
         self._ended = np.zeros(self.num_envs, dtype=bool)
         self._needs_reset = True
