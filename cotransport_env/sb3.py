@@ -121,12 +121,12 @@ class _BatchedSB3VecEnv(VecEnv):
 class CoTransportSB3VecEnv(_BatchedSB3VecEnv):
     """``num_envs`` copies of ``CoTransport-v1`` as a Stable-Baselines3 ``VecEnv``.
 
-    ```python
-    from stable_baselines3 import PPO
-    from cotransport_env.sb3 import CoTransportSB3VecEnv
-    venv = CoTransportSB3VecEnv(num_envs=64, command="circle")
-    model = PPO("MlpPolicy", venv, seed=0).learn(10_000)
-    ```
+    >>> from stable_baselines3 import PPO
+    >>> from cotransport_env.sb3 import CoTransportSB3VecEnv
+    >>> venv = CoTransportSB3VecEnv(num_envs=4, command="circle")
+    >>> model = PPO("MlpPolicy", venv, n_steps=16, batch_size=64, seed=0).learn(64)
+    >>> model.num_timesteps
+    64
     """
 
     def __init__(self, num_envs: int = 1, config: TransportConfig | None = None, **kwargs):
