@@ -7,6 +7,7 @@ import pytest
 from baselines.qp_controller import PAPER_GAINS, QPController
 from baselines.reproduce_paper import paper_config, simulate, summarize_paper_run
 from cotransport_env import CoTransportEnv
+from training.policies import ZeroPolicy
 
 # Section V at control_dt = 0.005 s over 60 s (the reproduction's control_dt table gives the
 # same figures). Refining the physics substep 4x moves these by < 1e-8 (the integration
@@ -144,11 +145,8 @@ def test_works_through_sb3_evaluate_policy():
     ctrl = QPController.from_env(probe.envs[0])
     mean_qp, _ = evaluate_policy(ctrl, probe, n_eval_episodes=3, deterministic=True)
 
-    class Zero:
-        def predict(self, obs, state=None, episode_start=None, deterministic=True):
-            return np.zeros((obs.shape[0], 6), np.float32), None
-
-    mean_zero, _ = evaluate_policy(Zero(), venv(), n_eval_episodes=3)
+    zero = ZeroPolicy(ctrl.config)
+    mean_zero, _ = evaluate_policy(zero, venv(), n_eval_episodes=3)
     # Over 20 s the paper's gains bring the error down by an order of magnitude while the
     # zero policy leaves |v_o - v_c| near |v_c| (a few seconds are not enough: set 1's slow
     # position loop can first make the error grow).

@@ -18,13 +18,16 @@ import numpy as np
 
 import cotransport_env  # noqa: F401  (registers CoTransport-v1)
 from baselines.qp_controller import QPController
+from training.policies import RandomPolicy, ZeroPolicy
 
 
 def run_episode(env, policy, seed):
+    """One episode of ``policy`` (SB3's ``predict`` protocol) on ``env`` from ``seed``: the
+    per-step tracking errors, the return and how it ended (``"terminated"``/``"truncated"``)."""
     obs, info = env.reset(seed=seed)
     errors, ret = [], 0.0
     while True:
-        obs, r, term, trunc, info = env.step(policy(obs))
+        obs, r, term, trunc, info = env.step(policy.predict(obs)[0])
         errors.append(info["tracking_error"])
         ret += r
         if term or trunc:
@@ -40,12 +43,11 @@ def main(argv=None) -> dict[str, dict[str, float]]:
     args = parser.parse_args(argv)
 
     env = gym.make("CoTransport-v1")
-    rng = np.random.default_rng(args.seed)
-    qp = QPController.from_env(env)
+    config = env.unwrapped.config
     policies = {
-        "qp (paper set 1)": lambda obs: qp.predict(obs)[0],
-        "zero": lambda obs: np.zeros(env.action_space.shape, dtype=np.float32),
-        "random": lambda obs: rng.uniform(-1, 1, env.action_space.shape).astype(np.float32),
+        "qp (paper set 1)": QPController(config),
+        "zero": ZeroPolicy(config),
+        "random": RandomPolicy(config, seed=args.seed),
     }
     summary = {}
     print("| policy | mean |v_o - v_c| (m/s) | mean return | episodes lost |")

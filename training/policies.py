@@ -5,7 +5,8 @@
   action; for multi-agent runs, splits the observation per agent and stacks the actions).
   It reads only JSON and ``.npz`` data (``training.runs``): no pickle, no SB3 zip, and neither
   torch nor stable-baselines3 is imported; the network runs in numpy.
-- :class:`ZeroPolicy`, :class:`RandomPolicy`; the QP controller is
+- :class:`ZeroPolicy`, :class:`RandomPolicy`: the reference policies of ``compare``,
+  ``demo`` and ``render`` (one implementation for all three); the QP controller is
   :class:`baselines.qp_controller.QPController`.
 """
 

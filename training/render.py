@@ -34,7 +34,9 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+from baselines.qp_controller import QPController
 from cotransport_env.config import ENV_ID, TransportConfig
+from training.policies import RandomPolicy, ZeroPolicy, load_run
 
 POLICIES = ("qp", "zero", "random")
 # The config fields that pick the episodes shown, not the robots, physics, timing or rules: the
@@ -57,19 +59,16 @@ def make_policy(
     (and the baseline, for residual runs). Raises ``ValueError`` for anything else, a
     stable-baselines3 ``.zip`` included (it is code, see the module docstring).
     """
-    shape = env.action_space.shape
+    if name_or_path not in POLICIES:
+        return _run_action_fn(_load_run_arg(name_or_path, allow_env_id), env, name_or_path)
+    config = env.unwrapped.config
     if name_or_path == "qp":
-        from baselines.qp_controller import QPController
-
-        ctrl = QPController.from_env(env)
-        return lambda obs: ctrl.predict(obs)[0]
-    if name_or_path == "zero":
-        zeros = np.zeros(shape, dtype=np.float32)
-        return lambda obs: zeros
-    if name_or_path == "random":
-        rng = np.random.default_rng(seed)
-        return lambda obs: rng.uniform(-1.0, 1.0, shape).astype(np.float32)
-    return _run_action_fn(_load_run_arg(name_or_path, allow_env_id), env, name_or_path)
+        policy = QPController(config)
+    elif name_or_path == "zero":
+        policy = ZeroPolicy(config)
+    else:
+        policy = RandomPolicy(config, seed=seed)
+    return lambda obs: policy.predict(obs)[0]
 
 
 def _run_action_fn(run, env: gym.Env, name: str) -> Callable[[np.ndarray], np.ndarray]:
@@ -86,8 +85,6 @@ def _load_run_arg(name_or_path: str, allow_env_id=()):
     """``load_run`` of a ``--policy`` path, or ``ValueError`` saying what is accepted."""
     path = Path(name_or_path)
     if path.is_dir() and (path / "args.json").is_file():
-        from training.policies import load_run
-
         return load_run(path, allow_env_id=allow_env_id)
     if path.suffix in (".zip", ".pkl") or path.with_name(path.name + ".zip").is_file():
         raise ValueError(
