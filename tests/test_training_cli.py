@@ -17,6 +17,7 @@ import pytest
 
 import cotransport_env
 from training import compare, gain_search, render, train_checks, train_ppo
+from training.gains import read_gains
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -499,7 +500,7 @@ def test_gain_search_never_writes_the_checked_in_gains_unless_asked(tmp_path, mo
     # standard JSON (NaN written as null), readable by the training CLI
     data = json.loads((written / "tuned_gains.json").read_text(), parse_constant=pytest.fail)
     assert data["table"][0]["mean_tracking_error_ci95"] is None
-    assert train_ppo.load_gains(written / "tuned_gains.json", 0.05) == {
+    assert read_gains(written / "tuned_gains.json", 0.05) == {
         "velocity_gain": 4.0, "position_gain": 5.0,
     }  # fmt: skip
     # --write-configs writes the checked-in file (here: its stand-in in tmp_path).

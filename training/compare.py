@@ -49,6 +49,7 @@ from training.evaluation import (
     evaluation_suite,
     summarize_episodes,
 )
+from training.gains import read_gains
 from training.policies import RandomPolicy, ZeroPolicy, load_run
 from training.runs import check_output_folder, current_env_id
 
@@ -66,14 +67,11 @@ COLUMNS = [
 ]
 
 
-def tuned_gains(control_dt: float, path: Path | None = None) -> dict:
-    """The tuned QP gains for ``control_dt``: ``path``, or the checked-in
-    ``training/configs/tuned_gains*.json``; ``ValueError`` naming the file if it is missing,
-    unreadable or tuned for another control period."""
-    from training.train_ppo import load_gains
-
+def _tuned_gains(control_dt: float, path: Path | None = None) -> dict:
+    """:func:`training.gains.read_gains` of ``path`` (or of the checked-in gains for
+    ``control_dt``, then its error also says how to leave the tuned baseline out)."""
     try:
-        return load_gains(path, control_dt)
+        return read_gains(path, control_dt)
     except ValueError as exc:
         if path is not None:
             raise
@@ -203,7 +201,7 @@ def build_policies(config, runs, control_dt: float, include_random: bool, gains=
                    allow_env_id=()) -> dict:  # fmt: skip
     """The policies of the table, in order, all to be played on ``config`` (the suite's) and
     scored with its reward. ``gains``: the tuned QP gains, ``None`` to leave the tuned
-    baseline out (default: :func:`tuned_gains`). ``allow_env_id`` as in
+    baseline out (default: the checked-in tuned gains, :func:`training.gains.read_gains`). ``allow_env_id`` as in
     :func:`training.policies.load_run`.
 
     A run is compared with ``config`` by :func:`config_differences`; its row label says how it
@@ -214,7 +212,7 @@ def build_policies(config, runs, control_dt: float, include_random: bool, gains=
     one whose config must match and does not, and one folder given twice."""
     policies = {"QP, paper gains (set 1)": QPController(config, **PAPER_GAINS[1])}
     if gains is _UNSET:
-        gains = tuned_gains(control_dt)
+        gains = _tuned_gains(control_dt)
     if gains is not None:
         label = f"QP, tuned gains (k_v={gains['velocity_gain']:g}, k_p={gains['position_gain']:g})"
         policies[label] = QPController(config, **gains)
@@ -421,7 +419,7 @@ def main(argv=None) -> list[dict]:
             )
     config = suite.groups["random"][0]
     try:
-        gains = None if args.no_tuned else tuned_gains(args.control_dt, args.gains)
+        gains = None if args.no_tuned else _tuned_gains(args.control_dt, args.gains)
         policies = build_policies(config, runs, args.control_dt, args.random, gains=gains,
                                   allow_env_id=args.allow_env_id)  # fmt: skip
     except ValueError as exc:

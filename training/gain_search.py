@@ -8,8 +8,8 @@ search evaluates the controller on ``--episodes`` episodes of the default task w
 mean tracking error among those that lose no episode; a finer grid around the winner follows.
 The result (and the whole table) is written as JSON, atomically, to ``--out`` (default
 ``outputs/gain_search/tuned_gains[_dt<control_dt>].json``). The checked-in files that
-``training.compare`` and residual training read, ``training/configs/tuned_gains*.json``, are
-written only when asked: ``--write-configs`` (or that path given as ``--out``). Every argument
+``training.compare`` and residual training read (with :func:`training.gains.read_gains`),
+``training/configs/tuned_gains*.json``, are written only when asked: ``--write-configs`` (or that path given as ``--out``). Every argument
 is checked before the search starts.
 """
 
@@ -27,15 +27,10 @@ from baselines.qp_controller import QPController
 from cotransport_env import TransportConfig
 from training.cli import positive_int
 from training.evaluation import GAIN_SEARCH_SEED, evaluate_policy_on, summarize_episodes
+from training.gains import tuned_gains_path
 
 COARSE_KV = [0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0]
 DEFAULT_OUT_DIR = Path("outputs/gain_search")
-
-
-def tuned_gains_path(control_dt: float) -> Path:
-    """Where the tuned gains for ``control_dt`` live (``training/configs/``)."""
-    name = "tuned_gains.json" if control_dt == 0.05 else f"tuned_gains_dt{control_dt:g}.json"
-    return Path(__file__).resolve().parent / "configs" / name
 
 
 def coarse_kp(control_dt: float) -> list[float]:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import importlib.util
 import json
-import math
 import re
 import secrets
 import zipfile
@@ -19,14 +18,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from training import runs
+from training import CONFIG_DIR, runs
+from training.cli import finite_number, read_json_object
+from training.gains import read_gains, tuned_gains_path
 from training.runs import check_output_folder
 
 if TYPE_CHECKING:
     from training.train_ppo import Args
 
 
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 MODES = ("single", "multi", "residual")
 MAX_SEED = 2**31 - 1
 MAX_ROLLOUT_ROWS = 2**22
@@ -105,40 +105,11 @@ def _int_at_least(name: str, value, low: int) -> int:
     return value
 
 
-def _finite(name: str, value, low=None, high=None, low_open=False) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    value = float(value)
-    ok = math.isfinite(value)
-    if ok and low is not None:
-        ok = value > low if low_open else value >= low
-    if ok and high is not None:
-        ok = value <= high
-    if not ok:
-        lo = "" if low is None else f"{'>' if low_open else '>='} {low}"
-        hi = "" if high is None else f"<= {high}"
-        bounds = " and ".join(b for b in (lo, hi) if b)
-        raise ValueError(f"{name} must be a finite number{' ' + bounds if bounds else ''}, got {value!r}")  # fmt: skip
-    return value
-
-
-def _read_json_object(path: Path, what: str) -> dict:
-    if not path.is_file():
-        raise ValueError(f"{what}: no such file {path}")
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{what}: cannot read {path} as JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{what}: {path} must hold a JSON object, got {type(data).__name__}")
-    return data
-
-
 def load_hyperparameters(args: Args) -> dict[str, Any]:
     """The config file's hyperparameters with the command-line overrides, checked."""
     path = Path(args.config) if args.config is not None else CONFIG_DIR / f"{args.mode}.json"
     what = "--config" if args.config is not None else f"hyperparameters of mode {args.mode!r}"
-    raw = _read_json_object(path, what)
+    raw = read_json_object(path, what)
     hp = {k: v for k, v in raw.items() if not k.startswith("_")}
     unknown = sorted(set(hp) - set(REQUIRED_HP) - set(OPTIONAL_HP))
     if unknown:
@@ -175,15 +146,15 @@ def _check_hyperparameters(hp: dict, path: Path) -> None:
             f"{where('n_envs')} x {where('n_steps')} = {hp['n_envs'] * hp['n_steps']} rollout "
             f"rows; at most {MAX_ROLLOUT_ROWS} are supported"
         )
-    _finite(where("learning_rate"), hp["learning_rate"], 0, low_open=True)
-    _finite(where("gamma"), hp["gamma"], 0, 1, low_open=True)
-    _finite(where("gae_lambda"), hp["gae_lambda"], 0, 1)
-    _finite(where("clip_range"), hp["clip_range"], 0, low_open=True)
-    _finite(where("ent_coef"), hp["ent_coef"], 0)
-    _finite(where("max_grad_norm"), hp["max_grad_norm"], 0, low_open=True)
-    _finite(where("log_std_init"), hp["log_std_init"])
+    finite_number(where("learning_rate"), hp["learning_rate"], 0, low_open=True)
+    finite_number(where("gamma"), hp["gamma"], 0, 1, low_open=True)
+    finite_number(where("gae_lambda"), hp["gae_lambda"], 0, 1)
+    finite_number(where("clip_range"), hp["clip_range"], 0, low_open=True)
+    finite_number(where("ent_coef"), hp["ent_coef"], 0)
+    finite_number(where("max_grad_norm"), hp["max_grad_norm"], 0, low_open=True)
+    finite_number(where("log_std_init"), hp["log_std_init"])
     if "residual_scale" in hp:
-        _finite(where("residual_scale"), hp["residual_scale"], 0, low_open=True)
+        finite_number(where("residual_scale"), hp["residual_scale"], 0, low_open=True)
     schedule = hp.get("lr_schedule", "constant")
     if schedule not in ("constant", "linear"):
         raise ValueError(f"{where('lr_schedule')} must be 'constant' or 'linear', got {schedule!r}")
@@ -234,39 +205,6 @@ def env_config(args: Args):
         raise ValueError(f"env config: {exc}") from None
     except ValueError as exc:
         raise ValueError(f"env config: {exc}") from None
-
-
-def load_gains(path: Path | None, control_dt: float | None = None) -> dict[str, float]:
-    """``velocity_gain``/``position_gain`` from a gains JSON (default: the checked-in tuned
-    gains for ``control_dt``). A file that records another ``control_dt`` is refused."""
-    from training.gain_search import tuned_gains_path
-
-    dt = 0.05 if control_dt is None else control_dt
-    if path is None:
-        path = tuned_gains_path(dt)
-        if not path.is_file():
-            raise ValueError(
-                f"no tuned gains for control_dt={dt:g} ({path} is missing); make them with "
-                f"`python -m training.gain_search --control-dt {dt:g} --write-configs` or pass "
-                "--gains FILE"
-            )
-        what = "tuned gains"
-    else:
-        what = "--gains"
-    data = _read_json_object(Path(path), what)
-    gains = {}
-    for key in ("velocity_gain", "position_gain"):
-        if key not in data:
-            raise ValueError(f"{what}: {path} has no {key!r}")
-        gains[key] = _finite(f"{what} {key} in {path}", data[key], 0, low_open=True)
-    if control_dt is not None and "control_dt" in data:
-        tuned = _finite(f"{what} control_dt in {path}", data["control_dt"], 0, low_open=True)
-        if abs(tuned - control_dt) > 1e-12 * max(1.0, control_dt):
-            raise ValueError(
-                f"{what}: {path} holds gains tuned for control_dt={tuned:g}, this run uses "
-                f"control_dt={control_dt:g}"
-            )
-    return gains
 
 
 def _have_module(name: str) -> bool:
@@ -588,7 +526,7 @@ def prepare(args: Args) -> Plan:
     gains, gains_source = None, None
     if args.mode == "residual":
         try:
-            gains = load_gains(args.gains, config.control_dt)
+            gains = read_gains(args.gains, config.control_dt)
         except ValueError as exc:
             raise ValueError(f"residual mode: {exc}") from None
         gains_source = str(args.gains) if args.gains is not None else "tuned"
@@ -644,8 +582,6 @@ def prepare(args: Args) -> Plan:
                    Path(args.config) if args.config is not None
                    else CONFIG_DIR / f"{args.mode}.json")]  # fmt: skip
         if args.mode == "residual":
-            from training.gain_search import tuned_gains_path
-
             inputs.append(("--gains", Path(args.gains)) if args.gains is not None
                           else ("the tuned gains", tuned_gains_path(config.control_dt)))  # fmt: skip
         _check_overwritable(out, inputs)

@@ -88,7 +88,6 @@ from training.train_checks import (
     Plan,
     Resume,
     env_config,
-    load_gains,
     load_hyperparameters,
     prepare,
 )
@@ -115,7 +114,6 @@ __all__ = [
     "build_parser",
     "cli",
     "env_config",
-    "load_gains",
     "load_hyperparameters",
     "main",
     "make_venv",
