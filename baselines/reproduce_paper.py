@@ -13,7 +13,6 @@ error against the control period), and ``regularization.csv`` / ``.md`` (the eps
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from baselines.qp_controller import PAPER_GAINS, QPController
+from baselines.tables import write_table
 from cotransport_env import CoTransportEnv, TransportConfig
 
 __all__ = [
@@ -222,24 +222,6 @@ def write_figures(out: Path, runs: dict, config: TransportConfig) -> list[Path]:
 
 
 # ---------------------------------------------------------------------------------- tables
-def _write_table(rows: list[dict], stem: Path, title: str) -> None:
-    keys = list(rows[0])
-    with open(stem.with_suffix(".csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
-    lines = [f"<!-- {title} -->", "| " + " | ".join(keys) + " |", "|" + "---:|" * len(keys)]
-    for r in rows:
-        lines.append("| " + " | ".join(_fmt(r[k]) for k in keys) + " |")
-    stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
-
-
-def _fmt(x) -> str:
-    if isinstance(x, float):
-        return f"{x:.4g}"
-    return str(x)
-
-
 def control_dt_sweep(dts, seconds: float) -> list[dict]:
     rows = []
     for dt in dts:
@@ -285,9 +267,7 @@ def main(argv=None) -> dict:
     (out / "metrics.json").write_text(
         json.dumps({f"set{k}": asdict(v) for k, v in metrics.items()}, indent=2) + "\n"
     )
-    _write_table(
-        [{"set": k, **asdict(v)} for k, v in metrics.items()], out / "metrics", "Section V"
-    )
+    write_table([{"set": k, **asdict(v)} for k, v in metrics.items()], out / "metrics", "Section V")
     if not args.no_figures:
         write_figures(out, runs, paper_config(args.control_dt, args.seconds))
 
@@ -297,9 +277,9 @@ def main(argv=None) -> dict:
         dts = [0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2]
         eps_values, eps_dt = [1e-4, 1e-3, 1e-2, 1e-1, 1.0], 0.002
     dt_rows = control_dt_sweep(dts, args.seconds)
-    _write_table(dt_rows, out / "control_dt", "steady-state |v_o - v_c| vs control_dt")
+    write_table(dt_rows, out / "control_dt", "steady-state |v_o - v_c| vs control_dt")
     eps_rows = regularization_sweep(eps_values, eps_dt, args.seconds)
-    _write_table(eps_rows, out / "regularization", f"eps sweep at control_dt={eps_dt}")
+    write_table(eps_rows, out / "regularization", f"eps sweep at control_dt={eps_dt}")
 
     for k, m in metrics.items():
         print(

@@ -151,3 +151,17 @@ def test_works_through_sb3_evaluate_policy():
     # zero policy leaves |v_o - v_c| near |v_c| (a few seconds are not enough: set 1's slow
     # position loop can first make the error grow).
     assert mean_qp > 0.6 * mean_zero
+
+
+def test_reproduction_tables_are_csv_and_markdown_of_the_same_rows(tmp_path):
+    from baselines.tables import write_table
+
+    rows = [{"control_dt": 0.005, "set1_err": 0.19687, "lost": 0}, {"control_dt": 0.2, "set1_err": 0.7924, "lost": 2}]  # fmt: skip
+    write_table(rows, tmp_path / "control_dt", "err vs control_dt")
+    assert (tmp_path / "control_dt.csv").read_text().splitlines() == [
+        "control_dt,set1_err,lost", "0.005,0.19687,0", "0.2,0.7924,2",
+    ]  # fmt: skip
+    assert (tmp_path / "control_dt.md").read_text() == (
+        "<!-- err vs control_dt -->\n| control_dt | set1_err | lost |\n|---:|---:|---:|\n"
+        "| 0.005 | 0.1969 | 0 |\n| 0.2 | 0.7924 | 2 |\n"
+    )

@@ -33,7 +33,6 @@ Without tuned gains for the control period, pass ``--gains FILE`` (e.g. from
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import shlex
 import sys
@@ -42,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from baselines.qp_controller import PAPER_GAINS, QPController
+from baselines.tables import markdown_table, write_csv
 from training.cli import positive_int
 from training.evaluation import (
     STEADY_FROM_SECONDS,
@@ -281,33 +281,40 @@ def _concat(results):
     )
 
 
+#: The markdown table's columns: the policy, then the metrics with their 95% CIs.
+MARKDOWN_HEADER = (
+    "policy",
+    "mean |v_o - v_c| (m/s)",
+    f"steady (t >= {STEADY_FROM_SECONDS:g} s)",
+    "95th pct",
+    "mean return",
+    "lost",
+)
+
+
 def write_tables(rows, out: Path, title: str) -> None:
-    with open(out / "results.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=COLUMNS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r[k] for k in COLUMNS})
-    lines = [
-        f"<!-- {title} -->",
-        "| policy | mean |v_o - v_c| (m/s) | steady (t >= "
-        f"{STEADY_FROM_SECONDS:g} s) | 95th pct | mean return | lost |",
-        "|---|---:|---:|---:|---:|---:|",
-    ]
+    """``out/results.csv`` (:data:`COLUMNS` of each row) and ``out/results.md`` (means with
+    their 95% CIs, under ``<!-- title -->``), with :mod:`baselines.tables`."""
+    write_csv(rows, out / "results.csv", COLUMNS)
 
     def pm(mean, ci, fmt):
         if not np.isfinite(mean):
             return "n/a"  # e.g. no episode reached the steady-state window
         return f"{mean:{fmt}} ± {ci:{fmt}}" if np.isfinite(ci) else f"{mean:{fmt}}"
 
-    for r in rows:
-        name = r["policy"].replace("|", "\\|")  # a path in a label must not split the row
-        lines.append(
-            f"| {name} | {pm(r['mean_tracking_error'], r['mean_tracking_error_ci95'], '.4f')}"
-            f" | {pm(r['steady_tracking_error'], r['steady_tracking_error_ci95'], '.4f')}"
-            f" | {r['p95_tracking_error']:.4f} | {pm(r['mean_return'], r['mean_return_ci95'], '.1f')}"
-            f" | {r['episodes_lost']}/{r['episodes']} |"
-        )
-    (out / "results.md").write_text("\n".join(lines) + "\n")
+    cells = [
+        [
+            r["policy"],
+            pm(r["mean_tracking_error"], r["mean_tracking_error_ci95"], ".4f"),
+            pm(r["steady_tracking_error"], r["steady_tracking_error_ci95"], ".4f"),
+            f"{r['p95_tracking_error']:.4f}",
+            pm(r["mean_return"], r["mean_return_ci95"], ".1f"),
+            f"{r['episodes_lost']}/{r['episodes']}",
+        ]
+        for r in rows
+    ]
+    table = markdown_table(title, MARKDOWN_HEADER, cells, align="l" + "r" * 5)
+    (out / "results.md").write_text(table)
 
 
 def write_plots(paper_runs, out: Path) -> None:
