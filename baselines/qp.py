@@ -76,6 +76,19 @@ class AllocationQP:
     solver : ``"piqp"`` or ``"exact"``.
     fallback : if ``True``, a failed piqp solve is answered by the exact solver and counted in
         :attr:`fallback_count`; otherwise it raises :class:`SolverFailedError`.
+
+    Three robots 120 degrees apart, a command accelerating along +x at zero tracking error:
+    the two robots behind the object (``l_2``, ``l_3`` point to -x) push, the front one does
+    not, and both solvers agree.
+
+    >>> L = [[1.0, 0.0], [-0.5, 0.866], [-0.5, -0.866]]
+    >>> qp = AllocationQP(L, contact_gain=30.0, velocity_gain=0.5, regularization=0.01)
+    >>> s = qp.solve([0.0, 0.0], [0.3, 0.0])
+    >>> s.round(4).tolist()
+    [0.0, 0.01, 0.01]
+    >>> exact = AllocationQP(L, 30.0, 0.5, 0.01, solver="exact")
+    >>> bool(np.allclose(s, exact.solve([0.0, 0.0], [0.3, 0.0]), rtol=0, atol=1e-12))
+    True
     """
 
     def __init__(

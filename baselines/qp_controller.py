@@ -93,6 +93,16 @@ class QPController:
     solver : ``"auto"`` (piqp for one observation, the batched exact solver for a batch when
         ``N <= 8``, where it is faster than a loop of piqp solves), ``"piqp"`` or ``"exact"``.
     fallback : answer a failed piqp solve with the exact solver (counted) instead of raising.
+
+    >>> from cotransport_env import CoTransportEnv
+    >>> env = CoTransportEnv()
+    >>> obs, info = env.reset(seed=0)
+    >>> controller = QPController.from_env(env)  # the paper's set 1 gains
+    >>> action, _ = controller.predict(obs)
+    >>> action.shape, action.dtype.name, bool(np.abs(action).max() <= 1.0)
+    ((6,), 'float32', True)
+    >>> controller.predict(np.stack([obs, obs]))[0].shape  # a batch of observations
+    (2, 6)
     """
 
     def __init__(

@@ -42,6 +42,10 @@ def paper_config(control_dt: float = 0.001, seconds: float = 60.0, **changes) ->
 
     Termination is relaxed (no contact timeout, 20 m separation) so that parameter set 2's
     irregular motion runs to the end, as in the paper.
+
+    >>> config = paper_config()
+    >>> config.n_robots, config.dim, config.contact_gain, config.episode_steps
+    (3, 2, 30.0, 60000)
     """
     kw = dict(
         n_robots=3,
@@ -106,7 +110,20 @@ class Metrics:
 
 def summarize_paper_run(run: dict, config: TransportConfig, controller: QPController) -> Metrics:
     """The :class:`Metrics` of one :func:`simulate` run: its steady state is
-    t >= :data:`PAPER_STEADY_FROM_SECONDS` (the second half of a shorter run)."""
+    t >= :data:`PAPER_STEADY_FROM_SECONDS` (the second half of a shorter run).
+
+    Ten seconds of the paper's scenario at a coarse control period: the object starts at rest
+    (error ``|v_c|`` = 1 m/s), and in the steady half all three robots are in contact.
+
+    >>> config = paper_config(control_dt=0.05, seconds=10.0)
+    >>> controller = QPController(config, **PAPER_GAINS[1])
+    >>> run = simulate(config, controller)
+    >>> run["t"].shape, run["p_r"].shape  # every control step: time, robot positions
+    ((200,), (200, 3, 2))
+    >>> m = summarize_paper_run(run, config, controller)
+    >>> m.peak_tracking_error, m.steady_min_contacts, round(m.steady_mean_tracking_error, 2)
+    (1.0, 3, 0.4)
+    """
     t = run["t"]
     ss = t >= PAPER_STEADY_FROM_SECONDS - 1e-9
     if not ss.any():

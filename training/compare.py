@@ -143,6 +143,13 @@ def config_differences(trained, suite) -> dict[str, tuple]:
     substep: at the same ``control_dt`` both must integrate with the same ``n_substeps``; at
     another ``control_dt`` (whose default substep differs with it) ``physics_dt`` must be the
     same (``None`` in both: each period's default substep, chosen by the same accuracy rule).
+
+    >>> from cotransport_env import TransportConfig
+    >>> config_differences(TransportConfig(tracking_tolerance=0.0), TransportConfig())
+    {'tracking_tolerance': (0.0, 0.1)}
+    >>> config_differences(TransportConfig(n_robots=4), TransportConfig())  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ValueError: trained with n_robots=4, the suite has n_robots=3: n_robots changes what ...
     """
     a, b = trained.to_record(), suite.to_record()
     differences = {}

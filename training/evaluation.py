@@ -72,7 +72,19 @@ class EpisodeResults:
 
 
 def evaluate_policy_on(policy, config: TransportConfig, seeds: list[int]) -> EpisodeResults:
-    """Play one episode per seed, all in one batched env; return the per-step records."""
+    """Play one episode per seed, all in one batched env; return the per-step records.
+
+    >>> from training.policies import ZeroPolicy
+    >>> config, seeds = evaluation_suite(n_random=2, episode_seconds=1.0).groups["random"]
+    >>> seeds
+    [1000001, 1000002]
+    >>> res = evaluate_policy_on(ZeroPolicy(config), config, seeds)
+    >>> res.tracking_error.shape, res.object_pos.shape  # (episodes, steps[ + 1], ...)
+    ((2, 20), (2, 21, 2))
+    >>> m = summarize_episodes(res)
+    >>> m["episodes"], m["episodes_lost"], bool(m["mean_tracking_error"] > 0.1)
+    (2, 0, True)
+    """
     k = len(seeds)
     # Sub-envs that ended are reset by the next step; their later results are masked out.
     env = CoTransportVectorEnv(num_envs=k, config=config, autoreset_mode=AutoresetMode.NEXT_STEP)

@@ -24,7 +24,12 @@ __all__ = ["RandomPolicy", "RunPolicy", "ZeroPolicy", "compose", "load_run"]
 
 
 class ZeroPolicy:
-    """Robots stand still."""
+    """Robots stand still.
+
+    >>> from cotransport_env import TransportConfig
+    >>> ZeroPolicy(TransportConfig()).predict(np.ones(14))[0].tolist()
+    [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    """
 
     def __init__(self, config: TransportConfig):
         self.size = config.n_robots * config.dim
@@ -36,7 +41,14 @@ class ZeroPolicy:
 
 
 class RandomPolicy:
-    """Uniform random actions from its own seeded generator."""
+    """Uniform random actions from its own seeded generator.
+
+    >>> from cotransport_env import TransportConfig
+    >>> a = RandomPolicy(TransportConfig(), seed=3).predict(np.ones((4, 14)))[0]
+    >>> b = RandomPolicy(TransportConfig(), seed=3).predict(np.ones((4, 14)))[0]
+    >>> a.shape, bool((a == b).all()), bool((np.abs(a) <= 1).all())
+    ((4, 6), True, True)
+    """
 
     def __init__(self, config: TransportConfig, seed: int = 0):
         self.size = config.n_robots * config.dim
@@ -50,7 +62,11 @@ class RandomPolicy:
 
 def compose(base: np.ndarray, residual: np.ndarray, scale: float) -> np.ndarray:
     """``clip(base + scale * residual, -1, 1)`` as float32 (the env's action dtype): the
-    residual policy's action (``training.residual`` trains with the same function)."""
+    residual policy's action (``training.residual`` trains with the same function).
+
+    >>> compose(np.array([0.9, 0.0]), np.array([1.0, 1.0]), 0.5).tolist()
+    [1.0, 0.5]
+    """
     return np.clip(base + scale * np.asarray(residual, dtype=np.float64), -1.0, 1.0).astype(
         np.float32
     )

@@ -216,7 +216,12 @@ def current_env_id() -> str:
 
 def expected_sizes(config, mode: str, observe_others: bool = False) -> tuple[int, int]:
     """``(obs_size, action_size)`` of one policy row for ``mode`` on ``config``: the
-    single-agent observation and action, or one agent's in multi mode."""
+    single-agent observation and action, or one agent's in multi mode.
+
+    >>> from cotransport_env import TransportConfig
+    >>> expected_sizes(TransportConfig(), "single"), expected_sizes(TransportConfig(), "multi")
+    ((14, 6), (12, 2))
+    """
     from cotransport_env.pettingzoo_env import AgentObsLayout
     from cotransport_env.sim import ObsLayout
 
