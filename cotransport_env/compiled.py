@@ -1,0 +1,862 @@
+"""A numba-compiled control step: ``TransportSim.step`` + ``TransportSim.observation`` in one
+call, for the built-in command families.
+
+The numpy code of :mod:`cotransport_env.sim` and :mod:`cotransport_env.dynamics` is the
+reference; the kernels here repeat its arithmetic scalar by scalar, in the same order, so that
+results agree bitwise (``tests/test_compiled.py`` holds them within ``1e-12`` over long
+rollouts and records the differences). Where the numpy reference's summation order is not
+left to right it is reproduced too:
+
+- ``np.einsum`` over a short contiguous axis (``"bnd,bnd->bn"``, ``"bd,bd->b"``) sums in two
+  interleaved lanes (numpy's SIMD loop with two doubles per vector, no FMA: x86-64 wheels):
+  ``x0 + x1`` for two components, ``(x0 + x2) + x1`` for three;
+- the force's sum over robots (``"dnb,nb->db"``) is left to right when the batch axis is the
+  contiguous inner loop, i.e. for ``B > 1``; at ``B = 1`` numpy sums over the robots with the
+  same two-lane loop, and so does the kernel;
+- ``ndarray.sum``/``mean`` over an axis (penetration sum, action mean, ``random_smooth``'s sum
+  over components) is numpy's pairwise summation.
+
+On a platform whose numpy build fuses multiply-adds in ``einsum`` (aarch64) or sums with wider
+vectors the two differ by a few ulps instead.
+
+numba is optional and imported only by :func:`load_kernels`: ``import cotransport_env.compiled``
+works without it. :data:`AVAILABLE` says whether it can be used (numba imports and
+``COTRANSPORT_DISABLE_NUMBA`` is not ``1``); reading it imports numba once.
+
+Compiled code is cached on disk (``cache=True``). numba writes the cache next to this file
+(``__pycache__``); where that is not writable (a read-only install) numba itself falls back to
+its user-wide cache directory (``$XDG_CACHE_HOME/numba``, default ``~/.cache/numba``), and
+``NUMBA_CACHE_DIR`` overrides both. If no location is writable at all the kernels are compiled
+without a cache (every process compiles them again) and a warning says so.
+
+Public API
+----------
+- :data:`AVAILABLE`, :func:`load_kernels` (returns a namespace with ``control_step`` and
+  ``observe``, see :func:`load_kernels`);
+- :func:`command_spec` ``(command, dim) -> (kind, consts) | None``;
+- :func:`step_params` ``(config) -> ndarray`` with the entries ``P_*`` (:data:`PARAM_NAMES`);
+- the kind codes ``KIND_PAPER`` .. ``KIND_RANDOM_SMOOTH``;
+- :func:`set_default_backend`, :func:`default_backend`: the per-process default of
+  ``TransportSim(backend=None)``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import os
+import threading
+import types
+import warnings
+
+import numpy as np
+
+from cotransport_env.commands import (
+    CircleCommand,
+    ConstantCommand,
+    LissajousCommand,
+    PaperCommand,
+    RandomSmoothCommand,
+)
+
+__all__ = [
+    "DISABLE_ENV_VAR",
+    "KIND_CIRCLE",
+    "KIND_CONSTANT",
+    "KIND_LISSAJOUS",
+    "KIND_PAPER",
+    "KIND_RANDOM_SMOOTH",
+    "PARAM_NAMES",
+    "TERMINATION_REASONS",
+    "command_spec",
+    "default_backend",
+    "load_kernels",
+    "set_default_backend",
+    "step_params",
+]
+
+#: Set to ``1`` to disable the compiled kernels (``AVAILABLE`` is then false).
+DISABLE_ENV_VAR = "COTRANSPORT_DISABLE_NUMBA"
+
+# Command kinds (:func:`command_spec`).
+KIND_PAPER, KIND_CONSTANT, KIND_CIRCLE, KIND_LISSAJOUS, KIND_RANDOM_SMOOTH = 0, 1, 2, 3, 4
+_KINDS = (
+    (PaperCommand, KIND_PAPER),
+    (ConstantCommand, KIND_CONSTANT),
+    (CircleCommand, KIND_CIRCLE),
+    (LissajousCommand, KIND_LISSAJOUS),
+    (RandomSmoothCommand, KIND_RANDOM_SMOOTH),
+)
+
+#: The termination codes the kernel writes: code ``k`` is ``TERMINATION_REASONS[k - 1]`` (the
+#: order of :data:`cotransport_env.sim.TERMINATION_REASONS`; the first rule that fires wins).
+TERMINATION_REASONS = ("separation", "object_speed", "lost_contact")
+
+#: The entries of :func:`step_params`, in order (index ``P_<NAME>``).
+PARAM_NAMES = (
+    "control_dt",
+    "n_substeps",
+    "contact_radius",
+    "contact_gain",
+    "max_robot_speed",
+    "action_penalty",
+    "penetration_penalty",
+    "term_scale",  # -termination_penalty * command_bounds.speed
+    "radius2",  # contact_radius ** 2
+    "sep2",  # max_separation ** 2
+    "speed2",  # max_object_speed ** 2
+    "tracking_tolerance",
+    "lost_contact_steps",  # -1: the rule is off (lost_contact_seconds=None)
+    "episode_steps",
+)
+(
+    P_CONTROL_DT,
+    P_N_SUBSTEPS,
+    P_CONTACT_RADIUS,
+    P_CONTACT_GAIN,
+    P_MAX_ROBOT_SPEED,
+    P_ACTION_PENALTY,
+    P_PENETRATION_PENALTY,
+    P_TERM_SCALE,
+    P_RADIUS2,
+    P_SEP2,
+    P_SPEED2,
+    P_TRACKING_TOLERANCE,
+    P_LOST_CONTACT_STEPS,
+    P_EPISODE_STEPS,
+) = range(len(PARAM_NAMES))
+N_PARAMS = len(PARAM_NAMES)
+
+# Added to distances before dividing (dynamics._TINY).
+_TINY = 1e-300
+
+
+# ---------------------------------------------------------------------------- availability
+_numba_import: list = []  # [module or None], filled on first use
+_kernels = None
+_lock = threading.Lock()
+
+
+def _import_numba():
+    if not _numba_import:
+        try:
+            _numba_import.append(importlib.import_module("numba"))
+        except Exception:  # ImportError, or numba refusing this numpy version
+            _numba_import.append(None)
+    return _numba_import[0]
+
+
+def _available() -> bool:
+    if os.environ.get(DISABLE_ENV_VAR, "").strip() == "1":
+        return False
+    return _import_numba() is not None
+
+
+def __getattr__(name: str):
+    # AVAILABLE is computed on first read: importing numba takes a while, and this module
+    # is imported by the package whether or not the kernels are used.
+    if name == "AVAILABLE":
+        return _available()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+_BACKENDS = (None, "numba", "numpy")
+_default_backend: list = [None]
+
+
+def set_default_backend(backend: str | None) -> str | None:
+    """Set the backend a ``TransportSim`` built with ``backend=None`` uses, for this process:
+    ``"numba"``, ``"numpy"`` or ``None`` (numba where it covers the config, else numpy).
+    Returns the previous setting."""
+    if backend not in _BACKENDS:
+        raise ValueError(f"backend must be 'numba', 'numpy' or None, got {backend!r}")
+    previous = _default_backend[0]
+    _default_backend[0] = backend
+    return previous
+
+
+def default_backend() -> str | None:
+    """The setting of :func:`set_default_backend` (``None`` unless changed)."""
+    return _default_backend[0]
+
+
+# ---------------------------------------------------------------------------- host side
+def command_spec(command, dim: int) -> tuple[int, np.ndarray] | None:
+    """``(kind, consts)`` of a built-in command family for the kernels, ``None`` for any other
+    class (a subclass of a built-in family included: it is user code).
+
+    ``consts`` (float64) holds what ``evaluate`` needs beyond the per-copy parameters:
+    ``[speed, angular_frequency]`` for ``paper``, ``[n_components]`` for ``random_smooth``,
+    nothing for the others. The per-copy parameters are the rows ``from_uniforms`` makes.
+    """
+    if dim not in (1, 2, 3):
+        raise ValueError(f"dim must be 1, 2 or 3, got {dim!r}")
+    kind = next((k for cls, k in _KINDS if type(command) is cls), None)
+    if kind is None:
+        return None
+    if kind == KIND_PAPER:
+        consts = np.array([command.speed, command.angular_frequency], dtype=np.float64)
+    elif kind == KIND_RANDOM_SMOOTH:
+        consts = np.array([command.n_components], dtype=np.float64)
+    else:
+        consts = np.zeros(0)
+    return kind, consts
+
+
+def step_params(config) -> np.ndarray:
+    """The constants of one control step of ``config`` (a ``TransportConfig``), float64, in the
+    order of :data:`PARAM_NAMES` (indices ``P_*``); integers are stored exactly."""
+    lost = config.lost_contact_steps
+    out = np.empty(N_PARAMS)
+    out[P_CONTROL_DT] = config.control_dt
+    out[P_N_SUBSTEPS] = config.n_substeps
+    out[P_CONTACT_RADIUS] = config.contact_radius
+    out[P_CONTACT_GAIN] = config.contact_gain
+    out[P_MAX_ROBOT_SPEED] = config.max_robot_speed
+    out[P_ACTION_PENALTY] = config.action_penalty
+    out[P_PENETRATION_PENALTY] = config.penetration_penalty
+    # The same expressions as TransportSim and cotransport_env.task.
+    out[P_TERM_SCALE] = -config.termination_penalty * config.command_bounds.speed
+    out[P_RADIUS2] = config.contact_radius**2
+    out[P_SEP2] = config.max_separation**2
+    out[P_SPEED2] = config.max_object_speed**2
+    out[P_TRACKING_TOLERANCE] = config.tracking_tolerance
+    out[P_LOST_CONTACT_STEPS] = -1 if lost is None else lost
+    out[P_EPISODE_STEPS] = config.episode_steps
+    return out
+
+
+# ---------------------------------------------------------------------------- kernels
+# Plain Python until load_kernels() compiles them (and rebinds the helper globals to their
+# compiled dispatchers, so that the kernels' calls resolve to compiled code).
+#
+# Performance (default config, B = 1024):
+# - the loop over copies calls no compiled function with array arguments and makes no array
+#   views: numba increments and decrements an array's reference count (an atomic operation)
+#   for each such call or view, even when the call is inlined; with helpers taking arrays
+#   that was 40% of the time and made the kernel slower than numpy. The loop works on one
+#   scratch buffer (allocated once per call) and views of it made once per call, and the
+#   only helper it calls takes scalars (3x faster);
+# - one copy's RK4 step is a chain of dependent square roots and divisions (latency-bound),
+#   so the physics steps a group of copies side by side, the copy innermost, indexed by loop
+#   variables only (negative-index wraparound checks then vanish and LLVM vectorises; 2x);
+# - no recursion: numba's on-disk cache crashed (segfault) on a recursive helper.
+
+
+def _dot_short(x0, x1, x2, d):
+    """``np.einsum("bd,bd->b")``'s sum of ``d <= 3`` products into a zeroed output: numpy's
+    loop adds them in two lanes (even and odd terms), then the lanes."""
+    if d == 1:
+        return 0.0 + (x0 + 0.0)
+    if d == 2:
+        return 0.0 + (x0 + x1)
+    return 0.0 + ((x0 + x2) + (x1 + 0.0))
+
+
+def _param_size(kind, consts, d):
+    if kind == 0:
+        return 0
+    if kind == 1:
+        return d
+    if kind == 2 or kind == 3:
+        return 3 + 2 * d
+    return 3 * int(consts[0]) * d
+
+
+def _check_kind(kind, consts, d, n_params):
+    if kind < 0 or kind > 4:
+        raise ValueError("kind must be 0..4 (see command_spec)")
+    if kind == 0 and consts.shape[0] < 2:
+        raise ValueError("kind 0 (paper) needs consts [speed, angular_frequency]")
+    if kind == 4 and (consts.shape[0] < 1 or consts[0] < 1.0):
+        raise ValueError("kind 4 (random_smooth) needs consts [n_components]")
+    if n_params != _param_size(kind, consts, d):
+        raise ValueError("command_params has the wrong number of columns for this kind")
+
+
+def _observe(robot_pos, object_pos, object_vel, command_vel, command_acc, obs):
+    nb, n, d = robot_pos.shape
+    nd = n * d
+    if (
+        object_pos.shape != (nb, d)
+        or object_vel.shape != (nb, d)
+        or command_vel.shape != (nb, d)
+        or command_acc.shape != (nb, d)
+        or obs.shape != (nb, nd + 4 * d)
+    ):
+        raise ValueError("observe: inconsistent array shapes")
+    for b in range(nb):
+        for i in range(n):
+            for k in range(d):
+                obs[b, i * d + k] = robot_pos[b, i, k] - object_pos[b, k]
+        for k in range(d):
+            vo = object_vel[b, k]
+            vc = command_vel[b, k]
+            obs[b, nd + k] = vo
+            obs[b, nd + d + k] = vc
+            obs[b, nd + 2 * d + k] = command_acc[b, k]
+            obs[b, nd + 3 * d + k] = vo - vc
+
+
+# Pairwise sums (numpy's np.add.reduce over a contiguous axis) run on an explicit stack of
+# (start, length, op) triples in the scratch buffer; this bounds its depth (halving from
+# 2**63 terms down to 128 takes 56 splits, two entries each).
+_STACK_ENTRIES = 130
+_STACK_VALUES = 66
+# Copies stepped side by side in the physics (see _control_step).
+_GROUP = 16
+
+
+def _control_step(
+    robot_pos,
+    object_pos,
+    object_vel,
+    time,
+    steps,
+    lost_steps,
+    command_params,
+    command_vel,
+    command_acc,
+    action,
+    params,
+    kind,
+    consts,
+    obs,
+    reward,
+    terms,
+    err,
+    pen,
+    code,
+    terminated,
+    truncated,
+):
+    nb, n, d = robot_pos.shape
+    nd = n * d
+    if (
+        object_pos.shape != (nb, d)
+        or object_vel.shape != (nb, d)
+        or time.shape[0] != nb
+        or steps.shape[0] != nb
+        or lost_steps.shape[0] != nb
+        or command_params.shape[0] != nb
+        or command_vel.shape != (nb, d)
+        or command_acc.shape != (nb, d)
+        or action.shape != (nb, nd)
+        or obs.shape != (nb, nd + 4 * d)
+        or reward.shape[0] != nb
+        or terms.shape != (nb, 4)
+        or err.shape[0] != nb
+        or pen.shape != (nb, n)
+        or code.shape[0] != nb
+        or terminated.shape[0] != nb
+        or truncated.shape[0] != nb
+    ):
+        raise ValueError("control_step: inconsistent array shapes")
+    if params.shape[0] < 14:
+        raise ValueError("control_step: params must have the 14 entries of step_params")
+    _check_kind(kind, consts, d, command_params.shape[1])
+
+    # Nothing moves if an action is not finite.
+    for b in range(nb):
+        for j in range(nd):
+            if not math.isfinite(action[b, j]):
+                return b
+
+    dt = params[0]
+    n_sub = int(params[1])
+    radius = params[2]
+    neg_gain = -params[3]
+    vmax = params[4]
+    w_action = params[5]
+    w_pen = params[6]
+    term_scale = params[7]
+    radius2 = params[8]
+    sep2 = params[9]
+    speed2_max = params[10]
+    tolerance = params[11]
+    lost_limit = int(params[12])
+    episode_steps = int(params[13])
+    # dynamics.step_zoh's constants.
+    h = dt / n_sub
+    half = 0.5 * h
+    c3 = half * half
+    c4 = half * h
+    cp = h * h / 6.0
+    cv = h / 6.0
+    lanes = nb == 1  # numpy's sum over robots at B = 1 (see the module docstring)
+    nc = int(consts[0]) if kind == 4 else 0
+    sqrt_half = math.sqrt(0.5)
+    sqrt2 = math.sqrt(2.0)
+
+    # Copies are stepped in groups of up to _GROUP: the physics runs with the copies of a
+    # group innermost (independent chains of square roots and divisions side by side, which
+    # LLVM also vectorises), everything else copy by copy. One scratch buffer: "lanes"
+    # blocks have a last axis of _GROUP (one entry per copy of the group), the others are
+    # flat at offsets o_*.
+    gs = _GROUP
+    o_q = 0  # q, q_mid, q_end, q_end - a2 c4: lanes (4, n, d)
+    o_vel = o_q + 4 * nd * gs  # robot velocities: lanes (n, d)
+    o_coef = o_vel + nd * gs  # lanes (n)
+    o_a = o_coef + n * gs  # a1..a4: lanes (4, d)
+    o_p = o_a + 4 * d * gs  # p, v, dp: lanes (3, d)
+    o_vc = o_p + 3 * d * gs  # per copy of the group: v_c (d), dv_c (d)
+    o_dvc = o_vc + d * gs
+    o_asq = o_dvc + d * gs  # per copy: action squares (nd)
+    o_cmd = o_asq + nd * gs  # per copy: random_smooth terms, v_c,k at 2k nc, dv_c,k at (2k+1) nc
+    o_pen = o_cmd + 2 * d * nc * gs  # the copy's penetrations (n)
+    o_jobs = o_pen + n  # (start, length, stride per copy of the group) of each sum
+    o_sums = o_jobs + 3 * (2 + 2 * d)
+    o_stack = o_sums + 2 + 2 * d
+    o_vals = o_stack + 3 * _STACK_ENTRIES
+    buf = np.empty(o_vals + _STACK_VALUES)
+    # Views of the lanes blocks, indexed by loop variables only (which lets LLVM drop the
+    # negative-index checks and keep the copies' loops tight).
+    qq = buf[o_q : o_q + 4 * nd * gs].reshape((4, n, d, gs))
+    vel = buf[o_vel : o_vel + nd * gs].reshape((n, d, gs))
+    coef = buf[o_coef : o_coef + n * gs].reshape((n, gs))
+    acc = buf[o_a : o_a + 4 * d * gs].reshape((4, d, gs))
+    pv = buf[o_p : o_p + 3 * d * gs].reshape((3, d, gs))
+    # The sums each copy needs: the action mean, the penetration sum, random_smooth's.
+    n_jobs = 0
+    j_action = -1
+    j_pen = -1
+    if w_action != 0.0:
+        j_action = n_jobs
+        buf[o_jobs + 3 * n_jobs] = o_asq
+        buf[o_jobs + 3 * n_jobs + 1] = nd
+        buf[o_jobs + 3 * n_jobs + 2] = nd
+        n_jobs += 1
+    if w_pen != 0.0:
+        j_pen = n_jobs
+        buf[o_jobs + 3 * n_jobs] = o_pen
+        buf[o_jobs + 3 * n_jobs + 1] = n
+        buf[o_jobs + 3 * n_jobs + 2] = 0
+        n_jobs += 1
+    j_cmd = n_jobs
+    if kind == 4:
+        for k in range(2 * d):
+            buf[o_jobs + 3 * n_jobs] = o_cmd + k * nc
+            buf[o_jobs + 3 * n_jobs + 1] = nc
+            buf[o_jobs + 3 * n_jobs + 2] = 2 * d * nc
+            n_jobs += 1
+
+    for b0 in range(0, nb, gs):
+        ng = min(gs, nb - b0)
+        for g in range(ng):
+            b = b0 + g
+            # Action: clipped, scaled, squared (for (a * a).mean(axis=1)).
+            for i in range(n):
+                for k in range(d):
+                    j = i * d + k
+                    a = action[b, j]
+                    if a > 1.0:
+                        a = 1.0
+                    elif a < -1.0:
+                        a = -1.0
+                    vel[i, k, g] = a * vmax
+                    buf[o_asq + g * nd + j] = a * a
+            # The command at the new time (evaluated before the state moves).
+            t = (steps[b] + 1) * dt
+            ov = o_vc + g * d
+            odv = o_dvc + g * d
+            if kind == 0:  # paper: v = (-s [cos wt, sin wt]) @ basis
+                ms = -consts[0]
+                w = consts[1]
+                wt = w * t
+                c = math.cos(wt)
+                sn = math.sin(wt)
+                x0 = ms * c
+                x1 = ms * sn
+                msw = ms * w
+                y0 = msw * -sn
+                y1 = msw * c
+                buf[ov] = x0 * 1.0 + x1 * 0.0
+                buf[odv] = y0 * 1.0 + y1 * 0.0
+                if d == 2:
+                    buf[ov + 1] = x0 * 0.0 + x1 * 1.0
+                    buf[odv + 1] = y0 * 0.0 + y1 * 1.0
+                elif d == 3:
+                    buf[ov + 1] = x0 * 0.0 + x1 * sqrt_half
+                    buf[ov + 2] = x0 * 0.0 + x1 * sqrt_half
+                    buf[odv + 1] = y0 * 0.0 + y1 * sqrt_half
+                    buf[odv + 2] = y0 * 0.0 + y1 * sqrt_half
+            elif kind == 1:  # constant
+                for k in range(d):
+                    buf[ov + k] = command_params[b, k]
+                    buf[odv + k] = 0.0
+            elif kind == 2:  # circle
+                s = command_params[b, 0]
+                om = command_params[b, 1]
+                th = om * t + command_params[b, 2]
+                c = math.cos(th)
+                sn = math.sin(th)
+                som = s * om
+                for k in range(d):
+                    u = command_params[b, 3 + k]
+                    w = command_params[b, 3 + d + k]
+                    buf[ov + k] = s * (c * u + sn * w)
+                    buf[odv + k] = som * (c * w - sn * u)
+            elif kind == 3:  # lissajous
+                a = command_params[b, 0] / sqrt2
+                om = command_params[b, 1]
+                th = om * t + command_params[b, 2]
+                c1 = math.cos(th)
+                c2 = math.cos(2.0 * th)
+                s1 = math.sin(th)
+                s2 = math.sin(2.0 * th)
+                aom = a * om
+                for k in range(d):
+                    u = command_params[b, 3 + k]
+                    w = command_params[b, 3 + d + k]
+                    buf[ov + k] = a * (c1 * u + c2 * w)
+                    buf[odv + k] = aom * (-s1 * u - 2.0 * s2 * w)
+            else:  # random_smooth: amplitudes, frequencies, phases, each (d, nc); summed below
+                dk = d * nc
+                oc = o_cmd + g * 2 * dk
+                for k in range(d):
+                    for j in range(nc):
+                        idx = k * nc + j
+                        amp = command_params[b, idx]
+                        om = command_params[b, dk + idx]
+                        th = om * t + command_params[b, 2 * dk + idx]
+                        buf[oc + 2 * k * nc + j] = amp * math.sin(th)
+                        buf[oc + (2 * k + 1) * nc + j] = amp * om * math.cos(th)
+            # The state, in relative coordinates.
+            for k in range(d):
+                pv[0, k, g] = object_pos[b, k]
+                pv[1, k, g] = object_vel[b, k]
+            for i in range(n):
+                for k in range(d):
+                    qq[0, i, k, g] = robot_pos[b, i, k] - object_pos[b, k]
+
+        # dynamics.step_zoh: RK4 (Runge-Kutta-Nystrom) in relative coordinates; qq[0] is q,
+        # qq[1] the midpoint, qq[2] the end point, qq[3] the corrected end point.
+        for _ in range(n_sub):
+            for i in range(n):
+                for k in range(d):
+                    for g in range(ng):
+                        w = vel[i, k, g] - pv[1, k, g]
+                        qq[1, i, k, g] = w * half + qq[0, i, k, g]
+                        qq[2, i, k, g] = w * h + qq[0, i, k, g]
+            # The four stages' accelerations a1..a4 (dynamics._acceleration_t) of q, the
+            # midpoint, the corrected midpoint and the corrected end point.
+            for stage in range(4):
+                src = 0
+                if stage == 1:
+                    src = 1
+                elif stage == 2:
+                    src = 1
+                    for i in range(n):
+                        for k in range(d):
+                            for g in range(ng):
+                                qq[1, i, k, g] = qq[1, i, k, g] - acc[0, k, g] * c3
+                elif stage == 3:
+                    src = 3
+                    for i in range(n):
+                        for k in range(d):
+                            for g in range(ng):
+                                qq[3, i, k, g] = qq[2, i, k, g] - acc[1, k, g] * c4
+                for i in range(n):
+                    for g in range(ng):
+                        coef[i, g] = 0.0
+                    for k in range(d):
+                        for g in range(ng):
+                            x = qq[src, i, k, g]
+                            coef[i, g] = x * x + coef[i, g]
+                    for g in range(ng):
+                        c = math.sqrt(coef[i, g])
+                        c += _TINY
+                        c = radius / c
+                        c -= 1.0
+                        if c < 0.0:  # np.maximum(c, 0.0): NaN stays NaN
+                            c = 0.0
+                        coef[i, g] = c * neg_gain
+                for k in range(d):
+                    if lanes:  # B = 1: two lanes (even, odd robots), blocks of 8 unrolled
+                        l0 = 0.0
+                        l1 = 0.0
+                        i = 0
+                        while n - i >= 8:
+                            for r in (6, 4, 2, 0):
+                                l0 = qq[src, i + r, k, 0] * coef[i + r, 0] + l0
+                                l1 = qq[src, i + r + 1, k, 0] * coef[i + r + 1, 0] + l1
+                            i += 8
+                        while i < n:
+                            l0 = qq[src, i, k, 0] * coef[i, 0] + l0
+                            if i + 1 < n:
+                                l1 = qq[src, i + 1, k, 0] * coef[i + 1, 0] + l1
+                            else:
+                                l1 = 0.0 + l1
+                            i += 2
+                        acc[stage, k, 0] = 0.0 + (l0 + l1)
+                    else:  # left to right
+                        for g in range(ng):
+                            acc[stage, k, g] = 0.0
+                        for i in range(n):
+                            for g in range(ng):
+                                acc[stage, k, g] = qq[src, i, k, g] * coef[i, g] + acc[stage, k, g]
+            for k in range(d):
+                for g in range(ng):
+                    a1 = acc[0, k, g]
+                    a2 = acc[1, k, g]
+                    a3 = acc[2, k, g]
+                    a4 = acc[3, k, g]
+                    dp = (a1 + a2 + a3) * cp
+                    pv[2, k, g] = dp
+                    vk = pv[1, k, g]
+                    pv[0, k, g] = pv[0, k, g] + vk * h + dp
+                    pv[1, k, g] = vk + (a1 + a4 + (a2 + a3) * 2.0) * cv
+            for i in range(n):
+                for k in range(d):
+                    for g in range(ng):
+                        qq[0, i, k, g] = qq[2, i, k, g] - pv[2, k, g]
+
+        for g in range(ng):
+            b = b0 + g
+            st = steps[b] + 1
+            for k in range(d):
+                object_pos[b, k] = pv[0, k, g]
+                object_vel[b, k] = pv[1, k, g]
+            for i in range(n):
+                for k in range(d):
+                    robot_pos[b, i, k] = robot_pos[b, i, k] + vel[i, k, g] * dt
+            steps[b] = st
+            time[b] = st * dt
+
+            # TransportSim.step after the physics, with the observation row.
+            dmin = 0.0
+            dmax = 0.0
+            for i in range(n):
+                x0 = robot_pos[b, i, 0] - object_pos[b, 0]
+                obs[b, i * d] = x0
+                t1 = 0.0
+                t2 = 0.0
+                if d > 1:
+                    x1 = robot_pos[b, i, 1] - object_pos[b, 1]
+                    obs[b, i * d + 1] = x1
+                    t1 = x1 * x1
+                    if d > 2:
+                        x2 = robot_pos[b, i, 2] - object_pos[b, 2]
+                        obs[b, i * d + 2] = x2
+                        t2 = x2 * x2
+                d2 = _dot_short(x0 * x0, t1, t2, d)
+                if i == 0:
+                    dmin = d2
+                    dmax = d2
+                else:  # np.minimum / np.maximum chains: NaN propagates
+                    if d2 < dmin or d2 != d2:
+                        dmin = d2
+                    if d2 > dmax or d2 != d2:
+                        dmax = d2
+                pi = radius - math.sqrt(d2)
+                if pi < 0.0:
+                    pi = 0.0
+                pen[b, i] = pi
+                buf[o_pen + i] = pi
+
+            # The sums (numpy's pairwise summation), on the stack: op 0 sums a run (at most
+            # 128 terms directly, longer ones split in two halves, a multiple of 8 first),
+            # op 1 adds the last two values.
+            for jb in range(n_jobs):
+                ej = o_jobs + 3 * jb
+                buf[o_stack] = buf[ej] + g * buf[ej + 2]
+                buf[o_stack + 1] = buf[ej + 1]
+                buf[o_stack + 2] = 0.0
+                top = 1
+                nv = 0
+                while top > 0:
+                    top -= 1
+                    ep = o_stack + 3 * top
+                    s0 = int(buf[ep])
+                    m = int(buf[ep + 1])
+                    if buf[ep + 2] == 1.0:
+                        nv -= 1
+                        buf[o_vals + nv - 1] = buf[o_vals + nv - 1] + buf[o_vals + nv]
+                    elif m < 8:
+                        res = 0.0
+                        for i in range(s0, s0 + m):
+                            res += buf[i]
+                        buf[o_vals + nv] = res
+                        nv += 1
+                    elif m <= 128:
+                        r0 = buf[s0]
+                        r1 = buf[s0 + 1]
+                        r2 = buf[s0 + 2]
+                        r3 = buf[s0 + 3]
+                        r4 = buf[s0 + 4]
+                        r5 = buf[s0 + 5]
+                        r6 = buf[s0 + 6]
+                        r7 = buf[s0 + 7]
+                        i = s0 + 8
+                        stop = s0 + m - m % 8
+                        while i < stop:
+                            r0 += buf[i]
+                            r1 += buf[i + 1]
+                            r2 += buf[i + 2]
+                            r3 += buf[i + 3]
+                            r4 += buf[i + 4]
+                            r5 += buf[i + 5]
+                            r6 += buf[i + 6]
+                            r7 += buf[i + 7]
+                            i += 8
+                        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+                        while i < s0 + m:
+                            res += buf[i]
+                            i += 1
+                        buf[o_vals + nv] = res
+                        nv += 1
+                    else:
+                        m2 = m // 2
+                        m2 -= m2 % 8
+                        buf[ep + 2] = 1.0  # after both halves: add them
+                        buf[ep + 3] = s0 + m2  # right half, summed second
+                        buf[ep + 4] = m - m2
+                        buf[ep + 5] = 0.0
+                        buf[ep + 6] = s0  # left half, summed first
+                        buf[ep + 7] = m2
+                        buf[ep + 8] = 0.0
+                        top += 3
+                buf[o_sums + jb] = buf[o_vals]
+            r_action = 0.0
+            if j_action >= 0:
+                r_action = -w_action * (buf[o_sums + j_action] / nd)
+            r_pen = 0.0
+            if j_pen >= 0:
+                r_pen = -w_pen * buf[o_sums + j_pen]
+            ov = o_vc + g * d
+            odv = o_dvc + g * d
+            if kind == 4:
+                for k in range(d):
+                    buf[ov + k] = buf[o_sums + j_cmd + 2 * k]
+                    buf[odv + k] = buf[o_sums + j_cmd + 2 * k + 1]
+
+            sq_v = 0.0
+            sq_e = 0.0
+            t1 = 0.0
+            t2 = 0.0
+            u1 = 0.0
+            u2 = 0.0
+            for k in range(d):
+                vo = pv[1, k, g]
+                vc = buf[ov + k]
+                e = vo - vc
+                command_vel[b, k] = vc
+                command_acc[b, k] = buf[odv + k]
+                obs[b, nd + k] = vo
+                obs[b, nd + d + k] = vc
+                obs[b, nd + 2 * d + k] = buf[odv + k]
+                obs[b, nd + 3 * d + k] = e
+                if k == 0:
+                    sq_v = vo * vo
+                    sq_e = e * e
+                elif k == 1:
+                    t1 = vo * vo
+                    u1 = e * e
+                else:
+                    t2 = vo * vo
+                    u2 = e * e
+            speed2 = _dot_short(sq_v, t1, t2, d)
+            e_norm = math.sqrt(_dot_short(sq_e, u1, u2, d))
+
+            ls = lost_steps[b] + 1
+            if dmin < radius2 or e_norm < tolerance:
+                ls = 0
+            lost_steps[b] = ls
+            separated = not (dmax <= sep2)
+            too_fast = not (speed2 <= speed2_max)
+            lost = lost_limit >= 0 and ls >= lost_limit
+            ended = separated or too_fast or lost
+            rc = 0
+            if separated:
+                rc = 1
+            elif too_fast:
+                rc = 2
+            elif lost:
+                rc = 3
+            code[b] = rc
+            terminated[b] = ended
+            truncated[b] = st >= episode_steps and not ended
+
+            r_track = -e_norm
+            r_term = 0.0
+            if ended:
+                r_term = term_scale * (episode_steps - st)
+            terms[b, 0] = r_track
+            terms[b, 1] = r_action
+            terms[b, 2] = r_pen
+            terms[b, 3] = r_term
+            err[b] = e_norm
+            reward[b] = r_track + r_action + r_pen + r_term
+    return -1
+
+
+_HELPERS = ("_dot_short", "_param_size", "_check_kind")
+
+
+def load_kernels() -> types.SimpleNamespace:
+    """Compile (or load from numba's cache) the kernels; the result is cached per process.
+
+    Returns a namespace with
+
+    ``control_step(robot_pos, object_pos, object_vel, time, steps, lost_steps, command_params,
+    command_vel, command_acc, action, params, kind, consts, obs, reward, terms, err, pen, code,
+    terminated, truncated) -> int``
+        One control step of every copy, in place. Inputs: the state arrays of a
+        ``TransportSim`` (``robot_pos (B, N, d)``, ``object_pos``/``object_vel``/
+        ``command_vel``/``command_acc (B, d)`` float64, ``time (B,)`` float64,
+        ``steps``/``lost_steps (B,)`` int64, ``command_params (B, P)``), the normalised
+        actions ``(B, N * d)`` float64 (clipped here), :func:`step_params`, and ``kind``,
+        ``consts`` of :func:`command_spec`. Outputs (written): ``obs (B, N*d + 4*d)``,
+        ``reward (B,)``, ``terms (B, 4)`` (tracking, action, penetration, termination),
+        ``err (B,)`` (``|v_o - v_c|``), ``pen (B, N)``, ``code (B,)`` int8 (0 none, k:
+        ``TERMINATION_REASONS[k - 1]``), ``terminated``/``truncated (B,)`` bool. Returns -1,
+        or the first row with a non-finite action, in which case nothing was written.
+        Arrays should be C-contiguous (other layouts work but compile another
+        specialisation); inconsistent shapes raise ``ValueError``.
+
+    ``observe(robot_pos, object_pos, object_vel, command_vel, command_acc, obs) -> None``
+        The observations alone (after resets), into ``obs``.
+
+    ``cached``: whether the compiled code is cached on disk. Raises ``ImportError`` if numba
+    is not importable or disabled (:data:`AVAILABLE` is false).
+    """
+    global _kernels
+    if os.environ.get(DISABLE_ENV_VAR, "").strip() == "1":
+        raise ImportError(f"the compiled kernels are disabled ({DISABLE_ENV_VAR}=1)")
+    if _kernels is not None:
+        return _kernels
+    with _lock:
+        if _kernels is not None:
+            return _kernels
+        if _import_numba() is None:
+            raise ImportError("the compiled kernels need numba, which cannot be imported")
+        numba = _import_numba()
+        options = {"nogil": True, "error_model": "numpy"}  # no fastmath: bitwise arithmetic
+        cached = True
+
+        def jit(func, **more):
+            nonlocal cached
+            if cached:
+                try:
+                    return numba.njit(cache=True, **options, **more)(func)
+                except RuntimeError as exc:  # numba found no writable cache location
+                    cached = False
+                    warnings.warn(
+                        f"cotransport_env.compiled: numba cannot cache the kernels ({exc}); "
+                        "they are compiled again in every process (set NUMBA_CACHE_DIR to a "
+                        "writable directory)",
+                        RuntimeWarning,
+                        stacklevel=4,
+                    )
+            return numba.njit(cache=False, **options, **more)(func)
+
+        g = globals()
+        for name in _HELPERS:
+            if not hasattr(g[name], "py_func"):
+                g[name] = jit(g[name])
+        _kernels = types.SimpleNamespace(
+            control_step=jit(_control_step),
+            observe=jit(_observe),
+            cached=cached,
+        )
+        return _kernels

@@ -1,0 +1,434 @@
+"""The numba kernel of cotransport_env.compiled against the numpy reference (TransportSim.step
++ TransportSim.observation): long rollouts with resets, every built-in command family."""
+
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+from cotransport_env import compiled
+from cotransport_env.commands import (
+    CircleCommand,
+    ConstantCommand,
+    LissajousCommand,
+    PaperCommand,
+    RandomSmoothCommand,
+)
+from cotransport_env.config import TransportConfig
+from cotransport_env.sim import TERMINATION_REASONS, TransportSim
+
+TERM_NAMES = ("reward_tracking", "reward_action", "reward_penetration", "reward_termination")
+STATE = (
+    "robot_pos",
+    "object_pos",
+    "object_vel",
+    "time",
+    "steps",
+    "lost_steps",
+    "command_params",
+    "command_vel",
+    "command_acc",
+)
+TOL = 1e-12
+
+
+@pytest.fixture(scope="module")
+def kernels():
+    # The tests hold the kernels to the reference even where a user disabled them.
+    saved = os.environ.pop(compiled.DISABLE_ENV_VAR, None)
+    try:
+        yield compiled.load_kernels()
+    finally:
+        if saved is not None:
+            os.environ[compiled.DISABLE_ENV_VAR] = saved
+
+
+class Outputs:
+    """The kernel's output arrays for a batch."""
+
+    def __init__(self, b, n, d):
+        self.obs = np.zeros((b, n * d + 4 * d))
+        self.reward = np.zeros(b)
+        self.terms = np.zeros((b, 4))
+        self.err = np.zeros(b)
+        self.pen = np.zeros((b, n))
+        self.code = np.zeros(b, dtype=np.int8)
+        self.terminated = np.zeros(b, dtype=bool)
+        self.truncated = np.zeros(b, dtype=bool)
+
+    def args(self):
+        return (
+            self.obs,
+            self.reward,
+            self.terms,
+            self.err,
+            self.pen,
+            self.code,
+            self.terminated,
+            self.truncated,
+        )
+
+
+def kernel_step(k, sim, action, out, spec=None, params=None):
+    cfg = sim.config
+    kind, consts = spec or compiled.command_spec(cfg.command, cfg.dim)
+    params = compiled.step_params(cfg) if params is None else params
+    return k.control_step(
+        *(getattr(sim, name) for name in STATE), action, params, kind, consts, *out.args()
+    )
+
+
+def reference_step(sim, action):
+    """What the envs do with a normalised action (TransportSim.act), via the numpy step."""
+    cfg = sim.config
+    a = np.clip(action, -1.0, 1.0)
+    sq = (a * a).mean(axis=1) if cfg.action_penalty else None
+    res = sim.step(a.reshape(sim.robot_pos.shape) * cfg.max_robot_speed, sq)
+    if getattr(res, "terms", None) is not None:
+        terms = np.stack([res.terms[name] for name in TERM_NAMES], axis=1)
+    else:  # StepResult with one attribute per term
+        terms = np.stack([getattr(res, name) for name in TERM_NAMES], axis=1)
+    return res, terms, sim.observation()
+
+
+class Diff:
+    """Largest relative difference |x - y| / (1 + |y|) seen, and how many entries differ."""
+
+    def __init__(self):
+        self.max = 0.0
+        self.max_abs = 0.0
+        self.unequal = 0
+        self.compared = 0
+
+    def check(self, what, got, want, step):
+        got, want = np.asarray(got), np.asarray(want)
+        assert got.shape == want.shape, what
+        if got.dtype.kind in "biu":
+            np.testing.assert_array_equal(got, want, err_msg=f"{what} at step {step}")
+            return
+        # Same NaN/inf pattern, and within TOL elsewhere.
+        np.testing.assert_array_equal(np.isfinite(got), np.isfinite(want), err_msg=what)
+        fin = np.isfinite(want)
+        diff = np.abs(got[fin] - want[fin])
+        rel = diff / (1.0 + np.abs(want[fin]))
+        if rel.size:
+            self.max = max(self.max, float(rel.max()))
+            self.max_abs = max(self.max_abs, float(diff.max()))
+        self.unequal += int(np.count_nonzero(diff))
+        self.compared += int(rel.size)
+        assert rel.size == 0 or rel.max() <= TOL, (
+            f"{what} differs by {rel.max():.3g} (relative) at step {step}"
+        )
+
+
+def rollout(k, cfg, batch, n_steps, seed):
+    """Step a numpy sim and a kernel sim side by side from the same resets; copies that end
+    are reset in both with the same seed. Returns (Diff, codes seen, truncations)."""
+    n, d = cfg.n_robots, cfg.dim
+    ref = TransportSim(cfg, batch_size=batch)
+    fast = TransportSim(cfg, batch_size=batch)
+    next_seed = [seed * 1000]
+
+    def reset(rows):
+        seeds = list(range(next_seed[0], next_seed[0] + len(rows)))
+        next_seed[0] += len(rows)
+        for sim in (ref, fast):
+            sim.reset_many(rows, [np.random.default_rng(s) for s in seeds])
+        k.observe(
+            fast.robot_pos,
+            fast.object_pos,
+            fast.object_vel,
+            fast.command_vel,
+            fast.command_acc,
+            out.obs,
+        )
+        diff.check("observe", out.obs, ref.observation(), "reset")
+
+    out = Outputs(batch, n, d)
+    diff, codes, truncations = Diff(), set(), 0
+    reset(list(range(batch)))
+    spec = compiled.command_spec(cfg.command, d)
+    params = compiled.step_params(cfg)
+    rng = np.random.default_rng(seed)
+    # Actions: a per-copy push direction held for a while plus noise, beyond [-1, 1] too.
+    push = rng.uniform(-1.5, 1.5, (batch, n * d))
+    for step in range(n_steps):
+        if step % 17 == 0:
+            push = rng.uniform(-1.5, 1.5, (batch, n * d))
+        action = push + rng.normal(0.0, 0.7, (batch, n * d))
+        res, terms, obs = reference_step(ref, action)
+        assert kernel_step(k, fast, action, out, spec, params) == -1
+        for name in STATE:
+            diff.check(name, getattr(fast, name), getattr(ref, name), step)
+        diff.check("obs", out.obs, obs, step)
+        diff.check("reward", out.reward, res.reward, step)
+        diff.check("terms", out.terms, terms, step)
+        diff.check("err", out.err, res.tracking_error, step)
+        diff.check("pen", out.pen, res.penetration, step)
+        diff.check("code", out.code, res.termination_code, step)
+        diff.check("terminated", out.terminated, res.terminated, step)
+        diff.check("truncated", out.truncated, res.truncated, step)
+        codes.update(int(c) for c in out.code[out.terminated])
+        truncations += int(out.truncated.sum())
+        ended = np.flatnonzero(out.terminated | out.truncated)
+        if ended.size:
+            reset(ended.tolist())
+    return diff, codes, truncations
+
+
+CASES = [
+    # (dim, n_robots, command, config overrides)
+    (1, 2, PaperCommand(), dict(max_separation=1.6, lost_contact_seconds=None)),
+    (
+        1,
+        4,
+        ConstantCommand(),
+        dict(action_penalty=0.3, penetration_penalty=2.0, lost_contact_seconds=0.5),
+    ),
+    (2, 3, CircleCommand(), dict(max_object_speed=1.2, episode_seconds=4.0)),
+    (
+        2,
+        8,
+        LissajousCommand(),
+        dict(action_penalty=0.1, penetration_penalty=1.0, lost_contact_seconds=None),
+    ),
+    (
+        2,
+        5,
+        RandomSmoothCommand(n_components=9),
+        dict(max_separation=1.5, lost_contact_seconds=0.3, penetration_penalty=0.5),
+    ),
+    (3, 4, RandomSmoothCommand(), dict(action_penalty=0.5, lost_contact_seconds=1.0)),
+    (3, 6, PaperCommand(speed=0.8), dict(max_object_speed=1.0, episode_seconds=3.0)),
+    (
+        3,
+        8,
+        CircleCommand(),
+        dict(penetration_penalty=3.0, lost_contact_seconds=0.3, physics_dt=0.01),
+    ),
+]
+
+
+def _config(dim, n, command, overrides):
+    return TransportConfig(n_robots=n, dim=dim, command=command, **overrides)
+
+
+@pytest.mark.parametrize(
+    "dim,n,command,overrides", CASES, ids=[f"{c[0]}d-{c[1]}-{c[2].name}" for c in CASES]
+)
+def test_kernel_matches_numpy_rollout(kernels, dim, n, command, overrides):
+    cfg = _config(dim, n, command, overrides)
+    diff, codes, truncations = rollout(kernels, cfg, batch=7, n_steps=300, seed=dim * 10 + n)
+    assert diff.compared > 0
+    assert codes, "the case should end some episodes"
+    print(f"max rel diff {diff.max:.3g}, abs {diff.max_abs:.3g}, unequal {diff.unequal}")
+
+
+def test_rollouts_cover_every_way_to_end(kernels):
+    seen, truncations = set(), 0
+    cfg = _config(2, 3, CircleCommand(), dict(max_object_speed=1.2, episode_seconds=2.0))
+    cases = (
+        cfg,  # separation and object speed
+        cfg.replace(lost_contact_seconds=0.2, max_object_speed=5.0),  # lost contact
+        cfg.replace(max_separation=50.0, max_object_speed=50.0, lost_contact_seconds=None),
+    )
+    for case in cases:
+        _, codes, trunc = rollout(kernels, case, batch=7, n_steps=200, seed=5)
+        seen |= codes
+        truncations += trunc
+    assert seen == {1, 2, 3}
+    assert truncations > 0
+    assert compiled.TERMINATION_REASONS == TERMINATION_REASONS
+
+
+def test_kernel_matches_numpy_over_whole_episodes(kernels):
+    # Nothing terminates: every copy runs its 400 steps to truncation, twice.
+    cfg = _config(
+        2,
+        4,
+        LissajousCommand(),
+        dict(max_separation=1e3, max_object_speed=100.0, lost_contact_seconds=None),
+    )
+    diff, codes, truncations = rollout(kernels, cfg, batch=4, n_steps=810, seed=3)
+    assert not codes and truncations == 8
+
+
+@pytest.mark.parametrize("dim,n", [(2, 3), (3, 8), (1, 5)])
+def test_kernel_matches_numpy_at_batch_one(kernels, dim, n):
+    # numpy sums the force over robots in another order at B = 1; the kernel follows it.
+    cfg = _config(dim, n, CircleCommand(), dict(action_penalty=0.2, penetration_penalty=1.0))
+    diff, _, _ = rollout(kernels, cfg, batch=1, n_steps=200, seed=dim + n)
+    assert diff.compared > 0
+
+
+@pytest.mark.parametrize(
+    "dim,n,command",
+    [(3, 64, CircleCommand()), (2, 3, RandomSmoothCommand(n_components=300))],
+    ids=["64-robots", "300-components"],
+)
+def test_kernel_matches_numpy_long_sums(kernels, dim, n, command):
+    # Sums of more than 128 terms (192 action entries; 300 sinusoids per component), where
+    # numpy's pairwise summation splits the run in halves.
+    cfg = _config(dim, n, command, dict(action_penalty=0.2, penetration_penalty=1.0))
+    diff, _, _ = rollout(kernels, cfg, batch=3, n_steps=30, seed=n)
+    assert diff.compared > 0
+
+
+def test_non_finite_action_changes_nothing(kernels):
+    cfg = _config(2, 3, CircleCommand(), {})
+    sim = TransportSim(cfg, batch_size=6)
+    sim.reset_many(range(6), [np.random.default_rng(s) for s in range(6)])
+    out = Outputs(6, 3, 2)
+    action = np.random.default_rng(0).uniform(-1, 1, (6, 6))
+    assert kernel_step(kernels, sim, action, out) == -1  # one ordinary step first
+    action[4, 1] = np.inf
+    action[2, 5] = np.nan
+    before = {name: getattr(sim, name).copy() for name in STATE}
+    outputs = [a.copy() for a in out.args()]
+    assert kernel_step(kernels, sim, action, out) == 2
+    for name in STATE:
+        np.testing.assert_array_equal(getattr(sim, name), before[name], err_msg=name)
+    for got, want in zip(out.args(), outputs, strict=True):
+        np.testing.assert_array_equal(got, want)
+    action[2, 5] = 0.0
+    assert kernel_step(kernels, sim, action, out) == 4
+
+
+def test_inconsistent_shapes_raise(kernels):
+    cfg = _config(2, 3, CircleCommand(), {})
+    sim = TransportSim(cfg, batch_size=2)
+    sim.reset_many(range(2), [np.random.default_rng(s) for s in range(2)])
+    with pytest.raises(ValueError, match="shapes"):
+        kernel_step(kernels, sim, np.zeros((2, 5)), Outputs(2, 3, 2))
+    with pytest.raises(ValueError, match="columns"):  # circle parameters, paper kind
+        kernel_step(kernels, sim, np.zeros((2, 6)), Outputs(2, 3, 2), spec=(0, np.ones(2)))
+
+
+def test_command_spec():
+    assert compiled.command_spec(CircleCommand(), 2)[0] == compiled.KIND_CIRCLE
+    assert compiled.command_spec(ConstantCommand(), 1)[0] == compiled.KIND_CONSTANT
+    assert compiled.command_spec(LissajousCommand(), 3)[0] == compiled.KIND_LISSAJOUS
+    kind, consts = compiled.command_spec(PaperCommand(speed=0.5, angular_frequency=0.2), 2)
+    assert kind == compiled.KIND_PAPER
+    np.testing.assert_array_equal(consts, [0.5, 0.2])
+    kind, consts = compiled.command_spec(RandomSmoothCommand(n_components=4), 3)
+    assert kind == compiled.KIND_RANDOM_SMOOTH
+    np.testing.assert_array_equal(consts, [4.0])
+
+    class MyCircle(CircleCommand):  # a subclass is user code: not compiled
+        pass
+
+    assert compiled.command_spec(MyCircle(), 2) is None
+
+
+def test_step_params():
+    cfg = TransportConfig(lost_contact_seconds=None, termination_penalty=2.0)
+    p = compiled.step_params(cfg)
+    assert p.shape == (len(compiled.PARAM_NAMES),) and p.dtype == np.float64
+    assert p[compiled.P_LOST_CONTACT_STEPS] == -1
+    assert p[compiled.P_N_SUBSTEPS] == cfg.n_substeps
+    assert p[compiled.P_EPISODE_STEPS] == cfg.episode_steps
+    assert p[compiled.P_TERM_SCALE] == -2.0 * cfg.command_bounds.speed
+    assert p[compiled.P_SEP2] == cfg.max_separation**2
+    assert compiled.step_params(TransportConfig())[compiled.P_LOST_CONTACT_STEPS] == 100
+
+
+def test_disabled_by_environment(kernels, monkeypatch):
+    monkeypatch.setenv(compiled.DISABLE_ENV_VAR, "1")
+    assert compiled.AVAILABLE is False
+    with pytest.raises(ImportError, match="disabled"):
+        compiled.load_kernels()
+    monkeypatch.delenv(compiled.DISABLE_ENV_VAR)
+    assert compiled.AVAILABLE is True
+
+
+def _run(code, env_update, cwd):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_")}
+    env.pop(compiled.DISABLE_ENV_VAR, None)
+    env.update(env_update, PYTHONDONTWRITEBYTECODE="1")
+    proc = subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        env=env,
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc.stdout + proc.stderr
+
+
+def test_import_without_numba(tmp_path):
+    out = _run(
+        """
+        import sys
+        sys.modules["numba"] = None  # numba not installed
+        import cotransport_env.compiled as c
+        assert c.AVAILABLE is False
+        try:
+            c.load_kernels()
+        except ImportError as exc:
+            print("refused:", exc)
+        """,
+        {},
+        tmp_path,
+    )
+    assert "refused:" in out
+
+
+def test_read_only_install_caches_in_user_dir(tmp_path):
+    # The module in a directory where numba cannot write __pycache__: here a *file* of that
+    # name (which stops root too) in a read-only directory. numba falls back to its user-wide
+    # cache ($XDG_CACHE_HOME/numba); with no writable place at all the kernels still load,
+    # uncached. Only the small observe kernel is compiled (cheap).
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    shutil.copy(compiled.__file__, ro / "ro_compiled_copy.py")
+    (ro / "__pycache__").write_text("not a directory")
+    cache = tmp_path / "cache"
+    code = """
+        import warnings
+        import numpy as np
+        import ro_compiled_copy as c
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            k = c.load_kernels()
+        obs = np.zeros((2, 14))
+        z = np.zeros((2, 2))
+        k.observe(np.ones((2, 3, 2)), z, z + 1.0, z + 2.0, z, obs)
+        assert obs[0, :6].tolist() == [1.0] * 6 and obs[0, 6:].tolist() == [
+            1.0, 1.0, 2.0, 2.0, 0.0, 0.0, -1.0, -1.0]
+        print("cached", k.cached, [str(w.message)[:60] for w in caught])
+        """
+    ro.chmod(0o555)
+    try:
+        root = os.path.dirname(os.path.dirname(os.path.abspath(compiled.__file__)))
+        path = os.pathsep.join([str(ro), root])
+        out = _run(
+            code, {"PYTHONPATH": path, "XDG_CACHE_HOME": str(cache), "HOME": str(tmp_path)}, ro
+        )
+        assert "cached True" in out, out
+        assert list(cache.glob("numba/*/ro_compiled_copy._observe-*.nbi")), out
+        blocked = str(ro / "__pycache__" / "x")  # under a file: cannot be created
+        out = _run(code, {"PYTHONPATH": path, "XDG_CACHE_HOME": blocked, "HOME": blocked}, ro)
+        assert "cached False" in out and "cannot cache" in out, out
+    finally:
+        ro.chmod(0o755)
+
+
+def test_default_backend_setting():
+    assert compiled.default_backend() is None
+    try:
+        assert compiled.set_default_backend("numpy") is None
+        assert compiled.default_backend() == "numpy"
+        with pytest.raises(ValueError, match="backend"):
+            compiled.set_default_backend("cuda")
+        assert compiled.default_backend() == "numpy"
+    finally:
+        compiled.set_default_backend(None)
