@@ -16,8 +16,9 @@ left to right it is reproduced too:
 - ``ndarray.sum``/``mean`` over an axis (penetration sum, action mean, ``random_smooth``'s sum
   over components) is numpy's pairwise summation.
 
-On a platform whose numpy build fuses multiply-adds in ``einsum`` (aarch64) or sums with wider
-vectors the two differ by a few ulps instead.
+Measured bitwise equal on x86-64 (numpy 2.4 wheel). Where numpy's ``einsum`` loop fuses
+multiply-adds (its aarch64 SIMD code does) or uses wider vectors, or numba's ``sin``/``cos``
+differ from numpy's, results may differ by a few ulps (far inside the tests' ``1e-12``).
 
 numba is optional and imported only by :func:`load_kernels`: ``import cotransport_env.compiled``
 works without it. :data:`AVAILABLE` says whether it can be used (numba imports and
