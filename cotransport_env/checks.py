@@ -29,7 +29,7 @@ def as_action(action, shape: tuple[int, ...], what: str = "action") -> np.ndarra
     """``action`` as a float64 array of ``shape`` (not clipped, finiteness not checked):
     ``TypeError`` if it is not numeric, ``ValueError`` for another shape."""
     try:
-        arr = np.asarray(action, dtype=np.float64)
+        arr = np.asarray(action, dtype=np.float64, order="C")
     except (TypeError, ValueError) as exc:
         raise TypeError(f"{what} must be numeric with shape {shape}, got {action!r}") from exc
     if arr.shape != shape:

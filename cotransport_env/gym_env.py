@@ -119,6 +119,12 @@ class CoTransportEnv(gym.Env):
     | ``penetration_penalty``| float          | 0.0      | weight of ``sum_i pen_i``                         |
     | ``termination_penalty``| float          | 1.0      | weight of the termination term                    |
     | ``render_mode``        | str or None    | None     | "rgb_array": (600, 600, 3) uint8 frames; "human": a pygame window |
+    | ``backend``            | str or None    | None     | "numba" (compiled), "numpy" (reference) or None: numba where it covers the config |
+
+    ``backend`` does not change what an episode returns (the two agree to 1e-12, in practice
+    bitwise: ``tests/test_compiled.py``, ``tests/test_compiled_envs.py``); numba runs the
+    built-in command families and task, numpy everything (user command classes, a changed
+    ``cotransport_env.task``). ``env.unwrapped.sim.backend`` says which one runs.
 
     ## Version History
 
@@ -135,12 +141,21 @@ class CoTransportEnv(gym.Env):
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 20}
 
     def __init__(
-        self, render_mode: str | None = None, config: TransportConfig | None = None, **kwargs
+        self,
+        render_mode: str | None = None,
+        config: TransportConfig | None = None,
+        backend: str | None = None,
+        **kwargs,
     ):
         config = TransportConfig.resolve(config, kwargs)
         self.render_mode = check_render_mode(render_mode, self.metadata["render_modes"])
         self.config = config
-        self.sim = TransportSim(config, batch_size=1)
+        self.sim = TransportSim(config, batch_size=1, backend=backend)
+        # The compiled path writes into buffers reused every step (and reads info from them)
+        # when the info keys are the built-in ones; anything else takes the generic path.
+        self._out = None
+        if self.sim.backend == "numba" and task.INFO_FIELDS is task.BUILTIN_INFO_FIELDS:
+            self._out = self.sim.step_buffers()
         self.layout: ObsLayout = self.sim.layout
         self.metadata = {**self.metadata, "render_fps": 1.0 / config.control_dt}
         n, d = config.n_robots, config.dim
@@ -170,23 +185,30 @@ class CoTransportEnv(gym.Env):
         if self._needs_reset:
             raise RuntimeError("call reset() before step() (and after an episode ends)")
         a = as_action(action, self._action_shape)
+        out = self._out
         try:
-            res = self.sim.act(a.reshape(self._batch_shape))
+            if out is not None:
+                self.sim.act_into(a.reshape(self._batch_shape), out)
+            else:
+                res = self.sim.act(a.reshape(self._batch_shape))
         except NonFiniteActionError:
             raise ValueError(f"action must be finite, got {a}") from None
-        terminated, truncated = bool(res.terminated[0]), bool(res.truncated[0])
+        if out is not None:
+            terminated, truncated = bool(out.terminated[0]), bool(out.truncated[0])
+            obs, reward, info = (
+                out.obs[0].copy(),
+                float(out.reward[0]),
+                self.sim.info_row_from(0, out),
+            )
+        else:
+            terminated, truncated = bool(res.terminated[0]), bool(res.truncated[0])
+            obs, reward, info = res.observation[0], float(res.reward[0]), self.sim.info_row(0, res)
         self._needs_reset = terminated or truncated
         if self.renderer is not None:
             self.renderer.record(self.sim.object_pos[0])
             if self.render_mode == "human":
                 self.render()
-        return (
-            res.observation[0],
-            float(res.reward[0]),
-            terminated,
-            truncated,
-            self.sim.info_row(0, res),
-        )
+        return obs, reward, terminated, truncated, info
 
     def render(self) -> np.ndarray | None:
         """The current scene: an ``(H, W, 3)`` uint8 frame for ``"rgb_array"``, ``None`` for

@@ -18,6 +18,7 @@ the task declaration (:mod:`cotransport_env.task`).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 from typing import Any
 
@@ -66,16 +67,23 @@ def agent_observations(
         raise ValueError(f"directions must have shape (n_robots, dim), got {dirs.shape}")
     n_robots, dim = dirs.shape
     obs = np.asarray(global_obs, dtype=np.float64)
-    size = ObsLayout(n_robots, dim).size
+    size, gather, const = _agent_gather(n_robots, dim, bool(observe_others))
     if obs.ndim != 2 or obs.shape[1] != size:
         raise ValueError(
             f"global_obs must have shape (batch, {size}) for n_robots={n_robots}, dim={dim} "
             f"(directions {dirs.shape}), got {obs.shape}"
         )
-    lay = AgentObsLayout(n_robots, dim, bool(observe_others))
-    out = obs[:, lay.gather_index]
-    out[:, :, lay.contact_direction] = dirs
+    out = obs[:, gather]
+    out[:, :, const] = dirs
     return out
+
+
+@functools.lru_cache(maxsize=64)
+def _agent_gather(n_robots: int, dim: int, observe_others: bool):
+    # (global size, gather index, slice of the directions): layouts cost more to build than
+    # the gather itself.
+    lay = AgentObsLayout(n_robots, dim, observe_others)
+    return ObsLayout(n_robots, dim).size, lay.gather_index, lay.contact_direction
 
 
 class CoTransportParallelEnv(ParallelEnv):
@@ -207,6 +215,7 @@ class CoTransportParallelEnv(ParallelEnv):
         self.possible_agents = [f"robot_{i}" for i in range(cfg.n_robots)]
         self.agents: list[str] = []  # no episode before reset()
         self._action_shape = (cfg.dim,)
+        self._team_shape = (cfg.n_robots, cfg.dim)
 
         self.state_space = self._team.observation_space
         # Per-agent bounds: the global bounds gathered like an observation, |l_i| <= 1.
@@ -225,6 +234,7 @@ class CoTransportParallelEnv(ParallelEnv):
             for a in self.possible_agents
         }
         self._state: np.ndarray | None = None
+        _, self._gather, self._dir_slice = _agent_gather(cfg.n_robots, cfg.dim, self.observe_others)
 
     def observation_space(self, agent: str) -> spaces.Box:
         return self.observation_spaces[self._check_agent(agent)]
@@ -263,6 +273,14 @@ class CoTransportParallelEnv(ParallelEnv):
                 f"actions must be a dict mapping each agent in env.agents to its action, "
                 f"got {type(actions).__name__}"
             )
+        if len(actions) == len(self.agents):
+            # The common case, in one array call: every agent once, each action well shaped.
+            try:
+                flat = np.array([actions[a] for a in self.agents], dtype=np.float64)
+            except (KeyError, TypeError, ValueError):
+                flat = None
+            if flat is not None and flat.shape == self._team_shape:
+                return flat.reshape(-1)
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(
@@ -296,9 +314,11 @@ class CoTransportParallelEnv(ParallelEnv):
 
     def _per_agent(self, obs: np.ndarray, info: dict[str, Any]):
         self._state = obs
-        per = agent_observations(obs[None], self.directions, self.observe_others)[0]
-        observations = {a: per[i] for i, a in enumerate(self.possible_agents)}
-        infos = {a: dict(info) for a in self.possible_agents}
+        # agent_observations for one copy, without its checks (obs is the team env's own)
+        per = obs[self._gather]
+        per[:, self._dir_slice] = self.directions
+        observations = dict(zip(self.possible_agents, per, strict=True))
+        infos = {a: info.copy() for a in self.possible_agents}
         return observations, infos
 
     def state(self) -> np.ndarray:

@@ -20,13 +20,20 @@ from typing import Any, NoReturn
 
 import numpy as np
 
+from cotransport_env import compiled, task
 from cotransport_env.commands import COMMANDS
 from cotransport_env.config import TransportConfig
 from cotransport_env.dynamics import min_over_axis1, penetrations, step_zoh
-from cotransport_env import task
 from cotransport_env.task import TERMINATION_REASONS, ObsLayout, StepContext
 
-__all__ = ["TERMINATION_REASONS", "ObsLayout", "StepResult", "TransportSim"]
+__all__ = [
+    "TERMINATION_REASONS",
+    "NonFiniteActionError",
+    "ObsLayout",
+    "StepBuffers",
+    "StepResult",
+    "TransportSim",
+]
 
 _BUILTIN_COMMANDS = tuple(COMMANDS.values())
 
@@ -65,6 +72,22 @@ class StepResult:
         ]
 
 
+@dataclass
+class StepBuffers:
+    """The compiled kernel's outputs for a batch (see :meth:`TransportSim.act_into`):
+    ``terms`` holds the four built-in reward terms in :data:`~cotransport_env.task.REWARD_TERMS`
+    order, ``code`` the termination codes (0 none, k: ``TERMINATION_REASONS[k - 1]``)."""
+
+    obs: np.ndarray
+    reward: np.ndarray
+    terms: np.ndarray
+    err: np.ndarray
+    pen: np.ndarray
+    code: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+
+
 class TransportSim:
     """``batch_size`` copies of the cooperative-transport task, stepped together.
 
@@ -73,12 +96,17 @@ class TransportSim:
     steps with no robot in contact and ``|v_o - v_c| >= tracking_tolerance``),
     ``command_params (B, P)``. Each copy draws its start and command from its own generator.
 
+    ``backend``: ``"numba"`` (the compiled kernel of :mod:`cotransport_env.compiled`; a
+    ``ValueError`` says why when it cannot run this config), ``"numpy"`` (the reference) or
+    ``None``: numba where it covers the config, else numpy (the default, also set per process
+    with :func:`cotransport_env.compiled.set_default_backend`). ``sim.backend`` says which runs.
+
     A command family that is not one of the built-in ones is user code: its parameters and
     outputs are checked (shapes, finiteness, its own ``bounds()``) at every reset and step,
     before the state changes, and a violation raises ``ValueError`` naming the class.
     """
 
-    def __init__(self, config: TransportConfig, batch_size: int = 1):
+    def __init__(self, config: TransportConfig, batch_size: int = 1, backend: str | None = None):
         if not isinstance(config, TransportConfig):
             raise TypeError(f"config must be a TransportConfig, got {type(config).__name__}")
         if isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer):
@@ -116,6 +144,8 @@ class TransportSim:
         # read-only like the zero reward terms, instead of an object array per info.
         self._no_reasons = np.full(b, "", dtype=object)
         self._no_reasons.flags.writeable = False
+        self._kernel = None
+        self.backend = self._choose_backend(backend)
         self._bounds = cfg.command_bounds  # checked by the config (checked_bounds)
         self._radius2 = cfg.contact_radius**2
         self._zeros = np.zeros(b)
@@ -258,11 +288,107 @@ class TransportSim:
         return out[0], out[1]
 
     # ------------------------------------------------------------------ step
+    def _choose_backend(self, backend: str | None) -> str:
+        if backend not in (None, "numba", "numpy"):
+            raise ValueError(f"backend must be 'numba', 'numpy' or None, got {backend!r}")
+        if backend is None:
+            backend = compiled.default_backend()
+        if backend == "numpy":
+            return "numpy"
+        spec = compiled.command_spec(self.command, self.config.dim)
+        why = None
+        if not compiled.AVAILABLE:
+            why = "numba is not installed (or disabled by COTRANSPORT_DISABLE_NUMBA=1)"
+        elif spec is None:
+            why = f"the command {type(self.command).__name__} is not a built-in family"
+        elif not task.is_builtin():
+            why = "the task declaration (cotransport_env.task) is not the built-in one"
+        if why is not None:
+            if backend == "numba":
+                raise ValueError(f"backend='numba' cannot run this config: {why}")
+            return "numpy"
+        kernels = compiled.load_kernels()
+        cfg = self.config
+        self._kernel = kernels.control_step
+        self._kernel_consts = (compiled.step_params(cfg), spec[0], spec[1])
+        self._term_names = tuple(t.name for t in task.REWARD_TERMS)
+        self._obs_size = self.layout.size
+        return "numba"
+
+    def step_buffers(self) -> StepBuffers:
+        """Output arrays for :meth:`act_into` (the compiled backend only), reused every step."""
+        b, n = self.batch_size, self.config.n_robots
+        return StepBuffers(
+            obs=np.empty((b, self._obs_size)),
+            reward=np.empty(b),
+            terms=np.empty((b, 4)),
+            err=np.empty(b),
+            pen=np.empty((b, n)),
+            code=np.empty(b, dtype=np.int8),
+            terminated=np.empty(b, dtype=bool),
+            truncated=np.empty(b, dtype=bool),
+        )
+
+    def act_into(self, actions: np.ndarray, out: StepBuffers) -> None:
+        """:meth:`act` with the compiled kernel, writing into ``out`` (from
+        :meth:`step_buffers`) instead of new arrays: what the single env uses, where a step's
+        allocations would be a third of its time. The arrays in ``out`` are overwritten by
+        the next call; whoever hands them on copies them."""
+        params, kind, consts = self._kernel_consts
+        bad = self._kernel(
+            self.robot_pos, self.object_pos, self.object_vel, self.time, self.steps,
+            self.lost_steps, self.command_params, self.command_vel, self.command_acc,
+            actions, params, kind, consts,
+            out.obs, out.reward, out.terms, out.err, out.pen, out.code, out.terminated,
+            out.truncated,
+        )  # fmt: skip
+        if bad >= 0:
+            raise NonFiniteActionError(np.flatnonzero(~np.isfinite(actions).all(axis=1)))
+
+    def info_row_from(self, index: int, out: StepBuffers) -> dict[str, Any]:
+        """:meth:`info_row` after :meth:`act_into`, read from ``out`` (the same keys, in the
+        same order, with the same values: ``tests/test_compiled_envs.py``)."""
+        tracking, action, penetration, termination = out.terms[index].tolist()
+        names = self._term_names
+        code = int(out.code[index])
+        return {
+            "tracking_error": float(out.err[index]),
+            "object_position": self.object_pos[index].copy(),
+            "object_velocity": self.object_vel[index].copy(),
+            "command_velocity": self.command_vel[index].copy(),
+            "command_acceleration": self.command_acc[index].copy(),
+            "penetration": out.pen[index].copy(),
+            "time": float(self.time[index]),
+            "termination_reason": TERMINATION_REASONS[code - 1] if code else "",
+            names[0]: tracking,
+            names[1]: action,
+            names[2]: penetration,
+            names[3]: termination,
+        }
+
+    def _act_compiled(self, actions: np.ndarray) -> StepResult:
+        out = self.step_buffers()  # new arrays: the result is handed on as it is
+        self.act_into(actions, out)
+        t = out.terms
+        names = self._term_names
+        return StepResult(
+            reward=out.reward,
+            terminated=out.terminated,
+            truncated=out.truncated,
+            terms={names[0]: t[:, 0], names[1]: t[:, 1], names[2]: t[:, 2], names[3]: t[:, 3]},
+            tracking_error=out.err,
+            penetration=out.pen,
+            termination_code=out.code if out.terminated.any() else self._no_codes,
+            observation=out.obs,
+        )
+
     def act(self, actions: np.ndarray) -> StepResult:
         """One control step from normalised actions ``(B, N * dim)`` float64 (the caller
         checks the shape): clipped to ``[-1, 1]``, times ``max_robot_speed``, held for
         ``control_dt``. Returns the step with its observation. A NaN or inf entry raises
         :class:`NonFiniteActionError` before anything moves."""
+        if self._kernel is not None:
+            return self._act_compiled(actions)
         bad = ~np.isfinite(actions).all(axis=1)
         if bad.any():
             raise NonFiniteActionError(np.flatnonzero(bad))

@@ -430,8 +430,12 @@ def _row(cells, widths) -> str:
     return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)) + " |"
 
 
-def markdown_table(header: tuple[str, ...], rows: list[tuple[str, ...]], indent: str = "") -> str:
-    """A markdown table with padded columns (for the docstrings)."""
+def docstring_table(header: tuple[str, ...], rows: list[tuple[str, ...]], indent: str = "") -> str:
+    """A markdown table with padded columns, for the env docstrings (the result files have
+    their writer in ``baselines.tables``, which the core cannot import). A ``|`` inside a
+    cell is escaped, so that ``|v_o|`` cannot split the row."""
+    header = tuple(c.replace("|", "\\|") for c in header)
+    rows = [tuple(c.replace("|", "\\|") for c in r) for r in rows]
     widths = [max(len(header[k]), *(len(r[k]) for r in rows)) for k in range(len(header))]
     lines = [_row(header, widths), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
     lines += [_row(r, widths) for r in rows]
@@ -446,7 +450,7 @@ def _size_text(f: ObsField, role: str = "team") -> str:
 
 def observation_table(indent: str = "") -> str:
     rows = [(f"``{f.name}``", _size_text(f), f.meaning, f.unit) for f in OBSERVATION]
-    return markdown_table(("Slice (layout name)", "Size", "Observation", "Unit"), rows, indent)
+    return docstring_table(("Slice (layout name)", "Size", "Observation", "Unit"), rows, indent)
 
 
 def agent_observation_table(indent: str = "") -> str:
@@ -461,7 +465,7 @@ def agent_observation_table(indent: str = "") -> str:
                 + ", ``j = i+1, ..., i+N-1 mod N`` (only with ``observe_others=True``)"
             )
         rows.append((f"``{name}``", _size_text(f, role), meaning, f.unit))
-    return markdown_table(("Slice (layout name)", "Size", "Observation", "Unit"), rows, indent)
+    return docstring_table(("Slice (layout name)", "Size", "Observation", "Unit"), rows, indent)
 
 
 def _wrap(text: str, indent: str, bullet: str = "") -> str:
@@ -481,7 +485,7 @@ def info_list(indent: str = "") -> str:
 
 def termination_table(indent: str = "") -> str:
     rows = [(f'``"{r.name}"``', r.rule) for r in TERMINATION_RULES]
-    return markdown_table(("Reason", "Rule"), rows, indent)
+    return docstring_table(("Reason", "Rule"), rows, indent)
 
 
 def start_list(indent: str = "") -> str:
@@ -580,3 +584,15 @@ def _gather_index(n_robots: int, dim: int, observe_others: bool) -> np.ndarray:
             idx[:, dst] = (src.start + others[:, :, None] * dim + comp).reshape(n_robots, -1)
     idx.flags.writeable = False
     return idx
+
+
+_BUILTIN = (OBSERVATION, AGENT_CONSTANTS, REWARD_TERMS, TERMINATION_RULES)
+#: The built-in info keys (the single env's compiled path reads them from its buffers).
+BUILTIN_INFO_FIELDS = INFO_FIELDS
+
+
+def is_builtin() -> bool:
+    """Whether the declaration is still the one this module defines (the compiled kernel
+    implements exactly that one; any change runs the numpy reference)."""
+    current = (OBSERVATION, AGENT_CONSTANTS, REWARD_TERMS, TERMINATION_RULES)
+    return all(a is b for a, b in zip(current, _BUILTIN, strict=True))

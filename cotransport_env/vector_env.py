@@ -10,11 +10,11 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from cotransport_env import task
 from cotransport_env.checks import as_action, check_render_mode, is_int
 from cotransport_env.config import TransportConfig
 from cotransport_env.rendering import RENDER_MODES, Renderer, tile_frames
 from cotransport_env.sim import NonFiniteActionError, ObsLayout, TransportSim
-from cotransport_env import task
 
 __all__ = ["CoTransportVectorEnv"]
 
@@ -53,6 +53,8 @@ class CoTransportVectorEnv(VectorEnv):
 
     Bad actions (wrong shape, NaN or inf) raise ``ValueError`` before any sub-env moves.
 
+    ``backend`` as in ``CoTransport-v1`` (``"numba"``, ``"numpy"`` or ``None``).
+
     Rendering: ``render_mode="rgb_array"`` or ``"human"`` draws the sub-envs listed in
     ``render_indices`` (default ``(0,)``): one index gives that sub-env's frame, several a tiled
     grid (``cotransport_env.rendering.tile_frames``). Each rendered sub-env keeps its own trail.
@@ -75,6 +77,7 @@ class CoTransportVectorEnv(VectorEnv):
         config: TransportConfig | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         render_indices=(0,),
+        backend: str | None = None,
         **kwargs,
     ):
         config = TransportConfig.resolve(config, kwargs)
@@ -89,7 +92,7 @@ class CoTransportVectorEnv(VectorEnv):
             ) from None
         check_render_mode(render_mode, self.metadata["render_modes"])
         self.config = config
-        self.sim = TransportSim(config, batch_size=num_envs)  # validates num_envs
+        self.sim = TransportSim(config, batch_size=num_envs, backend=backend)
         self.num_envs = self.sim.batch_size
         self.layout: ObsLayout = self.sim.layout
         self.render_mode = render_mode

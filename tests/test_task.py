@@ -11,6 +11,7 @@ from cotransport_env import (
     ObsLayout,
     TransportConfig,
     cotransport_v1,
+    pettingzoo_env,
     task,
 )
 from cotransport_env.pettingzoo_env import CoTransportParallelEnv
@@ -115,7 +116,9 @@ def test_a_field_and_a_term_added_in_one_place_reach_every_env(monkeypatch):
     bonus = task.RewardTerm("reward_bonus", "0.5 per step", lambda c: np.full(c.steps.shape, 0.5))
     monkeypatch.setattr(task, "OBSERVATION", (*task.OBSERVATION, speed))
     monkeypatch.setattr(task, "REWARD_TERMS", (*task.REWARD_TERMS, bonus))
+    # (the layout caches hold the declaration they were built from: a process reads task.py once)
     monkeypatch.setattr(task, "_gather_index", task._gather_index.__wrapped__)
+    monkeypatch.setattr(pettingzoo_env, "_agent_gather", pettingzoo_env._agent_gather.__wrapped__)
     env = CoTransportEnv()
     assert env.layout.names[-1] == "object_speed" and env.observation_space.shape == (16,)
     obs, _ = env.reset(seed=1)

@@ -1,0 +1,7 @@
+"""Collection of the doctests (pyproject: --doctest-modules over the packages)."""
+
+import importlib.util
+
+# training/residual.py subclasses an SB3 class at import: without the train extra its module
+# cannot be imported, so its doctests cannot run (the tests that need SB3 import it themselves).
+collect_ignore = [] if importlib.util.find_spec("stable_baselines3") else ["training/residual.py"]

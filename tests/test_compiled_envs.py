@@ -1,0 +1,137 @@
+"""Every env gives the same episodes with the compiled kernel and with the numpy reference.
+
+tests/test_compiled.py holds the kernels equal to the numpy core array by array; this file
+holds the envs built on them equal, through their public API: observations, rewards, flags
+and every info entry, over seeded rollouts with many episode ends.
+"""
+
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode
+
+from cotransport_env import CircleCommand, CoTransportEnv, cotransport_v1
+from cotransport_env.vector_env import CoTransportVectorEnv
+
+pytest.importorskip("numba")
+
+TOL = 1e-12
+CONFIGS = [
+    {},
+    {"dim": 3, "n_robots": 5, "command": "lissajous", "max_separation": 1.5},
+    {"dim": 1, "n_robots": 2, "command": "random_smooth", "action_penalty": 0.2},
+    {"n_robots": 8, "command": "constant", "penetration_penalty": 1.0, "lost_contact_seconds": 1.0},
+    {"command": "paper", "start": "paper", "max_separation": 2.0},
+]
+
+
+def same(a, b, where):
+    if isinstance(a, tuple | list):
+        assert type(a) is type(b) and len(a) == len(b), where
+        for k, (x, y) in enumerate(zip(a, b, strict=True)):
+            same(x, y, f"{where}[{k}]")
+        return
+    if isinstance(a, dict):
+        assert list(a) == list(b), where
+        for k in a:
+            same(a[k], b[k], f"{where}[{k!r}]")
+        return
+    if isinstance(a, str | bool | np.bool_) or (isinstance(a, np.ndarray) and a.dtype != float):
+        assert type(a) is type(b), where
+        np.testing.assert_array_equal(a, b, err_msg=where)
+        return
+    assert type(a) is type(b), f"{where}: {type(a)} vs {type(b)}"
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    assert a.shape == b.shape, where
+    assert np.all(np.abs(a - b) <= TOL * (1 + np.abs(a))), f"{where}: {a} vs {b}"
+
+
+@pytest.mark.parametrize("kwargs", CONFIGS)
+def test_single_env_backends_agree(kwargs):
+    envs = [CoTransportEnv(backend=b, **kwargs) for b in ("numpy", "numba")]
+    assert [e.sim.backend for e in envs] == ["numpy", "numba"]
+    rng = np.random.default_rng(0)
+    out = [e.reset(seed=11) for e in envs]
+    same(out[0], out[1], "reset")
+    ends = 0
+    for t in range(400):
+        a = rng.uniform(-1.5, 1.5, envs[0].action_space.shape)
+        out = [e.step(a) for e in envs]
+        same(list(out[0]), list(out[1]), f"step {t}")
+        if out[0][2] or out[0][3]:
+            ends += 1
+            same(envs[0].reset(), envs[1].reset(), f"reset {t}")
+    assert ends >= 2
+
+
+@pytest.mark.parametrize("mode", list(AutoresetMode))
+@pytest.mark.parametrize("kwargs", CONFIGS[:3])
+def test_vector_env_backends_agree(kwargs, mode):
+    envs = [
+        CoTransportVectorEnv(6, backend=b, autoreset_mode=mode, **kwargs)
+        for b in ("numpy", "numba")
+    ]
+    rng = np.random.default_rng(1)
+    out = [e.reset(seed=3) for e in envs]
+    same(list(out[0]), list(out[1]), "reset")
+    ends = 0
+    for t in range(250):
+        a = rng.uniform(-1.5, 1.5, envs[0].action_space.shape)
+        out = [e.step(a) for e in envs]
+        r0, r1 = list(out[0]), list(out[1])
+        for k in (0, 1, 2, 3):
+            same(r0[k], r1[k], f"step {t} item {k}")
+        i0, i1 = r0[4], r1[4]
+        assert list(i0) == list(i1)
+        for key in i0:
+            if key in ("final_obs", "final_info"):
+                for k in np.flatnonzero(i0["_" + key]):
+                    same(
+                        i0[key][k] if key == "final_obs" else i0[key],
+                        i1[key][k] if key == "final_obs" else i1[key],
+                        f"{key} {t}",
+                    )
+            else:
+                same(i0[key], i1[key], f"step {t} info {key}")
+        ended = r0[2] | r0[3]
+        ends += int(ended.sum())
+        if mode == AutoresetMode.DISABLED and ended.any():
+            for e in envs:
+                e.reset(options={"reset_mask": ended})
+    assert ends >= 3
+
+
+@pytest.mark.parametrize("observe_others", [False, True])
+def test_parallel_env_backends_agree(observe_others):
+    envs = [
+        cotransport_v1.parallel_env(backend=b, observe_others=observe_others, max_separation=1.5)
+        for b in ("numpy", "numba")
+    ]
+    rng = np.random.default_rng(2)
+    out = [e.reset(seed=5) for e in envs]
+    same(list(out[0]), list(out[1]), "reset")
+    for t in range(300):
+        acts = {a: rng.uniform(-1.5, 1.5, 2) for a in envs[0].possible_agents}
+        out = [e.step(acts) for e in envs]
+        same(list(out[0]), list(out[1]), f"step {t}")
+        np.testing.assert_allclose(envs[0].state(), envs[1].state(), rtol=0, atol=TOL * 10)
+        if not envs[0].agents:
+            same(list(envs[0].reset()), list(envs[1].reset()), "reset")
+
+
+def test_backend_choice_and_errors():
+    class Mine(CircleCommand):  # user code: the compiled path does not cover it
+        pass
+
+    assert CoTransportEnv(command=Mine()).sim.backend == "numpy"
+    assert CoTransportEnv().sim.backend == "numba"
+    with pytest.raises(ValueError, match=r"backend='numba' cannot run this config.*Mine"):
+        CoTransportEnv(command=Mine(), backend="numba")
+    with pytest.raises(ValueError, match="backend must be"):
+        CoTransportEnv(backend="fortran")
+    from cotransport_env import compiled
+
+    previous = compiled.set_default_backend("numpy")
+    try:
+        assert CoTransportVectorEnv(2).sim.backend == "numpy"
+    finally:
+        compiled.set_default_backend(previous)
