@@ -528,6 +528,12 @@ class TransportSim:
                 out[name] = float(value[index])
         return out
 
+    def rows(self, indices) -> WorldRows:
+        """A copy of the world of copies ``indices``, which :meth:`observation`, :meth:`info`
+        and :meth:`penetration` read like the whole batch (what an autoreset needs for the
+        copies it reset, without recomputing the others)."""
+        return WorldRows(self, np.asarray(indices, dtype=np.intp))
+
     # ------------------------------------------------------------------ world state
     def world_state(self, index: int) -> dict[str, np.ndarray]:
         """A copy of copy ``index``'s world: absolute ``robot_pos``, ``object_pos``,
@@ -541,3 +547,23 @@ class TransportSim:
             "steps": int(self.steps[index]),
             "command_params": self.command_params[index].copy(),
         }
+
+
+class WorldRows:
+    """Some copies of a :class:`TransportSim`'s world (copied), with the sim's readers of it:
+    ``observation()``, ``info(None)``, ``penetration()``."""
+
+    def __init__(self, sim: TransportSim, idx: np.ndarray):
+        self.config, self.directions, self.layout = sim.config, sim.directions, sim.layout
+        self._obs_slices = sim._obs_slices
+        self.batch_size = idx.size
+        for name in ("robot_pos", "object_pos", "object_vel", "command_vel", "command_acc", "time"):
+            setattr(self, name, getattr(sim, name)[idx])
+        self._no_reasons = np.full(idx.size, "", dtype=object)
+
+    observation = TransportSim.observation
+    penetration = TransportSim.penetration
+    info = TransportSim.info
+
+    def termination_reasons(self, res) -> np.ndarray:
+        return self._no_reasons

@@ -324,6 +324,9 @@ class InfoField:
     unit: str
     meaning: str
     value: Callable[[Any, Any], np.ndarray]
+    #: read from the step's result (else from the world): after an autoreset these entries
+    #: of the reset copies are recomputed from the new start
+    from_step: bool = False
 
 
 def _tracking_error(sim, res) -> np.ndarray:
@@ -334,20 +337,20 @@ def _tracking_error(sim, res) -> np.ndarray:
 
 
 INFO_FIELDS: tuple[InfoField, ...] = (
-    InfoField("tracking_error", "scalar", "m/s", "``|v_o - v_c|``", _tracking_error),
+    InfoField("tracking_error", "scalar", "m/s", "``|v_o - v_c|``", _tracking_error, True),
     InfoField("object_position", "vector", "m", "``p_o``", lambda s, r: s.object_pos.copy()),
     InfoField("object_velocity", "vector", "m/s", "``v_o``", lambda s, r: s.object_vel.copy()),
     InfoField("command_velocity", "vector", "m/s", "``v_c(t)``", lambda s, r: s.command_vel.copy()),
     InfoField("command_acceleration", "vector", "m/s^2", "``dv_c/dt(t)``", lambda s, r: s.command_acc.copy()),
     InfoField(
         "penetration", "per_robot", "m", "overlap ``max(D + D_o - |p_i - p_o|, 0)`` per robot",
-        lambda s, r: s.penetration() if r is None else r.penetration,
+        lambda s, r: s.penetration() if r is None else r.penetration, True,
     ),
     InfoField("time", "scalar", "s", "time since the episode started", lambda s, r: s.time.copy()),
     InfoField(
         "termination_reason", "str", "-",
         "the rule that ended the episode (see Episode End), ``\"\"`` on every other step",
-        lambda s, r: s.termination_reasons(r),
+        lambda s, r: s.termination_reasons(r), True,
     ),
 )  # fmt: skip
 

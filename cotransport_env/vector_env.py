@@ -230,7 +230,8 @@ class CoTransportVectorEnv(VectorEnv):
             truncated = truncated & ~pending
             info = self._merge(res, pending)
             self._ended = terminated | truncated
-            return self.sim.observation(), reward, terminated, truncated, info
+            obs = self._observation_after_reset(res, pending)
+            return obs, reward, terminated, truncated, info
 
         ended = terminated | truncated
         if mode == AutoresetMode.SAME_STEP and ended.any():
@@ -245,7 +246,8 @@ class CoTransportVectorEnv(VectorEnv):
             info["final_obs"], info["_final_obs"] = final_obs, ended.copy()
             info["final_info"], info["_final_info"] = final_info, ended.copy()
             self._ended = np.zeros_like(ended)
-            return self.sim.observation(), reward, terminated, truncated, info
+            obs = self._observation_after_reset(res, ended)
+            return obs, reward, terminated, truncated, info
         self._ended = ended
         return (
             res.observation,
@@ -291,13 +293,23 @@ class CoTransportVectorEnv(VectorEnv):
         """Info after resetting ``reset_rows``: their rows describe the new episode's start
         (as ``reset`` would) and carry no reward terms; the other rows are the step's.
 
-        The state-based keys are recomputed from the current state for every row: for rows
-        that were not reset this is the same arithmetic as the step's own (bitwise equal)."""
-        info = self.sim.info(None)
-        info.update(res.terms)
-        # Reset rows describe their new episode's start, as reset() does: reason "", present.
-        info["termination_reason"] = np.where(reset_rows, "", res.termination_reason)
+        Entries read from the world are right for every row already (the reset rows' world is
+        the new start); the ones the step computed are recomputed for the reset rows only."""
+        info = self.sim.info(res)
+        idx = np.flatnonzero(reset_rows)
+        fresh = self.sim.rows(idx).info(None)
+        for f in task.INFO_FIELDS:
+            if f.from_step:
+                value = np.array(info[f.name])  # a copy: the step's arrays may be shared
+                value[idx] = fresh[f.name]
+                info[f.name] = value
         return self._masked(info, rows=~reset_rows, only_rewards=True)
+
+    def _observation_after_reset(self, res, reset_rows: np.ndarray) -> np.ndarray:
+        idx = np.flatnonzero(reset_rows)
+        obs = res.observation  # the step's own array: nothing else holds it
+        obs[idx] = self.sim.rows(idx).observation()
+        return obs
 
     def _masked(self, info: dict, rows: np.ndarray | None = None, only_rewards=False) -> dict:
         """Add Gymnasium's ``"_key"`` masks (which sub-envs carry ``key``): ``rows`` for every
