@@ -4,8 +4,10 @@
 
 Table 1: env-steps/s and agent-steps/s (one agent per robot) with random actions (drawn in
 advance from a pool, so the RNG is not timed) for CoTransport-v1 through ``gymnasium.make``,
-the native vector env at K = 1, 64, 1024, 16384, gymnasium's ``SyncVectorEnv`` over the single
-env at K = 64, the vector env with the batched QP controller choosing the actions, and as
+the PettingZoo parallel env, the native vector env at K = 1, 64, 1024, 16384, gymnasium's
+``SyncVectorEnv`` over the single env at K = 64, the vector env with the batched QP controller
+choosing the actions, the single, PettingZoo and K = 1024 envs again with the numpy backend
+(the reference the compiled kernel is tested against, and what runs without numba), and as
 references Pendulum-v1 and, when installed (``pip install "cotransport-env[bench]"``), VMAS
 ``transport`` on CPU (torch threads set to 1) at the same K and PettingZoo MPE2
 ``simple_spread`` with N = 3. Table 2: allocation-QP solves per second. Each figure is the
@@ -44,8 +46,8 @@ def _rate(step: Callable[[int], None], batch: int, seconds: float) -> float:
             return n * batch / elapsed
 
 
-def single_env_case():
-    env = gym.make("CoTransport-v1")
+def single_env_case(backend=None):
+    env = gym.make("CoTransport-v1", backend=backend)
     env.reset(seed=0)
     acts = np.random.default_rng(0).uniform(-1, 1, (POOL, *env.action_space.shape))
     acts = acts.astype(np.float32)
@@ -71,8 +73,27 @@ def pendulum_case():
     return step, 1, 1
 
 
-def vector_case(k: int):
-    env = CoTransportVectorEnv(num_envs=k)
+def parallel_case(backend=None):
+    from cotransport_env import cotransport_v1
+
+    env = cotransport_v1.parallel_env(backend=backend)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    acts = [
+        {a: rng.uniform(-1, 1, env.action_space(a).shape).astype(np.float32) for a in env.agents}
+        for _ in range(POOL)
+    ]
+
+    def step(i):
+        env.step(acts[i % POOL])
+        if not env.agents:
+            env.reset()
+
+    return step, 1, env.config.n_robots
+
+
+def vector_case(k: int, backend=None):
+    env = CoTransportVectorEnv(num_envs=k, backend=backend)
     env.reset(seed=0)
     acts = np.random.default_rng(0).uniform(-1, 1, (POOL, k, env.single_action_space.shape[0]))
     acts = acts.astype(np.float32)
@@ -148,12 +169,18 @@ def build_cases(ks) -> list[tuple[str, Callable]]:
     cases = [
         ("CoTransport-v1, gymnasium.make (single env)", single_env_case),
         ("Pendulum-v1, gymnasium.make (reference)", pendulum_case),
+        ("cotransport_v1 PettingZoo parallel env", parallel_case),
     ]
     cases += [(f"CoTransportVectorEnv K={k}", lambda k=k: vector_case(k)) for k in ks]
     cases.append(("SyncVectorEnv(CoTransport-v1) K=64", lambda: sync_case(64)))
     cases.append(
         ("CoTransportVectorEnv K=1024 + batched QP controller", lambda: qp_in_loop_case(1024))
     )
+    cases += [
+        ("numpy backend: CoTransport-v1 (single env)", lambda: single_env_case("numpy")),
+        ("numpy backend: cotransport_v1 parallel env", lambda: parallel_case("numpy")),
+        ("numpy backend: CoTransportVectorEnv K=1024", lambda: vector_case(1024, "numpy")),
+    ]
     try:
         import vmas  # noqa: F401
 
@@ -203,8 +230,18 @@ def main(argv=None) -> dict[str, float]:
           "vector env K=64 / SyncVectorEnv K=64")  # fmt: skip
     ratio("CoTransport-v1, gymnasium.make (single env)", "Pendulum-v1, gymnasium.make (reference)",
           "CoTransport-v1 / Pendulum-v1 (single env)")  # fmt: skip
-    ratio("CoTransport-v1, gymnasium.make (single env)", "MPE2 simple_spread N=3 (parallel env)",
-          "CoTransport-v1 / MPE2 simple_spread (per env-step)")  # fmt: skip
+    ratio("cotransport_v1 PettingZoo parallel env", "Pendulum-v1, gymnasium.make (reference)",
+          "PettingZoo parallel env / Pendulum-v1")  # fmt: skip
+    ratio("cotransport_v1 PettingZoo parallel env", "MPE2 simple_spread N=3 (parallel env)",
+          "PettingZoo parallel env / MPE2 simple_spread (per env-step)")  # fmt: skip
+    ratio("CoTransportVectorEnv K=1024 + batched QP controller", "CoTransportVectorEnv K=1024",
+          "vector env K=1024 with the QP controller / without")  # fmt: skip
+    ratio("numpy backend: CoTransport-v1 (single env)", "Pendulum-v1, gymnasium.make (reference)",
+          "numpy backend: CoTransport-v1 / Pendulum-v1")  # fmt: skip
+    ratio("numpy backend: cotransport_v1 parallel env", "Pendulum-v1, gymnasium.make (reference)",
+          "numpy backend: PettingZoo parallel env / Pendulum-v1")  # fmt: skip
+    ratio("numpy backend: CoTransportVectorEnv K=1024", "VMAS transport (CPU, 1 thread) K=1024",
+          "numpy backend: vector env K=1024 / VMAS transport K=1024")  # fmt: skip
 
     from benchmarks.qp_solvers import case_rows
 

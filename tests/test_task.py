@@ -167,3 +167,14 @@ def test_start_rules_and_config_starts_agree():
             cfg = env.config
             offset = world["robot_pos"] - cfg.direction_matrix * cfg.contact_radius
             assert (np.linalg.norm(offset, axis=1) <= cfg.start_position_noise).all()
+
+
+def test_the_checked_in_reference_is_what_the_docstrings_say():
+    from pathlib import Path
+
+    from cotransport_env import reference
+
+    path = Path(__file__).resolve().parents[1] / "docs" / "reference.md"
+    assert path.read_text() == reference.render(), (
+        "docs/reference.md is stale: run python -m cotransport_env.reference"
+    )
