@@ -1,5 +1,7 @@
-"""A numba-compiled control step: ``TransportSim.step`` + ``TransportSim.observation`` in one
-call, for the built-in command families.
+"""numba-compiled kernels for the built-in command families and starts: a control step
+(``TransportSim.step`` + ``TransportSim.observation`` in one call) and a reset
+(``TransportSim.reset_many`` after the random draws, with the observation, tracking error and
+penetration of the reset copies).
 
 The numpy code of :mod:`cotransport_env.sim` and :mod:`cotransport_env.dynamics` is the
 reference; the kernels here repeat its arithmetic scalar by scalar, in the same order, so that
@@ -16,7 +18,14 @@ left to right it is reproduced too:
 - ``ndarray.sum``/``mean`` over an axis (penetration sum, action mean, ``random_smooth``'s sum
   over components) is numpy's pairwise summation.
 
-Measured bitwise equal on x86-64 (numpy 2.4 wheel). Where numpy's ``einsum`` loop fuses
+The step is measured bitwise equal on x86-64 (numpy 2.4 wheel). The reset is bitwise equal
+except where numpy's own ``log1p`` (Box-Muller normals) and ``power`` (the ball radius
+``u ** (1/3)`` in 3D) differ from libm's, which numba calls: numpy's x86-64 wheel evaluates
+them with its SIMD (SVML) code on AVX-512 machines, 1 ulp apart from libm in about 7% and 6%
+of inputs. Those ulps reach the state in 2D and 3D (relative differences of a few ``1e-16``,
+``tests/test_compiled.py`` prints them); in 1D a normalised normal is ``+-1`` and the radius
+``u`` itself, so the reset is bitwise equal there. With libm's ``log1p`` in numpy's place the
+2D reset is bitwise equal too (checked once by hand). Where numpy's ``einsum`` loop fuses
 multiply-adds (its aarch64 SIMD code does) or uses wider vectors, or numba's ``sin``/``cos``
 differ from numpy's, results may differ by a few ulps (far inside the tests' ``1e-12``).
 
@@ -32,9 +41,13 @@ without a cache (every process compiles them again) and a warning says so.
 
 Public API
 ----------
-- :data:`AVAILABLE`, :func:`load_kernels` (returns a namespace with ``control_step`` and
-  ``observe``, see :func:`load_kernels`);
+- :data:`AVAILABLE`, :func:`load_kernels` (returns a namespace with ``control_step``,
+  ``reset_rows`` and ``observe``, see :func:`load_kernels`);
 - :func:`command_spec` ``(command, dim) -> (kind, consts) | None``;
+- :func:`start_spec` ``(config) -> (start_kind, k_start, start_consts) | None`` and
+  :func:`reset_uniforms` ``(config) -> (k_start, k_cmd) | None`` (the uniforms per copy that
+  ``reset_rows`` reads, counted by the kernel's own rules); the start codes ``START_RANDOM``,
+  ``START_PAPER``;
 - :func:`step_params` ``(config) -> ndarray`` with the entries ``P_*`` (:data:`PARAM_NAMES`);
 - the kind codes ``KIND_PAPER`` .. ``KIND_RANDOM_SMOOTH``;
 - :func:`set_default_backend`, :func:`default_backend`: the per-process default of
@@ -68,11 +81,15 @@ __all__ = [
     "KIND_PAPER",
     "KIND_RANDOM_SMOOTH",
     "PARAM_NAMES",
+    "START_PAPER",
+    "START_RANDOM",
     "TERMINATION_REASONS",
     "command_spec",
     "default_backend",
     "load_kernels",
+    "reset_uniforms",
     "set_default_backend",
+    "start_spec",
     "step_params",
 ]
 
@@ -186,9 +203,15 @@ def command_spec(command, dim: int) -> tuple[int, np.ndarray] | None:
     """``(kind, consts)`` of a built-in command family for the kernels, ``None`` for any other
     class (a subclass of a built-in family included: it is user code).
 
-    ``consts`` (float64) holds what ``evaluate`` needs beyond the per-copy parameters:
-    ``[speed, angular_frequency]`` for ``paper``, ``[n_components]`` for ``random_smooth``,
-    nothing for the others. The per-copy parameters are the rows ``from_uniforms`` makes.
+    ``consts`` (float64) holds what ``evaluate`` and ``from_uniforms`` need beyond the
+    per-copy parameters (the rows ``from_uniforms`` makes), the step's entries first:
+
+    - ``paper``: ``[speed, angular_frequency]``;
+    - ``constant``: ``[speed_low, speed_high, fixed, v_1 .. v_dim]`` (``fixed`` 1.0 with the
+      ``velocity`` that is then tiled, 0.0 and zeros for a random one);
+    - ``circle``: ``[speed_low, speed_high, radius_low, radius_high]``;
+    - ``lissajous``: ``[speed_low, speed_high, period_low, period_high]``;
+    - ``random_smooth``: ``[n_components, speed, frequency_low, frequency_high]``.
     """
     if dim not in (1, 2, 3):
         raise ValueError(f"dim must be 1, 2 or 3, got {dim!r}")
@@ -196,12 +219,68 @@ def command_spec(command, dim: int) -> tuple[int, np.ndarray] | None:
     if kind is None:
         return None
     if kind == KIND_PAPER:
-        consts = np.array([command.speed, command.angular_frequency], dtype=np.float64)
-    elif kind == KIND_RANDOM_SMOOTH:
-        consts = np.array([command.n_components], dtype=np.float64)
+        values = [command.speed, command.angular_frequency]
+    elif kind == KIND_CONSTANT:
+        fixed = command.velocity is not None
+        if fixed:
+            command.validate(dim)  # the length of the velocity
+        values = [*command.speed, float(fixed), *(command.velocity if fixed else [0.0] * dim)]
+    elif kind == KIND_CIRCLE:
+        values = [*command.speed, *command.radius]
+    elif kind == KIND_LISSAJOUS:
+        values = [*command.speed, *command.period]
     else:
-        consts = np.zeros(0)
-    return kind, consts
+        values = [command.n_components, command.speed, *command.angular_frequency]
+    return kind, np.array(values, dtype=np.float64)
+
+
+# Start kinds (:func:`start_spec`): the built-in entries of cotransport_env.task.STARTS.
+START_RANDOM, START_PAPER = 0, 1
+
+
+def start_spec(config) -> tuple[int, int, np.ndarray] | None:
+    """``(start_kind, k_start, start_consts)`` of ``config``'s start for ``reset_rows``, or
+    ``None`` where ``cotransport_env.task.STARTS[config.start]`` is not a built-in rule.
+
+    ``start_consts`` (float64): ``[contact_radius, start_position_noise,
+    start_velocity_noise]``, for the paper start followed by ``PAPER_ROBOT_START`` (``N * d``,
+    robot by robot) and ``PAPER_OBJECT_START`` (``d``). ``k_start`` is the start's number of
+    uniforms, from the kernel's own count (:func:`reset_uniforms`)."""
+    from cotransport_env import task
+    from cotransport_env.config import PAPER_OBJECT_START, PAPER_ROBOT_START
+
+    rule = task.STARTS.get(config.start)
+    if rule is None:
+        return None
+    if rule.apply is task._random_start and rule.n_uniforms is task._random_start_uniforms:
+        kind = START_RANDOM
+    elif rule.apply is task._paper_start and rule.n_uniforms(config) == 0:
+        kind = START_PAPER
+    else:
+        return None
+    values = [config.contact_radius, config.start_position_noise, config.start_velocity_noise]
+    if kind == START_PAPER:
+        values += [x for row in PAPER_ROBOT_START for x in row] + list(PAPER_OBJECT_START)
+    k_start = _py(_start_uniforms)(kind, config.n_robots, config.dim)
+    return kind, k_start, np.array(values, dtype=np.float64)
+
+
+def reset_uniforms(config) -> tuple[int, int] | None:
+    """``(k_start, k_cmd)``: how many uniforms ``reset_rows`` reads per copy for ``config``
+    (the start's, then the command's; ``u[j] = rng.random(k_start + k_cmd)``), counted by the
+    kernel's own rules; ``None`` where the start or the command is not built in.
+    ``tests/test_compiled.py`` holds them equal to ``TransportSim.reset_many``'s counts."""
+    spec = command_spec(config.command, config.dim)
+    start = start_spec(config)
+    if spec is None or start is None:
+        return None
+    return start[1], _py(_command_uniforms)(spec[0], spec[1], config.dim)
+
+
+def _py(func):
+    """The Python function behind a helper (rebound to its compiled dispatcher by
+    :func:`load_kernels`): host-side calls should not compile specialisations."""
+    return getattr(func, "py_func", func)
 
 
 def step_params(config) -> np.ndarray:
@@ -791,7 +870,448 @@ def _control_step(
     return -1
 
 
-_HELPERS = ("_dot_short", "_param_size", "_check_kind")
+# ---------------------------------------------------------------------------- reset
+# TransportSim.reset_many after the draws: command.from_uniforms, command.evaluate at t = 0,
+# the start (task.STARTS) and the observation, tracking error and penetration of the reset
+# rows (sim.observation(), task's tracking error at reset, sim.penetration()).
+
+
+def _start_uniforms(start_kind, n, d):
+    """task.STARTS[...].n_uniforms: random, _even((N + 1) d) + N + 1; paper, 0."""
+    if start_kind == 0:
+        k = (n + 1) * d
+        return k + k % 2 + n + 1
+    return 0
+
+
+def _command_uniforms(kind, consts, d):
+    """command.n_uniforms(d) of the built-in families (consts of command_spec)."""
+    if kind == 0:
+        return 0
+    if kind == 1:
+        return 0 if consts[2] != 0.0 else 1 + d + d % 2
+    plane = 6 if d == 3 else 0
+    if kind == 2:
+        return 4 + plane
+    if kind == 3:
+        return 3 + plane
+    return 4 * d * int(consts[0])
+
+
+def _check_sampling(kind, consts, d):
+    need = 2
+    if kind == 1:
+        need = 3 + d
+    elif kind != 0:
+        need = 4
+    if consts.shape[0] < need:
+        raise ValueError("consts is too short for reset_rows (use command_spec)")
+
+
+def _box_muller(u, j, c0, count, out):
+    """commands.normals_from_uniforms of u[j, c0 : c0 + count] (count even) into out[:count]."""
+    two_pi = 2.0 * math.pi
+    for p in range(0, count, 2):
+        r = math.sqrt(-2.0 * math.log1p(-u[j, c0 + p]))
+        th = two_pi * u[j, c0 + p + 1]
+        out[p] = r * math.cos(th)
+        out[p + 1] = r * math.sin(th)
+
+
+def _pairwise_sum(x, s0, m, stack, vals):
+    """numpy's pairwise summation (np.add.reduce over a contiguous axis) of x[s0 : s0 + m],
+    without recursion: a stack of (start, length, op) entries, op 1 adding the last two
+    values (as in _control_step)."""
+    stack[0] = s0
+    stack[1] = m
+    stack[2] = 0
+    top = 1
+    nv = 0
+    while top > 0:
+        top -= 1
+        ep = 3 * top
+        a = stack[ep]
+        n = stack[ep + 1]
+        if stack[ep + 2] == 1:
+            nv -= 1
+            vals[nv - 1] = vals[nv - 1] + vals[nv]
+        elif n < 8:
+            res = 0.0
+            for i in range(a, a + n):
+                res += x[i]
+            vals[nv] = res
+            nv += 1
+        elif n <= 128:
+            r0 = x[a]
+            r1 = x[a + 1]
+            r2 = x[a + 2]
+            r3 = x[a + 3]
+            r4 = x[a + 4]
+            r5 = x[a + 5]
+            r6 = x[a + 6]
+            r7 = x[a + 7]
+            i = a + 8
+            stop = a + n - n % 8
+            while i < stop:
+                r0 += x[i]
+                r1 += x[i + 1]
+                r2 += x[i + 2]
+                r3 += x[i + 3]
+                r4 += x[i + 4]
+                r5 += x[i + 5]
+                r6 += x[i + 6]
+                r7 += x[i + 7]
+                i += 8
+            res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+            while i < a + n:
+                res += x[i]
+                i += 1
+            vals[nv] = res
+            nv += 1
+        else:
+            n2 = n // 2
+            n2 -= n2 % 8
+            stack[ep + 2] = 1  # after both halves: add them
+            stack[ep + 3] = a + n2  # right half, summed second
+            stack[ep + 4] = n - n2
+            stack[ep + 5] = 0
+            stack[ep + 6] = a  # left half, summed first
+            stack[ep + 7] = n2
+            stack[ep + 8] = 0
+            top += 3
+    return vals[0]
+
+
+def _reset_rows(
+    u,
+    idx,
+    start_kind,
+    k_start,
+    directions,
+    start_consts,
+    kind,
+    consts,
+    robot_pos,
+    object_pos,
+    object_vel,
+    time,
+    steps,
+    lost_steps,
+    command_params,
+    command_vel,
+    command_acc,
+    obs,
+    err,
+    pen,
+):
+    nb, n, d = robot_pos.shape
+    nd = n * d
+    m = idx.shape[0]
+    if (
+        object_pos.shape != (nb, d)
+        or object_vel.shape != (nb, d)
+        or time.shape[0] != nb
+        or steps.shape[0] != nb
+        or lost_steps.shape[0] != nb
+        or command_params.shape[0] != nb
+        or command_vel.shape != (nb, d)
+        or command_acc.shape != (nb, d)
+        or directions.shape != (n, d)
+        or u.shape[0] != m
+        or obs.shape != (m, nd + 4 * d)
+        or err.shape[0] != m
+        or pen.shape != (m, n)
+    ):
+        raise ValueError("reset_rows: inconsistent array shapes")
+    if start_kind != 0 and start_kind != 1:
+        raise ValueError("start_kind must be 0 (random) or 1 (paper), see start_spec")
+    if start_consts.shape[0] < 3 or (start_kind == 1 and start_consts.shape[0] < 3 + nd + d):
+        raise ValueError("start_consts is too short (use start_spec)")
+    _check_kind(kind, consts, d, command_params.shape[1])
+    _check_sampling(kind, consts, d)
+    if k_start != _start_uniforms(start_kind, n, d):
+        raise ValueError("k_start is not the start's number of uniforms (see reset_uniforms)")
+    if u.shape[1] != k_start + _command_uniforms(kind, consts, d):
+        raise ValueError("u has the wrong number of columns (see reset_uniforms)")
+    rows = np.empty(m, dtype=np.int64)
+    for j in range(m):  # numpy's indexing: negative indices count from the end
+        b = idx[j]
+        if b < 0:
+            b += nb
+        if b < 0 or b >= nb:
+            raise IndexError("reset_rows: index out of range")
+        rows[j] = b
+
+    radius = start_consts[0]
+    pos_noise = start_consts[1]
+    vel_noise = start_consts[2]
+    two_pi = 2.0 * math.pi
+    k_ball = (n + 1) * d
+    k_dir = k_ball + k_ball % 2
+    nc = int(consts[0]) if kind == 4 else 0
+    g = np.empty(max(k_dir, 8))  # normals
+    tmp = np.empty(max(3 * d * nc, 9))  # the command's parameter rows before writing
+    terms = np.empty(max(2 * nc, 1))
+    stack = np.empty(3 * _STACK_ENTRIES, dtype=np.int64)
+    vals = np.empty(_STACK_VALUES)
+
+    for j in range(m):
+        b = rows[j]
+        uc = k_start
+        # command.from_uniforms, then command.evaluate at t = 0.
+        if kind == 0:  # paper: no parameters; v = (-s [cos wt, sin wt]) @ basis
+            ms = -consts[0]
+            w = consts[1]
+            wt = w * 0.0
+            c = math.cos(wt)
+            sn = math.sin(wt)
+            x0 = ms * c
+            x1 = ms * sn
+            msw = ms * w
+            y0 = msw * -sn
+            y1 = msw * c
+            command_vel[b, 0] = x0 * 1.0 + x1 * 0.0
+            command_acc[b, 0] = y0 * 1.0 + y1 * 0.0
+            if d == 2:
+                command_vel[b, 1] = x0 * 0.0 + x1 * 1.0
+                command_acc[b, 1] = y0 * 0.0 + y1 * 1.0
+            elif d == 3:
+                h = math.sqrt(0.5)
+                command_vel[b, 1] = x0 * 0.0 + x1 * h
+                command_vel[b, 2] = x0 * 0.0 + x1 * h
+                command_acc[b, 1] = y0 * 0.0 + y1 * h
+                command_acc[b, 2] = y0 * 0.0 + y1 * h
+        elif kind == 1:  # constant: speed * a Gaussian direction, or the fixed velocity
+            if consts[2] != 0.0:
+                for k in range(d):
+                    tmp[k] = consts[3 + k]
+            else:
+                _box_muller(u, j, uc + 1, d + d % 2, g)
+                t1 = 0.0
+                t2 = 0.0
+                if d > 1:
+                    t1 = g[1] * g[1]
+                if d > 2:
+                    t2 = g[2] * g[2]
+                norm = math.sqrt(_dot_short(g[0] * g[0], t1, t2, d))
+                speed = consts[0] + (consts[1] - consts[0]) * u[j, uc]
+                for k in range(d):
+                    x = 1.0 if k == 0 else 0.0
+                    if norm > 1e-9:
+                        x = g[k] / norm
+                    tmp[k] = speed * x
+            for k in range(d):
+                command_params[b, k] = tmp[k]
+                command_vel[b, k] = tmp[k]
+                command_acc[b, k] = 0.0
+        elif kind == 2 or kind == 3:  # circle, lissajous: head, then the plane (u, w)
+            s = consts[0] + (consts[1] - consts[0]) * u[j, uc]
+            r = consts[2] + (consts[3] - consts[2]) * u[j, uc + 1]
+            if kind == 2:
+                sense = 1.0 if u[j, uc + 2] < 0.5 else -1.0
+                om = s / r * sense
+                phase = two_pi * u[j, uc + 3]
+                c0 = uc + 4
+            else:
+                om = two_pi / r
+                phase = two_pi * u[j, uc + 2]
+                c0 = uc + 3
+            tmp[0] = s
+            tmp[1] = om
+            tmp[2] = phase
+            for k in range(2 * d):
+                tmp[3 + k] = 0.0
+            if d < 3:  # 1D: u = [1], w = [0]; 2D: the fixed plane
+                tmp[3] = 1.0
+                if d == 2:
+                    tmp[6] = 1.0
+            else:  # commands._planes: Gram-Schmidt on two Gaussian vectors
+                _box_muller(u, j, c0, 6, g)
+                na = math.sqrt(_dot_short(g[0] * g[0], g[1] * g[1], g[2] * g[2], 3))
+                for k in range(3):
+                    x = 1.0 if k == 0 else 0.0
+                    if na > 1e-9:
+                        x = g[k] / na
+                    tmp[3 + k] = x
+                a0 = tmp[3]
+                a1 = tmp[4]
+                a2 = tmp[5]
+                dot = _dot_short(g[3] * a0, g[4] * a1, g[5] * a2, 3)
+                b0 = g[3] - dot * a0
+                b1 = g[4] - dot * a1
+                b2 = g[5] - dot * a2
+                # The fallback: a x e_z (a x e_x when a is along e_z), normalised (np.cross,
+                # np.linalg.norm).
+                e0 = 0.0
+                e2 = 1.0
+                if not abs(a2) < 0.9:
+                    e0 = 1.0
+                    e2 = 0.0
+                e1 = 0.0
+                f0 = a1 * e2 - a2 * e1
+                f1 = a2 * e0 - a0 * e2
+                f2 = a0 * e1 - a1 * e0
+                nf = math.sqrt((0.0 + f0 * f0 + f1 * f1) + f2 * f2)
+                f0 /= nf
+                f1 /= nf
+                f2 /= nf
+                nb2 = math.sqrt(_dot_short(b0 * b0, b1 * b1, b2 * b2, 3))
+                if nb2 > 1e-9:
+                    tmp[6] = b0 / nb2
+                    tmp[7] = b1 / nb2
+                    tmp[8] = b2 / nb2
+                else:
+                    tmp[6] = f0
+                    tmp[7] = f1
+                    tmp[8] = f2
+            for k in range(3 + 2 * d):
+                command_params[b, k] = tmp[k]
+            th = om * 0.0 + phase
+            if kind == 2:
+                c = math.cos(th)
+                sn = math.sin(th)
+                som = s * om
+                for k in range(d):
+                    uu = tmp[3 + k]
+                    ww = tmp[3 + d + k]
+                    command_vel[b, k] = s * (c * uu + sn * ww)
+                    command_acc[b, k] = som * (c * ww - sn * uu)
+            else:
+                a = s / math.sqrt(2.0)
+                c1 = math.cos(th)
+                c2 = math.cos(2.0 * th)
+                s1 = math.sin(th)
+                s2 = math.sin(2.0 * th)
+                aom = a * om
+                for k in range(d):
+                    uu = tmp[3 + k]
+                    ww = tmp[3 + d + k]
+                    command_vel[b, k] = a * (c1 * uu + c2 * ww)
+                    command_acc[b, k] = aom * (-s1 * uu - 2.0 * s2 * ww)
+        else:  # random_smooth: amplitudes, frequencies, phases, each (d, nc)
+            dk = d * nc
+            scale = consts[1] / math.sqrt(d)
+            lo = consts[2]
+            span = consts[3] - consts[2]
+            for q in range(dk):
+                amp = 0.2 + 0.8 * u[j, uc + q]
+                if u[j, uc + dk + q] < 0.5:
+                    amp = amp * 1.0
+                else:
+                    amp = amp * -1.0
+                tmp[q] = amp
+                tmp[dk + q] = lo + span * u[j, uc + 2 * dk + q]
+                tmp[2 * dk + q] = two_pi * u[j, uc + 3 * dk + q]
+            for k in range(d):
+                for i in range(nc):
+                    terms[i] = abs(tmp[k * nc + i])
+                f = scale / _pairwise_sum(terms, 0, nc, stack, vals)
+                for i in range(nc):
+                    tmp[k * nc + i] = tmp[k * nc + i] * f
+            for q in range(3 * dk):
+                command_params[b, q] = tmp[q]
+            for k in range(d):
+                for i in range(nc):
+                    q = k * nc + i
+                    amp = tmp[q]
+                    om = tmp[dk + q]
+                    th = om * 0.0 + tmp[2 * dk + q]
+                    terms[i] = amp * math.sin(th)
+                    terms[nc + i] = amp * om * math.cos(th)
+                command_vel[b, k] = _pairwise_sum(terms, 0, nc, stack, vals)
+                command_acc[b, k] = _pairwise_sum(terms, nc, nc, stack, vals)
+
+        # The start.
+        if start_kind == 0:  # uniform points in balls: rows 0..N-1 robots, row N v_o
+            _box_muller(u, j, 0, k_dir, g)
+            inv_d = 1.0 / d
+            for i in range(n + 1):
+                x0 = g[i * d]
+                t1 = 0.0
+                t2 = 0.0
+                if d > 1:
+                    t1 = g[i * d + 1] * g[i * d + 1]
+                if d > 2:
+                    t2 = g[i * d + 2] * g[i * d + 2]
+                norm = math.sqrt(_dot_short(x0 * x0, t1, t2, d))
+                if not norm > 0.0:
+                    norm = 1.0
+                ur = u[j, k_dir + i]
+                if d == 1:  # numpy's power: exponent 1 is the identity, 0.5 a square root
+                    rad = ur
+                elif d == 2:
+                    rad = math.sqrt(ur)
+                else:
+                    rad = ur**inv_d
+                for k in range(d):
+                    ball = g[i * d + k] / norm * rad
+                    if i < n:
+                        robot_pos[b, i, k] = directions[i, k] * radius + pos_noise * ball
+                    else:
+                        object_vel[b, k] = vel_noise * ball
+            for k in range(d):
+                object_pos[b, k] = 0.0
+        else:  # the paper's state
+            for i in range(n):
+                for k in range(d):
+                    robot_pos[b, i, k] = start_consts[3 + i * d + k]
+            for k in range(d):
+                object_pos[b, k] = start_consts[3 + nd + k]
+                object_vel[b, k] = 0.0
+        time[b] = 0.0
+        steps[b] = 0
+        lost_steps[b] = 0
+
+    # The outputs, read back from the state (as sim.observation()[idx] would).
+    for j in range(m):
+        b = rows[j]
+        for i in range(n):
+            x0 = robot_pos[b, i, 0] - object_pos[b, 0]
+            obs[j, i * d] = x0
+            t1 = 0.0
+            t2 = 0.0
+            if d > 1:
+                x1 = robot_pos[b, i, 1] - object_pos[b, 1]
+                obs[j, i * d + 1] = x1
+                t1 = x1 * x1
+                if d > 2:
+                    x2 = robot_pos[b, i, 2] - object_pos[b, 2]
+                    obs[j, i * d + 2] = x2
+                    t2 = x2 * x2
+            pi = radius - math.sqrt(_dot_short(x0 * x0, t1, t2, d))
+            if pi < 0.0:  # np.maximum(., 0.0): NaN stays NaN
+                pi = 0.0
+            pen[j, i] = pi
+        sq0 = 0.0
+        sq1 = 0.0
+        sq2 = 0.0
+        for k in range(d):
+            vo = object_vel[b, k]
+            vc = command_vel[b, k]
+            e = vo - vc
+            obs[j, nd + k] = vo
+            obs[j, nd + d + k] = vc
+            obs[j, nd + 2 * d + k] = command_acc[b, k]
+            obs[j, nd + 3 * d + k] = e
+            if k == 0:
+                sq0 = e * e
+            elif k == 1:
+                sq1 = e * e
+            else:
+                sq2 = e * e
+        err[j] = math.sqrt(_dot_short(sq0, sq1, sq2, d))
+
+
+_HELPERS = (
+    "_dot_short",
+    "_param_size",
+    "_check_kind",
+    "_start_uniforms",
+    "_command_uniforms",
+    "_check_sampling",
+    "_box_muller",
+    "_pairwise_sum",
+)
 
 
 def load_kernels() -> types.SimpleNamespace:
@@ -815,8 +1335,23 @@ def load_kernels() -> types.SimpleNamespace:
         Arrays should be C-contiguous (other layouts work but compile another
         specialisation); inconsistent shapes raise ``ValueError``.
 
+    ``reset_rows(u, idx, start_kind, k_start, directions, start_consts, kind, consts,
+    robot_pos, object_pos, object_vel, time, steps, lost_steps, command_params, command_vel,
+    command_acc, obs, err, pen) -> None``
+        ``TransportSim.reset_many(idx, rngs)`` after its draws ``u[j] = rngs[j].random(k_start
+        + k_cmd)`` (``u (m, k_start + k_cmd)`` float64, :func:`reset_uniforms`): the command's
+        parameters (``from_uniforms`` of ``u[:, k_start:]``) and ``v_c``, ``dv_c`` at ``t =
+        0``, the start (``start_kind``, ``k_start``, ``start_consts`` of :func:`start_spec`,
+        ``directions (N, d)`` the config's ``direction_matrix``), ``time``, ``steps``,
+        ``lost_steps`` zeroed, in rows ``idx (m,)`` int64 of the state arrays (negative
+        indices count from the end, as in numpy; out of range: ``IndexError``); ``kind``,
+        ``consts`` of :func:`command_spec`. Outputs for the reset rows, read back from the
+        state: ``obs (m, N*d + 4*d)`` (``sim.observation()[idx]``), ``err (m,)``
+        (``|v_o - v_c|``), ``pen (m, N)`` (``sim.penetration()[idx]``). Inconsistent shapes
+        or counts raise ``ValueError`` before anything is written.
+
     ``observe(robot_pos, object_pos, object_vel, command_vel, command_acc, obs) -> None``
-        The observations alone (after resets), into ``obs``.
+        The observations alone, into ``obs``.
 
     ``cached``: whether the compiled code is cached on disk. Raises ``ImportError`` if numba
     is not importable or disabled (:data:`AVAILABLE` is false).
@@ -858,6 +1393,7 @@ def load_kernels() -> types.SimpleNamespace:
         _kernels = types.SimpleNamespace(
             control_step=jit(_control_step),
             observe=jit(_observe),
+            reset_rows=jit(_reset_rows),
             cached=cached,
         )
         return _kernels

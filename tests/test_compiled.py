@@ -1,5 +1,7 @@
-"""The numba kernel of cotransport_env.compiled against the numpy reference (TransportSim.step
-+ TransportSim.observation): long rollouts with resets, every built-in command family."""
+"""The numba kernels of cotransport_env.compiled against the numpy reference: control_step
+against TransportSim.step + TransportSim.observation, reset_rows against
+TransportSim.reset_many (+ the observation, tracking error and penetration after it); long
+rollouts whose resets go through reset_rows, every built-in command family and start."""
 
 import os
 import shutil
@@ -84,6 +86,51 @@ def kernel_step(k, sim, action, out, spec=None, params=None):
     )
 
 
+def draw_uniforms(sim, rngs):
+    """The uniforms reset_many draws: one rng.random call per copy, the start's then the
+    command's."""
+    k_start, k_cmd = compiled.reset_uniforms(sim.config)
+    u = np.empty((len(rngs), k_start + k_cmd))
+    for j, rng in enumerate(rngs):
+        u[j] = rng.random(k_start + k_cmd)
+    return u
+
+
+def kernel_reset(k, sim, rows, rngs):
+    """reset_many through the reset_rows kernel: (obs, err, pen) of the reset rows."""
+    cfg = sim.config
+    start_kind, k_start, start_consts = compiled.start_spec(cfg)
+    kind, consts = compiled.command_spec(cfg.command, cfg.dim)
+    u = draw_uniforms(sim, rngs)
+    idx = np.asarray(rows, dtype=np.int64)
+    m = idx.size
+    obs, err, pen = np.empty((m, sim.layout.size)), np.empty(m), np.empty((m, cfg.n_robots))
+    k.reset_rows(
+        u, idx, start_kind, k_start, sim.directions, start_consts, kind, consts,
+        *(getattr(sim, name) for name in STATE), obs, err, pen,
+    )  # fmt: skip
+    return obs, err, pen
+
+
+def reference_reset_outputs(sim, rows):
+    """What the envs report after a numpy reset: observation, |v_o - v_c|, penetration."""
+    e = sim.object_vel - sim.command_vel
+    err = np.sqrt(np.einsum("bd,bd->b", e, e))
+    return sim.observation()[rows], err[rows], sim.penetration()[rows]
+
+
+def check_reset(diff, fast, ref, rows, outputs, label):
+    for name in STATE:
+        diff.check(name, getattr(fast, name), getattr(ref, name), label)
+    for name, got, want in zip(
+        ("reset obs", "reset err", "reset pen"),
+        outputs,
+        reference_reset_outputs(ref, rows),
+        strict=True,
+    ):
+        diff.check(name, got, want, label)
+
+
 def reference_step(sim, action):
     """What the envs do with a normalised action (TransportSim.act), via the numpy step."""
     cfg = sim.config
@@ -131,15 +178,17 @@ def rollout(k, cfg, batch, n_steps, seed):
     """Step a numpy sim and a kernel sim side by side from the same resets; copies that end
     are reset in both with the same seed. Returns (Diff, codes seen, truncations)."""
     n, d = cfg.n_robots, cfg.dim
-    ref = TransportSim(cfg, batch_size=batch)
+    ref = TransportSim(cfg, batch_size=batch, backend="numpy")
     fast = TransportSim(cfg, batch_size=batch)
     next_seed = [seed * 1000]
 
     def reset(rows):
+        # numpy's reset_many on one side, the reset_rows kernel on the other.
         seeds = list(range(next_seed[0], next_seed[0] + len(rows)))
         next_seed[0] += len(rows)
-        for sim in (ref, fast):
-            sim.reset_many(rows, [np.random.default_rng(s) for s in seeds])
+        ref.reset_many(rows, [np.random.default_rng(s) for s in seeds])
+        outputs = kernel_reset(k, fast, rows, [np.random.default_rng(s) for s in seeds])
+        check_reset(diff, fast, ref, rows, outputs, "reset")
         k.observe(
             fast.robot_pos,
             fast.object_pos,
@@ -280,6 +329,137 @@ def test_kernel_matches_numpy_long_sums(kernels, dim, n, command):
     assert diff.compared > 0
 
 
+def _reset_commands(d):
+    return [
+        PaperCommand(speed=0.8),
+        ConstantCommand(),
+        ConstantCommand(speed=(0.2, 0.9), velocity=[0.6, -0.3, 0.2][:d]),
+        CircleCommand(),
+        LissajousCommand(speed=(0.4, 0.8)),
+        RandomSmoothCommand(n_components=1),
+        RandomSmoothCommand(n_components=3),
+        RandomSmoothCommand(speed=0.7, n_components=9),
+        RandomSmoothCommand(n_components=130),  # pairwise sums split above 128 terms
+    ]
+
+
+RESET_CASES = [
+    (start, d, n, command)
+    for start, shapes in (
+        ("random", [(1, 2), (1, 5), (2, 3), (2, 8), (3, 4), (3, 8)]),
+        ("paper", [(2, 3)]),  # defined for dim 2, N 3 only
+    )
+    for d, n in shapes
+    for command in _reset_commands(d)
+]
+RESET_DIFF = Diff()  # over every case: printed by the last one
+
+
+def _reset_id(case):
+    start, d, n, command = case
+    extra = ""
+    if isinstance(command, RandomSmoothCommand):
+        extra = str(command.n_components)
+    elif isinstance(command, ConstantCommand) and command.velocity is not None:
+        extra = "-fixed"
+    return f"{start}-{d}d-{n}-{command.name}{extra}"
+
+
+@pytest.mark.parametrize("start,dim,n,command", RESET_CASES, ids=map(_reset_id, RESET_CASES))
+def test_reset_rows_matches_reset_many(kernels, start, dim, n, command):
+    cfg = _config(dim, n, command, dict(start=start, start_velocity_noise=0.3))
+    batch = 12
+    ref = TransportSim(cfg, batch_size=batch, backend="numpy")
+    fast = TransportSim(cfg, batch_size=batch, backend="numpy")
+    order = np.random.default_rng(dim * 100 + n)
+    diff = Diff()
+    for rep in range(8):
+        if rep % 2 == 0:  # every row, in order
+            rows = list(range(batch))
+        else:  # a few rows in any order, negative indices too (numpy's indexing)
+            rows = order.choice(batch, size=rep, replace=False).tolist()
+            rows[0] -= batch
+        seeds = [rep * 1000 + j for j in range(len(rows))]
+        ref.reset_many(rows, [np.random.default_rng(s) for s in seeds])
+        outputs = kernel_reset(kernels, fast, rows, [np.random.default_rng(s) for s in seeds])
+        check_reset(diff, fast, ref, rows, outputs, f"reset {rep}")
+        check_reset(RESET_DIFF, fast, ref, rows, outputs, f"reset {rep}")
+    assert diff.compared > 0
+    if dim == 1:  # no log1p or power rounding reaches the state in 1D (see compiled)
+        assert diff.unequal == 0
+    print(f"max rel diff {diff.max:.3g}, abs {diff.max_abs:.3g}, unequal {diff.unequal}")
+    if (start, dim, n, command) == RESET_CASES[-1]:
+        d = RESET_DIFF
+        print(
+            f"all reset cases: max rel diff {d.max:.3g}, abs {d.max_abs:.3g}, "
+            f"unequal {d.unequal} of {d.compared}"
+        )
+
+
+@pytest.mark.parametrize("start,dim,n,command", RESET_CASES, ids=map(_reset_id, RESET_CASES))
+def test_reset_uniforms(start, dim, n, command):
+    from cotransport_env.task import STARTS
+
+    cfg = _config(dim, n, command, dict(start=start))
+    want = (STARTS[start].n_uniforms(cfg), command.n_uniforms(dim))
+    assert compiled.reset_uniforms(cfg) == want
+    kind, k_start, consts = compiled.start_spec(cfg)
+    assert k_start == want[0]
+    assert kind == (compiled.START_PAPER if start == "paper" else compiled.START_RANDOM)
+    np.testing.assert_array_equal(
+        consts[:3], [cfg.contact_radius, cfg.start_position_noise, cfg.start_velocity_noise]
+    )
+
+
+def test_reset_uniforms_of_user_code(monkeypatch):
+    from cotransport_env import task
+
+    class MyCircle(CircleCommand):
+        pass
+
+    assert compiled.reset_uniforms(_config(2, 3, MyCircle(), {})) is None
+    cfg = _config(2, 3, CircleCommand(), {})
+    rule = task.STARTS["random"]
+    monkeypatch.setitem(task.STARTS, "random", task.StartRule("random", "", rule.n_uniforms, print))
+    assert compiled.start_spec(cfg) is None and compiled.reset_uniforms(cfg) is None
+
+
+def test_reset_rows_refuses_bad_arguments(kernels):
+    cfg = _config(2, 3, CircleCommand(), {})
+    sim = TransportSim(cfg, batch_size=4, backend="numpy")
+    start_kind, k_start, start_consts = compiled.start_spec(cfg)
+    kind, consts = compiled.command_spec(cfg.command, 2)
+    u = draw_uniforms(sim, [np.random.default_rng(0), np.random.default_rng(1)])
+    out = (np.empty((2, sim.layout.size)), np.empty(2), np.empty((2, 3)))
+
+    def call(u=u, idx=(0, 1), start_kind=start_kind, k_start=k_start, consts=consts, out=out):
+        kernels.reset_rows(
+            u, np.asarray(idx, dtype=np.int64), start_kind, k_start, sim.directions,
+            start_consts, kind, consts, *(getattr(sim, name) for name in STATE), *out,
+        )  # fmt: skip
+
+    before = {name: getattr(sim, name).copy() for name in STATE}
+    with pytest.raises(ValueError, match="columns"):
+        call(u=u[:, 1:])
+    with pytest.raises(ValueError, match="k_start"):
+        call(k_start=k_start - 1)
+    with pytest.raises(ValueError, match="start_kind"):
+        call(start_kind=2)
+    with pytest.raises(ValueError, match="consts"):
+        call(consts=consts[:2])
+    with pytest.raises(ValueError, match="shapes"):
+        call(out=(out[0][:, 1:], out[1], out[2]))
+    with pytest.raises(IndexError):
+        call(idx=(0, 4))
+    with pytest.raises(IndexError):
+        call(idx=(-5, 0))
+    for name in STATE:  # nothing written
+        np.testing.assert_array_equal(getattr(sim, name), before[name], err_msg=name)
+    call(idx=(-1, 0))
+    assert sim.command_params[3].tolist() != before["command_params"][3].tolist()
+    call(idx=(), u=u[:0], out=(out[0][:0], out[1][:0], out[2][:0]))  # no rows: no-op
+
+
 def test_non_finite_action_changes_nothing(kernels):
     cfg = _config(2, 3, CircleCommand(), {})
     sim = TransportSim(cfg, batch_size=6)
@@ -317,9 +497,29 @@ def test_command_spec():
     kind, consts = compiled.command_spec(PaperCommand(speed=0.5, angular_frequency=0.2), 2)
     assert kind == compiled.KIND_PAPER
     np.testing.assert_array_equal(consts, [0.5, 0.2])
-    kind, consts = compiled.command_spec(RandomSmoothCommand(n_components=4), 3)
+    kind, consts = compiled.command_spec(
+        RandomSmoothCommand(speed=0.9, angular_frequency=(0.2, 0.5), n_components=4), 3
+    )
     assert kind == compiled.KIND_RANDOM_SMOOTH
-    np.testing.assert_array_equal(consts, [4.0])
+    np.testing.assert_array_equal(consts, [4.0, 0.9, 0.2, 0.5])
+    # What from_uniforms needs follows what the step reads.
+    np.testing.assert_array_equal(
+        compiled.command_spec(CircleCommand(speed=(0.5, 0.7), radius=(2.0, 3.0)), 2)[1],
+        [0.5, 0.7, 2.0, 3.0],
+    )
+    np.testing.assert_array_equal(
+        compiled.command_spec(LissajousCommand(speed=(0.4, 0.8), period=(10.0, 20.0)), 1)[1],
+        [0.4, 0.8, 10.0, 20.0],
+    )
+    np.testing.assert_array_equal(
+        compiled.command_spec(ConstantCommand(speed=(0.3, 0.6)), 2)[1], [0.3, 0.6, 0.0, 0.0, 0.0]
+    )
+    np.testing.assert_array_equal(
+        compiled.command_spec(ConstantCommand(velocity=[0.5, -0.2]), 2)[1],
+        [0.5, 1.0, 1.0, 0.5, -0.2],
+    )
+    with pytest.raises(ValueError, match="length"):  # a fixed velocity of another dim
+        compiled.command_spec(ConstantCommand(velocity=[0.5, -0.2]), 3)
 
     class MyCircle(CircleCommand):  # a subclass is user code: not compiled
         pass
