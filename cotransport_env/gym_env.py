@@ -173,13 +173,13 @@ class CoTransportEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        self.sim.reset(0, self.np_random)
+        start = self.sim.reset(0, self.np_random)
         self._needs_reset = False
         if self.renderer is not None:
             self.renderer.reset(self.sim.object_pos[0])
             if self.render_mode == "human":
                 self.render()
-        return self.sim.observation()[0], self.sim.info_row(0, None)
+        return start.observation()[0], start.info_row(0, None)
 
     def step(self, action):
         if self._needs_reset:

@@ -145,6 +145,7 @@ class TransportSim:
         self._no_reasons = np.full(b, "", dtype=object)
         self._no_reasons.flags.writeable = False
         self._kernel = None
+        self._reset_kernel = None
         self.backend = self._choose_backend(backend)
         self._bounds = cfg.command_bounds  # checked by the config (checked_bounds)
         self._radius2 = cfg.contact_radius**2
@@ -169,22 +170,27 @@ class TransportSim:
         return np.ceil(bound * 1.01 + 1e-6)
 
     # ------------------------------------------------------------------ reset
-    def reset(self, index: int, rng: np.random.Generator) -> None:
+    def reset(self, index: int, rng: np.random.Generator) -> WorldRows:
         """Sample a fresh start and command for copy ``index`` from ``rng``."""
-        self.reset_many([index], [rng])
+        return self.reset_many([index], [rng])
 
-    def reset_many(self, indices, rngs) -> None:
-        """Reset copies ``indices``, copy ``indices[j]`` drawing from ``rngs[j]``.
+    def reset_many(self, indices, rngs) -> WorldRows:
+        """Reset copies ``indices``, copy ``indices[j]`` drawing from ``rngs[j]``; returns the
+        reset copies' new world (:meth:`rows`), whose ``observation()`` and ``info()`` are
+        what a reset reports.
 
         Only the random draws loop over the copies (each copy owns its generator, so that a
         copy of the vector env replays a single env seeded the same way); everything else is
-        vectorised over the reset copies. Draw order per copy: start, then command.
+        vectorised over the reset copies, or one compiled call. Draw order per copy: start,
+        then command.
         """
         cfg = self.config
         idx = np.asarray(indices, dtype=np.intp)
         m, d = idx.size, cfg.dim
+        if self._reset_kernel is not None:
+            return self._reset_compiled(idx, rngs)
         if m == 0:
-            return
+            return self.rows(idx)
         command = self.command
         k_cmd = command.n_uniforms(d)
         # Each copy makes one draw from its own generator: the start's uniforms, then the
@@ -212,6 +218,24 @@ class TransportSim:
         self.lost_steps[idx] = 0
         self.command_vel[idx] = v
         self.command_acc[idx] = dv
+        return self.rows(idx)
+
+    def _reset_compiled(self, idx: np.ndarray, rngs) -> WorldRows:
+        m, n = idx.size, self.config.n_robots
+        start_kind, k_start, start_consts, k_all = self._reset_consts
+        u = np.empty((m, k_all))
+        for j, rng in enumerate(rngs):
+            u[j] = rng.random(k_all)
+        obs, err, pen = np.empty((m, self._obs_size)), np.empty(m), np.empty((m, n))
+        _, kind, consts = self._kernel_consts
+        self._reset_kernel(
+            u, idx.astype(np.int64), start_kind, k_start, self.directions, start_consts,
+            kind, consts,
+            self.robot_pos, self.object_pos, self.object_vel, self.time, self.steps,
+            self.lost_steps, self.command_params, self.command_vel, self.command_acc,
+            obs, err, pen,
+        )  # fmt: skip
+        return ResetRows(self, idx, obs, err, pen)
 
     # ------------------------------------------------------------------ user commands
     def _fail(self, what: str) -> NoReturn:
@@ -313,6 +337,16 @@ class TransportSim:
         self._kernel_consts = (compiled.step_params(cfg), spec[0], spec[1])
         self._term_names = tuple(t.name for t in task.REWARD_TERMS)
         self._obs_size = self.layout.size
+        start, counts = compiled.start_spec(cfg), compiled.reset_uniforms(cfg)
+        # The kernel counts the uniforms by its own rules; use it only where they are the
+        # numpy path's (tests/test_compiled.py holds them equal for every built-in case).
+        if start is not None and counts == (
+            task.STARTS[cfg.start].n_uniforms(cfg),
+            self.command.n_uniforms(cfg.dim),
+        ):
+            self._reset_kernel = kernels.reset_rows
+            self.directions = np.ascontiguousarray(self.directions, dtype=np.float64)
+            self._reset_consts = (start[0], start[1], start[2], sum(counts))
         return "numba"
 
     def step_buffers(self) -> StepBuffers:
@@ -493,6 +527,11 @@ class TransportSim:
             self.robot_pos - self.object_pos[:, None, :], self.config.contact_radius
         )
 
+    def tracking_error(self) -> np.ndarray:
+        """``|v_o - v_c|`` now, ``(B,)``."""
+        err = self.object_vel - self.command_vel
+        return np.sqrt(np.einsum("bd,bd->b", err, err))
+
     def termination_reasons(self, res: StepResult | None) -> np.ndarray:
         """``(B,)`` str (object) array: the rule that ended each copy in ``res``, ``""`` for
         none (and at reset)."""
@@ -564,6 +603,26 @@ class WorldRows:
     observation = TransportSim.observation
     penetration = TransportSim.penetration
     info = TransportSim.info
+    info_row = TransportSim.info_row
+    tracking_error = TransportSim.tracking_error
 
     def termination_reasons(self, res) -> np.ndarray:
         return self._no_reasons
+
+
+class ResetRows(WorldRows):
+    """The rows the compiled reset wrote, with the observation, tracking error and
+    penetration it computed for them."""
+
+    def __init__(self, sim, idx, obs, err, pen):
+        super().__init__(sim, idx)
+        self._obs, self._err, self._pen = obs, err, pen
+
+    def observation(self) -> np.ndarray:
+        return self._obs
+
+    def penetration(self) -> np.ndarray:
+        return self._pen
+
+    def tracking_error(self) -> np.ndarray:
+        return self._err

@@ -330,10 +330,7 @@ class InfoField:
 
 
 def _tracking_error(sim, res) -> np.ndarray:
-    if res is not None:
-        return res.tracking_error
-    err = sim.object_vel - sim.command_vel
-    return np.sqrt(np.einsum("bd,bd->b", err, err))
+    return sim.tracking_error() if res is None else res.tracking_error
 
 
 INFO_FIELDS: tuple[InfoField, ...] = (

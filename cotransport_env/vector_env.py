@@ -159,7 +159,7 @@ class CoTransportVectorEnv(VectorEnv):
             raise ValueError(f"seeds must be >= 0, got {negative[:5]}")
         return seeds
 
-    def _reset_rows(self, indices, seeds=None) -> None:
+    def _reset_rows(self, indices, seeds=None):
         # Same rule as gymnasium.Env.reset: a seed makes a fresh generator, no seed keeps the
         # current one (or starts an unseeded one), so sub-env k follows a single env exactly.
         indices = [int(k) for k in indices]
@@ -167,11 +167,12 @@ class CoTransportVectorEnv(VectorEnv):
             seed = None if seeds is None else seeds[j]
             if seed is not None or self._rngs[k] is None:
                 self._rngs[k], _ = seeding.np_random(seed)
-        self.sim.reset_many(indices, [self._rngs[k] for k in indices])
+        fresh = self.sim.reset_many(indices, [self._rngs[k] for k in indices])
         if self._renderers:
             for renderer, k in zip(self._renderers, self.render_indices, strict=True):
                 if k in indices:
                     renderer.reset(self.sim.object_pos[k])
+        return fresh
 
     def reset(self, *, seed=None, options: dict[str, Any] | None = None):
         seeds = self._seeds(seed)
@@ -224,13 +225,13 @@ class CoTransportVectorEnv(VectorEnv):
         if mode == AutoresetMode.NEXT_STEP and pending.any():
             # Sub-envs that ended last step start their next episode now; this step's
             # motion of theirs is discarded (their action is ignored).
-            self._reset_rows(np.flatnonzero(pending))
+            fresh = self._reset_rows(np.flatnonzero(pending))
             reward = np.where(pending, 0.0, reward)
             terminated = terminated & ~pending
             truncated = truncated & ~pending
-            info = self._merge(res, pending)
+            info = self._merge(res, pending, fresh)
             self._ended = terminated | truncated
-            obs = self._observation_after_reset(res, pending)
+            obs = self._observation_after_reset(res, pending, fresh)
             return obs, reward, terminated, truncated, info
 
         ended = terminated | truncated
@@ -241,12 +242,12 @@ class CoTransportVectorEnv(VectorEnv):
             for k in np.flatnonzero(ended):
                 final_obs[k] = obs[k].copy()
             final_info = self._masked(step_info, rows=ended)
-            self._reset_rows(np.flatnonzero(ended))
-            info = self._merge(res, ended)
+            fresh = self._reset_rows(np.flatnonzero(ended))
+            info = self._merge(res, ended, fresh)
             info["final_obs"], info["_final_obs"] = final_obs, ended.copy()
             info["final_info"], info["_final_info"] = final_info, ended.copy()
             self._ended = np.zeros_like(ended)
-            obs = self._observation_after_reset(res, ended)
+            obs = self._observation_after_reset(res, ended, fresh)
             return obs, reward, terminated, truncated, info
         self._ended = ended
         return (
@@ -289,7 +290,7 @@ class CoTransportVectorEnv(VectorEnv):
         if self._renderers:
             self._window.close()
 
-    def _merge(self, res, reset_rows: np.ndarray) -> dict:
+    def _merge(self, res, reset_rows: np.ndarray, fresh) -> dict:
         """Info after resetting ``reset_rows``: their rows describe the new episode's start
         (as ``reset`` would) and carry no reward terms; the other rows are the step's.
 
@@ -297,18 +298,18 @@ class CoTransportVectorEnv(VectorEnv):
         the new start); the ones the step computed are recomputed for the reset rows only."""
         info = self.sim.info(res)
         idx = np.flatnonzero(reset_rows)
-        fresh = self.sim.rows(idx).info(None)
+        start = fresh.info(None)
         for f in task.INFO_FIELDS:
             if f.from_step:
                 value = np.array(info[f.name])  # a copy: the step's arrays may be shared
-                value[idx] = fresh[f.name]
+                value[idx] = start[f.name]
                 info[f.name] = value
         return self._masked(info, rows=~reset_rows, only_rewards=True)
 
-    def _observation_after_reset(self, res, reset_rows: np.ndarray) -> np.ndarray:
+    def _observation_after_reset(self, res, reset_rows: np.ndarray, fresh) -> np.ndarray:
         idx = np.flatnonzero(reset_rows)
         obs = res.observation  # the step's own array: nothing else holds it
-        obs[idx] = self.sim.rows(idx).observation()
+        obs[idx] = fresh.observation()
         return obs
 
     def _masked(self, info: dict, rows: np.ndarray | None = None, only_rewards=False) -> dict:
