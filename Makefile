@@ -65,6 +65,7 @@ bench: $(BENCH_VENV)/.ok
 	$(BENCH_VENV)/bin/python -m benchmarks.single_env
 	$(BENCH_VENV)/bin/python -m benchmarks.qp_solvers
 	$(BENCH_VENV)/bin/python -m benchmarks.throughput
+	$(BENCH_VENV)/bin/python -m benchmarks.startup
 
 clean:
 	rm -rf $(VENV) $(BENCH_VENV) build dist *.egg-info

@@ -5,7 +5,8 @@
 Both envs are created with ``gymnasium.make`` (so both carry the same wrappers) and stepped
 with a fixed action, resetting at episode ends. Measurements are interleaved and the median
 of the repeats is reported, since this machine is noisy; the ratio is the number to quote.
-A second table splits CoTransport-v1's step into its parts.
+A second table splits CoTransport-v1's step into its parts (the compiled path, then the
+numpy reference's).
 """
 
 from __future__ import annotations
@@ -18,7 +19,9 @@ import gymnasium as gym
 import numpy as np
 
 import cotransport_env  # noqa: F401  (registers CoTransport-v1)
-from cotransport_env.checks import validate_action
+from cotransport_env.checks import as_action
+from cotransport_env.dynamics import step_zoh
+from cotransport_env.sim import TransportSim
 
 
 def steps_per_second(env, action, seconds: float) -> float:
@@ -73,38 +76,61 @@ def main(argv=None) -> None:
     env.reset(seed=0)
     sim = env.sim
     cfg = env.config
-    rv = np.zeros((1, cfg.n_robots, cfg.dim))
-    from cotransport_env.dynamics import step_zoh
-
-    def physics():
-        step_zoh(
-            sim.robot_pos, sim.object_pos, sim.object_vel, rv, cfg.control_dt,
-            cfg.n_substeps, cfg.contact_radius, cfg.contact_gain,
-        )  # fmt: skip
+    a2 = act.astype(np.float64).reshape(1, -1)
+    s = args.seconds / 2
 
     def full_step():
         _, _, term, trunc, _ = ours.step(act)
         if term or trunc:
             ours.reset()
 
-    ours.reset(seed=0)
-    s = args.seconds / 2
     parts = [
-        ("gymnasium.make(...).step, total", per_call_us(full_step, s)),
+        (f"gymnasium.make(...).step, total ({sim.backend} backend)", per_call_us(full_step, s)),
         ("  unwrapped env.step", per_call_us(lambda: _unwrapped_step(env, act), s)),
-        ("    TransportSim.step", per_call_us(lambda: sim.step(rv), s)),
-        (f"      dynamics.step_zoh ({cfg.n_substeps} RK4 substeps)", per_call_us(physics, s)),
         (
-            "      command.evaluate",
-            per_call_us(lambda: sim.command.evaluate(sim.time, sim.command_params, cfg.dim), s),
+            "    as_action (shape and dtype check)",
+            per_call_us(lambda: as_action(act, act.shape), s),
         ),
-        ("    TransportSim.observation", per_call_us(sim.observation, s)),
-        ("    validate_action", per_call_us(lambda: validate_action(act, act.shape), s)),
+    ]
+    if sim.backend == "numba":
+        out = sim.step_buffers()
+        parts += [
+            (
+                "    TransportSim.act_into (the compiled step)",
+                per_call_us(lambda: _act_into(env, a2, out), s),
+            ),
+            ("    TransportSim.info_row_from", per_call_us(lambda: sim.info_row_from(0, out), s)),
+        ]
+    # The numpy reference's parts, on a sim of its own.
+    ref = TransportSim(cfg, batch_size=1, backend="numpy")
+    ref.reset(0, np.random.default_rng(0))
+    rv = np.zeros((1, cfg.n_robots, cfg.dim))
+
+    def physics():
+        step_zoh(
+            ref.robot_pos, ref.object_pos, ref.object_vel, rv, cfg.control_dt,
+            cfg.n_substeps, cfg.contact_radius, cfg.contact_gain,
+        )  # fmt: skip
+
+    parts += [
+        ("numpy backend: TransportSim.step", per_call_us(lambda: ref.step(rv), s)),
+        (f"  dynamics.step_zoh ({cfg.n_substeps} RK4 substeps)", per_call_us(physics, s)),
+        (
+            "  command.evaluate",
+            per_call_us(lambda: ref.command.evaluate(ref.time, ref.command_params, cfg.dim), s),
+        ),
+        ("numpy backend: TransportSim.observation", per_call_us(ref.observation, s)),
     ]
     print("| part of one CoTransport-v1 step | us |")
     print("|---|---:|")
     for name, us in parts:
         print(f"| {name} | {us:.1f} |")
+
+
+def _act_into(env, a2, out):
+    env.sim.act_into(a2, out)
+    if out.terminated[0] or out.truncated[0]:
+        env.reset()
 
 
 def _unwrapped_step(env, act):
