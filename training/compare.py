@@ -291,7 +291,7 @@ def _concat(results):
 #: The markdown table's columns: the policy, then the metrics with their 95% CIs.
 MARKDOWN_HEADER = (
     "policy",
-    "mean |v_o - v_c| (m/s)",
+    "mean \\|v_o - v_c\\| (m/s)",  # \| : a bare | would split the markdown cell
     f"steady (t >= {STEADY_FROM_SECONDS:g} s)",
     "95th pct",
     "mean return",

@@ -50,7 +50,7 @@ def main(argv=None) -> dict[str, dict[str, float]]:
         "random": RandomPolicy(config, seed=args.seed),
     }
     summary = {}
-    print("| policy | mean |v_o - v_c| (m/s) | mean return | episodes lost |")
+    print("| policy | mean \\|v_o - v_c\\| (m/s) | mean return | episodes lost |")
     print("|---|---:|---:|---:|")
     for name, policy in policies.items():
         errs, rets, lost = [], [], 0
