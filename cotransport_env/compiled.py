@@ -736,7 +736,9 @@ def _control_step(
 
             # The sums (numpy's pairwise summation), on the stack: op 0 sums a run (at most
             # 128 terms directly, longer ones split in two halves, a multiple of 8 first),
-            # op 1 adds the last two values.
+            # op 1 adds the last two values. The same algorithm as _pairwise_sum, written out
+            # here on purpose: a call of a helper that takes arrays costs numba a reference
+            # count update per call and per view, which was 40% of this loop (measured).
             for jb in range(n_jobs):
                 ej = o_jobs + 3 * jb
                 buf[o_stack] = buf[ej] + g * buf[ej + 2]
