@@ -2,6 +2,10 @@
 
 import importlib.util
 
-# training/residual.py subclasses an SB3 class at import: without the train extra its module
+# training/residual.py and cotransport_env/sb3.py subclass SB3 classes at import: without the train extra its module
 # cannot be imported, so its doctests cannot run (the tests that need SB3 import it themselves).
-collect_ignore = [] if importlib.util.find_spec("stable_baselines3") else ["training/residual.py"]
+collect_ignore = (
+    []
+    if importlib.util.find_spec("stable_baselines3")
+    else ["training/residual.py", "cotransport_env/sb3.py"]
+)

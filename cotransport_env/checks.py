@@ -34,6 +34,9 @@ def as_action(action, shape: tuple[int, ...], what: str = "action") -> np.ndarra
         raise TypeError(f"{what} must be numeric with shape {shape}, got {action!r}") from exc
     if arr.shape != shape:
         raise ValueError(f"{what} must have shape {shape}, got {arr.shape}")
+    if not arr.flags.writeable:
+        # A read-only array would make numba compile the kernel again (another array type).
+        arr = arr.copy()
     return arr
 
 

@@ -43,7 +43,7 @@ class CoTransportEnv(gym.Env):
 
     ## Observation Space
 
-    ``Box(-B, B, (N*dim + 4*dim,), float64)``, translation-invariant, world frame, SI units.
+    ``Box(-B, B, ({{OBS_SIZE}},), float64)``, translation-invariant, world frame, SI units.
     The bounds ``B`` are derived from the termination thresholds so that every returned
     observation lies inside the space. Read it through ``env.unwrapped.layout``
     (an :class:`~cotransport_env.sim.ObsLayout`), never through hard-coded indices.
@@ -121,8 +121,9 @@ class CoTransportEnv(gym.Env):
     | ``render_mode``        | str or None    | None     | "rgb_array": (600, 600, 3) uint8 frames; "human": a pygame window |
     | ``backend``            | str or None    | None     | "numba" (compiled), "numpy" (reference) or None: numba where it covers the config |
 
-    ``backend`` does not change what an episode returns (the two agree to 1e-12, in practice
-    bitwise: ``tests/test_compiled.py``, ``tests/test_compiled_envs.py``); numba runs the
+    ``backend`` does not change what an episode returns (the two agree to 1e-12, the step
+    bitwise, a reset within an ulp: ``tests/test_compiled.py``, ``tests/test_compiled_envs.py``);
+    numba runs the
     built-in command families and task, numpy everything (user command classes, a changed
     ``cotransport_env.task``). ``env.unwrapped.sim.backend`` says which one runs.
 
@@ -154,7 +155,10 @@ class CoTransportEnv(gym.Env):
         # The compiled path writes into buffers reused every step (and reads info from them)
         # when the info keys are the built-in ones; anything else takes the generic path.
         self._out = None
-        if self.sim.backend == "numba" and task.INFO_FIELDS is task.BUILTIN_INFO_FIELDS:
+        if (
+            self.sim.backend == "numba"
+            and self.sim.declaration.info_fields is task.BUILTIN_INFO_FIELDS
+        ):
             self._out = self.sim.step_buffers()
         self.layout: ObsLayout = self.sim.layout
         self.metadata = {**self.metadata, "render_fps": 1.0 / config.control_dt}

@@ -67,7 +67,10 @@ def agent_observations(
         raise ValueError(f"directions must have shape (n_robots, dim), got {dirs.shape}")
     n_robots, dim = dirs.shape
     obs = np.asarray(global_obs, dtype=np.float64)
-    size, gather, const = _agent_gather(n_robots, dim, bool(observe_others))
+    decl = task.current()
+    size, gather, const = _agent_gather(
+        n_robots, dim, bool(observe_others), decl.observation, decl.agent_constants
+    )
     if obs.ndim != 2 or obs.shape[1] != size:
         raise ValueError(
             f"global_obs must have shape (batch, {size}) for n_robots={n_robots}, dim={dim} "
@@ -79,11 +82,12 @@ def agent_observations(
 
 
 @functools.lru_cache(maxsize=64)
-def _agent_gather(n_robots: int, dim: int, observe_others: bool):
+def _agent_gather(n_robots: int, dim: int, observe_others: bool, observation, constants):
     # (global size, gather index, slice of the directions): layouts cost more to build than
-    # the gather itself.
-    lay = AgentObsLayout(n_robots, dim, observe_others)
-    return ObsLayout(n_robots, dim).size, lay.gather_index, lay.contact_direction
+    # the gather itself. Keyed by the declaration too (a changed one gets its own).
+    lay = AgentObsLayout(n_robots, dim, observe_others, observation, constants)
+    size = ObsLayout(n_robots, dim, observation).size
+    return size, lay.gather_index, lay.contact_direction
 
 
 class CoTransportParallelEnv(ParallelEnv):
@@ -96,9 +100,9 @@ class CoTransportParallelEnv(ParallelEnv):
     | Agents count       | ``N = n_robots`` (default 3), all leave together                 |
     | Action shape       | ``(dim,)``                                                       |
     | Action values      | ``[-1, 1]`` (times ``max_robot_speed``), clipped                 |
-    | Observation shape  | ``(6*dim,)``; ``((N+5)*dim,)`` with ``observe_others=True``      |
+    | Observation shape  | ``({{AGENT_OBS_SIZE}},)``; ``({{AGENT_OBS_SIZE_OTHERS}},)`` with ``observe_others=True`` |
     | Observation values | finite bounds from ``TransportSim.observation_bounds()``         |
-    | State shape        | ``(N*dim + 4*dim,)``, the single-agent observation               |
+    | State shape        | ``({{OBS_SIZE}},)``, the single-agent observation               |
 
     ## Description
 
@@ -171,6 +175,7 @@ class CoTransportParallelEnv(ParallelEnv):
     |--------------------|-------------|---------|-----------------------------------------------|
     | ``observe_others`` | bool        | False   | add the other robots' ``p_j - p_o``           |
     | ``render_mode``    | str or None | None    | "rgb_array" or "human", as ``CoTransport-v1`` |
+    | ``backend``        | str or None | None    | "numba", "numpy" or None, as ``CoTransport-v1`` |
 
     ## Version History
 
@@ -208,7 +213,10 @@ class CoTransportParallelEnv(ParallelEnv):
         self.config = cfg = self._team.config
         self.observe_others = bool(observe_others)
         self.layout: ObsLayout = self._team.layout
-        self.agent_layout = AgentObsLayout(cfg.n_robots, cfg.dim, self.observe_others)
+        decl = self._team.sim.declaration
+        self.agent_layout = AgentObsLayout(
+            cfg.n_robots, cfg.dim, self.observe_others, decl.observation, decl.agent_constants
+        )
         self.directions = cfg.direction_matrix
         self.directions.flags.writeable = False
         self.metadata = {**self.metadata, "render_fps": 1.0 / cfg.control_dt}
@@ -234,7 +242,10 @@ class CoTransportParallelEnv(ParallelEnv):
             for a in self.possible_agents
         }
         self._state: np.ndarray | None = None
-        _, self._gather, self._dir_slice = _agent_gather(cfg.n_robots, cfg.dim, self.observe_others)
+        decl = self._team.sim.declaration
+        _, self._gather, self._dir_slice = _agent_gather(
+            cfg.n_robots, cfg.dim, self.observe_others, decl.observation, decl.agent_constants
+        )
 
     def observation_space(self, agent: str) -> spaces.Box:
         return self.observation_spaces[self._check_agent(agent)]

@@ -159,6 +159,7 @@ class CoTransportMultiAgentSB3VecEnv(_BatchedSB3VecEnv):
         num_copies: int = 1,
         config: TransportConfig | None = None,
         observe_others: bool = False,
+        backend: str | None = None,
         **kwargs,
     ):
         from cotransport_env.pettingzoo_env import CoTransportParallelEnv, agent_observations
@@ -167,10 +168,13 @@ class CoTransportMultiAgentSB3VecEnv(_BatchedSB3VecEnv):
         self.observe_others = bool(observe_others)
         cfg = TransportConfig.resolve(config, kwargs)
         self._n_agents = cfg.n_robots
-        super().__init__(num_copies, cfg, {}, batch=num_copies * cfg.n_robots)
+        super().__init__(num_copies, cfg, {"backend": backend}, batch=num_copies * cfg.n_robots)
 
     def _spaces(self):
-        probe = self._parallel_class(config=self.config, observe_others=self.observe_others)
+        # numpy: the probe only reads its spaces, nothing to compile
+        probe = self._parallel_class(
+            config=self.config, observe_others=self.observe_others, backend="numpy"
+        )
         agent = probe.possible_agents[0]
         return probe.observation_space(agent), probe.action_space(agent)
 

@@ -63,13 +63,12 @@ class StepResult:
     penetration: np.ndarray  # (B, N)
     termination_code: np.ndarray  # (B,) int: 0 none, k: TERMINATION_REASONS[k - 1]
     observation: np.ndarray | None = None  # (B, layout.size)
+    reason_names: np.ndarray | None = None  # "" then the sim's termination rules' names
 
     @property
     def termination_reason(self) -> np.ndarray:
         """``(B,)`` object array of str: the rule that ended each copy, ``""`` for none."""
-        return np.array(["", *(r.name for r in task.TERMINATION_RULES)], dtype=object)[
-            self.termination_code
-        ]
+        return self.reason_names[self.termination_code]
 
 
 @dataclass
@@ -115,7 +114,10 @@ class TransportSim:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.config = cfg = config
         self.batch_size = b = int(batch_size)
-        self.layout = ObsLayout(cfg.n_robots, cfg.dim)
+        # The task as it is now, read by this sim for its whole life (task.Declaration).
+        self.declaration = decl = task.current()
+        self._reason_names = np.array(["", *decl.reasons], dtype=object)
+        self.layout = ObsLayout(cfg.n_robots, cfg.dim, decl.observation)
         self.directions = cfg.direction_matrix
         self.command = cfg.command
         n, d = cfg.n_robots, cfg.dim
@@ -154,8 +156,31 @@ class TransportSim:
         self._robot_shape = (b, n, d)
         # Indices, not the fields: a sim must pickle, and the fields hold lambdas.
         self._obs_slices = tuple(
-            (k, getattr(self.layout, f.name)) for k, f in enumerate(task.OBSERVATION)
+            (k, getattr(self.layout, f.name)) for k, f in enumerate(decl.observation)
         )
+
+    # ------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict:
+        # The compiled dispatchers and the declaration (which holds lambdas) are not data: a
+        # sim pickles with a marker and gets both back from the process that loads it.
+        state = self.__dict__.copy()
+        if not self.declaration.is_builtin():
+            raise TypeError(
+                "a TransportSim built with a changed task declaration cannot be pickled (its "
+                "fields are code); only the built-in declaration is restored on loading"
+            )
+        state["declaration"] = None
+        state["_kernel"] = state["_reset_kernel"] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.declaration = task.builtin()
+        if self.backend == "numba":
+            kernels = compiled.load_kernels()  # ImportError if numba is missing here
+            self._kernel = kernels.control_step
+            if hasattr(self, "_reset_consts"):
+                self._reset_kernel = kernels.reset_rows
 
     # ------------------------------------------------------------------ bounds
     def observation_bounds(self) -> np.ndarray:
@@ -164,7 +189,7 @@ class TransportSim:
         returned at termination is still inside)."""
         limits = task.observation_limits(self.config)
         bound = np.empty(self.layout.size)
-        for f in task.OBSERVATION:
+        for f in self.declaration.observation:
             bound[getattr(self.layout, f.name)] = limits[f.bound]
         # Round up, with a margin against floating-point round-off at the boundary.
         return np.ceil(bound * 1.01 + 1e-6)
@@ -195,7 +220,7 @@ class TransportSim:
         k_cmd = command.n_uniforms(d)
         # Each copy makes one draw from its own generator: the start's uniforms, then the
         # command's; everything is mapped to states and parameters vectorised afterwards.
-        start = task.STARTS[cfg.start]
+        start = dict(self.declaration.starts)[cfg.start]
         k_start = start.n_uniforms(cfg)
         k_all = k_start + (k_cmd or 0)
         u = np.empty((m, k_all))
@@ -321,12 +346,12 @@ class TransportSim:
             return "numpy"
         spec = compiled.command_spec(self.command, self.config.dim)
         why = None
-        if not compiled.AVAILABLE:
-            why = "numba is not installed (or disabled by COTRANSPORT_DISABLE_NUMBA=1)"
-        elif spec is None:
+        if spec is None:  # checked first: no numba import for a config numpy runs anyway
             why = f"the command {type(self.command).__name__} is not a built-in family"
-        elif not task.is_builtin():
+        elif not self.declaration.is_builtin():
             why = "the task declaration (cotransport_env.task) is not the built-in one"
+        elif not compiled.AVAILABLE:
+            why = "numba is not installed (or disabled by COTRANSPORT_DISABLE_NUMBA=1)"
         if why is not None:
             if backend == "numba":
                 raise ValueError(f"backend='numba' cannot run this config: {why}")
@@ -335,13 +360,13 @@ class TransportSim:
         cfg = self.config
         self._kernel = kernels.control_step
         self._kernel_consts = (compiled.step_params(cfg), spec[0], spec[1])
-        self._term_names = tuple(t.name for t in task.REWARD_TERMS)
+        self._term_names = tuple(t.name for t in self.declaration.reward_terms)
         self._obs_size = self.layout.size
         start, counts = compiled.start_spec(cfg), compiled.reset_uniforms(cfg)
         # The kernel counts the uniforms by its own rules; use it only where they are the
         # numpy path's (tests/test_compiled.py holds them equal for every built-in case).
         if start is not None and counts == (
-            task.STARTS[cfg.start].n_uniforms(cfg),
+            dict(self.declaration.starts)[cfg.start].n_uniforms(cfg),
             self.command.n_uniforms(cfg.dim),
         ):
             self._reset_kernel = kernels.reset_rows
@@ -414,6 +439,7 @@ class TransportSim:
             penetration=out.pen,
             termination_code=out.code if out.terminated.any() else self._no_codes,
             observation=out.obs,
+            reason_names=self._reason_names,
         )
 
     def act(self, actions: np.ndarray) -> StepResult:
@@ -478,14 +504,15 @@ class TransportSim:
             steps=steps,
             action_sq=action_sq,
         )
-        fired = [rule.fires(ctx) for rule in task.TERMINATION_RULES]
+        decl = self.declaration
+        fired = [rule.fires(ctx) for rule in decl.termination_rules]
         terminated = np.zeros(self.batch_size, dtype=bool)
         for f in fired:
             if f is not None:
                 terminated |= f
         ctx.terminated = terminated
         code = self._no_codes
-        if terminated.any():  # the first rule of task.TERMINATION_RULES that fired
+        if terminated.any():  # the first rule of the declaration that fired
             code = np.zeros(self.batch_size, dtype=np.int8)
             for k in range(len(fired) - 1, -1, -1):
                 if fired[k] is not None:
@@ -494,7 +521,7 @@ class TransportSim:
 
         terms = {}
         reward = None
-        for term in task.REWARD_TERMS:
+        for term in decl.reward_terms:
             value = term.value(ctx)
             if value is None:
                 value = self._zeros
@@ -508,6 +535,7 @@ class TransportSim:
             tracking_error=err_norm,
             penetration=pen,
             termination_code=code,
+            reason_names=self._reason_names,
         )
 
     # ------------------------------------------------------------------ observation
@@ -517,7 +545,7 @@ class TransportSim:
         b = self.batch_size
         out = np.empty((b, self.layout.size))
         for k, sl in self._obs_slices:
-            f = task.OBSERVATION[k]
+            f = self.declaration.observation[k]
             out[:, sl] = f.value(self).reshape(b, -1) if f.per_robot else f.value(self)
         return out
 
@@ -546,7 +574,7 @@ class TransportSim:
         Without ``res`` (at reset) the reward terms are absent and ``tracking_error`` and
         ``penetration`` are computed from the state; with it they come from the step.
         """
-        info = {f.name: f.value(self, res) for f in task.INFO_FIELDS}
+        info = {f.name: f.value(self, res) for f in self.declaration.info_fields}
         if res is not None:
             info.update(res.terms)
         return info
@@ -555,7 +583,7 @@ class TransportSim:
         """Copy ``index``'s entry of :meth:`info`, as the single env reports it: scalars as
         Python floats, the termination reason as ``str``, arrays of its own."""
         out = {}
-        for f in task.INFO_FIELDS:
+        for f in self.declaration.info_fields:
             value = f.value(self, res)[index]
             if f.kind == "scalar":
                 value = float(value)
@@ -588,15 +616,30 @@ class TransportSim:
         }
 
 
+#: The arrays of a sim's world (batch first), all copied by :class:`WorldRows`.
+STATE_ARRAYS = (
+    "robot_pos",
+    "object_pos",
+    "object_vel",
+    "time",
+    "steps",
+    "lost_steps",
+    "command_params",
+    "command_vel",
+    "command_acc",
+)
+
+
 class WorldRows:
     """Some copies of a :class:`TransportSim`'s world (copied), with the sim's readers of it:
     ``observation()``, ``info(None)``, ``penetration()``."""
 
     def __init__(self, sim: TransportSim, idx: np.ndarray):
         self.config, self.directions, self.layout = sim.config, sim.directions, sim.layout
+        self.declaration, self.command = sim.declaration, sim.command
         self._obs_slices = sim._obs_slices
         self.batch_size = idx.size
-        for name in ("robot_pos", "object_pos", "object_vel", "command_vel", "command_acc", "time"):
+        for name in STATE_ARRAYS:
             setattr(self, name, getattr(sim, name)[idx])
         self._no_reasons = np.full(idx.size, "", dtype=object)
 

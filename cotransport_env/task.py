@@ -47,6 +47,7 @@ __all__ = [
     "TERMINATION_REASONS",
     "TERMINATION_RULES",
     "AgentObsLayout",
+    "Declaration",
     "InfoField",
     "Layout",
     "ObsField",
@@ -56,6 +57,7 @@ __all__ = [
     "StepContext",
     "TerminationRule",
     "agent_fields",
+    "current",
     "info_keys",
     "observation_limits",
 ]
@@ -115,16 +117,22 @@ AGENT_CONSTANTS: tuple[ObsField, ...] = (
 )  # fmt: skip
 
 
-def agent_fields(observe_others: bool) -> tuple[tuple[str, ObsField, str], ...]:
+def agent_fields(
+    observe_others: bool,
+    observation: tuple[ObsField, ...] | None = None,
+    constants: tuple[ObsField, ...] | None = None,
+) -> tuple[tuple[str, ObsField, str], ...]:
     """The per-agent observation of robot ``i``, in order: ``(name, field, role)`` with role
     ``"own"`` (row ``i`` of a per-robot field), ``"constant"`` (:data:`AGENT_CONSTANTS`),
     ``"shared"`` (a team-wide field) or ``"others"`` (rows ``i+1, ..., i+N-1 mod N`` of a
     per-robot field, only with ``observe_others``)."""
-    out = [(f.name, f, "own") for f in OBSERVATION if f.per_robot]
-    out += [(f.name, f, "constant") for f in AGENT_CONSTANTS]
-    out += [(f.name, f, "shared") for f in OBSERVATION if not f.per_robot]
+    observation = OBSERVATION if observation is None else observation
+    constants = AGENT_CONSTANTS if constants is None else constants
+    out = [(f.name, f, "own") for f in observation if f.per_robot]
+    out += [(f.name, f, "constant") for f in constants]
+    out += [(f.name, f, "shared") for f in observation if not f.per_robot]
     if observe_others:
-        out += [(f.others_name, f, "others") for f in OBSERVATION if f.per_robot]
+        out += [(f.others_name, f, "others") for f in observation if f.per_robot]
     return tuple(out)
 
 
@@ -162,6 +170,18 @@ class Layout:
         self.n_robots, self.dim = int(n_robots), int(dim)
         slices, rows, start = {}, {}, 0
         for name, size, nrows in blocks:
+            reserved = {"size", "names", "dim", "n_robots", "observe_others"}
+            if (
+                name in slices
+                or name in reserved
+                or name.startswith("_")
+                or hasattr(type(self), name)
+            ):
+                raise ValueError(
+                    f"observation field name {name!r} is used twice or names an attribute of "
+                    f"{type(self).__name__}; field names must be unique and not "
+                    "size/names/dim/n_robots/unpack"
+                )
             slices[name] = slice(start, start + size)
             rows[name] = nrows
             start += size
@@ -508,7 +528,32 @@ def fill_docstring(doc: str, indent: str = "    ") -> str:
     }
     for marker, make in makers.items():
         doc = doc.replace(indent + marker, make(indent))
+    # Sizes inline (markers inside a line).
+    for marker, text in (
+        ("{{OBS_SIZE}}", _size_formula(agent=None)),
+        ("{{AGENT_OBS_SIZE}}", _size_formula(agent=False)),
+        ("{{AGENT_OBS_SIZE_OTHERS}}", _size_formula(agent=True)),
+    ):
+        doc = doc.replace(marker, text)
     return doc
+
+
+def _size_formula(agent: bool | None) -> str:
+    """The observation's length as a formula in ``N`` and ``dim``: the single-agent one
+    (``agent=None``) or an agent's, without or with the other robots."""
+    if agent is None:
+        robots = sum(f.per_robot for f in OBSERVATION)
+        vectors = sum(not f.per_robot for f in OBSERVATION)
+    else:
+        fields = agent_fields(agent)
+        robots = sum(role == "others" for _, _, role in fields)
+        vectors = len(fields) - 2 * robots  # each block of others is N - 1 rows: N - 1 = N, -1
+    n = f"{robots}*N" if robots > 1 else ("N" if robots else "")
+    if agent:
+        return f"({n}+{vectors})*dim" if n else f"{vectors}*dim"
+    if not n:
+        return f"{vectors}*dim"
+    return f"{n}*dim + {vectors}*dim"
 
 
 # ---------------------------------------------------------------------------- layouts
@@ -524,13 +569,12 @@ class ObsLayout(Layout):
     (14, slice(6, 8, None))
     """
 
-    def __init__(self, n_robots: int, dim: int):
+    def __init__(self, n_robots: int, dim: int, fields: tuple[ObsField, ...] | None = None):
+        fields = OBSERVATION if fields is None else fields
         super().__init__(
             n_robots,
             dim,
-            tuple(
-                (f.name, f.size(n_robots, dim), n_robots if f.per_robot else 1) for f in OBSERVATION
-            ),
+            tuple((f.name, f.size(n_robots, dim), n_robots if f.per_robot else 1) for f in fields),
         )
 
 
@@ -544,10 +588,19 @@ class AgentObsLayout(Layout):
     ('tracking_error', 'others_rel_pos')
     """
 
-    def __init__(self, n_robots: int, dim: int, observe_others: bool = False):
+    def __init__(
+        self,
+        n_robots: int,
+        dim: int,
+        observe_others: bool = False,
+        observation: tuple[ObsField, ...] | None = None,
+        constants: tuple[ObsField, ...] | None = None,
+    ):
         self.observe_others = bool(observe_others)
+        self._observation = OBSERVATION if observation is None else observation
+        self._constants = AGENT_CONSTANTS if constants is None else constants
         blocks = []
-        for name, _, role in agent_fields(self.observe_others):
+        for name, _, role in agent_fields(self.observe_others, self._observation, self._constants):
             rows = n_robots - 1 if role == "others" else 1
             blocks.append((name, rows * dim, rows if role == "others" else 1))
         super().__init__(n_robots, dim, tuple(blocks))
@@ -559,20 +612,23 @@ class AgentObsLayout(Layout):
     def gather_index(self) -> np.ndarray:
         """``(N, size)`` read-only column indices into the global observation (row ``i`` for
         robot ``i``; the columns of the per-agent constants hold 0 and are overwritten)."""
-        return _gather_index(self.n_robots, self.dim, self.observe_others)
+        return _gather_index(
+            self.n_robots, self.dim, self.observe_others, self._observation, self._constants
+        )
 
 
+# Keyed by the declaration too: a changed declaration gets layouts of its own.
 @functools.lru_cache(maxsize=64)
-def _gather_index(n_robots: int, dim: int, observe_others: bool) -> np.ndarray:
-    glob = ObsLayout(n_robots, dim)
-    lay = AgentObsLayout(n_robots, dim, observe_others)
+def _gather_index(n_robots, dim, observe_others, observation, constants) -> np.ndarray:
+    glob = ObsLayout(n_robots, dim, observation)
+    lay = AgentObsLayout(n_robots, dim, observe_others, observation, constants)
     rows = np.arange(n_robots)[:, None]
     comp = np.arange(dim)
     # Robot i sees i+1, i+2, ... cyclically: "the k-th other" means the same relative
     # neighbour for every agent, which a shared policy needs.
     others = (rows + np.arange(1, n_robots)) % n_robots  # (N, N-1)
     idx = np.zeros((n_robots, lay.size), dtype=np.intp)
-    for name, f, role in agent_fields(observe_others):
+    for name, f, role in agent_fields(observe_others, observation, constants):
         if role == "constant":
             continue
         src, dst = getattr(glob, f.name), getattr(lay, name)
@@ -586,13 +642,51 @@ def _gather_index(n_robots: int, dim: int, observe_others: bool) -> np.ndarray:
     return idx
 
 
-_BUILTIN = (OBSERVATION, AGENT_CONSTANTS, REWARD_TERMS, TERMINATION_RULES)
+@dataclass(frozen=True)
+class Declaration:
+    """The declaration as a sim reads it: taken once, when the sim is built (:func:`current`),
+    so that a sim never mixes two declarations and both backends of one sim agree."""
+
+    observation: tuple[ObsField, ...]
+    agent_constants: tuple[ObsField, ...]
+    reward_terms: tuple[RewardTerm, ...]
+    termination_rules: tuple[TerminationRule, ...]
+    info_fields: tuple[InfoField, ...]
+    starts: tuple[tuple[str, StartRule], ...]
+
+    @property
+    def reasons(self) -> tuple[str, ...]:
+        return tuple(r.name for r in self.termination_rules)
+
+    def is_builtin(self) -> bool:
+        """Whether this is the declaration this module defines (the one the compiled kernel
+        implements)."""
+        return self == _BUILTIN
+
+
+def current() -> Declaration:
+    """The declaration as it stands now (this module's tuples, changed or not)."""
+    return Declaration(
+        OBSERVATION,
+        AGENT_CONSTANTS,
+        REWARD_TERMS,
+        TERMINATION_RULES,
+        INFO_FIELDS,
+        tuple(STARTS.items()),
+    )
+
+
+_BUILTIN = current()
 #: The built-in info keys (the single env's compiled path reads them from its buffers).
 BUILTIN_INFO_FIELDS = INFO_FIELDS
+
+
+def builtin() -> Declaration:
+    """The declaration this module defines."""
+    return _BUILTIN
 
 
 def is_builtin() -> bool:
     """Whether the declaration is still the one this module defines (the compiled kernel
     implements exactly that one; any change runs the numpy reference)."""
-    current = (OBSERVATION, AGENT_CONSTANTS, REWARD_TERMS, TERMINATION_RULES)
-    return all(a is b for a, b in zip(current, _BUILTIN, strict=True))
+    return current().is_builtin()

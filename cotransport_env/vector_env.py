@@ -10,7 +10,6 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from cotransport_env import task
 from cotransport_env.checks import as_action, check_render_mode, is_int
 from cotransport_env.config import TransportConfig
 from cotransport_env.rendering import RENDER_MODES, Renderer, tile_frames
@@ -109,7 +108,7 @@ class CoTransportVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._action_shape = (self.num_envs, n * d)
-        self._reward_keys = frozenset(t.name for t in task.REWARD_TERMS)
+        self._reward_keys = frozenset(t.name for t in self.sim.declaration.reward_terms)
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
         self._ended = np.zeros(self.num_envs, dtype=bool)
         self._needs_reset = True
@@ -175,11 +174,10 @@ class CoTransportVectorEnv(VectorEnv):
         return fresh
 
     def reset(self, *, seed=None, options: dict[str, Any] | None = None):
+        # Everything checked before anything changes (the generators included).
         seeds = self._seeds(seed)
-        if is_int(seed):
-            if seed < 0:
-                raise ValueError(f"seed must be >= 0, got {seed}")
-            self._np_random, self._np_random_seed = seeding.np_random(int(seed))
+        if is_int(seed) and seed < 0:
+            raise ValueError(f"seed must be >= 0, got {seed}")
         mask = None if options is None else options.get("reset_mask")
         if mask is None:
             indices = np.arange(self.num_envs)
@@ -191,6 +189,8 @@ class CoTransportVectorEnv(VectorEnv):
                     f"got {mask.dtype} {mask.shape}"
                 )
             indices = np.flatnonzero(mask)
+        if is_int(seed):
+            self._np_random, self._np_random_seed = seeding.np_random(int(seed))
         self._reset_rows(indices, [seeds[k] for k in indices])
         self._ended[indices] = False
         self._needs_reset = False
@@ -299,7 +299,7 @@ class CoTransportVectorEnv(VectorEnv):
         info = self.sim.info(res)
         idx = np.flatnonzero(reset_rows)
         start = fresh.info(None)
-        for f in task.INFO_FIELDS:
+        for f in self.sim.declaration.info_fields:
             if f.from_step:
                 value = np.array(info[f.name])  # a copy: the step's arrays may be shared
                 value[idx] = start[f.name]

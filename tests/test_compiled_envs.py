@@ -14,6 +14,12 @@ from cotransport_env.vector_env import CoTransportVectorEnv
 
 pytest.importorskip("numba")
 
+
+@pytest.fixture(autouse=True)
+def _numba_enabled(monkeypatch):
+    monkeypatch.delenv("COTRANSPORT_DISABLE_NUMBA", raising=False)
+
+
 TOL = 1e-12
 CONFIGS = [
     {},
@@ -64,7 +70,7 @@ def test_single_env_backends_agree(kwargs):
 
 
 @pytest.mark.parametrize("mode", list(AutoresetMode))
-@pytest.mark.parametrize("kwargs", CONFIGS[:3])
+@pytest.mark.parametrize("kwargs", CONFIGS)
 def test_vector_env_backends_agree(kwargs, mode):
     envs = [
         CoTransportVectorEnv(6, backend=b, autoreset_mode=mode, **kwargs)
@@ -95,22 +101,28 @@ def test_vector_env_backends_agree(kwargs, mode):
         ended = r0[2] | r0[3]
         ends += int(ended.sum())
         if mode == AutoresetMode.DISABLED and ended.any():
-            for e in envs:
-                e.reset(options={"reset_mask": ended})
+            out = [e.reset(options={"reset_mask": ended}) for e in envs]
+            same(list(out[0]), list(out[1]), f"masked reset {t}")
     assert ends >= 3
 
 
-@pytest.mark.parametrize("observe_others", [False, True])
-def test_parallel_env_backends_agree(observe_others):
+@pytest.mark.parametrize(
+    ("observe_others", "kwargs"),
+    [(False, {}), (True, {"dim": 3, "n_robots": 4, "command": "lissajous"})],
+)
+def test_parallel_env_backends_agree(observe_others, kwargs):
     envs = [
-        cotransport_v1.parallel_env(backend=b, observe_others=observe_others, max_separation=1.5)
+        cotransport_v1.parallel_env(
+            backend=b, observe_others=observe_others, max_separation=1.5, **kwargs
+        )
         for b in ("numpy", "numba")
     ]
     rng = np.random.default_rng(2)
     out = [e.reset(seed=5) for e in envs]
     same(list(out[0]), list(out[1]), "reset")
     for t in range(300):
-        acts = {a: rng.uniform(-1.5, 1.5, 2) for a in envs[0].possible_agents}
+        dim = envs[0].config.dim
+        acts = {a: rng.uniform(-1.5, 1.5, dim) for a in envs[0].possible_agents}
         out = [e.step(acts) for e in envs]
         same(list(out[0]), list(out[1]), f"step {t}")
         np.testing.assert_allclose(envs[0].state(), envs[1].state(), rtol=0, atol=TOL * 10)
@@ -135,3 +147,54 @@ def test_backend_choice_and_errors():
         assert CoTransportVectorEnv(2).sim.backend == "numpy"
     finally:
         compiled.set_default_backend(previous)
+
+
+def test_aec_env_backends_agree():
+    envs = [cotransport_v1.env(backend=b, max_separation=1.5) for b in ("numpy", "numba")]
+    for e in envs:
+        e.reset(seed=4)
+    rng = np.random.default_rng(3)
+    for t in range(600):
+        if not envs[0].agents:
+            for e in envs:
+                e.reset()
+        last = [e.last() for e in envs]
+        same(list(last[0]), list(last[1]), f"last {t}")
+        a = None if last[0][2] or last[0][3] else rng.uniform(-1.5, 1.5, 2)
+        for e in envs:
+            e.step(a)
+
+
+def test_a_declaration_changed_after_construction_changes_neither_backend(monkeypatch):
+    from cotransport_env import task
+
+    envs = [CoTransportEnv(backend=b) for b in ("numpy", "numba")]
+    bonus = task.RewardTerm("reward_bonus", "1", lambda c: np.ones(c.steps.shape))
+    monkeypatch.setattr(task, "REWARD_TERMS", (*task.REWARD_TERMS, bonus))
+    out = [e.reset(seed=0) for e in envs]
+    out = [e.step(np.zeros(6)) for e in envs]
+    same(list(out[0]), list(out[1]), "step")
+    assert "reward_bonus" not in out[0][4]
+
+
+def test_a_pickled_numba_env_steps_in_a_fresh_process(tmp_path):
+    import pickle
+    import subprocess
+    import sys
+
+    env = CoTransportEnv(backend="numba", dim=3, n_robots=4)
+    env.reset(seed=8)
+    env.step(np.full(12, 0.3))
+    (tmp_path / "env.pkl").write_bytes(pickle.dumps(env))
+    expected = env.step(np.full(12, -0.2))[0]
+    code = (
+        "import pickle, sys, numpy as np\n"
+        f"env = pickle.loads(open({str(tmp_path / 'env.pkl')!r}, 'rb').read())\n"
+        "assert env.sim.backend == 'numba'\n"
+        "obs = env.step(np.full(12, -0.2))[0]\n"
+        "env.reset(); env.step(np.zeros(12))\n"
+        "sys.stdout.write(obs.tobytes().hex())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    np.testing.assert_array_equal(np.frombuffer(bytes.fromhex(out.stdout)), expected)

@@ -11,7 +11,6 @@ from cotransport_env import (
     ObsLayout,
     TransportConfig,
     cotransport_v1,
-    pettingzoo_env,
     task,
 )
 from cotransport_env.pettingzoo_env import CoTransportParallelEnv
@@ -78,8 +77,7 @@ def test_info_keys_are_the_declared_ones_in_every_env():
     assert all(set(i) == step_keys for i in infos.values())
 
 
-def test_termination_reasons_are_the_rules_in_order():
-    assert tuple(r.name for r in task.TERMINATION_RULES) == TERMINATION_REASONS
+def test_termination_reasons_are_reported():
     env = CoTransportEnv(max_separation=1.0, command="constant")
     env.reset(seed=0)
     seen = set()
@@ -116,9 +114,6 @@ def test_a_field_and_a_term_added_in_one_place_reach_every_env(monkeypatch):
     bonus = task.RewardTerm("reward_bonus", "0.5 per step", lambda c: np.full(c.steps.shape, 0.5))
     monkeypatch.setattr(task, "OBSERVATION", (*task.OBSERVATION, speed))
     monkeypatch.setattr(task, "REWARD_TERMS", (*task.REWARD_TERMS, bonus))
-    # (the layout caches hold the declaration they were built from: a process reads task.py once)
-    monkeypatch.setattr(task, "_gather_index", task._gather_index.__wrapped__)
-    monkeypatch.setattr(pettingzoo_env, "_agent_gather", pettingzoo_env._agent_gather.__wrapped__)
     env = CoTransportEnv()
     assert env.layout.names[-1] == "object_speed" and env.observation_space.shape == (16,)
     obs, _ = env.reset(seed=1)
@@ -135,19 +130,75 @@ def test_a_field_and_a_term_added_in_one_place_reach_every_env(monkeypatch):
     assert lay.names[-1] == "object_speed"
     assert all(o.shape == (lay.size,) for o in observations.values())
     vec = CoTransportVectorEnv(num_envs=2)
-    vec.reset(seed=0)
-    *_, info = vec.step(np.zeros(vec.action_space.shape))
+    obs, _ = vec.reset(seed=0)
+    assert obs.shape == (2, 16)
+    obs, *_, info = vec.step(np.zeros(vec.action_space.shape))
     np.testing.assert_array_equal(info["reward_bonus"], 0.5)
+    np.testing.assert_allclose(
+        obs[:, vec.layout.object_speed],
+        np.repeat(np.linalg.norm(info["object_velocity"], axis=1, keepdims=True), 2, 1),
+    )
 
 
-def test_a_termination_rule_added_in_one_place_is_reported(monkeypatch):
-    rule = task.TerminationRule("too_late", "after 3 steps", lambda c: c.steps >= 3)
-    monkeypatch.setattr(task, "TERMINATION_RULES", (*task.TERMINATION_RULES, rule))
+def test_a_termination_rule_added_in_one_place_is_reported_and_the_first_rule_wins(monkeypatch):
+    late = task.TerminationRule("too_late", "after 3 steps", lambda c: c.steps >= 3)
+    later = task.TerminationRule("later", "after 3 steps too", lambda c: c.steps >= 3)
+    monkeypatch.setattr(task, "TERMINATION_RULES", (*task.TERMINATION_RULES, late, later))
     env = CoTransportEnv()
+    assert env.sim.backend == "numpy"  # a changed declaration runs the reference
     env.reset(seed=0)
     for _ in range(3):
         *_, term, _, info = env.step(np.zeros(env.action_space.shape))
     assert term and info["termination_reason"] == "too_late"
+    vec = CoTransportVectorEnv(num_envs=3, autoreset_mode="SameStep")
+    vec.reset(seed=0)
+    for _ in range(3):
+        *_, term, _, info = vec.step(np.zeros(vec.action_space.shape))
+    assert term.all() and list(info["final_info"]["termination_reason"]) == ["too_late"] * 3
+
+
+def test_fields_read_any_world_array_at_reset_and_autoreset(monkeypatch):
+    steps = task.ObsField(
+        "elapsed", False, "steps", "steps taken", "object_speed",
+        lambda s: np.repeat(s.steps[:, None].astype(float), s.config.dim, 1),
+    )  # fmt: skip
+    monkeypatch.setattr(task, "OBSERVATION", (*task.OBSERVATION, steps))
+    env = CoTransportEnv(episode_seconds=0.15)
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(obs[env.layout.elapsed], 0.0)
+    vec = CoTransportVectorEnv(num_envs=2, episode_seconds=0.15)
+    obs, _ = vec.reset(seed=0)
+    for t in range(1, 5):
+        obs, *_ = vec.step(np.zeros(vec.action_space.shape))
+        np.testing.assert_array_equal(obs[:, vec.layout.elapsed], t if t <= 3 else 0.0)
+
+
+def test_a_changed_declaration_gets_its_own_layouts_and_built_envs_keep_theirs(monkeypatch):
+    par_before = cotransport_v1.parallel_env()
+    env_before = CoTransportEnv()
+    moved = (task.OBSERVATION[-1], *task.OBSERVATION[:-1])  # tracking_error first
+    monkeypatch.setattr(task, "OBSERVATION", moved)
+    par = cotransport_v1.parallel_env()
+    observations, _ = par.reset(seed=3)
+    world = par._team.world_state()
+    own = par.agent_layout.unpack(observations["robot_0"])["robot_rel_pos"]
+    np.testing.assert_allclose(own, world["robot_pos"][0] - world["object_pos"])
+    # Built before the change: still the old layout, on both backends alike.
+    assert env_before.layout.names[0] == "robot_rel_pos"
+    assert par_before.agent_layout.names[0] == "robot_rel_pos"
+    obs, _ = env_before.reset(seed=1)
+    obs, *_ = env_before.step(np.zeros(env_before.action_space.shape))
+    world = env_before.world_state()
+    np.testing.assert_allclose(
+        env_before.layout.unpack(obs)["robot_rel_pos"], world["robot_pos"] - world["object_pos"]
+    )
+
+
+def test_layout_names_must_be_unique_and_not_its_attributes():
+    with pytest.raises(ValueError, match="'size'"):
+        task.Layout(3, 2, (("a", 2, 1), ("size", 2, 1)))
+    with pytest.raises(ValueError, match="'a'"):
+        task.Layout(3, 2, (("a", 2, 1), ("a", 2, 1)))
 
 
 def test_start_rules_and_config_starts_agree():

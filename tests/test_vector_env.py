@@ -204,3 +204,12 @@ def test_step_before_reset_raises_and_bad_num_envs():
         CoTransportVectorEnv(num_envs=2).step(np.zeros((2, 6)))
     with pytest.raises(ValueError, match="num_envs"):
         CoTransportVectorEnv(num_envs=0)
+
+
+def test_a_rejected_masked_reset_changes_no_generator():
+    vec = CoTransportVectorEnv(num_envs=3)
+    vec.reset(seed=1)
+    before = vec.np_random.bit_generator.state
+    with pytest.raises(ValueError, match="reset_mask"):
+        vec.reset(seed=99, options={"reset_mask": np.ones(2, dtype=bool)})
+    assert vec.np_random.bit_generator.state == before
