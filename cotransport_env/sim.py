@@ -21,6 +21,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from cotransport_env import compiled, task
+from cotransport_env.checks import is_int
 from cotransport_env.commands import COMMANDS
 from cotransport_env.config import TransportConfig
 from cotransport_env.dynamics import min_over_axis1, penetrations, step_zoh
@@ -212,6 +213,11 @@ class TransportSim:
         cfg = self.config
         idx = np.asarray(indices, dtype=np.intp)
         m, d = idx.size, cfg.dim
+        rngs = list(rngs)
+        if len(rngs) != m:
+            raise ValueError(
+                f"reset_many needs one generator per index: {m} indices, {len(rngs)} generators"
+            )
         if self._reset_kernel is not None:
             return self._reset_compiled(idx, rngs)
         if m == 0:
@@ -606,6 +612,10 @@ class TransportSim:
         """A copy of copy ``index``'s world: absolute ``robot_pos``, ``object_pos``,
         ``object_vel``, ``time``, ``steps``, ``command_params`` (for tests, plots and
         rendering; an observation is what a policy sees, this is what the world is)."""
+        if not is_int(index) or not 0 <= index < self.batch_size:
+            raise ValueError(
+                f"index must be an int in [0, {self.batch_size}) (the copies), got {index!r}"
+            )
         return {
             "robot_pos": self.robot_pos[index].copy(),
             "object_pos": self.object_pos[index].copy(),

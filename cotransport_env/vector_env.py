@@ -189,6 +189,11 @@ class CoTransportVectorEnv(VectorEnv):
                     f"got {mask.dtype} {mask.shape}"
                 )
             indices = np.flatnonzero(mask)
+            if self._needs_reset and not mask.all():
+                raise ValueError(
+                    "the first reset must reset every sub-env (reset_mask all True, or none): "
+                    f"sub-envs {np.flatnonzero(~mask)[:10].tolist()} would start with no episode"
+                )
         if is_int(seed):
             self._np_random, self._np_random_seed = seeding.np_random(int(seed))
         self._reset_rows(indices, [seeds[k] for k in indices])

@@ -213,3 +213,16 @@ def test_a_rejected_masked_reset_changes_no_generator():
     with pytest.raises(ValueError, match="reset_mask"):
         vec.reset(seed=99, options={"reset_mask": np.ones(2, dtype=bool)})
     assert vec.np_random.bit_generator.state == before
+
+
+def test_the_first_reset_must_reset_every_sub_env_and_world_state_checks_its_index():
+    vec = CoTransportVectorEnv(num_envs=3)
+    with pytest.raises(ValueError, match="first reset must reset every sub-env"):
+        vec.reset(seed=0, options={"reset_mask": np.array([True, False, True])})
+    vec.reset(seed=0, options={"reset_mask": np.ones(3, dtype=bool)})
+    vec.reset(options={"reset_mask": np.array([True, False, False])})  # later: fine
+    for bad in (-1, 3, True, 1.0):
+        with pytest.raises(ValueError, match=r"index must be an int in \[0, 3\)"):
+            vec.world_state(bad)
+    with pytest.raises(ValueError, match="one generator per index"):
+        vec.sim.reset_many([0, 1], [np.random.default_rng(0)])
