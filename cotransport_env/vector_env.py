@@ -49,6 +49,7 @@ class CoTransportVectorEnv(VectorEnv):
       ``info["_final_obs"]``. The SB3 adapter uses this mode.
     - ``AutoresetMode.DISABLED``: no automatic reset; reset ended sub-envs with
       ``reset(options={"reset_mask": mask})``. Stepping an ended sub-env raises ``RuntimeError``.
+      (``reset_mask`` works in every mode; the first reset must reset every sub-env.)
 
     Bad actions (wrong shape, NaN or inf) raise ``ValueError`` before any sub-env moves.
 
