@@ -626,7 +626,8 @@ class TransportSim:
         }
 
 
-#: The arrays of a sim's world (batch first), all copied by :class:`WorldRows`.
+#: The arrays of a sim's world (batch first), all copied by :class:`WorldRows`; in the order
+#: the compiled kernels take them.
 STATE_ARRAYS = (
     "robot_pos",
     "object_pos",

@@ -23,20 +23,10 @@ from cotransport_env.commands import (
     RandomSmoothCommand,
 )
 from cotransport_env.config import TransportConfig
+from cotransport_env.sim import STATE_ARRAYS as STATE  # the kernels' argument order
 from cotransport_env.sim import TERMINATION_REASONS, TransportSim
 
 TERM_NAMES = ("reward_tracking", "reward_action", "reward_penetration", "reward_termination")
-STATE = (
-    "robot_pos",
-    "object_pos",
-    "object_vel",
-    "time",
-    "steps",
-    "lost_steps",
-    "command_params",
-    "command_vel",
-    "command_acc",
-)
 TOL = 1e-12
 
 
