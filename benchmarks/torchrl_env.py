@@ -1,0 +1,136 @@
+"""Env-steps/s of the TorchRL env against the vector env it drives, measured in one run.
+
+    python -m benchmarks.torchrl_env [--seconds 1.0] [--repeats 3] [--sizes 64 1024]
+
+Random actions, drawn in advance from a pool (so the RNG is not timed), for
+``CoTransportTorchRLEnv`` (``step_and_maybe_reset``, TorchRL's own rollout loop, with partial
+resets), ``CoTransportVectorEnv`` (default NextStep autoreset) and torchrl's ``GymWrapper``
+over the vector env with SameStep autoreset (through a subclass without the string info key
+``termination_reason``, which torchrl's Gym info reader cannot hold). Torch threads are set
+to 1. Each figure is the median of ``--repeats`` measurements, interleaved (every env once per
+repeat), and the ratio TorchRL env / vector env is taken from the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from torchrl.envs import GymWrapper
+
+from cotransport_env.torchrl import CoTransportTorchRLEnv
+from cotransport_env.vector_env import CoTransportVectorEnv
+
+POOL = 16  # pre-drawn random action batches, cycled
+
+
+class _NoReasonVectorEnv(CoTransportVectorEnv):
+    """The vector env without the string-valued ``termination_reason`` info key."""
+
+    _drop = ("termination_reason", "_termination_reason")
+
+    def _clean(self, info):
+        info = {k: v for k, v in info.items() if k not in self._drop}
+        if "final_info" in info:
+            info["final_info"] = self._clean(info["final_info"])
+        return info
+
+    def reset(self, **kwargs):
+        obs, info = super().reset(**kwargs)
+        return obs, self._clean(info)
+
+    def step(self, actions):
+        *out, info = super().step(actions)
+        return (*out, self._clean(info))
+
+
+def _rate(step: Callable[[int], None], batch: int, seconds: float) -> float:
+    """Env-steps per second of ``step(i)``, which advances ``batch`` envs by one step."""
+    step(0)  # warm-up
+    n, t0 = 0, time.perf_counter()
+    while True:
+        step(n)
+        n += 1
+        elapsed = time.perf_counter() - t0
+        if elapsed >= seconds:
+            return n * batch / elapsed
+
+
+def _vector(k: int) -> Callable[[int], None]:
+    env = CoTransportVectorEnv(num_envs=k)
+    env.reset(seed=0)
+    pool = np.random.default_rng(0).uniform(-1, 1, (POOL, *env.action_space.shape))
+
+    def step(i: int) -> None:
+        env.step(pool[i % POOL])
+
+    return step
+
+
+def _torchrl(k: int) -> Callable[[int], None]:
+    env = CoTransportTorchRLEnv(num_envs=k)
+    env.set_seed(0)
+    state = {"td": env.reset()}
+    shape = env.full_action_spec["robots", "action"].shape
+    pool = torch.rand((POOL, *shape)) * 2 - 1
+
+    def step(i: int) -> None:
+        td = state["td"]
+        td.set(("robots", "action"), pool[i % POOL])
+        _, state["td"] = env.step_and_maybe_reset(td)
+
+    return step
+
+
+def _gym_wrapper(k: int) -> Callable[[int], None]:
+    env = GymWrapper(_NoReasonVectorEnv(num_envs=k, autoreset_mode="SameStep"))
+    env.set_seed(0)
+    state = {"td": env.reset()}
+    shape = env.full_action_spec["action"].shape
+    pool = torch.rand((POOL, *shape)) * 2 - 1
+
+    def step(i: int) -> None:
+        td = state["td"]
+        td.set("action", pool[i % POOL])
+        _, state["td"] = env.step_and_maybe_reset(td)
+
+    return step
+
+
+ENVS = {
+    "CoTransportTorchRLEnv": _torchrl,
+    "CoTransportVectorEnv": _vector,
+    "GymWrapper(vector env, SameStep)": _gym_wrapper,
+}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=1.0)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[64, 1024])
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    rates: dict[tuple[str, int], list[float]] = {}
+    for k in args.sizes:
+        steppers = {name: make(k) for name, make in ENVS.items()}
+        for _ in range(args.repeats):
+            for name, step in steppers.items():
+                rates.setdefault((name, k), []).append(_rate(step, k, args.seconds))
+    median = {key: statistics.median(v) for key, v in rates.items()}
+    vec = "CoTransportVectorEnv"
+    print(f"torch {torch.__version__}, median of {args.repeats} interleaved runs, 1 torch thread\n")
+    print("| env | K | env-steps/s | / vector env |")
+    print("|---|---:|---:|---:|")
+    for k in args.sizes:
+        for name in ENVS:
+            r = median[name, k]
+            print(f"| {name} | {k} | {r:,.0f} | {r / median[vec, k]:.2f}x |")
+
+
+if __name__ == "__main__":
+    main()
