@@ -9,3 +9,6 @@ collect_ignore = (
     if importlib.util.find_spec("stable_baselines3")
     else ["training/residual.py", "cotransport_env/sb3.py"]
 )
+# cotransport_env/torchrl.py needs the torchrl extra.
+if importlib.util.find_spec("torchrl") is None:
+    collect_ignore.append("cotransport_env/torchrl.py")
