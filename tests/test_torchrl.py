@@ -188,25 +188,9 @@ def test_bad_arguments():
 
 
 # ---------------------------------------------------------------- TorchRL's own wrappers
-class _NoReasonVectorEnv(CoTransportVectorEnv):
-    """The vector env without the string-valued ``termination_reason`` info key (torchrl's
-    Gym info reader cannot hold strings)."""
-
-    _drop = ("termination_reason", "_termination_reason")
-
-    def _clean(self, info):
-        info = {k: v for k, v in info.items() if k not in self._drop}
-        if "final_info" in info:
-            info["final_info"] = self._clean(info["final_info"])
-        return info
-
-    def reset(self, **kwargs):
-        obs, info = super().reset(**kwargs)
-        return obs, self._clean(info)
-
-    def step(self, actions):
-        *out, info = super().step(actions)
-        return (*out, self._clean(info))
+# The vector env without its string info key, until the TorchRL issue makes the infos numeric
+# (one definition, the benchmark's).
+from benchmarks.torchrl_env import _NoReasonVectorEnv  # noqa: E402
 
 
 def test_gym_wrapper_over_the_vector_env():
