@@ -72,6 +72,7 @@ from cotransport_env.commands import (
     PaperCommand,
     RandomSmoothCommand,
 )
+from cotransport_env.task import TERMINATION_REASONS as _task_reasons
 
 __all__ = [
     "DISABLE_ENV_VAR",
@@ -107,8 +108,8 @@ _KINDS = (
 )
 
 #: The termination codes the kernel writes: code ``k`` is ``TERMINATION_REASONS[k - 1]`` (the
-#: order of :data:`cotransport_env.sim.TERMINATION_REASONS`; the first rule that fires wins).
-TERMINATION_REASONS = ("separation", "object_speed", "lost_contact")
+#: built-in rules of :mod:`cotransport_env.task`, in order; the first rule that fires wins).
+TERMINATION_REASONS = _task_reasons
 
 #: The entries of :func:`step_params`, in order (index ``P_<NAME>``).
 PARAM_NAMES = (

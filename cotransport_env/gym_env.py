@@ -9,13 +9,12 @@ import numpy as np
 from gymnasium import spaces
 
 from cotransport_env import task
-from cotransport_env.checks import as_action, check_render_mode, validate_action
+from cotransport_env.checks import as_action, check_render_mode
 from cotransport_env.config import TransportConfig
 from cotransport_env.rendering import RENDER_MODES, Renderer
 from cotransport_env.sim import NonFiniteActionError, ObsLayout, TransportSim
 
-# validate_action is re-exported for older imports (it lives in cotransport_env.checks).
-__all__ = ["CoTransportEnv", "validate_action"]
+__all__ = ["CoTransportEnv"]
 
 
 class CoTransportEnv(gym.Env):
@@ -157,7 +156,7 @@ class CoTransportEnv(gym.Env):
         self._out = None
         if (
             self.sim.backend == "numba"
-            and self.sim.declaration.info_fields is task.BUILTIN_INFO_FIELDS
+            and self.sim.declaration.info_fields is task.builtin().info_fields
         ):
             self._out = self.sim.step_buffers()
         self.layout: ObsLayout = self.sim.layout

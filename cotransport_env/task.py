@@ -677,8 +677,6 @@ def current() -> Declaration:
 
 
 _BUILTIN = current()
-#: The built-in info keys (the single env's compiled path reads them from its buffers).
-BUILTIN_INFO_FIELDS = INFO_FIELDS
 
 
 def builtin() -> Declaration:

@@ -127,10 +127,7 @@ def reference_step(sim, action):
     a = np.clip(action, -1.0, 1.0)
     sq = (a * a).mean(axis=1) if cfg.action_penalty else None
     res = sim.step(a.reshape(sim.robot_pos.shape) * cfg.max_robot_speed, sq)
-    if getattr(res, "terms", None) is not None:
-        terms = np.stack([res.terms[name] for name in TERM_NAMES], axis=1)
-    else:  # StepResult with one attribute per term
-        terms = np.stack([getattr(res, name) for name in TERM_NAMES], axis=1)
+    terms = np.stack([res.terms[name] for name in TERM_NAMES], axis=1)
     return res, terms, sim.observation()
 
 
