@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cotransport_env import task
 from cotransport_env.commands import CommandBounds, VelocityCommand, make_command
 from cotransport_env.geometry import check_contact_directions, default_contact_directions
 
@@ -64,6 +65,39 @@ def _bounded(name: str, value: float) -> float:
     return value
 
 
+def _check_knob(knob, value):
+    """A scenario knob's value, normalised (tuples of floats or ints, floats, bools), or
+    ``TypeError``/``ValueError`` naming the knob and what it must be."""
+    name = knob.name
+    if knob.type == "bool":
+        if not isinstance(value, bool | np.bool_):
+            raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
+        return bool(value)
+    if knob.type == "float":
+        value = _bounded(name, _non_negative(name, value))
+        if name == "disturbance_period" and value == 0.0:
+            raise ValueError(f"{name} must be > 0, got 0.0")
+        return value
+    try:
+        lo, hi = value
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a pair (lo, hi), got {value!r}") from None
+    if knob.type == "(lo, hi) int":
+        for x in (lo, hi):
+            if isinstance(x, bool) or not isinstance(x, int | np.integer):
+                raise TypeError(f"{name} must be a pair of ints, got {value!r}")
+        lo, hi = int(lo), int(hi)
+        if not 0 <= lo <= hi:
+            raise ValueError(f"{name} must be (lo, hi) with 0 <= lo <= hi, got {value!r}")
+        return lo, hi
+    lo, hi = _non_negative(name, lo), _non_negative(name, hi)
+    if not lo <= hi:
+        raise ValueError(f"{name} must be (lo, hi) with lo <= hi, got {value!r}")
+    if name != "failure_window" and lo == 0.0:
+        raise ValueError(f"{name} must be (lo, hi) with 0 < lo <= hi, got {value!r}")
+    return _bounded(name, lo), _bounded(name, hi)
+
+
 def _non_negative(name: str, value) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
         raise TypeError(f"{name} must be a number, got {type(value).__name__}")
@@ -108,11 +142,25 @@ class TransportConfig:
     action_penalty: float = 0.0
     penetration_penalty: float = 0.0
     termination_penalty: float = 1.0
+    # Scenario (cotransport_env.task.SCENARIOS) and its knobs: None takes the scenario's value.
+    scenario: str = "nominal"
+    contact_gain_scale: tuple | None = None
+    speed_limit_scale: tuple | None = None
+    position_noise: float | None = None
+    velocity_noise: float | None = None
+    action_delay: tuple | None = None
+    object_drag: float | None = None
+    disturbance_force: float | None = None
+    disturbance_period: float | None = None
+    robot_failure: bool | None = None
+    failure_window: tuple | None = None
     # Derived (not init arguments): resolved in __post_init__.
     n_substeps: int = field(init=False, repr=False)
     episode_steps: int = field(init=False, repr=False)
     # Whether contact_directions was given (replace() re-derives the default otherwise).
     _directions_given: bool = field(init=False, repr=False, compare=False)
+    # The scenario knobs given explicitly (replace() re-derives the others from the scenario).
+    _knobs_given: frozenset = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         set_ = object.__setattr__.__get__(self)  # frozen: normalise fields in place
@@ -156,6 +204,7 @@ class TransportConfig:
         if self.lost_contact_seconds is not None:
             value = _positive("lost_contact_seconds", self.lost_contact_seconds)
             set_("lost_contact_seconds", _bounded("lost_contact_seconds", value))
+        self._resolve_scenario(set_)
 
         # Contact directions: default or user-given, checked against Theorem 1.
         set_("_directions_given", self.contact_directions is not None)
@@ -177,8 +226,8 @@ class TransportConfig:
             check_contact_directions(dirs)
         set_("contact_directions", tuple(tuple(float(x) for x in row) for row in dirs))
 
-        # Timing.
-        omega_max = math.sqrt(self.contact_gain * self.n_robots)
+        # Timing (for the stiffest contact a scenario can draw).
+        omega_max = math.sqrt(self.contact_gain * self.contact_gain_scale[1] * self.n_robots)
         if self.physics_dt is None:
             n_sub = max(1, math.ceil(self.control_dt * omega_max / DEFAULT_STEP_PHASE - 1e-9))
         else:
@@ -231,11 +280,20 @@ class TransportConfig:
         set_("command", make_command(self.command))
         self.command.validate(self.dim)
         v_max = self.command.checked_bounds().speed
-        if not v_max < self.max_robot_speed:
+        slowest = self.max_robot_speed * self.speed_limit_scale[0]
+        if not v_max < slowest:
+            limit = f"max_robot_speed={self.max_robot_speed:g}"
+            if self.speed_limit_scale[0] < 1.0:
+                limit += f" times speed_limit_scale[0]={self.speed_limit_scale[0]:g}"
             raise ValueError(
                 f"the command's speed bound {v_max:g} ({type(self.command).__name__}.bounds()."
-                f"speed) must be below max_robot_speed={self.max_robot_speed:g}: robots slower "
-                "than the command cannot keep pushing the object"
+                f"speed) must be below {limit}: robots slower than the command cannot keep "
+                "pushing the object"
+            )
+        if self.action_delay[1] >= self.episode_steps:
+            raise ValueError(
+                f"action_delay={self.action_delay} must stay below the episode's "
+                f"{self.episode_steps} steps"
             )
         if self.start not in START_MODES:
             raise ValueError(f"start must be one of {START_MODES}, got {self.start!r}")
@@ -273,6 +331,43 @@ class TransportConfig:
                 "command well would be terminated"
             )
 
+    def _resolve_scenario(self, set_) -> None:
+        """Check ``scenario`` and fill every knob left ``None`` from it; check the knobs."""
+        if not isinstance(self.scenario, str) or self.scenario not in task.SCENARIOS:
+            raise ValueError(
+                f"scenario must be one of {task.SCENARIO_NAMES}, got {self.scenario!r}"
+            )
+        preset = task.knob_values(self.scenario)
+        given = frozenset(k.name for k in task.KNOBS if getattr(self, k.name) is not None)
+        set_("_knobs_given", given)
+        for knob in task.KNOBS:
+            name, value = knob.name, getattr(self, knob.name)
+            if value is None:
+                value = preset[name]
+            set_(name, _check_knob(knob, value))
+        if self.speed_limit_scale[1] > 1.0:
+            raise ValueError(
+                f"speed_limit_scale must lie in (0, 1] (a fraction of max_robot_speed, which "
+                f"scales the action), got {self.speed_limit_scale}"
+            )
+        if self.contact_gain * self.contact_gain_scale[1] > MAX_MAGNITUDE:
+            raise ValueError(
+                f"contact_gain * contact_gain_scale[1] must be <= {MAX_MAGNITUDE:g}, got "
+                f"{self.contact_gain * self.contact_gain_scale[1]!r}"
+            )
+        lo, hi = self.failure_window
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise ValueError(
+                f"failure_window must be (lo, hi) with 0 <= lo <= hi <= 1 (fractions of the "
+                f"episode), got {self.failure_window}"
+            )
+
+    @property
+    def is_nominal(self) -> bool:
+        """Whether every scenario knob is neutral: the paper's model exactly (what the
+        compiled kernel implements), whatever the ``scenario`` name says."""
+        return all(getattr(self, k.name) == k.neutral for k in task.KNOBS)
+
     # ------------------------------------------------------------------ derived quantities
     @property
     def substep_dt(self) -> float:
@@ -305,6 +400,9 @@ class TransportConfig:
         kwargs = self.to_kwargs()
         if not self._directions_given:
             kwargs["contact_directions"] = None
+        for knob in task.KNOBS:
+            if knob.name not in self._knobs_given:
+                kwargs[knob.name] = None
         return type(self).from_kwargs(**{**kwargs, **changes})
 
     def to_record(self) -> dict:
@@ -319,6 +417,8 @@ class TransportConfig:
                 value = value.to_record()
             elif name == "contact_directions":
                 value = [list(row) for row in value]
+            elif isinstance(value, tuple):
+                value = list(value)
             record[name] = value
         # Derived, recorded so that a later change of the default substep rule is caught.
         record["n_substeps"] = self.n_substeps
@@ -333,7 +433,11 @@ class TransportConfig:
         names = set(cls.field_names())
         record = dict(record)
         n_substeps = record.pop("n_substeps", None)  # optional: older records lack it
-        unknown, missing = sorted(set(record) - names), sorted(names - set(record))
+        # Fields added after a record could be written: their absence means the value that
+        # reproduces that record's (older) task, which is the default.
+        missing_ok = {"scenario", *(k.name for k in task.KNOBS)}
+        unknown = sorted(set(record) - names)
+        missing = sorted(names - set(record) - missing_ok)
         if unknown or missing:
             raise ValueError(
                 f"config record does not match this version's TransportConfig: unknown fields "

@@ -93,14 +93,25 @@ def step_zoh(
     dt: float,
     n_substeps: int,
     contact_radius: float,
-    contact_gain: float,
+    contact_gain: float | np.ndarray,
+    drag: float = 0.0,
+    force: tuple | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Advance the state by ``dt`` with ``robot_vel`` held; return new arrays.
 
     Shapes as in the module docstring; returns ``(robot_pos, object_pos, object_vel)`` after
     ``dt``. Inputs are not modified. Works internally in relative coordinates
     ``q_i = p_i - p_o``, whose rate is ``v_i - v_o``, in batch-last layout.
+
+    ``contact_gain`` may be one value or one per copy ``(B,)``. The scenarios' disturbances
+    add ``-drag v_o + F(t)`` to the object's acceleration, with ``force = (amplitude (B, n),
+    phase (B, n), omega, t0 (B,))`` giving ``F_k(t0 + tau) = amplitude_k sin(omega (t0 +
+    tau) + phase_k)``; the acceleration then depends on the velocity and the time, and the
+    step is classical RK4 on ``(q, v)`` (:func:`_step_rk4`) instead of its Nystrom form.
     """
+    if drag != 0.0 or force is not None:
+        return _step_rk4(robot_pos, object_pos, object_vel, robot_vel, dt, n_substeps,
+                         contact_radius, contact_gain, drag, force)  # fmt: skip
     h = dt / n_substeps
     half = 0.5 * h
     c3, c4, cp, cv = half * half, half * h, h * h / 6.0, h / 6.0
@@ -137,4 +148,44 @@ def step_zoh(
         v += a1
         q_end -= dp[:, None, :]
         q = q_end
+    return robot_pos + robot_vel * dt, p.T, v.T
+
+
+def _step_rk4(robot_pos, object_pos, object_vel, robot_vel, dt, n_substeps, radius, gain,
+              drag, force):  # fmt: skip
+    """:func:`step_zoh` with ``dv_o/dt = f(q) - drag v_o + F(t)``: classical RK4 on the
+    first-order system ``(p_o, v_o)``, robot positions exact at every stage time (with
+    ``drag = 0`` and no force it is the same method as the Nystrom form, to round-off:
+    ``tests/test_scenarios.py``)."""
+    h = dt / n_substeps
+    half = 0.5 * h
+    p = object_pos.T.copy()  # (n, B)
+    v = object_vel.T.copy()
+    vel = np.ascontiguousarray(np.transpose(robot_vel, (2, 1, 0)))  # (n, N, B)
+    q = np.ascontiguousarray(np.transpose(robot_pos, (2, 1, 0))) - p[:, None, :]
+    if force is not None:
+        amplitude, phase, omega, t0 = force
+        amplitude, phase = amplitude.T, phase.T  # (n, B)
+
+    def accel(q_s, v_s, tau):
+        a = _acceleration_t(q_s, radius, gain)
+        if drag:
+            a -= drag * v_s
+        if force is not None:
+            a += amplitude * np.sin(omega * (t0 + tau) + phase)
+        return a
+
+    for k in range(n_substeps):
+        tau = k * h
+        a1 = accel(q, v, tau)
+        v2 = v + half * a1
+        a2 = accel(q + half * (vel - v[:, None, :]), v2, tau + half)
+        v3 = v + half * a2
+        a3 = accel(q + half * (vel - v2[:, None, :]), v3, tau + half)
+        v4 = v + h * a3
+        a4 = accel(q + h * (vel - v3[:, None, :]), v4, tau + h)
+        dp = (h / 6.0) * (v + 2.0 * v2 + 2.0 * v3 + v4)
+        v = v + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        p = p + dp
+        q = q + h * vel - dp[:, None, :]
     return robot_pos + robot_vel * dt, p.T, v.T

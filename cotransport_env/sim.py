@@ -141,6 +141,18 @@ class TransportSim:
                 "max_robot_speed and the command are not finite; use smaller values"
             )
         self._tolerance = cfg.tracking_tolerance
+        # The scenario (task.SCENARIOS): hidden per-episode parameters, action stages, noise.
+        for p in decl.episode_parameters:
+            value = np.full((b, *p.shape(cfg)), p.neutral(cfg), dtype=p.dtype)
+            setattr(self, p.name, value)
+        self._episode_params = tuple(p for p in decl.episode_parameters if p.active(cfg))
+        self._stages = tuple(st for st in decl.action_stages if st.active(cfg))
+        self._sensors = tuple(
+            (k, sensor) for k, sensor in enumerate(decl.sensors) if getattr(cfg, sensor.knob) > 0
+        )
+        self.action_history = np.zeros((b, cfg.action_delay[1], n, d))
+        self._gain_varies = any(p.name == "contact_gain" for p in self._episode_params)
+        self._force = cfg.disturbance_force > 0.0
         self._no_codes = np.zeros(b, dtype=np.int8)
         self._no_codes.flags.writeable = False
         # The reasons of a step where nothing ended (almost every step): built once, shared
@@ -224,11 +236,14 @@ class TransportSim:
             return self.rows(idx)
         command = self.command
         k_cmd = command.n_uniforms(d)
-        # Each copy makes one draw from its own generator: the start's uniforms, then the
-        # command's; everything is mapped to states and parameters vectorised afterwards.
+        # Each copy makes one draw from its own generator: the start's uniforms, the
+        # command's, then the scenario's hidden parameters'; everything is mapped to states
+        # and parameters vectorised afterwards.
         start = dict(self.declaration.starts)[cfg.start]
         k_start = start.n_uniforms(cfg)
-        k_all = k_start + (k_cmd or 0)
+        k_params = [p.n_uniforms(cfg) for p in self._episode_params]
+        k_world = k_start + (k_cmd or 0)
+        k_all = k_world + sum(k_params)
         u = np.empty((m, k_all))
         p_size = self.command_params.shape[1]
         params = None if k_cmd is not None else np.empty((m, p_size))
@@ -237,7 +252,7 @@ class TransportSim:
             if params is not None:  # a user family without from_uniforms
                 params[j] = self._checked_sample(command.sample(rng, d), p_size)
         if params is None:
-            params = command.from_uniforms(u[:, k_start:], d)
+            params = command.from_uniforms(u[:, k_start:k_world], d)
             if self._check_command:
                 params = self._checked_params(params, m, p_size)
         # Before anything is written: a bad user command changes nothing.
@@ -249,6 +264,11 @@ class TransportSim:
         self.lost_steps[idx] = 0
         self.command_vel[idx] = v
         self.command_acc[idx] = dv
+        offset = k_world
+        for p, k in zip(self._episode_params, k_params, strict=True):
+            getattr(self, p.name)[idx] = p.draw(cfg, u[:, offset : offset + k])
+            offset += k
+        self.action_history[idx] = 0.0
         return self.rows(idx)
 
     def _reset_compiled(self, idx: np.ndarray, rngs) -> WorldRows:
@@ -356,6 +376,11 @@ class TransportSim:
             why = f"the command {type(self.command).__name__} is not a built-in family"
         elif not self.declaration.is_builtin():
             why = "the task declaration (cotransport_env.task) is not the built-in one"
+        elif not self.config.is_nominal:
+            why = (
+                f"the scenario {self.config.scenario!r} (knobs off their neutral values) runs "
+                "on the numpy reference; the kernel implements the nominal task"
+            )
         elif not compiled.AVAILABLE:
             why = "numba is not installed (or disabled by COTRANSPORT_DISABLE_NUMBA=1)"
         if why is not None:
@@ -461,7 +486,10 @@ class TransportSim:
         a = np.clip(actions, -1.0, 1.0)
         cfg = self.config
         sq = (a * a).mean(axis=1) if cfg.action_penalty else None
-        res = self.step(a.reshape(self._robot_shape) * cfg.max_robot_speed, sq)
+        vel = a.reshape(self._robot_shape) * cfg.max_robot_speed
+        for stage in self._stages:  # the scenario's speed limits, delay, failure
+            vel = stage.apply(self, vel)
+        res = self.step(vel, sq)
         res.observation = self.observation()
         return res
 
@@ -484,7 +512,9 @@ class TransportSim:
             cfg.control_dt,
             cfg.n_substeps,
             cfg.contact_radius,
-            cfg.contact_gain,
+            self.contact_gain if self._gain_varies else cfg.contact_gain,
+            cfg.object_drag,
+            self._force_spec() if self._force else None,
         )
         self.steps, self.time = steps, time
         self.command_vel, self.command_acc = v, dv
@@ -544,15 +574,23 @@ class TransportSim:
             reason_names=self._reason_names,
         )
 
+    def _force_spec(self) -> tuple:
+        cfg = self.config
+        omega = 2.0 * np.pi / cfg.disturbance_period
+        return (self.force_amplitude, self.force_phase, omega, self.time)
+
     # ------------------------------------------------------------------ observation
     def observation(self) -> np.ndarray:
         """The flat observations ``(B, layout.size)``, the fields of
-        :data:`~cotransport_env.task.OBSERVATION` in :class:`ObsLayout` order."""
+        :data:`~cotransport_env.task.OBSERVATION` in :class:`ObsLayout` order. With a
+        scenario's sensor noise (:data:`~cotransport_env.task.SENSORS`) the fields read the
+        world as sensed: a pure function of the state (the same however often it is read)."""
         b = self.batch_size
+        world = _Sensed(self) if self._sensors else self
         out = np.empty((b, self.layout.size))
         for k, sl in self._obs_slices:
             f = self.declaration.observation[k]
-            out[:, sl] = f.value(self).reshape(b, -1) if f.per_robot else f.value(self)
+            out[:, sl] = f.value(world).reshape(b, -1) if f.per_robot else f.value(world)
         return out
 
     def penetration(self) -> np.ndarray:
@@ -616,7 +654,7 @@ class TransportSim:
             raise ValueError(
                 f"index must be an int in [0, {self.batch_size}) (the copies), got {index!r}"
             )
-        return {
+        state = {
             "robot_pos": self.robot_pos[index].copy(),
             "object_pos": self.object_pos[index].copy(),
             "object_vel": self.object_vel[index].copy(),
@@ -624,6 +662,23 @@ class TransportSim:
             "steps": int(self.steps[index]),
             "command_params": self.command_params[index].copy(),
         }
+        # The scenario's hidden parameters of this episode (none in the nominal task).
+        for p in self._episode_params:
+            state[p.name] = getattr(self, p.name)[index].copy()
+        return state
+
+
+class _Sensed:
+    """A world as its sensors read it: the sim's arrays, with each active sensor's array
+    (``robot_pos``, ``object_vel``) plus its noise; what the observation fields read."""
+
+    def __init__(self, world):
+        self.__dict__.update(world.__dict__)
+        cfg = world.config
+        for stream, sensor in world._sensors:
+            true = getattr(world, sensor.state)
+            z = task.sensor_normals(world.noise_key, world.steps, stream, true[0].size)
+            setattr(self, sensor.state, true + getattr(cfg, sensor.knob) * z.reshape(true.shape))
 
 
 #: The arrays of a sim's world (batch first), all copied by :class:`WorldRows`; in the order
@@ -649,9 +704,12 @@ class WorldRows:
         self.config, self.directions, self.layout = sim.config, sim.directions, sim.layout
         self.declaration, self.command = sim.declaration, sim.command
         self._obs_slices = sim._obs_slices
+        self._sensors, self._episode_params = sim._sensors, sim._episode_params
         self.batch_size = idx.size
         for name in STATE_ARRAYS:
             setattr(self, name, getattr(sim, name)[idx])
+        for p in sim._episode_params:
+            setattr(self, p.name, getattr(sim, p.name)[idx])
         self._no_reasons = np.full(idx.size, "", dtype=object)
 
     observation = TransportSim.observation

@@ -11,7 +11,11 @@ command. This module says what the *task* is, as data:
 - :data:`TERMINATION_RULES`: the rules that end an episode, in the order
   ``info["termination_reason"]`` reports them;
 - :data:`INFO_FIELDS`: the other ``info`` keys;
-- :data:`STARTS`: the start distributions (``start=`` of the config).
+- :data:`STARTS`: the start distributions (``start=`` of the config);
+- :data:`SCENARIOS` and :data:`KNOBS`: where the model-based baseline's assumptions fail
+  (``scenario=`` of the config), evaluated through :data:`EPISODE_PARAMETERS` (hidden
+  per-episode parameters of the world), :data:`ACTION_STAGES` (what happens to an action on
+  its way to the robots) and :data:`SENSORS` (noise on what the observation reads).
 
 :class:`Layout` (``ObsLayout``, ``AgentObsLayout``), the observation bounds, the info keys and
 the reference tables in the env docstrings are all derived from these tuples, so adding an
@@ -26,6 +30,7 @@ built-in task; :func:`is_builtin` tells the core whether the declaration is stil
 from __future__ import annotations
 
 import functools
+import math
 import textwrap
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -39,27 +44,39 @@ if TYPE_CHECKING:
     from cotransport_env.config import TransportConfig
 
 __all__ = [
+    "ACTION_STAGES",
     "AGENT_CONSTANTS",
+    "EPISODE_PARAMETERS",
     "INFO_FIELDS",
+    "KNOBS",
     "OBSERVATION",
     "REWARD_TERMS",
+    "SCENARIOS",
+    "SCENARIO_NAMES",
+    "SENSORS",
     "STARTS",
     "TERMINATION_REASONS",
     "TERMINATION_RULES",
+    "ActionStage",
     "AgentObsLayout",
     "Declaration",
+    "EpisodeParameter",
     "InfoField",
+    "Knob",
     "Layout",
     "ObsField",
     "ObsLayout",
     "RewardTerm",
+    "SensorNoise",
     "StartRule",
     "StepContext",
     "TerminationRule",
     "agent_fields",
     "current",
     "info_keys",
+    "knob_values",
     "observation_limits",
+    "sensor_normals",
 ]
 
 
@@ -145,10 +162,12 @@ def observation_limits(cfg: TransportConfig) -> dict[str, float]:
     ``k_f N (D + D_o) dt`` and the separation by at most ``(max_robot_speed + |v_o|) dt``,
     so the state returned at termination is still inside these bounds.
     """
-    accel_max = cfg.contact_gain * cfg.n_robots * cfg.contact_radius
+    accel_max = cfg.contact_gain * cfg.contact_gain_scale[1] * cfg.n_robots * cfg.contact_radius
+    # A scenario's drag and external force (the drag only slows the object down).
+    accel_max += cfg.disturbance_force * math.sqrt(cfg.dim)
     vel = cfg.max_object_speed + accel_max * cfg.control_dt
     cb = cfg.command_bounds
-    return {
+    limits = {
         "separation": cfg.max_separation + (cfg.max_robot_speed + vel) * cfg.control_dt,
         "object_speed": vel,
         "command_speed": cb.speed,
@@ -156,6 +175,11 @@ def observation_limits(cfg: TransportConfig) -> dict[str, float]:
         "tracking_error": vel + cb.speed,
         "direction": 1.0,
     }
+    # Sensor noise is truncated at 3 sigma (sensor_normals).
+    for sensor in SENSORS:
+        for key in sensor.bounds:
+            limits[key] += 3.0 * getattr(cfg, sensor.knob)
+    return limits
 
 
 class Layout:
@@ -445,6 +469,282 @@ STARTS: dict[str, StartRule] = {
 }
 
 
+# ---------------------------------------------------------------------------- scenarios
+# Where the model-based baseline's assumptions fail: each knob is a TransportConfig field,
+# each scenario a named set of knob values (the config's ``scenario``). The neutral value
+# of every knob is the nominal task, which the compiled kernel implements; a config with any
+# knob off its neutral value runs the numpy reference (TransportSim chooses).
+@dataclass(frozen=True)
+class Knob:
+    """One scenario knob: a :class:`~cotransport_env.config.TransportConfig` field whose
+    ``neutral`` value is the nominal task."""
+
+    name: str
+    neutral: Any
+    type: str
+    unit: str
+    meaning: str
+
+
+KNOBS: tuple[Knob, ...] = (
+    Knob("contact_gain_scale", (1.0, 1.0), "(lo, hi)", "-",
+         "per episode, the contact gain is ``contact_gain`` times a log-uniform draw from "
+         "``[lo, hi]`` (hidden; controllers are given ``contact_gain``)"),
+    Knob("speed_limit_scale", (1.0, 1.0), "(lo, hi)", "-",
+         "per episode and robot, the robot's speed is its action times ``max_robot_speed`` "
+         "times a uniform draw from ``[lo, hi]`` (``hi <= 1``; hidden)"),
+    Knob("position_noise", 0.0, "float", "m",
+         "standard deviation of the Gaussian noise (truncated at 3 sigma) on each observed "
+         "robot position, independent per step and component"),
+    Knob("velocity_noise", 0.0, "float", "m/s",
+         "the same on the observed object velocity (also in ``tracking_error``)"),
+    Knob("action_delay", (0, 0), "(lo, hi) int", "steps",
+         "per episode, actions take effect this many control steps late (uniform integer "
+         "draw; robots hold still until the first action arrives)"),
+    Knob("object_drag", 0.0, "float", "1/s",
+         "linear drag on the object, ``dv_o/dt += -object_drag v_o``"),
+    Knob("disturbance_force", 0.0, "float", "m/s^2",
+         "external force on the object (per unit mass): per axis ``A_k sin(2 pi t / "
+         "disturbance_period + phi_k)`` with ``A_k`` uniform in ``[-F, F]`` and ``phi_k`` "
+         "uniform per episode (hidden)"),
+    Knob("disturbance_period", 10.0, "float", "s", "period of the external force"),
+    Knob("robot_failure", False, "bool", "-",
+         "per episode one robot (uniform) stops responding and holds zero velocity from a "
+         "time drawn uniformly from ``failure_window`` on (hidden)"),
+    Knob("failure_window", (0.25, 0.75), "(lo, hi)", "episode",
+         "when the robot fails, as fractions of the episode (``0 <= lo <= hi <= 1``)"),
+)  # fmt: skip
+
+_HARD = {
+    "contact_gain_scale": (0.5, 2.0),
+    "speed_limit_scale": (0.6, 1.0),
+    "position_noise": 0.02,
+    "velocity_noise": 0.03,
+    "action_delay": (1, 2),
+    "object_drag": 0.5,
+    "disturbance_force": 0.5,
+    "robot_failure": True,
+}
+
+#: The named scenarios (``scenario=`` of the config): knob values on top of the neutral ones.
+#: Noise: 0.02 m is 2.5% of the contact distance ``D + D_o`` = 0.8 m; 0.03 m/s is 3% of the
+#: command speeds of the default circle family (about 1 m/s).
+SCENARIOS: dict[str, dict[str, Any]] = {
+    "nominal": {},
+    "mismatch": {k: _HARD[k] for k in ("contact_gain_scale", "speed_limit_scale")},
+    "noisy": {k: _HARD[k] for k in ("position_noise", "velocity_noise")},
+    "delayed": {"action_delay": _HARD["action_delay"]},
+    "disturbed": {k: _HARD[k] for k in ("object_drag", "disturbance_force")},
+    "failure": {"robot_failure": True},
+    "hard": dict(_HARD),
+}
+SCENARIO_NAMES: tuple[str, ...] = tuple(SCENARIOS)
+_SCENARIO_TEXT = {
+    "nominal": "the paper's model exactly (every knob neutral)",
+    "mismatch": "unknown contact stiffness and robot speed limits",
+    "noisy": "noisy position and velocity sensing",
+    "delayed": "actions act 1-2 control steps late",
+    "disturbed": "drag and a slowly varying external force on the object",
+    "failure": "one robot stops responding mid-episode",
+    "hard": "all of the above at once",
+}
+
+
+def knob_values(scenario: str) -> dict[str, Any]:
+    """Every knob's value in ``scenario`` (neutral unless the scenario sets it).
+
+    >>> knob_values("delayed")["action_delay"], knob_values("delayed")["object_drag"]
+    ((1, 2), 0.0)
+    """
+    if scenario not in SCENARIOS:
+        raise ValueError(f"scenario must be one of {SCENARIO_NAMES}, got {scenario!r}")
+    return {k.name: SCENARIOS[scenario].get(k.name, k.neutral) for k in KNOBS}
+
+
+@dataclass(frozen=True)
+class EpisodeParameter:
+    """A hidden per-episode parameter of the world (not observed): the sim holds it as the
+    array ``sim.<name>`` of shape ``(B, *shape(cfg))``, filled with ``neutral(cfg)`` and,
+    where ``active(cfg)``, drawn at every reset from ``n_uniforms(cfg)`` uniforms of the
+    episode's generator (after the start's and the command's) by ``draw(cfg, u)`` ->
+    ``(m, *shape)``."""
+
+    name: str
+    meaning: str
+    shape: Callable[[TransportConfig], tuple]
+    dtype: type
+    neutral: Callable[[TransportConfig], Any]
+    active: Callable[[TransportConfig], bool]
+    n_uniforms: Callable[[TransportConfig], int]
+    draw: Callable[[TransportConfig, np.ndarray], np.ndarray]
+
+
+def _log_uniform(lo: float, hi: float, u: np.ndarray) -> np.ndarray:
+    return lo * (hi / lo) ** u
+
+
+def _draw_delay(cfg, u: np.ndarray) -> np.ndarray:
+    lo, hi = cfg.action_delay
+    return np.minimum(lo + np.floor(u[:, 0] * (hi - lo + 1)), hi).astype(np.int64)
+
+
+def _draw_failure(cfg, u: np.ndarray) -> np.ndarray:
+    # Column 0: the robot; column 1: the step from which it holds still.
+    lo, hi = cfg.failure_window
+    robot = np.minimum(np.floor(u[:, 0] * cfg.n_robots), cfg.n_robots - 1)
+    step = np.round((lo + u[:, 1] * (hi - lo)) * cfg.episode_steps)
+    return np.stack([robot, step], axis=1).astype(np.int64)
+
+
+# Noise keys: 53 random bits per episode (one uniform), hashed with the step and component.
+_KEY_BITS = 2.0**53
+
+EPISODE_PARAMETERS: tuple[EpisodeParameter, ...] = (
+    EpisodeParameter(
+        "contact_gain", "the episode's contact gain (1/s^2)", lambda c: (), float,
+        lambda c: c.contact_gain, lambda c: c.contact_gain_scale != (1.0, 1.0), lambda c: 1,
+        lambda c, u: c.contact_gain * _log_uniform(*c.contact_gain_scale, u[:, 0]),
+    ),
+    EpisodeParameter(
+        "speed_scale", "each robot's speed limit as a fraction of max_robot_speed",
+        lambda c: (c.n_robots,), float, lambda c: 1.0,
+        lambda c: c.speed_limit_scale != (1.0, 1.0), lambda c: c.n_robots,
+        lambda c, u: c.speed_limit_scale[0] + u * (c.speed_limit_scale[1] - c.speed_limit_scale[0]),
+    ),
+    EpisodeParameter(
+        "action_delay", "control steps between an action and its effect", lambda c: (),
+        np.int64, lambda c: 0, lambda c: c.action_delay != (0, 0), lambda c: 1, _draw_delay,
+    ),
+    EpisodeParameter(
+        "force_amplitude", "amplitude per axis of the external force (m/s^2)",
+        lambda c: (c.dim,), float, lambda c: 0.0, lambda c: c.disturbance_force > 0.0,
+        lambda c: c.dim, lambda c, u: c.disturbance_force * (2.0 * u - 1.0),
+    ),
+    EpisodeParameter(
+        "force_phase", "phase per axis of the external force (rad)", lambda c: (c.dim,),
+        float, lambda c: 0.0, lambda c: c.disturbance_force > 0.0, lambda c: c.dim,
+        lambda c, u: 2.0 * np.pi * u,
+    ),
+    EpisodeParameter(
+        "failure", "the failing robot and the step from which it holds still (-1, 0: none)",
+        lambda c: (2,), np.int64, lambda c: (-1, 0), lambda c: c.robot_failure, lambda c: 2,
+        _draw_failure,
+    ),
+    EpisodeParameter(
+        "noise_key", "the key of the episode's sensor noise", lambda c: (), np.uint64,
+        lambda c: 0, lambda c: c.position_noise > 0.0 or c.velocity_noise > 0.0, lambda c: 1,
+        lambda c, u: (u[:, 0] * _KEY_BITS).astype(np.uint64),
+    ),
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class ActionStage:
+    """What happens to the robots' commanded velocities ``(B, N, dim)`` (m/s) on their way to
+    the robots, in order; ``apply(sim, vel)`` returns the velocities the robots hold (it may
+    keep state in the sim, like the delay line)."""
+
+    name: str
+    meaning: str
+    active: Callable[[TransportConfig], bool]
+    apply: Callable[[Any, np.ndarray], np.ndarray]
+
+
+def _delay_stage(sim, vel: np.ndarray) -> np.ndarray:
+    # sim.action_history[:, j] is the command of j + 1 steps ago (zeros before the episode).
+    hist = sim.action_history
+    delay = sim.action_delay
+    rows = np.flatnonzero(delay > 0)
+    out = vel.copy()
+    out[rows] = hist[rows, delay[rows] - 1]
+    hist[:, 1:] = hist[:, :-1]
+    hist[:, 0] = vel
+    return out
+
+
+def _failure_stage(sim, vel: np.ndarray) -> np.ndarray:
+    robot, step = sim.failure[:, 0], sim.failure[:, 1]
+    rows = np.flatnonzero((robot >= 0) & (sim.steps >= step))
+    if rows.size:
+        vel = vel.copy()
+        vel[rows, robot[rows]] = 0.0
+    return vel
+
+
+ACTION_STAGES: tuple[ActionStage, ...] = (
+    ActionStage("speed_limits", "times the episode's per-robot speed scale",
+                lambda c: c.speed_limit_scale != (1.0, 1.0),
+                lambda s, v: v * s.speed_scale[:, :, None]),
+    ActionStage("delay", "delayed by the episode's action_delay steps",
+                lambda c: c.action_delay != (0, 0), _delay_stage),
+    ActionStage("failure", "zero for the failed robot from its failure step on",
+                lambda c: c.robot_failure, _failure_stage),
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Gaussian noise on a world array as the observation sees it: every observation field
+    reads ``state`` with the noise added (so fields derived from it agree); ``knob`` is the
+    config field of its standard deviation, ``bounds`` the :func:`observation_limits` entries
+    it widens by 3 sigma (the noise is truncated there)."""
+
+    state: str
+    knob: str
+    bounds: tuple[str, ...]
+
+
+SENSORS: tuple[SensorNoise, ...] = (
+    SensorNoise("robot_pos", "position_noise", ("separation",)),
+    SensorNoise("object_vel", "velocity_noise", ("object_speed", "tracking_error")),
+)
+
+_M1, _M2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+def _mix(x: np.ndarray) -> np.ndarray:
+    # SplitMix64's finaliser (Steele, Lea, Flood 2014), wrapping uint64 arithmetic.
+    x = x + _GOLDEN
+    x = (x ^ (x >> np.uint64(30))) * _M1
+    x = (x ^ (x >> np.uint64(27))) * _M2
+    return x ^ (x >> np.uint64(31))
+
+
+def sensor_normals(keys: np.ndarray, steps: np.ndarray, stream: int, size: int) -> np.ndarray:
+    """Standard normals ``(B, size)``, truncated to ``[-3, 3]``, as a pure function of each
+    copy's noise key, its step count and ``stream`` (one per sensor): a counter-based
+    generator, so that an observation is the same however often it is computed, and a copy
+    of the vector env sees the noise of a single env seeded alike. Hand-written because
+    numpy's generators are sequential (one per copy, a Python loop per step); the mixer is
+    SplitMix64's, the normals Box-Muller's. ``tests/test_scenarios.py`` checks the moments,
+    the independence across steps, copies and streams, and a KS test against the normal."""
+    pairs = (size + 1) // 2
+    keys = np.asarray(keys, dtype=np.uint64)[:, None]
+    steps = np.asarray(steps).astype(np.uint64)[:, None]
+    j = np.arange(2 * pairs, dtype=np.uint64)[None, :]
+    counter = _mix(_mix(keys ^ np.uint64(stream) * _GOLDEN) + steps) + j * _M1
+    bits = _mix(counter) >> np.uint64(11)
+    u = (bits.astype(np.float64) + 0.5) * (1.0 / _KEY_BITS)  # (0, 1), 53 bits
+    r = np.sqrt(-2.0 * np.log(u[:, :pairs]))
+    angle = 2.0 * np.pi * u[:, pairs:]
+    z = np.concatenate([r * np.cos(angle), r * np.sin(angle)], axis=1)[:, :size]
+    return np.clip(z, -3.0, 3.0)
+
+
+def scenario_table(indent: str = "") -> str:
+    rows = []
+    for name, knobs in SCENARIOS.items():
+        values = ", ".join(f"``{k}={v!r}``" for k, v in knobs.items()) or "every knob neutral"
+        rows.append((f'``"{name}"``', _SCENARIO_TEXT[name], values))
+    return docstring_table(("Scenario", "What fails", "Knobs"), rows, indent)
+
+
+def knob_table(indent: str = "") -> str:
+    rows = [(f"``{k.name}``", k.type, f"``{k.neutral!r}``", k.unit, k.meaning) for k in KNOBS]
+    return docstring_table(("Knob", "Type", "Neutral", "Unit", "Meaning"), rows, indent)
+
+
 # ---------------------------------------------------------------------------- docs
 def _row(cells, widths) -> str:
     return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)) + " |"
@@ -653,6 +953,9 @@ class Declaration:
     termination_rules: tuple[TerminationRule, ...]
     info_fields: tuple[InfoField, ...]
     starts: tuple[tuple[str, StartRule], ...]
+    episode_parameters: tuple[EpisodeParameter, ...]
+    action_stages: tuple[ActionStage, ...]
+    sensors: tuple[SensorNoise, ...]
 
     @property
     def reasons(self) -> tuple[str, ...]:
@@ -673,6 +976,9 @@ def current() -> Declaration:
         TERMINATION_RULES,
         INFO_FIELDS,
         tuple(STARTS.items()),
+        EPISODE_PARAMETERS,
+        ACTION_STAGES,
+        SENSORS,
     )
 
 
