@@ -39,6 +39,8 @@ MAX_ROBOTS = 64
 # the episode length must stay finite floats (1e200 m/s overflowed mid-episode).
 MAX_MAGNITUDE = 1e9
 MAX_EPISODE_STEPS = 10**9
+# The action delay line holds this many past actions per copy at most.
+MAX_ACTION_DELAY = 1000
 # RK4 substeps per control step: more means a control_dt or contact_gain far outside the
 # model's range (one step would take seconds).
 MAX_SUBSTEPS = 10_000
@@ -118,7 +120,9 @@ class TransportConfig:
     ``h sqrt(k_f N) <= 0.3``; 0.025 s at the defaults), ``episode_seconds``.
     Task: ``command`` (a name in :data:`cotransport_env.commands.COMMANDS` or a
     :class:`~cotransport_env.commands.VelocityCommand`), ``start`` (``"random"`` or
-    ``"paper"``). See :class:`cotransport_env.gym_env.CoTransportEnv` for the full table.
+    ``"paper"``). Scenario: ``scenario`` (a name in :data:`cotransport_env.task.SCENARIOS`)
+    and its knobs (:data:`cotransport_env.task.KNOBS`), each ``None`` for the scenario's value.
+    See :class:`cotransport_env.gym_env.CoTransportEnv` for the full table.
     """
 
     n_robots: int = 3
@@ -289,6 +293,10 @@ class TransportConfig:
                 f"the command's speed bound {v_max:g} ({type(self.command).__name__}.bounds()."
                 f"speed) must be below {limit}: robots slower than the command cannot keep "
                 "pushing the object"
+            )
+        if self.action_delay[1] > MAX_ACTION_DELAY:
+            raise ValueError(
+                f"action_delay must be <= {MAX_ACTION_DELAY} steps, got {self.action_delay}"
             )
         if self.action_delay[1] >= self.episode_steps:
             raise ValueError(

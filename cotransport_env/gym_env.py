@@ -80,6 +80,19 @@ class CoTransportEnv(gym.Env):
     (checked at construction). Truncation: after ``episode_seconds`` (``round(episode_seconds
     / control_dt)`` steps).
 
+    ## Scenarios
+
+    ``scenario`` names a set of knobs where the model-based baseline's assumptions fail
+    (:data:`cotransport_env.task.SCENARIOS`); every knob is also a keyword of its own, which
+    wins over the scenario's value. Hidden parameters are drawn per episode after the start
+    and the command (so a seed gives every scenario the same start and command) and are not
+    observed; ``env.unwrapped.world_state()`` lists them. Controllers built from the config
+    (the QP baseline) are given the nominal model.
+
+    {{SCENARIO_TABLE}}
+
+    {{KNOB_TABLE}}
+
     ## Arguments
 
     >>> import gymnasium as gym
@@ -117,14 +130,15 @@ class CoTransportEnv(gym.Env):
     | ``action_penalty``     | float          | 0.0      | weight of ``mean(a^2)``                           |
     | ``penetration_penalty``| float          | 0.0      | weight of ``sum_i pen_i``                         |
     | ``termination_penalty``| float          | 1.0      | weight of the termination term                    |
+    | ``scenario``           | str            | "nominal" | a name of the Scenarios table; its knobs are keywords too |
     | ``render_mode``        | str or None    | None     | "rgb_array": (600, 600, 3) uint8 frames; "human": a pygame window |
     | ``backend``            | str or None    | None     | "numba" (compiled), "numpy" (reference) or None: numba where it covers the config |
 
     ``backend`` does not change what an episode returns (the two agree to 1e-12, the step
     bitwise, a reset within an ulp: ``tests/test_compiled.py``, ``tests/test_compiled_envs.py``);
     numba runs the
-    built-in command families and task, numpy everything (user command classes, a changed
-    ``cotransport_env.task``). ``env.unwrapped.sim.backend`` says which one runs.
+    built-in command families and the nominal task, numpy everything (user command classes, a
+    changed ``cotransport_env.task``, a scenario with a knob off its neutral value). ``env.unwrapped.sim.backend`` says which one runs.
 
     ## Version History
 
@@ -134,7 +148,9 @@ class CoTransportEnv(gym.Env):
       with the robots 2 mm behind it was "lost" after 5 s with the full termination penalty);
       ``info["termination_reason"]`` names the rule; ``max_object_speed`` must exceed the
       command's speed bound plus ``tracking_tolerance``. ``CoTransport-v0`` is still
-      registered (``tracking_tolerance=0`` gives v0's rule exactly).
+      registered (``tracking_tolerance=0`` gives v0's rule exactly). Package 0.4.0 added the
+      ``scenario`` keyword and its knobs; the default ``"nominal"`` returns the same episodes
+      as before, so the version stays v1.
     - v0: initial release.
     """
 

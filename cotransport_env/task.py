@@ -736,6 +736,8 @@ def scenario_table(indent: str = "") -> str:
     rows = []
     for name, knobs in SCENARIOS.items():
         values = ", ".join(f"``{k}={v!r}``" for k, v in knobs.items()) or "every knob neutral"
+        if name == "hard":  # too long a cell to read: it is the union of the others
+            values = "every knob of the five above"
         rows.append((f'``"{name}"``', _SCENARIO_TEXT[name], values))
     return docstring_table(("Scenario", "What fails", "Knobs"), rows, indent)
 
@@ -816,7 +818,8 @@ def start_list(indent: str = "") -> str:
 
 def fill_docstring(doc: str, indent: str = "    ") -> str:
     """Replace the markers ``{{OBSERVATION_TABLE}}``, ``{{AGENT_OBSERVATION_TABLE}}``,
-    ``{{REWARD_TERMS}}``, ``{{INFO_KEYS}}``, ``{{TERMINATION_TABLE}}`` and ``{{STARTS}}`` in a
+    ``{{REWARD_TERMS}}``, ``{{INFO_KEYS}}``, ``{{TERMINATION_TABLE}}``, ``{{STARTS}}``,
+    ``{{SCENARIO_TABLE}}`` and ``{{KNOB_TABLE}}`` in a
     docstring by the tables derived from this declaration (markers on their own line)."""
     makers = {
         "{{OBSERVATION_TABLE}}": observation_table,
@@ -825,6 +828,8 @@ def fill_docstring(doc: str, indent: str = "    ") -> str:
         "{{INFO_KEYS}}": info_list,
         "{{TERMINATION_TABLE}}": termination_table,
         "{{STARTS}}": start_list,
+        "{{SCENARIO_TABLE}}": scenario_table,
+        "{{KNOB_TABLE}}": knob_table,
     }
     for marker, make in makers.items():
         doc = doc.replace(indent + marker, make(indent))
