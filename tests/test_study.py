@@ -1,0 +1,64 @@
+"""training.study: the commands it runs, its job runner, its time-to-quality reading."""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import pytest
+
+from cotransport_env.task import SCENARIO_NAMES
+from training import study
+
+
+def test_dry_run_lists_every_gain_search_run_and_the_comparison(capsys, tmp_path):
+    study.main(["--dry-run", "--seeds", "2", "--models", str(tmp_path), "--out", str(tmp_path)])
+    lines = capsys.readouterr().out.strip().splitlines()
+    gains = [line for line in lines if "training.gain_search" in line]
+    trains = [line for line in lines if "training.train_ppo" in line]
+    assert len(gains) == len(SCENARIO_NAMES)
+    assert len(trains) == 2 * len(study.MODES) * len(study.TRAIN_SCENARIOS)
+    for mode in study.MODES:
+        for scenario in study.TRAIN_SCENARIOS:
+            for seed in (0, 1):
+                folder = tmp_path / scenario / mode / f"seed{seed}"
+                assert sum(f"--out {folder} " in line for line in trains) == 1
+    # Seed-major: every (mode, preset) has seed 0 before any has seed 1.
+    first_seed1 = next(k for k, line in enumerate(trains) if "--seed 1 " in line)
+    assert first_seed1 == len(study.MODES) * len(study.TRAIN_SCENARIOS)
+    assert "training.compare" in lines[-1] and "--scenario all" in lines[-1]
+
+
+def test_a_failing_job_stops_the_study_naming_it_and_its_log(tmp_path):
+    ok = study.Job("ok", [sys.executable, "-c", "print('fine')"], tmp_path / "ok.log")
+    bad = study.Job("bad", [sys.executable, "-c", "import sys; print('boom'); sys.exit(3)"],
+                    tmp_path / "bad.log")  # fmt: skip
+    never = study.Job("never", [sys.executable, "-c", "print('x')"], tmp_path / "never.log")
+    with pytest.raises(RuntimeError, match=r"bad failed with exit status 3(.|\n)*boom"):
+        study.run_jobs([ok, bad, never], 1, {})
+    assert (tmp_path / "ok.log").read_text().strip() == "fine"
+    assert not (tmp_path / "never.log").exists()
+
+
+def test_time_to_quality_is_the_first_evaluation_at_the_target(tmp_path):
+    (tmp_path / "eval_log.csv").write_text(
+        "timesteps,mean_return,wall_seconds,mean_tracking_error\n"
+        "100,-9,10.0,0.5\n200,-5,20.0,0.04\n300,-3,30.0,0.01\n400,-4,40.0,0.03\n"
+    )
+    assert study.time_to_quality(tmp_path, 0.03) == (30.0, 300.0)
+    assert study.time_to_quality(tmp_path, 0.04) == (20.0, 200.0)
+    assert study.time_to_quality(tmp_path, 0.001) == (math.inf, math.inf)
+    (tmp_path / "eval_log.csv").write_text("timesteps,mean_return\n100,-9\n")
+    with pytest.raises(ValueError, match="wall_seconds"):
+        study.time_to_quality(tmp_path, 0.03)
+
+
+def test_strip_run_keeps_the_data_files_only(tmp_path):
+    for name in ("args.json", "eval_log.csv", "policy_best.npz", "best_model.zip", "stats.pkl"):
+        (tmp_path / name).write_text("x")
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "c.zip").write_text("x")
+    study.strip_run(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "args.json", "eval_log.csv", "policy_best.npz"
+    ]  # fmt: skip

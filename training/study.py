@@ -1,0 +1,319 @@
+"""The whole benchmark in one command: gain searches, every seed of every run, the tables.
+
+    python -m training.study [--jobs 2] [--seeds 5] [--out docs/results/study]
+    make study                                   # the same, from a fresh clone
+
+Steps, each a subprocess of this package's own command-line tools (so that what the study
+runs is exactly what a user can run by hand; every command is printed and logged):
+
+1. ``training.gain_search --scenario S --write-configs`` for every scenario ``S`` of
+   :data:`cotransport_env.task.SCENARIO_NAMES`: the tuned QP gets the same tuning budget on
+   every preset, on that preset's training seeds.
+2. ``training.train_ppo --mode M --scenario P --seed k`` for every mode ``M`` of
+   :data:`MODES`, training preset ``P`` of :data:`TRAIN_SCENARIOS` and seed ``k <
+   --seeds``, into ``<models>/<P>/<M>/seed<k>`` (``--models``, default ``training/models``),
+   keeping only each run's data files (the zips and pickles are code, see the README).
+3. ``training.compare --scenario all`` with every group of seeds as one policy row, into
+   ``--out``: ``results.md``, ``results.csv`` and the plots.
+4. :func:`time_to_quality`: per mode and training preset, the wall time until the
+   training-time evaluation's mean tracking error first reaches :data:`QUALITY_FACTOR` times
+   the tuned QP's on the same episodes; ``time_to_quality.md``/``.csv`` in ``--out``.
+
+``--jobs`` processes run side by side (default 2, the cores of the machine this was measured
+on; each training process uses one torch thread). The study's wall time per step is written to
+``study_summary.json`` in ``--out``. A step that fails stops the study with its exit status and
+the log's last lines; nothing is skipped or quietly reused: a run folder that exists is
+overwritten only because the study says ``--overwrite`` to ``train_ppo``, which refuses to
+empty anything that is not a run folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cotransport_env.task import SCENARIO_NAMES
+from training.cli import positive_int
+from training.runs import atomic_write_text
+
+__all__ = ["MODES", "QUALITY_FACTOR", "TRAIN_SCENARIOS", "Job", "main", "time_to_quality"]
+
+#: The learners of the study, in the order of the tables.
+MODES = ("single", "residual", "mappo")
+#: The training presets: the nominal task, and every failure at once (one policy for all).
+TRAIN_SCENARIOS = ("nominal", "hard")
+#: "Quality" for the wall-time criterion: this many times the tuned QP's error.
+QUALITY_FACTOR = 1.5
+MODELS_DIR = Path(__file__).resolve().parent / "models"
+DEFAULT_OUT = Path("docs/results/study")
+#: What a run keeps in the repository (the rest is code or scratch: see the README).
+KEEP_SUFFIXES = (".json", ".csv", ".npz")
+
+
+@dataclass
+class Job:
+    """One subprocess of the study: its command, where its log goes, a label."""
+
+    label: str
+    argv: list[str]
+    log: Path
+
+    def command_line(self) -> str:
+        return " ".join(self.argv)
+
+
+def _python() -> list[str]:
+    return [sys.executable, "-m"]
+
+
+def gain_jobs(logs: Path) -> list[Job]:
+    return [
+        Job(
+            f"gains {s}",
+            [*_python(), "training.gain_search", "--scenario", s, "--write-configs"],
+            logs / f"gain_search_{s}.log",
+        )
+        for s in SCENARIO_NAMES
+    ]
+
+
+def run_folder(models: Path, scenario: str, mode: str, seed: int) -> Path:
+    return models / scenario / mode / f"seed{seed}"
+
+
+def train_jobs(models: Path, seeds: int, modes, scenarios, logs: Path) -> list[Job]:
+    jobs = []
+    # Seed-major order: with fewer lanes than runs, every (mode, preset) gets its first
+    # seeds early, so an interrupted study still has a full table at fewer seeds.
+    for seed in range(seeds):
+        for scenario in scenarios:
+            for mode in modes:
+                out = run_folder(models, scenario, mode, seed)
+                argv = [*_python(), "training.train_ppo", "--mode", mode, "--scenario",
+                        scenario, "--seed", str(seed), "--out", str(out), "--overwrite",
+                        "--no-progress-bar"]  # fmt: skip
+                jobs.append(Job(f"train {mode} {scenario} seed {seed}", argv,
+                                logs / f"train_{scenario}_{mode}_seed{seed}.log"))  # fmt: skip
+    return jobs
+
+
+def strip_run(folder: Path) -> None:
+    """Keep a run's data files only (no checkpoints, zips or pickles)."""
+    shutil.rmtree(folder / "checkpoints", ignore_errors=True)
+    for path in folder.iterdir():
+        if path.is_file() and path.suffix not in KEEP_SUFFIXES:
+            path.unlink()
+
+
+def run_jobs(jobs: Sequence[Job], lanes: int, env: dict) -> dict[str, float]:
+    """Run ``jobs`` with at most ``lanes`` at a time; stop at the first failure
+    (``RuntimeError`` naming the job, its command and its log's tail). Returns the wall
+    seconds of each job."""
+    pending, running, seconds = list(jobs), {}, {}
+    try:
+        while pending or running:
+            while pending and len(running) < lanes:
+                job = pending.pop(0)
+                job.log.parent.mkdir(parents=True, exist_ok=True)
+                print(f"[study] start {job.label}: {job.command_line()}", flush=True)
+                handle = job.log.open("w")
+                proc = subprocess.Popen(job.argv, stdout=handle, stderr=subprocess.STDOUT, env=env)
+                running[proc] = (job, handle, time.perf_counter())
+            time.sleep(0.5)
+            for proc in [p for p in running if p.poll() is not None]:
+                job, handle, start = running.pop(proc)
+                handle.close()
+                seconds[job.label] = time.perf_counter() - start
+                if proc.returncode != 0:
+                    tail = job.log.read_text(errors="replace").splitlines()[-15:]
+                    raise RuntimeError(
+                        f"{job.label} failed with exit status {proc.returncode}: "
+                        f"{job.command_line()}\nlast lines of {job.log}:\n" + "\n".join(tail)
+                    )
+                print(f"[study] done  {job.label} in {seconds[job.label]:.0f} s", flush=True)
+    finally:
+        for proc, (_job, handle, _) in running.items():
+            proc.terminate()
+            proc.wait()
+            handle.close()
+    return seconds
+
+
+# ---------------------------------------------------------------------------- time to quality
+def _eval_log(folder: Path) -> dict[str, np.ndarray]:
+    path = folder / "eval_log.csv"
+    if not path.is_file():
+        raise ValueError(f"{path} is missing: {folder} is not a finished train_ppo run")
+    lines = path.read_text().strip().splitlines()
+    header = lines[0].split(",")
+    need = ("timesteps", "wall_seconds", "mean_tracking_error")
+    missing = [c for c in need if c not in header]
+    if missing:
+        raise ValueError(f"{path} has no column(s) {missing} (written by an older train_ppo)")
+    rows = np.array([[float(x) for x in line.split(",")] for line in lines[1:]])
+    return {c: rows[:, header.index(c)] for c in need}
+
+
+def time_to_quality(folder: Path, target: float) -> tuple[float, float]:
+    """``(wall seconds, env-steps)`` until the run's training-time evaluation error first
+    reached ``target`` (``inf`` if it never did), from its ``eval_log.csv``."""
+    log = _eval_log(folder)
+    hit = np.flatnonzero(log["mean_tracking_error"] <= target)
+    if hit.size == 0:
+        return math.inf, math.inf
+    k = int(hit[0])
+    return float(log["wall_seconds"][k]), float(log["timesteps"][k])
+
+
+def qp_reference_error(folder: Path) -> float:
+    """The tuned QP's mean tracking error on the episodes the run's training-time evaluation
+    plays (its recorded config, its evaluation seeds), with that scenario's tuned gains."""
+    from baselines.qp_controller import QPController
+    from cotransport_env import TransportConfig
+    from training.evaluation import evaluate_policy_on
+    from training.gains import read_gains
+    from training.train_ppo import EVAL_ENV_SEED
+
+    record = json.loads((folder / "args.json").read_text())
+    config = TransportConfig.from_record(record["env_config"])
+    n = int(record["hyperparameters"]["n_eval_episodes"])
+    seeds = [EVAL_ENV_SEED + int(record["seed"]) + k for k in range(n)]
+    gains = read_gains(None, config.control_dt, scenario=config.scenario)
+    res = evaluate_policy_on(QPController(config, **gains), config, seeds)
+    return float(np.mean([e.mean() for e in res.errors]))
+
+
+def quality_table(models: Path, seeds: int, modes, scenarios) -> list[dict]:
+    rows = []
+    for scenario in scenarios:
+        for mode in modes:
+            folders = [run_folder(models, scenario, mode, k) for k in range(seeds)]
+            target = QUALITY_FACTOR * qp_reference_error(folders[0])
+            times = [time_to_quality(f, target) for f in folders]
+            walls = np.array([t[0] for t in times])
+            reached = np.isfinite(walls)
+            summaries = [json.loads((f / "train_summary.json").read_text()) for f in folders]
+            rate = np.mean([s["env_steps"] / s["wall_seconds"] for s in summaries])
+            rows.append({
+                "train_scenario": scenario,
+                "mode": mode,
+                "target_error": target,
+                "seeds_reached": f"{int(reached.sum())}/{seeds}",
+                "median_seconds_to_target": float(np.median(walls)) if reached.all() else math.inf,
+                "median_env_steps_to_target": float(np.median([t[1] for t in times]))
+                if reached.all() else math.inf,
+                "env_steps_per_second": float(rate),
+                "train_seconds_per_run": float(np.mean([s["wall_seconds"] for s in summaries])),
+            })  # fmt: skip
+    return rows
+
+
+def write_quality(rows: list[dict], out: Path) -> None:
+    from baselines.tables import markdown_table, write_csv
+
+    write_csv(rows, out / "time_to_quality.csv")
+    text = (
+        f"# Wall time to {QUALITY_FACTOR}x the tuned QP (training-time evaluation)\n\n"
+        "Per mode and training preset: the median over seeds of the wall seconds (and "
+        "env-steps) until the training-time evaluation's mean tracking error first reached "
+        f"{QUALITY_FACTOR} times the tuned QP's on the same episodes (`inf`: not every seed "
+        "reached it); the training speed in env-steps/s. Written by `python -m "
+        "training.study`.\n\n" + markdown_table(rows) + "\n"
+    )
+    atomic_write_text(out / "time_to_quality.md", text)
+
+
+# ---------------------------------------------------------------------------- main
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m training.study",
+        description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--jobs", type=positive_int, default=2, help="processes side by side")
+    p.add_argument("--seeds", type=positive_int, default=5, help="training seeds per run")
+    p.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
+    p.add_argument("--train-scenarios", nargs="+", choices=SCENARIO_NAMES,
+                   default=list(TRAIN_SCENARIOS))  # fmt: skip
+    p.add_argument("--models", type=Path, default=MODELS_DIR, help="where the runs go")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="tables and plots")
+    p.add_argument("--episodes", type=positive_int, default=None,
+                   help="comparison episodes per scenario (default: the suite's)")  # fmt: skip
+    p.add_argument(
+        "--skip-gains",
+        action="store_true",
+        help="use the checked-in tuned gains instead of searching them again",
+    )
+    p.add_argument("--dry-run", action="store_true", help="print the commands only")
+    return p
+
+
+def compare_job(models: Path, seeds: int, modes, scenarios, out: Path, logs: Path,
+                episodes: int | None) -> Job:  # fmt: skip
+    argv = [*_python(), "training.compare", "--scenario", "all", "--out", str(out),
+            "--overwrite"]  # fmt: skip
+    if episodes is not None:
+        argv += ["--episodes", str(episodes)]
+    for scenario in scenarios:
+        for mode in modes:
+            folders = [str(run_folder(models, scenario, mode, k)) for k in range(seeds)]
+            argv += ["--runs", *folders]
+    return Job("compare", argv, logs / "compare.log")
+
+
+def main(argv=None) -> dict:
+    args = build_parser().parse_args(argv)
+    logs = args.out / "logs"
+    gains = [] if args.skip_gains else gain_jobs(logs)
+    trains = train_jobs(args.models, args.seeds, args.modes, args.train_scenarios, logs)
+    compare = compare_job(args.models, args.seeds, args.modes, args.train_scenarios, args.out,
+                          logs, args.episodes)  # fmt: skip
+    if args.dry_run:
+        for job in [*gains, *trains, compare]:
+            print(job.command_line())
+        return {}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    args.out.mkdir(parents=True, exist_ok=True)
+    summary, start = {"jobs": args.jobs, "seeds": args.seeds}, time.perf_counter()
+    t = time.perf_counter()
+    summary["gain_search_seconds"] = run_jobs(gains, args.jobs, env)
+    summary["gain_search_wall"] = time.perf_counter() - t
+    t = time.perf_counter()
+    summary["train_seconds"] = run_jobs(trains, args.jobs, env)
+    summary["train_wall"] = time.perf_counter() - t
+    for scenario in args.train_scenarios:
+        for mode in args.modes:
+            for k in range(args.seeds):
+                strip_run(run_folder(args.models, scenario, mode, k))
+    t = time.perf_counter()
+    run_jobs([compare], 1, env)
+    summary["compare_wall"] = time.perf_counter() - t
+    write_quality(quality_table(args.models, args.seeds, args.modes, args.train_scenarios),
+                  args.out)  # fmt: skip
+    summary["total_wall"] = time.perf_counter() - start
+    atomic_write_text(args.out / "study_summary.json", json.dumps(summary, indent=2) + "\n")
+    print(f"[study] done in {summary['total_wall'] / 60:.1f} min; tables in {args.out}/")
+    return summary
+
+
+def cli(argv=None) -> None:
+    try:
+        main(argv)
+    except (RuntimeError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(1) from None
+
+
+if __name__ == "__main__":
+    cli()
