@@ -1,10 +1,14 @@
 """One fixed, seeded evaluation suite and one loop that evaluates any policy on it.
 
 The suite (:func:`evaluation_suite`): the paper's scenario (``command="paper"``,
-``start="paper"``) plus ``n_random`` episodes from the default task (random start near the
-formation, command drawn from the default ``circle`` family), seeds ``EVAL_SEED + k``. Training
-and gain tuning use other seeds (training seeds are small integers, the gain search uses
-``GAIN_SEARCH_SEED + k``), never these.
+``start="paper"``, seed ``seed_base``) plus ``n_random`` episodes from the default task (random
+start near the formation, command drawn from the default ``circle`` family), seeds
+``seed_base + 1 + k``; ``seed_base`` is :data:`EVAL_SEED` unless given. Training and gain
+tuning use other seeds (training seeds are small integers, the gain search uses
+``GAIN_SEARCH_SEED + k``), never these. ``scenario=`` (a name in
+:data:`cotransport_env.task.SCENARIO_NAMES`, default ``"nominal"``) is set in the config of
+every group, the paper's included: the same episodes (starts, commands) under that scenario's
+knobs (their per-episode draws come from the same seeds).
 
 Every policy is anything with SB3's ``predict(obs, state, episode_start, deterministic)``
 taking a batch ``(B, obs_dim)``. All episodes of a suite run side by side in the batched
@@ -46,16 +50,29 @@ class Suite:
 
 
 def evaluation_suite(
-    control_dt: float = 0.05, n_random: int = 24, episode_seconds: float = 20.0, **env_kwargs
+    control_dt: float = 0.05,
+    n_random: int = 24,
+    episode_seconds: float = 20.0,
+    scenario: str = "nominal",
+    seed_base: int = EVAL_SEED,
+    **env_kwargs,
 ) -> Suite:
+    """The suite's groups ``{"paper": (config, [seed_base]), "random": (config, [seed_base + 1,
+    ..., seed_base + n_random])}``, every config with ``scenario``; ``ValueError`` for a bad
+    config (e.g. an unknown scenario, naming the valid ones).
+
+    >>> suite = evaluation_suite(n_random=2, scenario="noisy", seed_base=10)
+    >>> [(name, cfg.scenario, cfg.start, seeds) for name, (cfg, seeds) in suite.groups.items()]
+    [('paper', 'noisy', 'paper', [10]), ('random', 'noisy', 'random', [11, 12])]
+    """
     base = TransportConfig.from_kwargs(
-        control_dt=control_dt, episode_seconds=episode_seconds, **env_kwargs
+        control_dt=control_dt, episode_seconds=episode_seconds, scenario=scenario, **env_kwargs
     )
     paper = base.replace(command="paper", start="paper", lost_contact_seconds=None)
     return Suite(
         {
-            "paper": (paper, [EVAL_SEED]),
-            "random": (base, [EVAL_SEED + 1 + k for k in range(n_random)]),
+            "paper": (paper, [seed_base]),
+            "random": (base, [seed_base + 1 + k for k in range(n_random)]),
         }
     )
 
