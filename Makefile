@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 
-.PHONY: demo test train lint format bench clean
+.PHONY: demo test train study lint format bench clean
 
 # torch is pinned first: this machine's pip serves a local CPU build of 2.13.0; any other request
 # for torch would pull a multi-GB CUDA build.
@@ -42,6 +42,11 @@ train: $(VENV)/.demo
 		$(PY) -m training.train_ppo --mode $$mode --seed 0 --out training/models/$$mode --overwrite --no-progress-bar || exit 1; \
 		rm -rf training/models/$$mode/checkpoints training/models/$$mode/*.zip training/models/$$mode/*.pkl; \
 	done
+
+# The whole benchmark (docs/results/study): gain searches on every scenario, every seed of
+# every (mode, training preset), the comparison on every scenario, the wall-time table.
+study: $(VENV)/.demo
+	$(PY) -m training.study --jobs 2 --seeds 5
 
 lint: $(VENV)/.test
 	$(VENV)/bin/ruff check .
