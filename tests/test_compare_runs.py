@@ -2,8 +2,11 @@
 and the n_substeps record key of 8): a run is played on the suite's config only where that
 does not change what its actions, observations or physics mean, and every other difference is
 in its row label; no run disappears from the table; a policy is never paired with the
-statistics of another export."""
+statistics of another export. Issue 12: one table per scenario, the seeds of one policy as one
+row (and never two trainings merged), the statistics columns, every error before any work."""
 
+import csv
+import functools
 import json
 import pickle
 from pathlib import Path
@@ -13,7 +16,8 @@ import pytest
 
 from cotransport_env import TransportConfig
 from cotransport_env.config import V0_OVERRIDES
-from training import compare, runs
+from cotransport_env.task import SCENARIO_NAMES
+from training import compare, gains, runs
 from training.evaluation import evaluation_suite
 from training.policies import load_run
 
@@ -38,13 +42,18 @@ def model():
     return PPO("MlpPolicy", venv, seed=0, device="cpu", policy_kwargs={"net_arch": [8]})
 
 
-def _run(folder: Path, model, mode="single", **config_kwargs) -> Path:
-    """A run folder (best policy only) whose record says it was trained on ``config_kwargs``."""
+def _run(folder: Path, model, mode="single", seed=None, hyperparameters=None,
+         **config_kwargs) -> Path:  # fmt: skip
+    """A run folder (best policy only) whose record says it was trained on ``config_kwargs``
+    (with ``seed``: and that seed, as ``train_ppo`` records it)."""
     folder.mkdir(parents=True)
     runs.export_policy(model, None, folder, "best")
     kw = {"gains": GAINS, "residual_scale": 0.3} if mode == "residual" else {}
+    if seed is not None:
+        kw["args"] = {"mode": mode, "seed": seed, "out": str(folder)}
     config = TransportConfig(**config_kwargs)
-    runs.write_record(folder, runs.make_record(mode=mode, config=config, **kw))
+    record = runs.make_record(mode=mode, config=config, hyperparameters=hyperparameters, **kw)
+    runs.write_record(folder, record)
     return folder
 
 
@@ -143,9 +152,14 @@ def test_fields_the_suite_sets_may_differ_and_each_one_is_in_the_row_label(model
 def test_every_recorded_field_is_classified():
     # A field in neither list must match; this keeps the lists in step with TransportConfig.
     fields = set(TransportConfig().to_record())
-    known = {*compare.MUST_MATCH, *compare.SUITE_SETS, "physics_dt", "n_substeps"}
+    known = {*compare.MUST_MATCH, *compare.SUITE_SETS, *compare.SCENARIO_SETS, "physics_dt",
+             "n_substeps"}  # fmt: skip
     assert fields <= known, sorted(fields - known)
     assert not set(compare.MUST_MATCH) & set(compare.SUITE_SETS)
+    assert not set(compare.SCENARIO_SETS) & {*compare.MUST_MATCH, *compare.SUITE_SETS}
+    assert {"scenario", "contact_gain_scale", "action_delay", "failure_window"} <= set(
+        compare.SCENARIO_SETS
+    )
 
 
 # ---------------------------------------------------------------- item 3: two runs, one label
@@ -279,3 +293,240 @@ def test_records_with_n_substeps_load_and_compare(model, tmp_path, n_substeps_re
     assert _labels([run]) == ["PPO single"]
     # n_substeps follows control_dt: the 0.01 s table (1 substep) still takes the run.
     assert _labels([run], control_dt=0.01) == ["PPO single, trained at dt=0.05"]
+
+
+# ------------------------------------------------ issue 12: scenarios, seeds and statistics
+STATISTICS = [
+    "iqm_tracking_error", "iqm_tracking_error_ci_low", "iqm_tracking_error_ci_high",
+    "diff_to_tuned_qp", "diff_to_tuned_qp_ci_low", "diff_to_tuned_qp_ci_high",
+    "rel_diff_to_tuned_qp", "prob_improvement_over_tuned_qp",
+    "prob_improvement_over_tuned_qp_ci_low", "prob_improvement_over_tuned_qp_ci_high",
+]  # fmt: skip
+OLD_COLUMNS = ["mean_tracking_error", "mean_tracking_error_ci95", "steady_tracking_error",
+               "p95_tracking_error", "mean_return", "episodes_lost", "episodes"]  # fmt: skip
+FAST = ["--no-plots", "--bootstrap-reps", "100"]
+
+
+def _table(out: Path) -> list[dict]:
+    with open(out / "results.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture
+def short_suite(monkeypatch):
+    """The suite with 2 s episodes (the scenarios other than nominal step in numpy)."""
+    monkeypatch.setattr(compare, "evaluation_suite",
+                        functools.partial(evaluation_suite, episode_seconds=2.0))  # fmt: skip
+
+
+def test_one_scenario_writes_every_column_and_the_labels(tmp_path):
+    out = tmp_path / "results"
+    rows = compare.main(["--scenario", "nominal", "--episodes", "2", *FAST, "--out", str(out)])
+    assert (out / "results.csv").read_text().splitlines()[0].split(",") == compare.COLUMNS
+    assert {"scenario", "policy", *OLD_COLUMNS, *STATISTICS} <= set(compare.COLUMNS)
+    table = _table(out)
+    labels = [r["policy"] for r in table]
+    assert labels == [r["policy"] for r in rows]
+    starts = ["QP, paper gains", "QP, tuned", "PPO single", ("PPO multi", "MAPPO"),
+              "PPO residual", "zero"]  # fmt: skip
+    assert len(labels) == len(starts)
+    for label, start in zip(labels, starts, strict=True):
+        assert label.startswith(start), (label, start)
+    assert {r["scenario"] for r in table} == {"nominal"}
+    by = {r["policy"].split(" (")[0]: r for r in rows}
+    for r in rows:
+        assert r["episodes"] == 3 * r["seeds"]  # the paper's episode + 2, per seed
+        assert r["iqm_tracking_error_ci_low"] <= r["iqm_tracking_error"]
+        assert r["iqm_tracking_error"] <= r["iqm_tracking_error_ci_high"]
+    tuned = by["QP, tuned gains"]
+    assert tuned["diff_to_tuned_qp"] == 0 and tuned["prob_improvement_over_tuned_qp"] == 0.5
+    paper = by["QP, paper gains"]  # 100x the tuned QP's error on every episode
+    assert paper["diff_to_tuned_qp_ci_low"] > 0 and paper["rel_diff_to_tuned_qp"] > 10
+    assert paper["prob_improvement_over_tuned_qp_ci_high"] == 0
+    md = (out / "results.md").read_text()
+    assert md.count("<!-- ") == 1 and md.count("\n|") == len(rows) + 2
+    assert "| reference |" in md and "scenario nominal" in md
+
+
+def test_every_scenario_gets_its_table_on_the_same_episodes(model, tmp_path, short_suite):
+    hard = _run(tmp_path / "hard" / "single", model, scenario="hard", episode_seconds=2.0)
+    file = tmp_path / "gains.json"
+    file.write_text(json.dumps(GAINS))
+    out = tmp_path / "results"
+    argv = ["--scenario", "all", "--episodes", "1", "--gains", str(file), "--runs", str(hard)]
+    rows = compare.main([*argv, *FAST, "--out", str(out)])
+    table = _table(out)
+    assert [r["scenario"] for r in table] == [s for s in SCENARIO_NAMES for _ in range(4)]
+    label = {r["scenario"]: r["policy"] for r in rows if r["policy"].startswith("PPO")}
+    assert label["nominal"] == "PPO single, trained on scenario=hard"
+    assert label["hard"] == "PPO single"
+    assert label["noisy"] == "PPO single, trained on scenario=hard"
+    paper = {r["scenario"]: r for r in rows if r["policy"].startswith("QP, paper")}
+    errors = {s: paper[s]["mean_tracking_error"] for s in SCENARIO_NAMES}
+    assert len(set(errors.values())) == len(SCENARIO_NAMES), errors  # each plays its own
+    for r in rows:
+        assert r["episodes"] == 2 and np.isfinite(r["prob_improvement_over_tuned_qp"])
+    md = (out / "results.md").read_text()
+    assert md.count("<!-- ") == len(SCENARIO_NAMES)
+    for scenario in SCENARIO_NAMES:
+        assert f"### Scenario `{scenario}`" in md and f"scenario {scenario})" in md
+
+
+def test_the_seeds_of_one_policy_are_one_row(model, tmp_path):
+    config = _suite_config()
+    models = tmp_path / "models"
+    for k in (0, 1):
+        _run(models / "single" / f"seed{k}", model, seed=k)
+    policies = compare.build_policies(config, [models / "single"], 0.05, False, gains=None)
+    assert list(policies) == ["QP, paper gains (set 1)", "PPO single", "zero"]
+    assert [p.record["args"]["seed"] for p in policies["PPO single"]] == [0, 1]
+    # train_ppo's default folders, as one row
+    a, b = (_run(tmp_path / "runs" / f"single-{k}", model, seed=k) for k in (3, 4))
+    policies = compare.build_policies(config, [], 0.05, False, gains=None, groups=[[a, b]])
+    assert "PPO single (single-3, single-4)" in policies
+    # The table pools both seeds: twice the episodes; the same weights in both seeds give
+    # the numbers of one seed alone.
+    alone = _run(tmp_path / "alone", model)
+    out = tmp_path / "results"
+    argv = ["--runs", str(models / "single"), str(alone), "--group", str(a), str(b)]
+    rows = compare.main([*argv, "--episodes", "1", "--no-tuned", "--bootstrap-reps", "100",
+                         "--out", str(out)])  # fmt: skip
+    by = {r["policy"]: r for r in rows}
+    group, single = by["PPO single"], by["PPO single (alone)"]
+    assert (group["seeds"], group["episodes"], group["training_seeds"]) == (2, 4, "0 1")
+    assert (single["seeds"], single["episodes"], single["training_seeds"]) == (1, 2, "")
+    assert by["PPO single (single-3, single-4)"]["training_seeds"] == "3 4"
+    for column in ("mean_tracking_error", "iqm_tracking_error", "p95_tracking_error"):
+        assert group[column] == pytest.approx(single[column], rel=1e-12)
+    assert np.isnan(group["diff_to_tuned_qp"])  # --no-tuned: nothing to compare with
+    assert "| 2 |" in (out / "results.md").read_text()
+    for name in ("tracking_error_paper", "trajectories_paper", "performance_profile"):
+        assert (out / f"{name}.png").stat().st_size > 1000
+
+
+def _seed_group(tmp_path, model, second: dict) -> Path:
+    folder = tmp_path / "single"
+    _run(folder / "seed0", model, seed=0, hyperparameters={"learning_rate": 3e-4})
+    kw = {"seed": 1, "hyperparameters": {"learning_rate": 3e-4}, **second}
+    _run(folder / "seed1", model, **kw)
+    return folder
+
+
+@pytest.mark.parametrize(
+    ("second", "fragments"),
+    [
+        ({"hyperparameters": {"learning_rate": 1e-3}},
+         ["hyperparameters.learning_rate (0.0003 vs 0.001)", "not only in the seed"]),
+        ({"tracking_tolerance": 0.0}, ["env_config.tracking_tolerance (0.1 vs 0)"]),
+        ({"mode": "residual"}, ["mode (single vs residual)"]),
+        ({"seed": 0}, ["seed 0 twice"]),
+        ({"seed": None}, ["records no training seed"]),
+    ],
+)  # fmt: skip
+def test_a_group_of_runs_that_differ_in_more_than_the_seed_is_refused(
+    model, tmp_path, capsys, second, fragments
+):
+    folder = _seed_group(tmp_path, model, second)
+    out = tmp_path / "results"
+    argv = ["--runs", str(folder), "--episodes", "1", "--no-tuned", *FAST, "--out", str(out)]
+    err = _refused(capsys, argv)
+    assert f"run group {folder}" in err
+    for fragment in fragments:
+        assert fragment in err, (fragment, err)
+    assert not out.exists()
+    if "hyperparameters" in second:  # named one by one they are two rows: nothing merged
+        assert _labels([folder / "seed0", folder / "seed1"]) == [
+            "PPO single (seed0)", "PPO single (seed1)"
+        ]  # fmt: skip
+
+
+def test_a_group_that_mixes_a_stopped_run_with_finished_ones_is_refused(model, tmp_path):
+    folder = _seed_group(tmp_path, model, {})
+    for k, stopped in enumerate((False, True)):
+        summary = {"env_steps": 100, "interrupted": stopped}
+        (folder / f"seed{k}" / "train_summary.json").write_text(json.dumps(summary))
+    with pytest.raises(ValueError, match=r"train_summary\.json\.interrupted \(False vs True\)"):
+        _labels([folder])
+    (folder / "seed1" / "train_summary.json").write_text(json.dumps({"interrupted": False}))
+    assert _labels([folder]) == ["PPO single"]
+
+
+def test_a_run_in_two_rows_or_a_folder_that_is_both_is_refused(model, tmp_path, capsys):
+    folder = _seed_group(tmp_path, model, {})
+    out = tmp_path / "results"
+    argv = ["--episodes", "1", "--no-tuned", *FAST, "--out", str(out)]
+    err = _refused(capsys, ["--runs", str(folder), "--group", str(folder / "seed1"), *argv])
+    assert "given twice" in err and str(folder / "seed1") in err
+    runs.write_record(folder, json.loads((folder / "seed0" / "args.json").read_text()))
+    err = _refused(capsys, ["--runs", str(folder), *argv])
+    assert "holds both a run (args.json) and seed runs (seed0/...)" in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "fragments"),
+    [
+        (["--scenario", "windy"], ["--scenario", "windy", *SCENARIO_NAMES, "all"]),
+        (["--episodes", "0"], ["--episodes", "must be an integer >= 1, got 0"]),
+        (["--seed-base", "-1"], ["--seed-base", "integer >= 0"]),
+        (["--seed-base", "1999999"], ["gain search", "2000000"]),
+        (["--bootstrap-reps", "0"], ["--bootstrap-reps"]),
+        (["--group"], ["--group", "expected at least one argument"]),
+    ],
+)
+def test_bad_arguments_are_usage_errors_before_anything_runs(tmp_path, capsys, argv, fragments):
+    out = tmp_path / "results"
+    err = _refused(capsys, [*argv, "--runs", "--no-plots", "--out", str(out)])
+    for fragment in fragments:
+        assert fragment in err, (fragment, err)
+    assert not out.exists()
+
+
+def test_missing_tuned_gains_for_a_scenario_are_an_error_naming_the_file(tmp_path, capsys,
+                                                                           monkeypatch):  # fmt: skip
+    # Never the paper's gains instead: the error names the file and how to make it.
+    monkeypatch.setattr(gains, "CONFIG_DIR", tmp_path / "configs")
+    out = tmp_path / "results"
+    for scenario, name in [("mismatch", "tuned_gains_mismatch.json"), ("all", "tuned_gains.json")]:
+        err = _refused(capsys, ["--scenario", scenario, "--runs", "--no-plots", "--out", str(out)])
+        assert str(tmp_path / "configs" / name) in err
+        assert "training.gain_search" in err and "--no-tuned" in err
+    assert not out.exists()
+
+
+def test_scenario_labels_say_what_the_scenario_does_not(model, tmp_path):
+    hard = _run(tmp_path / "hard" / "single", model, scenario="hard")
+    assert _labels([hard]) == ["PPO single, trained on scenario=hard"]  # its knobs: implied
+    noise = _run(tmp_path / "noise" / "single", model, position_noise=0.05)
+    assert _labels([noise]) == ["PPO single, trained with position_noise=0.05 (here 0)"]
+    own = _run(tmp_path / "own" / "single", model, scenario="noisy", position_noise=0.05)
+    assert _labels([own]) == [
+        "PPO single, trained on scenario=noisy, trained with position_noise=0.05 (here 0)"
+    ]
+    # A nominal run on the mismatch suite: more substeps there (its stiffest contact), fine.
+    nominal = _run(tmp_path / "nominal" / "single", model)
+    mismatch = evaluation_suite(n_random=1, scenario="mismatch").groups["random"][0]
+    assert mismatch.n_substeps != _suite_config().n_substeps
+    policies = compare.build_policies(mismatch, [nominal], 0.05, False, gains=None)
+    assert "PPO single, trained on scenario=nominal" in policies
+    explicit = _run(tmp_path / "explicit" / "single", model, physics_dt=0.025)
+    with pytest.raises(ValueError, match=r"physics_dt=0\.025, the suite has physics_dt=None"):
+        compare.build_policies(mismatch, [explicit], 0.05, False, gains=None)
+
+
+def test_the_default_table_finds_seed_folders_of_the_shipped_modes(tmp_path):
+    models = tmp_path / "models"
+    layout = {"single": ["seed0", "seed1", "seed10", "seed2"], "multi": [""], "residual": ["seed0"]}
+    for mode, seeds in layout.items():
+        for seed in seeds:
+            (models / mode / seed).mkdir(parents=True)
+            for file in compare.SHIPPED_FILES:
+                (models / mode / seed / file).write_text("{}")
+    assert compare.shipped_runs(models) == [models / n for n in ("single", "multi", "residual")]
+    seeds = compare.seed_folders(models / "single")
+    assert [p.name for p in seeds] == ["seed0", "seed1", "seed2", "seed10"]
+    assert compare.run_group(models / "single").runs == seeds
+    assert compare.run_group(models / "multi").runs == [models / "multi"]
+    (models / "single" / "seed2" / "policy_best.npz").unlink()
+    with pytest.raises(ValueError, match=r"single/seed2/policy_best\.npz is missing"):
+        compare.shipped_runs(models)
