@@ -3,7 +3,8 @@
 - :class:`CoTransportSB3VecEnv`: ``CoTransport-v1`` copies as one SB3 ``VecEnv``.
 - :class:`CoTransportMultiAgentSB3VecEnv`: the PettingZoo env's agents of ``K`` copies flattened
   into a batch of ``K * N`` for parameter-sharing PPO (row ``k * N + i`` is robot ``i`` of copy
-  ``k``).
+  ``k``); with ``global_state=True`` each row also carries the PettingZoo ``state()`` (the
+  centralised critic's input of ``training.mappo``).
 
 Why our own adapters rather than SuperSuit's: with SuperSuit 3.11 and SB3 2.9, ``PPO(seed=...)``
 crashes (its vector env has no ``seed``), and truncations reach SB3 without
@@ -152,6 +153,16 @@ class CoTransportMultiAgentSB3VecEnv(_BatchedSB3VecEnv):
     observation of :mod:`cotransport_env.pettingzoo_env` (``observe_others`` as there), its action
     that robot's normalised velocity, its reward the shared team reward, and all agents of a
     copy end together. One policy trained on it is the parameter-sharing policy.
+
+    ``global_state=True`` appends the copy's global state (the PettingZoo ``state()``, i.e. the
+    single-agent observation) to every row: ``concat(agent_obs, state)``, of size
+    :attr:`agent_obs_size` + :attr:`state_size`, for a centralised critic (MAPPO,
+    ``training.mappo``) whose actor reads only the first :attr:`agent_obs_size` entries.
+    The ``terminal_observation`` of ended rows has the same layout.
+
+    >>> venv = CoTransportMultiAgentSB3VecEnv(num_copies=2, global_state=True)
+    >>> venv.num_envs, venv.agent_obs_size, venv.state_size, venv.observation_space.shape
+    (6, 12, 14, (26,))
     """
 
     def __init__(
@@ -160,12 +171,14 @@ class CoTransportMultiAgentSB3VecEnv(_BatchedSB3VecEnv):
         config: TransportConfig | None = None,
         observe_others: bool = False,
         backend: str | None = None,
+        global_state: bool = False,
         **kwargs,
     ):
         from cotransport_env.pettingzoo_env import CoTransportParallelEnv, agent_observations
 
         self._agent_observations, self._parallel_class = agent_observations, CoTransportParallelEnv
         self.observe_others = bool(observe_others)
+        self.global_state = bool(global_state)
         cfg = TransportConfig.resolve(config, kwargs)
         self._n_agents = cfg.n_robots
         super().__init__(num_copies, cfg, {"backend": backend}, batch=num_copies * cfg.n_robots)
@@ -176,13 +189,28 @@ class CoTransportMultiAgentSB3VecEnv(_BatchedSB3VecEnv):
             config=self.config, observe_others=self.observe_others, backend="numpy"
         )
         agent = probe.possible_agents[0]
-        return probe.observation_space(agent), probe.action_space(agent)
+        obs_space, state_space = probe.observation_space(agent), probe.state_space
+        self.agent_obs_size = int(obs_space.shape[0])
+        self.state_size = int(state_space.shape[0]) if self.global_state else 0
+        if self.global_state:
+            obs_space = spaces.Box(
+                np.concatenate([obs_space.low, state_space.low]),
+                np.concatenate([obs_space.high, state_space.high]),
+                dtype=obs_space.dtype,
+            )
+        return obs_space, probe.action_space(agent)
 
     def _to_batch_obs(self, global_obs):
         per_agent = self._agent_observations(
             global_obs, self.config, observe_others=self.observe_others
         )
-        return per_agent.reshape(-1, per_agent.shape[-1])
+        if not self.global_state:
+            return per_agent.reshape(-1, per_agent.shape[-1])
+        # Two block writes into one new array: no concatenate of N copies of the state.
+        rows = np.empty((*per_agent.shape[:2], self.agent_obs_size + self.state_size))
+        rows[..., : self.agent_obs_size] = per_agent
+        rows[..., self.agent_obs_size :] = global_obs[:, None, :]
+        return rows.reshape(-1, rows.shape[-1])
 
     def _to_copy_actions(self, actions):
         actions = np.asarray(actions)

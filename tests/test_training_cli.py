@@ -125,6 +125,12 @@ BAD_ARGUMENTS = [
     (["--control-dt", "nan"], "control_dt"),
     (["--control-dt", "1e-12"], "episode_seconds / control_dt"),
     (["--env-kwargs", '{"control_dt": 0.1}'], "control_dt"),
+    (["--env-kwargs", '{"scenario": "noisy"}'], "give it with --scenario"),
+    (["--scenario", "bogus"], "invalid choice"),
+    (
+        ["--mode", "residual", "--scenario", "noisy", "--control-dt", "0.03"],
+        "gain_search --scenario noisy --control-dt 0.03 --write-configs",
+    ),
     (["--env-kwargs", '{"n_robot": 4}'], "n_robot"),
     (["--env-kwargs", "[1, 2]"], "JSON object"),
     (["--env-kwargs", "{not json"], "JSON object"),
@@ -255,6 +261,35 @@ def test_a_missing_optional_package_is_named_before_anything_is_written(
     assert not (tmp_path / "run").exists()
 
 
+def test_scenario_sets_the_env_config_and_the_residual_modes_tuned_gains(tmp_path, monkeypatch):
+    from training import gains
+
+    hp = _write(tmp_path / "hp.json", TINY_HP)
+    plan = train_ppo.prepare(train_ppo.parse_args([*_argv(hp, tmp_path / "run"), "--scenario", "noisy"]))  # fmt: skip
+    assert plan.config.scenario == "noisy" and plan.config.position_noise > 0
+    assert plan.record["env_config"]["scenario"] == "noisy"
+    assert plan.record["args"]["scenario"] == "noisy"
+    # the training env and the training-time evaluation's env are built from this config
+    venv = train_ppo.make_venv(plan.args, plan.hp, plan.config, 2, None)
+    assert venv.config == plan.config and venv.vector_env.config.scenario == "noisy"
+
+    # Residual mode: the base QP's gains are the training scenario's tuned gains.
+    monkeypatch.setattr(gains, "CONFIG_DIR", tmp_path)
+    tuned = {"control_dt": 0.05, "scenario": "delayed", "velocity_gain": 3.0, "position_gain": 7.0}
+    _write(tmp_path / "tuned_gains_delayed.json", tuned)
+    argv = [*_argv(hp, tmp_path / "run"), "--mode", "residual", "--scenario", "delayed"]
+    plan = train_ppo.prepare(train_ppo.parse_args(argv))
+    assert plan.gains == {"velocity_gain": 3.0, "position_gain": 7.0}
+    assert plan.record["gains"] == plan.gains and plan.config.scenario == "delayed"
+    # a file tuned for another scenario is refused, and so is one from before scenarios
+    # (a gain_search result without "scenario" is the nominal task's)
+    old = {k: v for k, v in tuned.items() if k != "scenario"}
+    for data in ({**tuned, "scenario": "nominal"}, old):
+        _write(tmp_path / "tuned_gains_delayed.json", data)
+        with pytest.raises(ValueError, match="tuned for scenario 'nominal'"):
+            train_ppo.prepare(train_ppo.parse_args(argv))
+
+
 # ---------------------------------------------------------------------------------- resume
 
 
@@ -267,6 +302,7 @@ RESUME_MISMATCHES = [
      "termination_penalty: recorded 1.0, now 0.0"),
     (["--env-kwargs", "{}"], "episode_seconds: recorded 0.25, now 20.0"),
     (["--seed", "7"], "seed: recorded 0, now 7"),
+    (["--scenario", "noisy"], "env config scenario: recorded 'nominal', now 'noisy'"),
     (["--n-envs", "4"], "n_envs: recorded 2, now 4"),
     (["--n-eval-episodes", "2"], "n_eval_episodes: recorded 1, now 2"),
     (["--config", "{tmp}/wider.json"], "net_arch: recorded [8], now [16]"),
@@ -468,8 +504,8 @@ def test_the_training_cli_reports_a_bad_argument_without_traceback(tmp_path):
 # ---------------------------------------------------------------------------- gain search
 
 
-def _fake_search(control_dt, episodes):
-    return {"control_dt": control_dt, "episodes": episodes, "velocity_gain": 4.0,
+def _fake_search(control_dt, episodes, scenario="nominal"):
+    return {"control_dt": control_dt, "scenario": scenario, "episodes": episodes, "velocity_gain": 4.0,
             "position_gain": 5.0, "mean_tracking_error": 0.01,
             "paper_gains_mean_tracking_error": 0.3,
             "table": [{"velocity_gain": 4.0, "mean_tracking_error_ci95": math.nan}]}  # fmt: skip
@@ -488,15 +524,27 @@ def test_gain_search_never_writes_the_checked_in_gains_unless_asked(tmp_path, mo
     configs = tmp_path / "configs"
     configs.mkdir()
     real = gain_search.tuned_gains_path
-    monkeypatch.setattr(gain_search, "tuned_gains_path", lambda dt: configs / real(dt).name)
+    monkeypatch.setattr(gain_search, "tuned_gains_path",
+                        lambda dt, scenario="nominal": configs / real(dt, scenario).name)  # fmt: skip
     monkeypatch.chdir(tmp_path)
     before = _checked_in_gains()
     for dt in ("0.05", "0.01"):
         gain_search.main(["--control-dt", dt, "--episodes", "1"])
+    gain_search.main(["--scenario", "noisy", "--control-dt", "0.01", "--episodes", "1"])
     assert _checked_in_gains() == before
     assert not list(configs.iterdir())
     written = tmp_path / "outputs" / "gain_search"
-    assert sorted(p.name for p in written.iterdir()) == ["tuned_gains.json", "tuned_gains_dt0.01.json"]  # fmt: skip
+    assert sorted(p.name for p in written.iterdir()) == [
+        "tuned_gains.json", "tuned_gains_dt0.01.json", "tuned_gains_noisy_dt0.01.json",
+    ]  # fmt: skip
+    # Each file records its scenario; read for another one, it is refused.
+    noisy = written / "tuned_gains_noisy_dt0.01.json"
+    assert json.loads(noisy.read_text())["scenario"] == "noisy"
+    assert read_gains(noisy, 0.01, scenario="noisy")["velocity_gain"] == 4.0
+    with pytest.raises(
+        ValueError, match="tuned for scenario 'noisy', this run uses scenario 'nominal'"
+    ):
+        read_gains(noisy, 0.01)
     # standard JSON (NaN written as null), readable by the training CLI
     data = json.loads((written / "tuned_gains.json").read_text(), parse_constant=pytest.fail)
     assert data["table"][0]["mean_tracking_error_ci95"] is None
@@ -519,6 +567,7 @@ def test_gain_search_never_writes_the_checked_in_gains_unless_asked(tmp_path, mo
         (["--out", "{tmp}/missing/gains.json"], "does not exist"),
         (["--out", "{tmp}"], "is a folder"),
         (["--out", "{tmp}/g.json", "--write-configs"], "not allowed with"),
+        (["--scenario", "bogus"], "invalid choice"),
     ],
 )
 def test_gain_search_refuses_bad_arguments_before_searching(

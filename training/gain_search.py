@@ -1,16 +1,21 @@
 """Tune the QP baseline's gains (k_v, k_p) for a control period, on the training distribution.
 
-    python -m training.gain_search [--control-dt 0.05] [--episodes 64] [--out PATH | --write-configs]
+    python -m training.gain_search [--scenario nominal] [--control-dt 0.05] [--episodes 64]
+                                   [--out PATH | --write-configs]
 
 The paper's gains (k_v = 0.5, k_p = 1) are conservative for a sampled-data loop. This grid
-search evaluates the controller on ``--episodes`` episodes of the default task with seeds
-``GAIN_SEARCH_SEED + k`` (never the evaluation suite's seeds) and picks the pair with the lowest
-mean tracking error among those that lose no episode; a finer grid around the winner follows.
-The result (and the whole table) is written as JSON, atomically, to ``--out`` (default
-``outputs/gain_search/tuned_gains[_dt<control_dt>].json``). The checked-in files that
+search evaluates the controller on ``--episodes`` episodes of the default task under
+``--scenario`` (a name of :data:`cotransport_env.task.SCENARIO_NAMES`, default the nominal
+task) with seeds ``GAIN_SEARCH_SEED + k``, the training seeds of every preset (never the
+evaluation suite's seeds), and picks the pair with the lowest mean tracking error among those
+that lose no episode; a finer grid around the winner follows. The result (and the whole table,
+with the control period and the scenario) is written as JSON, atomically, to ``--out``
+(default ``outputs/gain_search/`` and the checked-in file's name,
+``tuned_gains[_<scenario>][_dt<control_dt>].json``). The checked-in files that
 ``training.compare`` and residual training read (with :func:`training.gains.read_gains`),
-``training/configs/tuned_gains*.json``, are written only when asked: ``--write-configs`` (or that path given as ``--out``). Every argument
-is checked before the search starts.
+``training/configs/tuned_gains*.json`` (:func:`training.gains.tuned_gains_path`), are written
+only when asked: ``--write-configs`` (or that path given as ``--out``). Every argument is
+checked before the search starts.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import numpy as np
 
 from baselines.qp_controller import QPController
 from cotransport_env import TransportConfig
+from cotransport_env.task import SCENARIO_NAMES
 from training.cli import positive_int
 from training.evaluation import GAIN_SEARCH_SEED, evaluate_policy_on, summarize_episodes
 from training.gains import tuned_gains_path
@@ -46,8 +52,8 @@ def score(config: TransportConfig, seeds, kv: float, kp: float) -> dict:
     return {"velocity_gain": kv, "position_gain": kp, **m}
 
 
-def search(control_dt: float, episodes: int) -> dict:
-    config = TransportConfig(control_dt=control_dt)
+def search(control_dt: float, episodes: int, scenario: str = "nominal") -> dict:
+    config = TransportConfig(control_dt=control_dt, scenario=scenario)
     seeds = [GAIN_SEARCH_SEED + k for k in range(episodes)]
     table = [
         score(config, seeds, kv, kp)
@@ -69,6 +75,7 @@ def search(control_dt: float, episodes: int) -> dict:
     paper = score(config, seeds, 0.5, 1.0)
     return {
         "control_dt": control_dt,
+        "scenario": scenario,
         "episodes": episodes,
         "seed_base": GAIN_SEARCH_SEED,
         "velocity_gain": b["velocity_gain"],
@@ -82,7 +89,7 @@ def search(control_dt: float, episodes: int) -> dict:
 def _output_path(parser, args) -> Path:
     """Where the result goes; ``parser.error`` for a place it cannot go (checked before the
     search, so that a long search never ends in a failed write)."""
-    checked_in = tuned_gains_path(args.control_dt)
+    checked_in = tuned_gains_path(args.control_dt, args.scenario)
     if args.write_configs:
         out = checked_in
     elif args.out is not None:
@@ -118,6 +125,8 @@ def _strict_json(value):
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--control-dt", type=float, default=0.05, help="control period (s)")
+    parser.add_argument("--scenario", choices=SCENARIO_NAMES, default="nominal",
+                        help="the task's scenario (cotransport_env.task.SCENARIOS)")  # fmt: skip
     parser.add_argument("--episodes", type=positive_int, default=64,
                         help="episodes per gain pair, from the training distribution")  # fmt: skip
     where = parser.add_mutually_exclusive_group()
@@ -128,26 +137,26 @@ def main(argv=None) -> dict:
                        "and residual training read")  # fmt: skip
     args = parser.parse_args(argv)
     try:
-        TransportConfig(control_dt=args.control_dt)
+        TransportConfig(control_dt=args.control_dt, scenario=args.scenario)
     except (TypeError, ValueError) as exc:
         parser.error(f"--control-dt: {exc}")
     out = _output_path(parser, args)
 
-    result = search(args.control_dt, args.episodes)
+    result = search(args.control_dt, args.episodes, args.scenario)
     from training.runs import atomic_write_json
 
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out, _strict_json(result))
     print(
-        f"control_dt={args.control_dt}: k_v={result['velocity_gain']}, k_p={result['position_gain']}"
-        f" mean |v_o - v_c| {result['mean_tracking_error']:.4f} (paper gains "
-        f"{result['paper_gains_mean_tracking_error']:.4f}) -> {out}"
+        f"scenario {args.scenario}, control_dt={args.control_dt}: k_v={result['velocity_gain']}, "
+        f"k_p={result['position_gain']} mean |v_o - v_c| {result['mean_tracking_error']:.4f} "
+        f"(paper gains {result['paper_gains_mean_tracking_error']:.4f}) -> {out}"
     )
-    if out.resolve() != tuned_gains_path(args.control_dt).resolve():
+    checked_in = tuned_gains_path(args.control_dt, args.scenario)
+    if out.resolve() != checked_in.resolve():
         print(
-            "(compare and residual training read the checked-in "
-            f"{tuned_gains_path(args.control_dt)}; use these gains with --gains {out}, or write "
-            "that file with --write-configs)"
+            f"(compare and residual training read the checked-in {checked_in}; use these gains "
+            f"with --gains {out}, or write that file with --write-configs)"
         )
     return result
 

@@ -2,7 +2,8 @@
 
 - :func:`load_run` turns a training run folder into a policy that applies the run's
   ``VecNormalize`` observation statistics (and, for residual runs, adds the QP baseline's
-  action; for multi-agent runs, splits the observation per agent and stacks the actions).
+  action; for multi-agent runs, multi and mappo, splits the observation per agent and stacks
+  the actions: a mappo run's centralised critic is needed only in training).
   It reads only JSON and ``.npz`` data (``training.runs``): no pickle, no SB3 zip, and neither
   torch nor stable-baselines3 is imported; the network runs in numpy.
 - :class:`ZeroPolicy`, :class:`RandomPolicy`: the reference policies of ``compare``,
@@ -118,7 +119,7 @@ class RunPolicy:
                 f"(the run's env: n_robots={self.config.n_robots}, dim={self.config.dim}), got "
                 f"{obs.shape}"
             )
-        if self.mode == "multi":
+        if self.mode in runs.PER_AGENT_MODES:
             from cotransport_env.pettingzoo_env import agent_observations
 
             per_agent = agent_observations(obs2, self.config, observe_others=self.observe_others)

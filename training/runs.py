@@ -39,18 +39,21 @@ The run record, ``args.json`` (format 1; the writer is ``training.train_ppo`` th
                      ``python -m training.convert_run RUN_DIR``
 ``env_id``           the Gymnasium id of the env the run was trained on (the package's
                      :data:`cotransport_env.ENV_ID` then)
-``mode``             ``"single"``, ``"multi"`` or ``"residual"``
+``mode``             ``"single"``, ``"multi"``, ``"residual"`` or ``"mappo"``
 ``env_config``       ``TransportConfig.to_record()`` of the training env: every field,
                      the command as data (and whatever derived keys ``to_record`` adds,
                      e.g. ``n_substeps``, passed through as they are); ``load_run``
                      rebuilds the config from it with ``TransportConfig.from_record``,
                      never from today's defaults
-``observe_others``   multi mode: whether agents see the other robots (else ``false``)
+``observe_others``   multi and mappo modes: whether agents see the other robots (else
+                     ``false``)
 ``gains``            residual mode: ``{"velocity_gain", "position_gain"}`` of the base QP
                      controller (else ``null``)
 ``residual_scale``   residual mode: the scale of the learned residual (else ``null``)
-``obs_size``         length of one policy input row (one agent's observation in multi)
-``action_size``      length of one policy output row (``dim`` in multi, ``N * dim`` else)
+``obs_size``         length of one policy input row (one agent's observation in multi and
+                     mappo: the actor's input, without the critic's global state)
+``action_size``      length of one policy output row (``dim`` in multi and mappo,
+                     ``N * dim`` else)
 ``args``             the command-line arguments (paths as strings), for the reader
 ``hyperparameters``  the PPO hyperparameters used (the config file plus overrides)
 ``package_version``  ``cotransport_env.__version__`` at training time
@@ -83,6 +86,7 @@ import numpy as np
 __all__ = [
     "FORMAT_VERSION",
     "OLD_FORMAT_ENV_ID",
+    "PER_AGENT_MODES",
     "TAGS",
     "MlpActor",
     "ObsNormalization",
@@ -114,7 +118,9 @@ RECORD_NAME = "args.json"
 STAMP_KEY = "export_stamp"
 # Runs written before format 1 (no "format_version") were all trained on this env.
 OLD_FORMAT_ENV_ID = "CoTransport-v0"
-MODES = ("single", "multi", "residual")
+MODES = ("single", "multi", "residual", "mappo")
+#: The modes whose policy acts per agent (one row per robot, on the PettingZoo observation).
+PER_AGENT_MODES = ("multi", "mappo")
 # The architecture this loader can run: what training/configs/*.json train.
 SUPPORTED_ACTIVATIONS = {"Tanh": "tanh"}
 REQUIRED_RECORD_KEYS = (
@@ -216,7 +222,8 @@ def current_env_id() -> str:
 
 def expected_sizes(config, mode: str, observe_others: bool = False) -> tuple[int, int]:
     """``(obs_size, action_size)`` of one policy row for ``mode`` on ``config``: the
-    single-agent observation and action, or one agent's in multi mode.
+    single-agent observation and action, or one agent's in multi and mappo modes (for mappo
+    the actor's input; the critic's rows also hold the global state).
 
     >>> from cotransport_env import TransportConfig
     >>> expected_sizes(TransportConfig(), "single"), expected_sizes(TransportConfig(), "multi")
@@ -225,7 +232,7 @@ def expected_sizes(config, mode: str, observe_others: bool = False) -> tuple[int
     from cotransport_env.pettingzoo_env import AgentObsLayout
     from cotransport_env.sim import ObsLayout
 
-    if mode == "multi":
+    if mode in PER_AGENT_MODES:
         return AgentObsLayout(config.n_robots, config.dim, bool(observe_others)).size, config.dim
     return ObsLayout(config.n_robots, config.dim).size, config.n_robots * config.dim
 
@@ -258,7 +265,7 @@ def make_record(
         residual_scale = float(residual_scale)
     else:
         gains, residual_scale = None, None
-    observe_others = bool(observe_others) and mode == "multi"
+    observe_others = bool(observe_others) and mode in PER_AGENT_MODES
     obs_size, action_size = expected_sizes(config, mode, observe_others)
     record = {
         "format_version": FORMAT_VERSION,
@@ -429,16 +436,20 @@ def export_policy(model, vecnormalize, out_dir: str | Path, tag: str) -> tuple[P
     ``PPO`` ``model`` and its ``VecNormalize`` (or ``None``: no normalisation).
 
     Both files get the same ``export_stamp`` (``model.num_timesteps`` and a random
-    ``export_id``; see :func:`check_same_export`). Only what this package trains is supported: ``MlpPolicy`` (``ActorCriticPolicy`` with the
-    flatten feature extractor) on a 1-D ``Box`` observation, ``Box`` actions with a diagonal
-    Gaussian (no gSDE, no squashing), a policy network of ``Linear`` layers with ``Tanh``
-    activations (shared or separate ``net_arch``); anything else is a ``ValueError`` naming
-    it. Returns the two paths. Imports torch and SB3 (the writer needs them; readers do not).
+    ``export_id``; see :func:`check_same_export`). Only what this package trains is
+    supported: ``MlpPolicy`` (``ActorCriticPolicy`` with the flatten feature extractor) or
+    ``training.mappo.MappoPolicy`` on a 1-D ``Box`` observation, ``Box`` actions with a
+    diagonal Gaussian (no gSDE, no squashing), a policy network of ``Linear`` layers with
+    ``Tanh`` activations (shared or separate ``net_arch``); anything else is a ``ValueError``
+    naming it. Of a ``MappoPolicy`` only the actor is exported, with the statistics of the
+    observation entries it reads (the agent observation, the first ``actor_obs_size`` of a
+    row): the files are those of a multi-mode run. Returns the two paths. Imports torch and
+    SB3 (the writer needs them; readers do not).
     """
     tag = _check_tag(tag)
     out_dir = Path(out_dir)
     arrays = _actor_arrays(model)
-    norm = _normalization_arrays(vecnormalize, arrays["_obs_size"])
+    norm = _normalization_arrays(vecnormalize, arrays.pop("_row_size"), arrays["_obs_size"])
     del arrays["_obs_size"]
     # One stamp in both files: a reader pairs them only if they come from this export.
     steps = getattr(model, "num_timesteps", 0)
@@ -461,11 +472,13 @@ def _actor_arrays(model) -> dict:
     from stable_baselines3.common.policies import ActorCriticPolicy
     from stable_baselines3.common.torch_layers import FlattenExtractor
 
+    from training.mappo import MappoPolicy
+
     policy = getattr(model, "policy", None)
-    if type(policy) is not ActorCriticPolicy:
+    if type(policy) not in (ActorCriticPolicy, MappoPolicy):
         raise ValueError(
             f"unsupported policy {type(policy).__name__}: only MlpPolicy (ActorCriticPolicy) "
-            "can be exported"
+            "and MappoPolicy can be exported"
         )
     obs_space, act_space = policy.observation_space, policy.action_space
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
@@ -519,24 +532,33 @@ def _actor_arrays(model) -> dict:
     arrays["action_high"] = np.asarray(act_space.high, np.float32)
     import stable_baselines3
 
+    row_size = int(obs_space.shape[0])
+    # A MappoPolicy's actor reads the first actor_obs_size entries of a row (the rest is the
+    # critic's global state).
+    obs_size = policy.actor_obs_size if isinstance(policy, MappoPolicy) else row_size
+
     architecture = {
         "format_version": FORMAT_VERSION,
         "policy": "MlpPolicy",
         "net_arch_pi": hidden,
         "activation": SUPPORTED_ACTIVATIONS.get(activation or "Tanh"),
-        "obs_size": int(obs_space.shape[0]),
+        "obs_size": obs_size,
         "action_size": int(act_space.shape[0]),
         "distribution": "diag_gaussian",
         # SB3's predict for a Box space without squashing: clip to [low, high].
         "output": "clip",
         "sb3_version": stable_baselines3.__version__,
     }
+    if isinstance(policy, MappoPolicy):
+        architecture["trained_as"] = "MappoPolicy (the actor only; the critic is not exported)"
     arrays["architecture"] = np.array(json.dumps(architecture))
-    arrays["_obs_size"] = int(obs_space.shape[0])
+    arrays["_obs_size"], arrays["_row_size"] = obs_size, row_size
     return arrays
 
 
-def _normalization_arrays(vecnormalize, obs_size: int) -> dict:
+def _normalization_arrays(vecnormalize, row_size: int, obs_size: int) -> dict:
+    """The statistics of ``vecnormalize`` (rows of ``row_size``) for the first ``obs_size``
+    entries of a row (the actor's input)."""
     if vecnormalize is None:
         return {"norm_obs": np.array(False), "norm_reward": np.array(False)}
     from stable_baselines3.common.running_mean_std import RunningMeanStd
@@ -557,12 +579,13 @@ def _normalization_arrays(vecnormalize, obs_size: int) -> dict:
     rms = vecnormalize.obs_rms
     if not isinstance(rms, RunningMeanStd):
         raise ValueError("unsupported VecNormalize: dict observations")
-    if np.shape(rms.mean) != (obs_size,):
+    if np.shape(rms.mean) != (row_size,):
         raise ValueError(
             f"VecNormalize statistics of shape {np.shape(rms.mean)} for observations of size "
-            f"{obs_size}"
+            f"{row_size}"
         )
-    out.update(obs_mean=rms.mean, obs_var=rms.var, obs_count=np.array(float(rms.count)))
+    out.update(obs_mean=rms.mean[:obs_size], obs_var=rms.var[:obs_size],
+               obs_count=np.array(float(rms.count)))  # fmt: skip
     ret = vecnormalize.ret_rms
     out.update(ret_mean=ret.mean, ret_var=ret.var, ret_count=np.array(float(ret.count)))
     return {k: np.asarray(v, dtype=bool if v.dtype == bool else np.float64) for k, v in out.items()}

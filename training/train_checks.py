@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from training.train_ppo import Args
 
 
-MODES = ("single", "multi", "residual")
+MODES = runs.MODES  # single, multi, residual, mappo
 MAX_SEED = 2**31 - 1
 MAX_ROLLOUT_ROWS = 2**22
 
@@ -37,7 +37,9 @@ REQUIRED_HP = (
     "clip_range", "ent_coef", "max_grad_norm", "net_arch", "log_std_init", "total_timesteps",
     "eval_freq", "n_eval_episodes",
 )  # fmt: skip
-OPTIONAL_HP = ("residual_scale", "lr_schedule")
+OPTIONAL_HP = ("residual_scale", "lr_schedule", "critic_input")
+#: The modes a hyperparameter applies to (any mode when not named here).
+HP_MODES = {"critic_input": ("mappo",)}
 # What may change when a run is resumed; every other hyperparameter must match the record.
 RESUME_MAY_CHANGE = ("total_timesteps", "eval_freq")
 # The options a resumed invocation may change (the rest is compared with the run record).
@@ -126,8 +128,41 @@ def load_hyperparameters(args: Args) -> dict[str, Any]:
         missing.append("residual_scale")
     if missing:
         raise ValueError(f"{path}: missing hyperparameter(s) {missing}")
+    for name, modes in HP_MODES.items():
+        if name in hp and args.mode not in modes:
+            raise ValueError(f"{path}: {name} applies to mode(s) {list(modes)} only, not {args.mode!r}")  # fmt: skip
+    if args.mode == "mappo":
+        from training.mappo import CRITIC_INPUTS
+
+        # Recorded in args.json (and compared on --resume) even where the file omits it.
+        hp.setdefault("critic_input", CRITIC_INPUTS[0])
+        if hp["critic_input"] not in CRITIC_INPUTS:
+            raise ValueError(
+                f"critic_input (from {path}) must be one of {CRITIC_INPUTS}, got "
+                f"{hp['critic_input']!r}"
+            )
     _check_hyperparameters(hp, path)
     return hp
+
+
+def policy_kwargs(mode: str, hp: dict, config, observe_others: bool = False) -> dict:
+    """The ``policy_kwargs`` of the run's SB3 ``PPO`` (what its model zips record):
+    ``net_arch`` and ``log_std_init``, and for mappo :func:`training.mappo.policy_kwargs`."""
+    kwargs = {"net_arch": hp["net_arch"], "log_std_init": hp["log_std_init"]}
+    if mode == "mappo":
+        from training.mappo import policy_kwargs as mappo_kwargs
+
+        kwargs.update(mappo_kwargs(config, observe_others, hp["critic_input"]))
+    return kwargs
+
+
+def sb3_obs_size(mode: str, config, observe_others: bool = False) -> int:
+    """The length of one SB3 observation row: the policy's input (``expected_sizes``), plus
+    the global state for mappo's critic."""
+    size = runs.expected_sizes(config, mode, observe_others)[0]
+    if mode == "mappo":
+        size += runs.expected_sizes(config, "single")[0]
+    return size
 
 
 def _check_hyperparameters(hp: dict, path: Path) -> None:
@@ -174,8 +209,9 @@ def _check_hyperparameters(hp: dict, path: Path) -> None:
 
 
 def env_config(args: Args):
-    """The run's ``TransportConfig``: ``--control-dt`` plus ``--env-kwargs``. ``ValueError``
-    names what is wrong (bad JSON, an unknown field, control_dt given twice, a bad value)."""
+    """The run's ``TransportConfig``: ``--control-dt`` and ``--scenario`` plus
+    ``--env-kwargs``. ``ValueError`` names what is wrong (bad JSON, an unknown field,
+    control_dt or scenario given twice, a bad value)."""
     from cotransport_env import TransportConfig
     from cotransport_env.commands import VelocityCommand
 
@@ -192,15 +228,19 @@ def env_config(args: Args):
         raise ValueError(
             f"--env-kwargs: unknown TransportConfig field(s) {unknown}; valid: {list(names)}"
         )
-    if "control_dt" in extra:
-        raise ValueError(
-            "--env-kwargs must not set control_dt: give it with --control-dt "
-            f"(got --control-dt {args.control_dt} and control_dt={extra['control_dt']!r})"
-        )
+    for name in ("control_dt", "scenario"):
+        if name in extra:
+            option = "--" + name.replace("_", "-")
+            raise ValueError(
+                f"--env-kwargs must not set {name}: give it with {option} (got {option} "
+                f"{getattr(args, name)} and {name}={extra[name]!r})"
+            )
     if isinstance(extra.get("command"), dict):  # a command record, as args.json holds it
         extra["command"] = VelocityCommand.from_record(extra["command"])
     try:
-        return TransportConfig.from_kwargs(control_dt=args.control_dt, **extra)
+        return TransportConfig.from_kwargs(
+            control_dt=args.control_dt, scenario=args.scenario, **extra
+        )
     except TypeError as exc:
         raise ValueError(f"env config: {exc}") from None
     except ValueError as exc:
@@ -401,14 +441,16 @@ def _compare_with_checkpoint(plan: Plan) -> None:
     check("n_envs (batch rows)", data.get("n_envs", _MISSING), hp["n_envs"] * plan.rows_per_step)
     check("seed", data.get("seed", _MISSING), plan.args.seed)
     kwargs = data.get("policy_kwargs", _MISSING)
+    mode, observe_others = record["mode"], record["observe_others"]
+    expected = policy_kwargs(mode, hp, plan.config, observe_others)
     if isinstance(kwargs, dict) and not _serialized(kwargs):
-        check("net_arch", kwargs.get("net_arch", _MISSING), hp["net_arch"])
-        check("log_std_init", kwargs.get("log_std_init", _MISSING), hp["log_std_init"])
-        extra = sorted(set(kwargs) - {"net_arch", "log_std_init"})
+        for name, value in expected.items():
+            check(name, kwargs.get(name, _MISSING), value)
+        extra = sorted(set(kwargs) - set(expected))
         if extra:
             diffs.append(f"policy_kwargs: the checkpoint has {extra}, this script sets none")
     else:
-        check("policy_kwargs", _MISSING, {"net_arch": hp["net_arch"]})
+        check("policy_kwargs", _MISSING, expected)
     lr = data.get("learning_rate", _MISSING)
     if hp.get("lr_schedule", "constant") == "constant":
         check("learning_rate", "a schedule" if _serialized(lr) else lr, hp["learning_rate"])
@@ -417,7 +459,8 @@ def _compare_with_checkpoint(plan: Plan) -> None:
     clip = _schedule_constant(data.get("clip_range"))
     if clip is not _MISSING:  # readable in the SB3 versions that write ConstantSchedule
         check("clip_range", clip, hp["clip_range"])
-    check("observation size", _space_shape(data.get("observation_space")), [record["obs_size"]])
+    row = sb3_obs_size(mode, plan.config, observe_others)  # mappo: + the critic's state
+    check("observation size", _space_shape(data.get("observation_space")), [row])
     check("action size", _space_shape(data.get("action_space")), [record["action_size"]])
     run_id, zip_id = record.get("run_id"), data.get(RUN_ID_ATTRIBUTE)
     if run_id != zip_id:
@@ -516,8 +559,8 @@ def prepare(args: Args) -> Plan:
     _int_at_least("--checkpoint-freq", args.checkpoint_freq, 1)
     if args.verbose not in (0, 1, 2):
         raise ValueError(f"--verbose must be 0, 1 or 2, got {args.verbose!r}")
-    if args.observe_others and args.mode != "multi":
-        raise ValueError("--observe-others applies to --mode multi only")
+    if args.observe_others and args.mode not in runs.PER_AGENT_MODES:
+        raise ValueError("--observe-others applies to --mode multi and mappo only")
     if args.gains is not None and args.mode != "residual":
         raise ValueError("--gains applies to --mode residual only")
     _check_imports(args)
@@ -526,7 +569,7 @@ def prepare(args: Args) -> Plan:
     gains, gains_source = None, None
     if args.mode == "residual":
         try:
-            gains = read_gains(args.gains, config.control_dt)
+            gains = read_gains(args.gains, config.control_dt, scenario=config.scenario)
         except ValueError as exc:
             raise ValueError(f"residual mode: {exc}") from None
         gains_source = str(args.gains) if args.gains is not None else "tuned"
@@ -549,7 +592,7 @@ def prepare(args: Args) -> Plan:
         )
     except (TypeError, ValueError) as exc:
         raise ValueError(f"the run cannot be recorded: {exc}") from None
-    rows = config.n_robots if args.mode == "multi" else 1
+    rows = config.n_robots if args.mode in runs.PER_AGENT_MODES else 1
     if hp["n_steps"] * hp["n_envs"] * rows < 2:
         raise ValueError("n_steps * n_envs must be >= 2 (PPO normalises advantages over it)")
 
@@ -583,7 +626,8 @@ def prepare(args: Args) -> Plan:
                    else CONFIG_DIR / f"{args.mode}.json")]  # fmt: skip
         if args.mode == "residual":
             inputs.append(("--gains", Path(args.gains)) if args.gains is not None
-                          else ("the tuned gains", tuned_gains_path(config.control_dt)))  # fmt: skip
+                          else ("the tuned gains",
+                                tuned_gains_path(config.control_dt, config.scenario)))  # fmt: skip
         _check_overwritable(out, inputs)
         empty_out = True
     plan = Plan(args, hp, config, record, gains, out, rows, resume, empty_out)

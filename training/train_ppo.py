@@ -6,8 +6,10 @@
 
 Modes: ``single`` (one policy moves all robots, the Gymnasium env ``cotransport_env.ENV_ID``,
 CoTransport-v1), ``multi`` (parameter-sharing PPO: every robot of every copy is one row of the
-batch, through the agent-flattening adapter), ``residual`` (the action is the tuned QP
-baseline's action plus a learned residual that starts at zero). Hyperparameters come from
+batch, through the agent-flattening adapter; actor and critic see the robot's own
+observation), ``mappo`` (the same shared actor with a centralised critic that also sees the
+global state, ``training.mappo``), ``residual`` (the action is the tuned QP baseline's action
+plus a learned residual that starts at zero). Hyperparameters come from
 ``training/configs/<mode>.json``; command-line values override them.
 
 Run folders. ``--out`` belongs to one run: a non-empty folder is refused unless
@@ -66,6 +68,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from cotransport_env.task import SCENARIO_NAMES
 from training import runs
 from training.cli import positive_int
 from training.stop_signals import (
@@ -89,6 +92,7 @@ from training.train_checks import (
     Resume,
     env_config,
     load_hyperparameters,
+    policy_kwargs,
     prepare,
 )
 
@@ -155,18 +159,29 @@ class Args:
         default=None, metadata={"help": "parallel env copies (override the config)"}
     )
     control_dt: float = field(default=0.05, metadata={"help": "env control period (s)"})
+    scenario: str = field(
+        default="nominal",
+        metadata={
+            "help": "the task's scenario, of training and of the training-time evaluation "
+            "(cotransport_env.task.SCENARIOS); residual mode: its tuned gains",
+            "choices": SCENARIO_NAMES,
+        },
+    )
     env_kwargs: str = field(
         default="{}",
-        metadata={"help": "JSON object of further TransportConfig fields (not control_dt)"},
+        metadata={
+            "help": "JSON object of further TransportConfig fields (not control_dt, scenario)"
+        },
     )
     observe_others: bool = field(
-        default=False, metadata={"help": "multi mode: agents also see the other robots"}
+        default=False,
+        metadata={"help": "multi and mappo modes: agents also see the other robots"},
     )
     gains: Path | None = field(
         default=None,
         metadata={
-            "help": "residual mode: QP gains JSON (default: the tuned gains for --control-dt, "
-            "training/configs/tuned_gains*.json)"
+            "help": "residual mode: QP gains JSON (default: the tuned gains for --control-dt "
+            "and --scenario, training/configs/tuned_gains*.json)"
         },
     )
     resume: Path | None = field(
@@ -239,9 +254,12 @@ def make_venv(args: Args, hp: dict, config, n_envs: int, gains: dict | None):
     from cotransport_env.sb3 import CoTransportMultiAgentSB3VecEnv, CoTransportSB3VecEnv
     from training.residual import ResidualVecEnv
 
-    if args.mode == "multi":
+    if args.mode in runs.PER_AGENT_MODES:
         return CoTransportMultiAgentSB3VecEnv(
-            num_copies=n_envs, config=config, observe_others=args.observe_others
+            num_copies=n_envs,
+            config=config,
+            observe_others=args.observe_others,
+            global_state=args.mode == "mappo",  # the centralised critic's input
         )
     venv = CoTransportSB3VecEnv(num_envs=n_envs, config=config)
     if args.mode == "residual":
@@ -376,8 +394,9 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
 
     # Everything that can fail is built before the first byte is written.
     venv = VecMonitor(make_venv(args, hp, config, hp["n_envs"], gains))
-    # Multi mode: every evaluation row (agent of a copy) plays exactly one episode.
-    n_eval_envs = hp["n_eval_episodes"] if args.mode == "multi" else min(hp["n_eval_episodes"], 8)
+    # Multi and mappo: every evaluation row (agent of a copy) plays exactly one episode.
+    per_agent = args.mode in runs.PER_AGENT_MODES
+    n_eval_envs = hp["n_eval_episodes"] if per_agent else min(hp["n_eval_episodes"], 8)
     eval_venv = VecMonitor(make_venv(args, hp, config, n_eval_envs, gains))
     if resume is not None:
         venv = VecNormalize.load(str(resume.stats), venv)
@@ -392,8 +411,14 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
         model = PPO.load(str(resume.checkpoint), env=venv, device="cpu",
                          verbose=args.verbose, tensorboard_log=tb_log)  # fmt: skip
     else:
+        if args.mode == "mappo":
+            from training.mappo import MappoPolicy
+
+            policy = MappoPolicy
+        else:
+            policy = "MlpPolicy"
         model = PPO(
-            "MlpPolicy",
+            policy,
             venv,
             n_steps=hp["n_steps"],
             batch_size=hp["batch_size"],
@@ -404,7 +429,7 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
             clip_range=hp["clip_range"],
             ent_coef=hp["ent_coef"],
             max_grad_norm=hp["max_grad_norm"],
-            policy_kwargs={"net_arch": hp["net_arch"], "log_std_init": hp["log_std_init"]},
+            policy_kwargs=policy_kwargs(args.mode, hp, config, args.observe_others),
             seed=args.seed,
             device="cpu",
             verbose=args.verbose,
@@ -446,8 +471,9 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
             _save_sb3(model, venv, out, "best_model.zip", "vecnormalize_best.pkl")
             runs.export_policy(model, venv, out, "best")
 
-    # Budgets and frequencies are in env-steps (steps of the team). In multi mode SB3 counts
-    # one step per batch row (copies x robots), so they are scaled by the number of robots.
+    # Budgets and frequencies are in env-steps (steps of the team). In multi and mappo modes
+    # SB3 counts one step per batch row (copies x robots), so they are scaled by the number of
+    # robots.
     # Evaluations and checkpoints fall on multiples of their period in the run's step count
     # (the same steps whether or not the run was resumed in between).
     class Periodic(BaseCallback):
@@ -478,7 +504,7 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
             sync_envs_normalization(self.training_env, eval_venv)
             eval_venv.seed(EVAL_ENV_SEED + args.seed)
             returns, lengths = evaluate_policy(
-                self.model, eval_venv, n_eval_episodes=eval_venv.num_envs if args.mode == "multi"
+                self.model, eval_venv, n_eval_episodes=eval_venv.num_envs if per_agent
                 else hp["n_eval_episodes"], deterministic=True, return_episode_rewards=True,
             )  # fmt: skip
             history.append(self.num_timesteps, returns, lengths)
