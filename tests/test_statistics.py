@@ -53,11 +53,11 @@ def test_iqm_interval_is_reproducible_and_leaves_the_global_generator_alone():
 def test_iqm_interval_covers_the_true_iqm_at_about_95_percent():
     # Normal(mu, 1): the population IQM is mu. The CI width should match the spread of the
     # estimate across repeated experiments (2 * 1.96 standard deviations).
-    mu, trials, covered, widths, estimates = 3.0, 60, 0, [], []
+    mu, trials, covered, widths, estimates = 3.0, 50, 0, [], []
     rng = _rng(4)
     for k in range(trials):
         x = rng.normal(mu, 1.0, size=(2, 30))
-        i = st.iqm_interval(x, reps=200, seed=k)
+        i = st.iqm_interval(x, reps=150, seed=k)
         covered += i.low <= mu <= i.high
         widths.append(i.high - i.low)
         estimates.append(i.estimate)

@@ -22,8 +22,9 @@ episode: every scenario plays the same starts and commands, and every policy the
 episodes. The tuned baseline on scenario ``S`` uses the checked-in gains tuned on ``S``
 (:func:`training.gains.tuned_gains_path`); a scenario without them is an error naming the
 missing file and the command that writes it, never the paper's gains in their place.
-``--gains FILE`` plays the gains of FILE on every scenario of the run, ``--no-tuned`` leaves
-the tuned baseline (and the statistics against it) out.
+``--gains FILE`` plays the gains of FILE on every scenario of the run (a result of
+``gain_search`` only on the scenario it was tuned on; a file of bare gains on any),
+``--no-tuned`` leaves the tuned baseline (and the statistics against it) out.
 
 **Many seeds per policy.** One row of the table is one policy; its numbers pool all of its
 training seeds and episodes. Two ways to give one:
@@ -167,9 +168,7 @@ def _tuned_gains(control_dt: float, path: Path | None = None, scenario: str = "n
     except ValueError as exc:
         if path is not None:
             raise
-        raise ValueError(
-            f"scenario {scenario}: {exc}; or leave the tuned baseline out with --no-tuned"
-        ) from None
+        raise ValueError(f"{exc}; or leave the tuned baseline out with --no-tuned") from None
 
 
 _UNSET = object()
@@ -737,9 +736,10 @@ def main(argv=None) -> list[dict]:
                         help=f"scenario of the suite: one of {', '.join(task.SCENARIO_NAMES)}, "
                         "or all (each in turn; default nominal)")  # fmt: skip
     parser.add_argument("--runs", type=Path, nargs="*", action="extend", default=None,
-                        help="run folders or folders of seed runs (seed*/), one row each "
-                        "(default: the shipped training/models/{single,multi,residual}; none "
-                        "after --runs: no trained policy)")  # fmt: skip
+                        help="run folders or folders of seed runs (seed*/), one row each; "
+                        "repeatable (default without --runs and --group: the shipped "
+                        "training/models/{single,multi,residual}; none after --runs: no "
+                        "trained policy)")  # fmt: skip
     parser.add_argument("--group", type=Path, nargs="+", action="append", default=[],
                         metavar="RUN", help="run folders of one policy trained with different "
                         "seeds, one row (repeatable)")  # fmt: skip
@@ -748,7 +748,8 @@ def main(argv=None) -> list[dict]:
                         help="random episodes in the suite (besides the paper's)")  # fmt: skip
     parser.add_argument("--seed-base", type=_seed_base, default=EVAL_SEED,
                         help=f"seed of the paper episode; the random ones follow (default "
-                        f"{EVAL_SEED})")  # fmt: skip
+                        f"{EVAL_SEED}; not in the gain search's {GAIN_SEARCH_SEED}.."
+                        f"{GAIN_SEARCH_SEED + 999_999})")  # fmt: skip
     tuned = parser.add_mutually_exclusive_group()
     tuned.add_argument("--gains", type=Path, default=None,
                        help="tuned QP gains JSON for every scenario evaluated (default: the "
