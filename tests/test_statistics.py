@@ -15,7 +15,7 @@ def _rng(seed=0):
 
 
 # ------------------------------------------------------------------------------------ IQM
-@pytest.mark.parametrize("shape", [(1, 25), (3, 25), (5, 7), (2, 1)])
+@pytest.mark.parametrize("shape", [(1, 25), (3, 25), (5, 7), (2, 1), (1, 2), (4, 1), (3, 3)])
 def test_iqm_is_the_25_percent_trimmed_mean_of_all_entries(shape):
     x = _rng(1).lognormal(-4, 1, size=shape)
     assert st.iqm(x) == pytest.approx(scipy.stats.trim_mean(x.ravel(), 0.25), rel=1e-12)
@@ -23,6 +23,8 @@ def test_iqm_is_the_25_percent_trimmed_mean_of_all_entries(shape):
     s = np.sort(x.ravel())
     cut = s.size // 4
     assert st.iqm(x) == pytest.approx(s[cut : s.size - cut].mean(), rel=1e-12)
+    # The bootstrap's own copy (rliable's is slow per call) is rliable's.
+    assert st._trimmed_mean(x) == pytest.approx(metrics.aggregate_iqm(x), rel=1e-12)
 
 
 def test_iqm_interval_of_a_deterministic_policy_is_over_episodes():

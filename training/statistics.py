@@ -154,14 +154,25 @@ def iqm_interval(scores, reps: int = DEFAULT_REPS, seed: int = 0) -> Interval:
     library, metrics = _rliable()
     a = check_scores(scores)
     with _seeded_global_rng(seed):
-        point, interval = library.get_interval_estimates(
+        _, interval = library.get_interval_estimates(
             {"x": a},
-            lambda s: np.array([metrics.aggregate_iqm(s)]),
+            lambda s: np.array([_trimmed_mean(s)]),
             task_bootstrap=True,
             reps=reps,
             confidence_interval_size=CONFIDENCE,
         )
-    return Interval(float(point["x"][0]), float(interval["x"][0, 0]), float(interval["x"][1, 0]))
+    estimate = float(metrics.aggregate_iqm(a))
+    return Interval(estimate, float(interval["x"][0, 0]), float(interval["x"][1, 0]))
+
+
+def _trimmed_mean(scores: np.ndarray) -> float:
+    """``rliable.metrics.aggregate_iqm`` (``scipy.stats.trim_mean(scores, 0.25, axis=None)``:
+    drop ``int(0.25 n)`` entries at each end of the sorted ones, average the rest), without
+    scipy's per-call overhead: the bootstrap calls it ``reps`` times (2000 calls of scipy's
+    took 0.9 s, most of ``compare --scenario all``)."""
+    values = np.sort(scores, axis=None)
+    cut = int(0.25 * values.size)
+    return float(values[cut : values.size - cut].mean())
 
 
 def _improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
