@@ -105,7 +105,7 @@ def test_the_point_estimates_against_the_reference():
         assert interval.low <= interval.estimate <= interval.high
     # 30% below, and the difference's CI excludes zero: the reading the goal asks for.
     assert c.relative.estimate == pytest.approx(-0.3, abs=0.02) and c.difference.high < 0
-    # The relative CI excludes zero exactly when the absolute one does (same sign per draw).
+    # The relative CI excludes zero with the absolute one (the same sign in every replicate).
     assert c.relative.high < 0
 
 

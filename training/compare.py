@@ -44,8 +44,10 @@ two trainings silently; a declared group is checked instead. Its runs must have 
 (:data:`GROUP_MAY_DIFFER`: the command line, which holds paths and the seed, and every option
 that shapes training is recorded again as what it gave: env config, hyperparameters, gains,
 mode, env id, package version), each must record its seed (``args.seed``), the seeds must be
-distinct, and a run folder may be in one row only; anything else is an error naming the runs
-and the first field that differs (to compare runs that differ, give them as separate rows).
+distinct, runs stopped early (``train_summary.json``: ``interrupted``) are not mixed with
+finished ones, and a run folder may be in one row only; anything else is an error naming the
+runs and the first field that differs (to compare runs that differ, give them as separate
+rows). ``--runs`` may be given more than once: its rows add up.
 
 **Statistics** (:mod:`training.statistics`; the score matrix of a policy on a scenario is its
 per-episode mean tracking error, ``(seeds, episodes)``, one row for a deterministic policy; the
@@ -56,11 +58,15 @@ by episode seed: the difference of the mean errors (m/s, negative is better) and
 relative to the tuned QP's mean (``-0.3``: 30% below it), and the probability of improvement
 ``P(error < tuned QP's error on the same episode)``, each with its 95% CI from one paired
 bootstrap. "30% below the tuned QP with a CI of the difference excluding zero" reads
-``rel_diff_to_tuned_qp <= -0.3`` and ``diff_to_tuned_qp_ci_high < 0`` (the relative CI
-excludes zero exactly when the absolute one does). ``--bootstrap-reps`` replicates (default
-2000), a fixed bootstrap seed: the same inputs give the same table. The normal-approximation
-columns of earlier versions stay: mean return, mean / steady-state (t >= 5 s) /
-95th-percentile tracking error with 95% CIs (over all seed-episodes), episodes lost.
+``rel_diff_to_tuned_qp <= -0.3`` and ``diff_to_tuned_qp_ci_high < 0`` (the markdown table
+shows the relative difference: every bootstrap replicate has the same sign in both, so their
+CIs exclude zero together, up to the interpolation between two replicates at a bound).
+``--bootstrap-reps`` replicates (default 2000), a fixed bootstrap seed: the same inputs give
+the same table. The normal-approximation columns of earlier versions stay: mean return, mean
+/ steady-state (t >= 5 s) / 95th-percentile tracking error with 95% CIs (over all
+seed-episodes), episodes lost; ``seeds`` and ``training_seeds`` say what a row pools. An
+episode that ended early (``lost``) scores the mean error of the steps it ran: read the
+error columns beside ``lost``.
 
 **Outputs** in ``--out``: ``results.csv``, one row per (scenario, policy) with the columns
 :data:`COLUMNS`; ``results.md``, one table per scenario; per scenario (file suffix
