@@ -388,7 +388,7 @@ def test_the_seeds_of_one_policy_are_one_row(model, tmp_path):
     # the numbers of one seed alone.
     alone = _run(tmp_path / "alone", model)
     out = tmp_path / "results"
-    argv = ["--runs", str(models / "single"), str(alone), "--group", str(a), str(b)]
+    argv = ["--runs", str(models / "single"), "--runs", str(alone), "--group", str(a), str(b)]
     rows = compare.main([*argv, "--episodes", "1", "--no-tuned", "--bootstrap-reps", "100",
                          "--out", str(out)])  # fmt: skip
     by = {r["policy"]: r for r in rows}
