@@ -26,7 +26,10 @@ def test_dry_run_lists_every_gain_search_run_and_the_comparison(capsys, tmp_path
     # Seed-major: every (mode, preset) has seed 0 before any has seed 1.
     first_seed1 = next(k for k, line in enumerate(trains) if "--seed 1 " in line)
     assert first_seed1 == len(study.MODES) * len(study.TRAIN_SCENARIOS)
-    assert "training.compare" in lines[-1] and "--scenario all" in lines[-1]
+    compare = lines[-1]
+    assert "training.compare" in compare and "--scenario all" in compare
+    groups = compare.split("--runs ")[1].split()
+    assert groups == [str(tmp_path / s / m) for s in study.TRAIN_SCENARIOS for m in study.MODES]
 
 
 def test_a_failing_job_stops_the_study_naming_it_and_its_log(tmp_path):

@@ -261,14 +261,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def compare_job(models: Path, seeds: int, modes, scenarios, out: Path, logs: Path,
                 episodes: int | None) -> Job:  # fmt: skip
-    argv = [*_python(), "training.compare", "--scenario", "all", "--out", str(out),
-            "--overwrite"]  # fmt: skip
+    argv = [*_python(), "training.compare", "--scenario", "all", "--out", str(out)]
     if episodes is not None:
         argv += ["--episodes", str(episodes)]
-    for scenario in scenarios:
-        for mode in modes:
-            folders = [str(run_folder(models, scenario, mode, k)) for k in range(seeds)]
-            argv += ["--runs", *folders]
+    # One row per (preset, mode): its folder of seed<k>/ runs.
+    argv += ["--runs", *(str(models / s / m) for s in scenarios for m in modes)]
     return Job("compare", argv, logs / "compare.log")
 
 
