@@ -72,6 +72,7 @@ from cotransport_env.commands import (
     PaperCommand,
     RandomSmoothCommand,
 )
+from cotransport_env.task import _GOLDEN, _KEY_BITS, _M1, _M2
 from cotransport_env.task import TERMINATION_REASONS as _task_reasons
 
 __all__ = [
@@ -145,6 +146,34 @@ PARAM_NAMES = (
     P_EPISODE_STEPS,
 ) = range(len(PARAM_NAMES))
 N_PARAMS = len(PARAM_NAMES)
+
+#: The entries of :func:`scenario_spec`, in order (index ``S_<NAME>``): what the scenario
+#: kernel evaluates of :mod:`cotransport_env.task`'s scenario declaration.
+SCENARIO_NAMES = (
+    "speed_limits",  # 1.0: the action stage "speed_limits" (sim.speed_scale)
+    "delay_line",  # action_delay[1] with the stage "delay" on (sim.action_history), else 0
+    "failure",  # 1.0: the stage "failure" (sim.failure)
+    "contact_gain",  # 1.0: the episode parameter "contact_gain" (one gain per copy)
+    "object_drag",
+    "force",  # 1.0: the external force (sim.force_amplitude, sim.force_phase)
+    "position_noise",  # the sensors' standard deviations (0: off)
+    "velocity_noise",
+    "omega",  # 2 pi / disturbance_period
+    "parameter_uniforms",  # the hidden parameters' uniforms per reset (after the world's)
+)
+(
+    S_SPEED_LIMITS,
+    S_DELAY_LINE,
+    S_FAILURE,
+    S_CONTACT_GAIN,
+    S_OBJECT_DRAG,
+    S_FORCE,
+    S_POSITION_NOISE,
+    S_VELOCITY_NOISE,
+    S_OMEGA,
+    S_PARAMETER_UNIFORMS,
+) = range(len(SCENARIO_NAMES))
+N_SCENARIO = len(SCENARIO_NAMES)
 
 # Added to distances before dividing (dynamics._TINY).
 _TINY = 1e-300
@@ -307,6 +336,33 @@ def step_params(config) -> np.ndarray:
     return out
 
 
+def scenario_spec(config) -> np.ndarray:
+    """The scenario of ``config`` for the kernels, float64 in the order of
+    :data:`SCENARIO_NAMES` (indices ``S_*``): which of the built-in declaration's action
+    stages and hidden episode parameters are active (``active(config)`` of ``task.builtin()``'s
+    entries, as ``TransportSim`` decides), the sensors' standard deviations and the
+    disturbance's constants. The kernels implement the built-in declaration only; the caller
+    checks that the sim's declaration is that one."""
+    from cotransport_env import task
+
+    decl = task.builtin()
+    stages = {s.name for s in decl.action_stages if s.active(config)}
+    active = [p for p in decl.episode_parameters if p.active(config)]
+    out = np.zeros(N_SCENARIO)
+    out[S_SPEED_LIMITS] = "speed_limits" in stages
+    out[S_DELAY_LINE] = config.action_delay[1] if "delay" in stages else 0
+    out[S_FAILURE] = "failure" in stages
+    out[S_CONTACT_GAIN] = any(p.name == "contact_gain" for p in active)
+    # The same expressions as TransportSim.step and TransportSim._force_spec.
+    out[S_OBJECT_DRAG] = config.object_drag
+    out[S_FORCE] = config.disturbance_force > 0.0
+    out[S_POSITION_NOISE] = config.position_noise  # stream 0 of task.SENSORS
+    out[S_VELOCITY_NOISE] = config.velocity_noise  # stream 1
+    out[S_OMEGA] = 2.0 * np.pi / config.disturbance_period
+    out[S_PARAMETER_UNIFORMS] = sum(p.n_uniforms(config) for p in active)
+    return out
+
+
 # ---------------------------------------------------------------------------- kernels
 # Plain Python until load_kernels() compiles them (and rebinds the helper globals to their
 # compiled dispatchers, so that the kernels' calls resolve to compiled code).
@@ -355,7 +411,58 @@ def _check_kind(kind, consts, d, n_params):
         raise ValueError("command_params has the wrong number of columns for this kind")
 
 
-def _observe(robot_pos, object_pos, object_vel, command_vel, command_acc, obs):
+# The sensor noise of task.sensor_normals: SplitMix64's finaliser in wrapping uint64
+# arithmetic (every operand uint64: numba types uint64 mixed with int64 as float64), then
+# Box-Muller, one pair of normals at a time and on scalars only (see the note above).
+_SHIFT11, _SHIFT27, _SHIFT30, _SHIFT31 = (np.uint64(s) for s in (11, 27, 30, 31))
+_INV_KEY_BITS = 1.0 / _KEY_BITS
+_TWO_PI = 2.0 * math.pi
+
+
+def _mix(x):
+    """task._mix (x uint64)."""
+    x = x + _GOLDEN
+    x = (x ^ (x >> _SHIFT30)) * _M1
+    x = (x ^ (x >> _SHIFT27)) * _M2
+    return x ^ (x >> _SHIFT31)
+
+
+def _noise_base(key, step, stream):
+    """task.sensor_normals' counter of a copy's key, step and stream, before its column
+    offset ``j * _M1``."""
+    return _mix(_mix(key ^ (np.uint64(stream) * _GOLDEN)) + np.uint64(step))
+
+
+def _normal_pair(base, p, pairs):
+    """Normals ``p`` and ``pairs + p`` of task.sensor_normals (of ``2 * pairs`` uniforms): the
+    cosine and sine of Box-Muller's pair ``p``, truncated to ``[-3, 3]``."""
+    bu = _mix(base + np.uint64(p) * _M1) >> _SHIFT11
+    ba = _mix(base + np.uint64(pairs + p) * _M1) >> _SHIFT11
+    u = (float(bu) + 0.5) * _INV_KEY_BITS
+    a = (float(ba) + 0.5) * _INV_KEY_BITS
+    r = math.sqrt(-2.0 * math.log(u))
+    th = _TWO_PI * a
+    zc = r * math.cos(th)
+    zs = r * math.sin(th)
+    if zc > 3.0:  # np.clip(z, -3.0, 3.0)
+        zc = 3.0
+    elif zc < -3.0:
+        zc = -3.0
+    if zs > 3.0:
+        zs = 3.0
+    elif zs < -3.0:
+        zs = -3.0
+    return zc, zs
+
+
+def _check_scenario(scenario):
+    if scenario.shape[0] < N_SCENARIO:
+        raise ValueError("scenario must have the entries of scenario_spec")
+
+
+def _observe(
+    robot_pos, object_pos, object_vel, command_vel, command_acc, steps, noise_key, scenario, obs
+):
     nb, n, d = robot_pos.shape
     nd = n * d
     if (
@@ -363,9 +470,16 @@ def _observe(robot_pos, object_pos, object_vel, command_vel, command_acc, obs):
         or object_vel.shape != (nb, d)
         or command_vel.shape != (nb, d)
         or command_acc.shape != (nb, d)
+        or steps.shape[0] != nb
         or obs.shape != (nb, nd + 4 * d)
     ):
         raise ValueError("observe: inconsistent array shapes")
+    _check_scenario(scenario)
+    pos_sigma = scenario[S_POSITION_NOISE]
+    vel_sigma = scenario[S_VELOCITY_NOISE]
+    if (pos_sigma > 0.0 or vel_sigma > 0.0) and noise_key.shape[0] != nb:
+        raise ValueError("observe: inconsistent array shapes")
+    z = np.empty(nd + 1)
     for b in range(nb):
         for i in range(n):
             for k in range(d):
@@ -377,6 +491,29 @@ def _observe(robot_pos, object_pos, object_vel, command_vel, command_acc, obs):
             obs[b, nd + d + k] = vc
             obs[b, nd + 2 * d + k] = command_acc[b, k]
             obs[b, nd + 3 * d + k] = vo - vc
+        # The sensed entries (sim._Sensed): the true array plus sigma times the noise.
+        if pos_sigma > 0.0:
+            base = _noise_base(noise_key[b], steps[b], 0)
+            pairs = (nd + 1) // 2
+            for p in range(pairs):
+                zc, zs = _normal_pair(base, p, pairs)
+                z[p] = zc
+                z[pairs + p] = zs
+            for i in range(n):
+                for k in range(d):
+                    x = robot_pos[b, i, k] + pos_sigma * z[i * d + k]
+                    obs[b, i * d + k] = x - object_pos[b, k]
+        if vel_sigma > 0.0:
+            base = _noise_base(noise_key[b], steps[b], 1)
+            pairs = (d + 1) // 2
+            for p in range(pairs):
+                zc, zs = _normal_pair(base, p, pairs)
+                z[p] = zc
+                z[pairs + p] = zs
+            for k in range(d):
+                vo = object_vel[b, k] + vel_sigma * z[k]
+                obs[b, nd + k] = vo
+                obs[b, nd + 3 * d + k] = vo - command_vel[b, k]
 
 
 # Pairwise sums (numpy's np.add.reduce over a contiguous axis) run on an explicit stack of
@@ -386,6 +523,11 @@ _STACK_ENTRIES = 130
 _STACK_VALUES = 66
 # Copies stepped side by side in the physics (see _control_step).
 _GROUP = 16
+# What the nominal control_step passes _step for the scenario's arrays: read-only constants
+# (numba freezes global arrays), never read since every entry of _NOMINAL is off.
+_NOMINAL = np.zeros(N_SCENARIO)
+_NO_FAILURE = np.full((1, 2), -1, dtype=np.int64)
+_NO_KEYS = np.zeros(1, dtype=np.uint64)
 
 
 def _control_step(
@@ -410,6 +552,95 @@ def _control_step(
     code,
     terminated,
     truncated,
+):
+    # The nominal task: _step with every scenario entry off. Its arguments stand in for the
+    # scenario's arrays of the same types (a kernel call costs about 0.1 us per argument,
+    # a third of the single env's compiled step for 9 more).
+    return _step(
+        robot_pos, object_pos, object_vel, time, steps, lost_steps, command_params,
+        command_vel, command_acc, action, params, kind, consts, obs, reward, terms, err, pen,
+        code, terminated, truncated,
+        time, pen, lost_steps, terms, _NO_FAILURE, command_vel, command_vel, _NO_KEYS, _NOMINAL,
+    )  # fmt: skip
+
+
+def _scenario_step(
+    robot_pos,
+    object_pos,
+    object_vel,
+    time,
+    steps,
+    lost_steps,
+    command_params,
+    command_vel,
+    command_acc,
+    action,
+    params,
+    kind,
+    consts,
+    obs,
+    reward,
+    terms,
+    err,
+    pen,
+    code,
+    terminated,
+    truncated,
+    contact_gain,
+    speed_scale,
+    action_delay,
+    action_history,
+    failure,
+    force_amplitude,
+    force_phase,
+    noise_key,
+    scenario,
+):
+    nb, n, d = robot_pos.shape
+    nh = action_history.shape[1]
+    if action_history.shape != (nb, nh, n, d):
+        raise ValueError("scenario_step: inconsistent array shapes")
+    history = action_history.reshape((nb, nh * n * d))  # the delay line, robot by robot
+    return _step(
+        robot_pos, object_pos, object_vel, time, steps, lost_steps, command_params,
+        command_vel, command_acc, action, params, kind, consts, obs, reward, terms, err, pen,
+        code, terminated, truncated,
+        contact_gain, speed_scale, action_delay, history, failure, force_amplitude,
+        force_phase, noise_key, scenario,
+    )  # fmt: skip
+
+
+def _step(
+    robot_pos,
+    object_pos,
+    object_vel,
+    time,
+    steps,
+    lost_steps,
+    command_params,
+    command_vel,
+    command_acc,
+    action,
+    params,
+    kind,
+    consts,
+    obs,
+    reward,
+    terms,
+    err,
+    pen,
+    code,
+    terminated,
+    truncated,
+    contact_gain,
+    speed_scale,
+    action_delay,
+    history,
+    failure,
+    force_amplitude,
+    force_phase,
+    noise_key,
+    scenario,
 ):
     nb, n, d = robot_pos.shape
     nd = n * d
@@ -436,12 +667,40 @@ def _control_step(
     if params.shape[0] < 14:
         raise ValueError("control_step: params must have the 14 entries of step_params")
     _check_kind(kind, consts, d, command_params.shape[1])
+    # The scenario (scenario_spec): which stages, parameters and sensors are on.
+    _check_scenario(scenario)
+    speed_limits = scenario[S_SPEED_LIMITS] != 0.0
+    n_delay = int(scenario[S_DELAY_LINE])
+    fails = scenario[S_FAILURE] != 0.0
+    gain_varies = scenario[S_CONTACT_GAIN] != 0.0
+    drag = scenario[S_OBJECT_DRAG]
+    forced = scenario[S_FORCE] != 0.0
+    pos_sigma = scenario[S_POSITION_NOISE]
+    vel_sigma = scenario[S_VELOCITY_NOISE]
+    omega = scenario[S_OMEGA]
+    classic = drag != 0.0 or forced  # dynamics._step_rk4 instead of the Nystrom form
+    if (
+        (gain_varies and contact_gain.shape[0] != nb)
+        or (speed_limits and speed_scale.shape != (nb, n))
+        or (n_delay > 0 and (action_delay.shape[0] != nb or history.shape != (nb, n_delay * nd)))
+        or (fails and failure.shape != (nb, 2))
+        or (forced and (force_amplitude.shape != (nb, d) or force_phase.shape != (nb, d)))
+        or ((pos_sigma > 0.0 or vel_sigma > 0.0) and noise_key.shape[0] != nb)
+    ):
+        raise ValueError("scenario_step: inconsistent array shapes")
 
-    # Nothing moves if an action is not finite.
+    # Nothing moves if an action is not finite (or a hidden parameter is out of range).
     for b in range(nb):
         for j in range(nd):
             if not math.isfinite(action[b, j]):
                 return b
+    staged = speed_limits or n_delay > 0 or fails  # an action stage is on
+    if staged:
+        for b in range(nb):
+            if n_delay > 0 and not 0 <= action_delay[b] <= n_delay:
+                raise ValueError("scenario_step: an action_delay is outside [0, the delay line]")
+            if fails and failure[b, 0] >= n:
+                raise ValueError("scenario_step: a failing robot is not one of the robots")
 
     dt = params[0]
     n_sub = int(params[1])
@@ -457,7 +716,7 @@ def _control_step(
     tolerance = params[11]
     lost_limit = int(params[12])
     episode_steps = int(params[13])
-    # dynamics.step_zoh's constants.
+    # dynamics.step_zoh's constants (and _step_rk4's h / 6).
     h = dt / n_sub
     half = 0.5 * h
     c3 = half * half
@@ -477,15 +736,18 @@ def _control_step(
     gs = _GROUP
     o_q = 0  # q, q_mid, q_end, q_end - a2 c4: lanes (4, n, d)
     o_vel = o_q + 4 * nd * gs  # robot velocities: lanes (n, d)
-    o_coef = o_vel + nd * gs  # lanes (n)
-    o_a = o_coef + n * gs  # a1..a4: lanes (4, d)
-    o_p = o_a + 4 * d * gs  # p, v, dp: lanes (3, d)
-    o_vc = o_p + 3 * d * gs  # per copy of the group: v_c (d), dv_c (d)
+    o_coef = o_vel + nd * gs  # lanes (n + 2): n coefficients, -contact gain, start time
+    o_a = o_coef + (n + 2) * gs  # a1..a4: lanes (4, d)
+    # Lanes (9, d): p, v, dp; _step_rk4's stage velocities v, v2, v3, v4; the external
+    # force's amplitude and phase.
+    o_p = o_a + 4 * d * gs
+    o_vc = o_p + 9 * d * gs  # per copy of the group: v_c (d), dv_c (d)
     o_dvc = o_vc + d * gs
     o_asq = o_dvc + d * gs  # per copy: action squares (nd)
     o_cmd = o_asq + nd * gs  # per copy: random_smooth terms, v_c,k at 2k nc, dv_c,k at (2k+1) nc
     o_pen = o_cmd + 2 * d * nc * gs  # the copy's penetrations (n)
-    o_jobs = o_pen + n  # (start, length, stride per copy of the group) of each sum
+    o_z = o_pen + n  # the copy's sensor noise (nd + 1)
+    o_jobs = o_z + nd + 1  # (start, length, stride per copy of the group) of each sum
     o_sums = o_jobs + 3 * (2 + 2 * d)
     o_stack = o_sums + 2 + 2 * d
     o_vals = o_stack + 3 * _STACK_ENTRIES
@@ -494,9 +756,9 @@ def _control_step(
     # negative-index checks and keep the copies' loops tight).
     qq = buf[o_q : o_q + 4 * nd * gs].reshape((4, n, d, gs))
     vel = buf[o_vel : o_vel + nd * gs].reshape((n, d, gs))
-    coef = buf[o_coef : o_coef + n * gs].reshape((n, gs))
+    coef = buf[o_coef : o_coef + (n + 2) * gs].reshape((n + 2, gs))
     acc = buf[o_a : o_a + 4 * d * gs].reshape((4, d, gs))
-    pv = buf[o_p : o_p + 3 * d * gs].reshape((3, d, gs))
+    pv = buf[o_p : o_p + 9 * d * gs].reshape((9, d, gs))
     # The sums each copy needs: the action mean, the penetration sum, random_smooth's.
     n_jobs = 0
     j_action = -1
@@ -525,7 +787,12 @@ def _control_step(
         ng = min(gs, nb - b0)
         for g in range(ng):
             b = b0 + g
-            # Action: clipped, scaled, squared (for (a * a).mean(axis=1)).
+            # The robot whose velocity is zero (task's failure stage), -1 for none.
+            failed = -1
+            if fails and failure[b, 0] >= 0 and steps[b] >= failure[b, 1]:
+                failed = failure[b, 0]
+            # Action: clipped, scaled, squared (for (a * a).mean(axis=1)), then the
+            # scenario's stages in task.ACTION_STAGES order: speed limits, delay, failure.
             for i in range(n):
                 for k in range(d):
                     j = i * d + k
@@ -534,8 +801,30 @@ def _control_step(
                         a = 1.0
                     elif a < -1.0:
                         a = -1.0
-                    vel[i, k, g] = a * vmax
+                    v = a * vmax
                     buf[o_asq + g * nd + j] = a * a
+                    if staged:
+                        if speed_limits:
+                            v = v * speed_scale[b, i]
+                        if n_delay > 0:  # history[b, r * nd + j]: the command r + 1 steps ago
+                            now = v
+                            lag = action_delay[b]
+                            if lag > 0:
+                                v = history[b, (lag - 1) * nd + j]
+                            for r in range(n_delay - 1, 0, -1):
+                                history[b, r * nd + j] = history[b, (r - 1) * nd + j]
+                            history[b, j] = now
+                        if i == failed:
+                            v = 0.0
+                    vel[i, k, g] = v
+            coef[n, g] = neg_gain
+            if gain_varies:
+                coef[n, g] = -contact_gain[b]
+            if forced:
+                coef[n + 1, g] = time[b]
+                for k in range(d):
+                    pv[7, k, g] = force_amplitude[b, k]
+                    pv[8, k, g] = force_phase[b, k]
             # The command at the new time (evaluated before the state moves).
             t = (steps[b] + 1) * dt
             ov = o_vc + g * d
@@ -611,19 +900,36 @@ def _control_step(
                     qq[0, i, k, g] = robot_pos[b, i, k] - object_pos[b, k]
 
         # dynamics.step_zoh: RK4 (Runge-Kutta-Nystrom) in relative coordinates; qq[0] is q,
-        # qq[1] the midpoint, qq[2] the end point, qq[3] the corrected end point.
-        for _ in range(n_sub):
-            for i in range(n):
+        # qq[1] the midpoint, qq[2] the end point, qq[3] the corrected end point. With drag
+        # or an external force, dynamics._step_rk4: classical RK4 on (q, v), qq[1] the
+        # stage's point q + c (v_i - v_s) and pv[3:7] the stage velocities v, v2, v3, v4.
+        for sub in range(n_sub):
+            tau = sub * h
+            if classic:
                 for k in range(d):
                     for g in range(ng):
-                        w = vel[i, k, g] - pv[1, k, g]
-                        qq[1, i, k, g] = w * half + qq[0, i, k, g]
-                        qq[2, i, k, g] = w * h + qq[0, i, k, g]
-            # The four stages' accelerations a1..a4 (dynamics._acceleration_t) of q, the
-            # midpoint, the corrected midpoint and the corrected end point.
+                        pv[3, k, g] = pv[1, k, g]
+            else:
+                for i in range(n):
+                    for k in range(d):
+                        for g in range(ng):
+                            w = vel[i, k, g] - pv[1, k, g]
+                            qq[1, i, k, g] = w * half + qq[0, i, k, g]
+                            qq[2, i, k, g] = w * h + qq[0, i, k, g]
+            # The four stages' accelerations a1..a4 (dynamics._acceleration_t): Nystrom, of
+            # q, the midpoint, the corrected midpoint and the corrected end point.
             for stage in range(4):
                 src = 0
-                if stage == 1:
+                if classic:
+                    if stage > 0:
+                        src = 1
+                        step_c = half if stage < 3 else h
+                        for i in range(n):
+                            for k in range(d):
+                                for g in range(ng):
+                                    w = vel[i, k, g] - pv[2 + stage, k, g]
+                                    qq[1, i, k, g] = qq[0, i, k, g] + step_c * w
+                elif stage == 1:
                     src = 1
                 elif stage == 2:
                     src = 1
@@ -651,7 +957,7 @@ def _control_step(
                         c -= 1.0
                         if c < 0.0:  # np.maximum(c, 0.0): NaN stays NaN
                             c = 0.0
-                        coef[i, g] = c * neg_gain
+                        coef[i, g] = c * coef[n, g]
                 for k in range(d):
                     if lanes:  # B = 1: two lanes (even, odd robots), blocks of 8 unrolled
                         l0 = 0.0
@@ -676,21 +982,57 @@ def _control_step(
                         for i in range(n):
                             for g in range(ng):
                                 acc[stage, k, g] = qq[src, i, k, g] * coef[i, g] + acc[stage, k, g]
-            for k in range(d):
-                for g in range(ng):
-                    a1 = acc[0, k, g]
-                    a2 = acc[1, k, g]
-                    a3 = acc[2, k, g]
-                    a4 = acc[3, k, g]
-                    dp = (a1 + a2 + a3) * cp
-                    pv[2, k, g] = dp
-                    vk = pv[1, k, g]
-                    pv[0, k, g] = pv[0, k, g] + vk * h + dp
-                    pv[1, k, g] = vk + (a1 + a4 + (a2 + a3) * 2.0) * cv
-            for i in range(n):
+                if classic:  # _step_rk4's accel: - drag v_s + F(t0 + tau_s); the next v_s
+                    tau_s = tau
+                    if stage == 1 or stage == 2:
+                        tau_s = tau + half
+                    elif stage == 3:
+                        tau_s = tau + h
+                    for k in range(d):
+                        for g in range(ng):
+                            a = acc[stage, k, g]
+                            if drag != 0.0:
+                                a -= drag * pv[3 + stage, k, g]
+                            if forced:
+                                ph = omega * (coef[n + 1, g] + tau_s) + pv[8, k, g]
+                                a += pv[7, k, g] * math.sin(ph)
+                            acc[stage, k, g] = a
+                    if stage < 3:
+                        step_c = half if stage < 2 else h
+                        for k in range(d):
+                            for g in range(ng):
+                                pv[4 + stage, k, g] = pv[3, k, g] + step_c * acc[stage, k, g]
+            if classic:
                 for k in range(d):
                     for g in range(ng):
-                        qq[0, i, k, g] = qq[2, i, k, g] - pv[2, k, g]
+                        v1 = pv[3, k, g]
+                        dp = cv * (((v1 + 2.0 * pv[4, k, g]) + 2.0 * pv[5, k, g]) + pv[6, k, g])
+                        a1 = acc[0, k, g]
+                        da = ((a1 + 2.0 * acc[1, k, g]) + 2.0 * acc[2, k, g]) + acc[3, k, g]
+                        pv[1, k, g] = v1 + cv * da
+                        pv[0, k, g] = pv[0, k, g] + dp
+                        pv[2, k, g] = dp
+                for i in range(n):
+                    for k in range(d):
+                        for g in range(ng):
+                            x = qq[0, i, k, g] + h * vel[i, k, g]
+                            qq[0, i, k, g] = x - pv[2, k, g]
+            else:
+                for k in range(d):
+                    for g in range(ng):
+                        a1 = acc[0, k, g]
+                        a2 = acc[1, k, g]
+                        a3 = acc[2, k, g]
+                        a4 = acc[3, k, g]
+                        dp = (a1 + a2 + a3) * cp
+                        pv[2, k, g] = dp
+                        vk = pv[1, k, g]
+                        pv[0, k, g] = pv[0, k, g] + vk * h + dp
+                        pv[1, k, g] = vk + (a1 + a4 + (a2 + a3) * 2.0) * cv
+                for i in range(n):
+                    for k in range(d):
+                        for g in range(ng):
+                            qq[0, i, k, g] = qq[2, i, k, g] - pv[2, k, g]
 
         for g in range(ng):
             b = b0 + g
@@ -838,6 +1180,31 @@ def _control_step(
                 else:
                     t2 = vo * vo
                     u2 = e * e
+            # The sensed entries of the observation (sim._Sensed): the true array plus sigma
+            # times task.sensor_normals of the copy's key, its new step and the sensor's
+            # stream (0: robot positions, 1: object velocity); the info keeps the truth.
+            if pos_sigma > 0.0:
+                base = _noise_base(noise_key[b], st, 0)
+                pairs = (nd + 1) // 2
+                for p in range(pairs):
+                    zc, zs = _normal_pair(base, p, pairs)
+                    buf[o_z + p] = zc
+                    buf[o_z + pairs + p] = zs
+                for i in range(n):
+                    for k in range(d):
+                        x = robot_pos[b, i, k] + pos_sigma * buf[o_z + i * d + k]
+                        obs[b, i * d + k] = x - object_pos[b, k]
+            if vel_sigma > 0.0:
+                base = _noise_base(noise_key[b], st, 1)
+                pairs = (d + 1) // 2
+                for p in range(pairs):
+                    zc, zs = _normal_pair(base, p, pairs)
+                    buf[o_z + p] = zc
+                    buf[o_z + pairs + p] = zs
+                for k in range(d):
+                    vo = object_vel[b, k] + vel_sigma * buf[o_z + k]
+                    obs[b, nd + k] = vo
+                    obs[b, nd + 3 * d + k] = vo - command_vel[b, k]
             speed2 = _dot_short(sq_v, t1, t2, d)
             e_norm = math.sqrt(_dot_short(sq_e, u1, u2, d))
 
@@ -1006,6 +1373,8 @@ def _reset_rows(
     obs,
     err,
     pen,
+    noise_key,
+    scenario,
 ):
     nb, n, d = robot_pos.shape
     nd = n * d
@@ -1034,8 +1403,14 @@ def _reset_rows(
     _check_sampling(kind, consts, d)
     if k_start != _start_uniforms(start_kind, n, d):
         raise ValueError("k_start is not the start's number of uniforms (see reset_uniforms)")
-    if u.shape[1] != k_start + _command_uniforms(kind, consts, d):
+    _check_scenario(scenario)
+    k_params = int(scenario[S_PARAMETER_UNIFORMS])
+    if u.shape[1] != k_start + _command_uniforms(kind, consts, d) + k_params:
         raise ValueError("u has the wrong number of columns (see reset_uniforms)")
+    pos_sigma = scenario[S_POSITION_NOISE]
+    vel_sigma = scenario[S_VELOCITY_NOISE]
+    if (pos_sigma > 0.0 or vel_sigma > 0.0) and noise_key.shape[0] != nb:
+        raise ValueError("reset_rows: inconsistent array shapes")
     rows = np.empty(m, dtype=np.int64)
     for j in range(m):  # numpy's indexing: negative indices count from the end
         b = idx[j]
@@ -1303,8 +1678,34 @@ def _reset_rows(
             else:
                 sq2 = e * e
         err[j] = math.sqrt(_dot_short(sq0, sq1, sq2, d))
+        # The sensed entries (as in _observe), of the key the host drew for the episode.
+        if pos_sigma > 0.0:
+            base = _noise_base(noise_key[b], steps[b], 0)
+            pairs = (nd + 1) // 2
+            for p in range(pairs):
+                zc, zs = _normal_pair(base, p, pairs)
+                g[p] = zc
+                g[pairs + p] = zs
+            for i in range(n):
+                for k in range(d):
+                    x = robot_pos[b, i, k] + pos_sigma * g[i * d + k]
+                    obs[j, i * d + k] = x - object_pos[b, k]
+        if vel_sigma > 0.0:
+            base = _noise_base(noise_key[b], steps[b], 1)
+            pairs = (d + 1) // 2
+            for p in range(pairs):
+                zc, zs = _normal_pair(base, p, pairs)
+                g[p] = zc
+                g[pairs + p] = zs
+            for k in range(d):
+                vo = object_vel[b, k] + vel_sigma * g[k]
+                obs[j, nd + k] = vo
+                obs[j, nd + 3 * d + k] = vo - command_vel[b, k]
 
 
+# The step's body, inlined into both entry points by numba itself (a call would cost the
+# nominal step about 0.5 us at B = 1: measured).
+_INLINE = {"_step": {"inline": "always"}}
 _HELPERS = (
     "_dot_short",
     "_param_size",
@@ -1314,6 +1715,11 @@ _HELPERS = (
     "_check_sampling",
     "_box_muller",
     "_pairwise_sum",
+    "_mix",
+    "_noise_base",
+    "_normal_pair",
+    "_check_scenario",
+    "_step",
 )
 
 
@@ -1392,9 +1798,10 @@ def load_kernels() -> types.SimpleNamespace:
         g = globals()
         for name in _HELPERS:
             if not hasattr(g[name], "py_func"):
-                g[name] = jit(g[name])
+                g[name] = jit(g[name], **_INLINE.get(name, {}))
         _kernels = types.SimpleNamespace(
             control_step=jit(_control_step),
+            scenario_step=jit(_scenario_step),
             observe=jit(_observe),
             reset_rows=jit(_reset_rows),
             cached=cached,

@@ -146,6 +146,7 @@ class TransportSim:
             value = np.full((b, *p.shape(cfg)), p.neutral(cfg), dtype=p.dtype)
             setattr(self, p.name, value)
         self._episode_params = tuple(p for p in decl.episode_parameters if p.active(cfg))
+        self._param_uniforms = tuple(p.n_uniforms(cfg) for p in self._episode_params)
         self._stages = tuple(st for st in decl.action_stages if st.active(cfg))
         self._sensors = tuple(
             (k, sensor) for k, sensor in enumerate(decl.sensors) if getattr(cfg, sensor.knob) > 0
@@ -161,6 +162,7 @@ class TransportSim:
         self._no_reasons.flags.writeable = False
         self._kernel = None
         self._reset_kernel = None
+        self._scenario = None  # compiled.scenario_spec for the scenario kernel, else None
         self.backend = self._choose_backend(backend)
         self._bounds = cfg.command_bounds  # checked by the config (checked_bounds)
         self._radius2 = cfg.contact_radius**2
@@ -191,7 +193,8 @@ class TransportSim:
         self.declaration = task.builtin()
         if self.backend == "numba":
             kernels = compiled.load_kernels()  # ImportError if numba is missing here
-            self._kernel = kernels.control_step
+            nominal = getattr(self, "_scenario", None) is None
+            self._kernel = kernels.control_step if nominal else kernels.scenario_step
             if hasattr(self, "_reset_consts"):
                 self._reset_kernel = kernels.reset_rows
 
@@ -241,9 +244,8 @@ class TransportSim:
         # and parameters vectorised afterwards.
         start = dict(self.declaration.starts)[cfg.start]
         k_start = start.n_uniforms(cfg)
-        k_params = [p.n_uniforms(cfg) for p in self._episode_params]
         k_world = k_start + (k_cmd or 0)
-        k_all = k_world + sum(k_params)
+        k_all = k_world + sum(self._param_uniforms)
         u = np.empty((m, k_all))
         p_size = self.command_params.shape[1]
         params = None if k_cmd is not None else np.empty((m, p_size))
@@ -264,19 +266,28 @@ class TransportSim:
         self.lost_steps[idx] = 0
         self.command_vel[idx] = v
         self.command_acc[idx] = dv
-        offset = k_world
-        for p, k in zip(self._episode_params, k_params, strict=True):
+        self._draw_parameters(idx, u, k_world)
+        return self.rows(idx)
+
+    def _draw_parameters(self, idx: np.ndarray, u: np.ndarray, offset: int) -> None:
+        """The scenario's hidden parameters of copies ``idx`` from their uniforms, the
+        columns of ``u`` from ``offset`` on (each :class:`~cotransport_env.task.
+        EpisodeParameter`'s ``draw``, vectorised), and an empty delay line; both backends."""
+        cfg = self.config
+        for p, k in zip(self._episode_params, self._param_uniforms, strict=True):
             getattr(self, p.name)[idx] = p.draw(cfg, u[:, offset : offset + k])
             offset += k
         self.action_history[idx] = 0.0
-        return self.rows(idx)
 
     def _reset_compiled(self, idx: np.ndarray, rngs) -> WorldRows:
         m, n = idx.size, self.config.n_robots
-        start_kind, k_start, start_consts, k_all = self._reset_consts
+        start_kind, k_start, start_consts, k_world, k_all = self._reset_consts
         u = np.empty((m, k_all))
         for j, rng in enumerate(rngs):
             u[j] = rng.random(k_all)
+        # The hidden parameters first: the kernel's observation reads the noise keys.
+        if self._scenario is not None:
+            self._draw_parameters(idx, u, k_world)
         obs, err, pen = np.empty((m, self._obs_size)), np.empty(m), np.empty((m, n))
         _, kind, consts = self._kernel_consts
         self._reset_kernel(
@@ -284,7 +295,7 @@ class TransportSim:
             kind, consts,
             self.robot_pos, self.object_pos, self.object_vel, self.time, self.steps,
             self.lost_steps, self.command_params, self.command_vel, self.command_acc,
-            obs, err, pen,
+            obs, err, pen, self.noise_key, self._reset_scenario,
         )  # fmt: skip
         return ResetRows(self, idx, obs, err, pen)
 
@@ -376,11 +387,6 @@ class TransportSim:
             why = f"the command {type(self.command).__name__} is not a built-in family"
         elif not self.declaration.is_builtin():
             why = "the task declaration (cotransport_env.task) is not the built-in one"
-        elif not self.config.is_nominal:
-            why = (
-                f"the scenario {self.config.scenario!r} (knobs off their neutral values) runs "
-                "on the numpy reference; the kernel implements the nominal task"
-            )
         elif not compiled.AVAILABLE:
             why = "numba is not installed (or disabled by COTRANSPORT_DISABLE_NUMBA=1)"
         if why is not None:
@@ -389,20 +395,32 @@ class TransportSim:
             return "numpy"
         kernels = compiled.load_kernels()
         cfg = self.config
-        self._kernel = kernels.control_step
+        # The nominal task has a kernel of its own (fewer arguments, a cheaper call); a
+        # scenario's (the built-in declaration's stages, parameters and sensors) passes the
+        # sim's hidden parameters and delay line too.
+        self._reset_scenario = compiled.scenario_spec(cfg)
+        self._scenario = None if cfg.is_nominal else self._reset_scenario
+        self._kernel = kernels.control_step if cfg.is_nominal else kernels.scenario_step
         self._kernel_consts = (compiled.step_params(cfg), spec[0], spec[1])
         self._term_names = tuple(t.name for t in self.declaration.reward_terms)
         self._obs_size = self.layout.size
         start, counts = compiled.start_spec(cfg), compiled.reset_uniforms(cfg)
         # The kernel counts the uniforms by its own rules; use it only where they are the
         # numpy path's (tests/test_compiled.py holds them equal for every built-in case).
-        if start is not None and counts == (
+        k_params = sum(self._param_uniforms)
+        numpy_counts = (
             dict(self.declaration.starts)[cfg.start].n_uniforms(cfg),
             self.command.n_uniforms(cfg.dim),
+        )
+        if (
+            start is not None
+            and counts == numpy_counts
+            and self._reset_scenario[compiled.S_PARAMETER_UNIFORMS] == k_params
         ):
             self._reset_kernel = kernels.reset_rows
             self.directions = np.ascontiguousarray(self.directions, dtype=np.float64)
-            self._reset_consts = (start[0], start[1], start[2], sum(counts))
+            k_world = sum(counts)
+            self._reset_consts = (start[0], start[1], start[2], k_world, k_world + k_params)
         return "numba"
 
     def step_buffers(self) -> StepBuffers:
@@ -425,13 +443,25 @@ class TransportSim:
         allocations would be a third of its time. The arrays in ``out`` are overwritten by
         the next call; whoever hands them on copies them."""
         params, kind, consts = self._kernel_consts
-        bad = self._kernel(
-            self.robot_pos, self.object_pos, self.object_vel, self.time, self.steps,
-            self.lost_steps, self.command_params, self.command_vel, self.command_acc,
-            actions, params, kind, consts,
-            out.obs, out.reward, out.terms, out.err, out.pen, out.code, out.terminated,
-            out.truncated,
-        )  # fmt: skip
+        if self._scenario is None:
+            bad = self._kernel(
+                self.robot_pos, self.object_pos, self.object_vel, self.time, self.steps,
+                self.lost_steps, self.command_params, self.command_vel, self.command_acc,
+                actions, params, kind, consts,
+                out.obs, out.reward, out.terms, out.err, out.pen, out.code, out.terminated,
+                out.truncated,
+            )  # fmt: skip
+        else:  # the scenario's stages, hidden parameters and sensors in the same call
+            bad = self._kernel(
+                self.robot_pos, self.object_pos, self.object_vel, self.time, self.steps,
+                self.lost_steps, self.command_params, self.command_vel, self.command_acc,
+                actions, params, kind, consts,
+                out.obs, out.reward, out.terms, out.err, out.pen, out.code, out.terminated,
+                out.truncated,
+                self.contact_gain, self.speed_scale, self.action_delay, self.action_history,
+                self.failure, self.force_amplitude, self.force_phase, self.noise_key,
+                self._scenario,
+            )  # fmt: skip
         if bad >= 0:
             raise NonFiniteActionError(np.flatnonzero(~np.isfinite(actions).all(axis=1)))
 
@@ -693,6 +723,20 @@ STATE_ARRAYS = (
     "command_params",
     "command_vel",
     "command_acc",
+)
+
+#: The scenario's arrays (:data:`~cotransport_env.task.EPISODE_PARAMETERS`, then the delay
+#: line ``action_history``), in the order the compiled ``scenario_step`` takes them after
+#: the state, the step's inputs and its outputs.
+SCENARIO_ARRAYS = (
+    "contact_gain",
+    "speed_scale",
+    "action_delay",
+    "action_history",
+    "failure",
+    "force_amplitude",
+    "force_phase",
+    "noise_key",
 )
 
 
