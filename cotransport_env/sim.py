@@ -186,11 +186,21 @@ class TransportSim:
             )
         state["declaration"] = None
         state["_kernel"] = state["_reset_kernel"] = None
+        # The scenario's active entries of the declaration (code too), by their positions.
+        decl = self.declaration
+        state["_episode_params"] = tuple(
+            decl.episode_parameters.index(p) for p in self._episode_params
+        )
+        state["_stages"] = tuple(decl.action_stages.index(st) for st in self._stages)
+        state["_sensors"] = tuple(k for k, _ in self._sensors)
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
-        self.declaration = task.builtin()
+        self.declaration = decl = task.builtin()
+        self._episode_params = tuple(decl.episode_parameters[k] for k in self._episode_params)
+        self._stages = tuple(decl.action_stages[k] for k in self._stages)
+        self._sensors = tuple((k, decl.sensors[k]) for k in self._sensors)
         if self.backend == "numba":
             kernels = compiled.load_kernels()  # ImportError if numba is missing here
             nominal = getattr(self, "_scenario", None) is None

@@ -2,7 +2,8 @@
 
 tests/test_compiled.py holds the kernels equal to the numpy core array by array; this file
 holds the envs built on them equal, through their public API: observations, rewards, flags
-and every info entry, over seeded rollouts with many episode ends.
+and every info entry, over seeded rollouts with many episode ends, in the nominal task and
+in every scenario of cotransport_env.task.
 """
 
 import numpy as np
@@ -28,6 +29,23 @@ CONFIGS = [
     {"n_robots": 8, "command": "constant", "penetration_penalty": 1.0, "lost_contact_seconds": 1.0},
     {"command": "paper", "start": "paper", "max_separation": 2.0},
 ]
+# Every scenario, alone and combined (hard), with short failure windows so that robots fail
+# before random actions lose the object.
+SCENARIO_CONFIGS = [
+    {"scenario": "hard", "failure_window": (0.0, 0.1)},
+    {
+        "scenario": "hard",
+        "dim": 3,
+        "n_robots": 4,
+        "command": "lissajous",
+        "failure_window": (0.0, 0.2),
+    },
+    {"scenario": "noisy", "dim": 1, "n_robots": 2, "command": "random_smooth"},
+    {"scenario": "delayed", "action_delay": (0, 2), "command": "constant", "n_robots": 5},
+    {"scenario": "disturbed", "command": "paper", "start": "paper", "max_separation": 2.0},
+    {"scenario": "failure", "failure_window": (0.0, 0.1), "dim": 3, "n_robots": 4},
+    {"scenario": "mismatch", "dim": 1, "n_robots": 3, "action_penalty": 0.2},
+]
 
 
 def same(a, b, where):
@@ -51,7 +69,7 @@ def same(a, b, where):
     assert np.all(np.abs(a - b) <= TOL * (1 + np.abs(a))), f"{where}: {a} vs {b}"
 
 
-@pytest.mark.parametrize("kwargs", CONFIGS)
+@pytest.mark.parametrize("kwargs", CONFIGS + SCENARIO_CONFIGS)
 def test_single_env_backends_agree(kwargs):
     envs = [CoTransportEnv(backend=b, **kwargs) for b in ("numpy", "numba")]
     assert [e.sim.backend for e in envs] == ["numpy", "numba"]
@@ -70,7 +88,7 @@ def test_single_env_backends_agree(kwargs):
 
 
 @pytest.mark.parametrize("mode", list(AutoresetMode))
-@pytest.mark.parametrize("kwargs", CONFIGS)
+@pytest.mark.parametrize("kwargs", CONFIGS + SCENARIO_CONFIGS)
 def test_vector_env_backends_agree(kwargs, mode):
     envs = [
         CoTransportVectorEnv(6, backend=b, autoreset_mode=mode, **kwargs)
@@ -108,7 +126,12 @@ def test_vector_env_backends_agree(kwargs, mode):
 
 @pytest.mark.parametrize(
     ("observe_others", "kwargs"),
-    [(False, {}), (True, {"dim": 3, "n_robots": 4, "command": "lissajous"})],
+    [
+        (False, {}),
+        (True, {"dim": 3, "n_robots": 4, "command": "lissajous"}),
+        (False, {"scenario": "hard", "failure_window": (0.0, 0.1)}),
+        (True, {"scenario": "hard", "dim": 3, "n_robots": 4}),
+    ],
 )
 def test_parallel_env_backends_agree(observe_others, kwargs):
     envs = [
@@ -136,6 +159,9 @@ def test_backend_choice_and_errors():
 
     assert CoTransportEnv(command=Mine()).sim.backend == "numpy"
     assert CoTransportEnv().sim.backend == "numba"
+    for scenario in ("noisy", "hard"):  # the built-in scenarios are compiled
+        assert CoTransportEnv(scenario=scenario).sim.backend == "numba"
+        assert CoTransportVectorEnv(2, scenario=scenario).sim.backend == "numba"
     with pytest.raises(ValueError, match=r"backend='numba' cannot run this config.*Mine"):
         CoTransportEnv(command=Mine(), backend="numba")
     with pytest.raises(ValueError, match="backend must be"):
@@ -165,6 +191,29 @@ def test_aec_env_backends_agree():
             e.step(a)
 
 
+@pytest.mark.parametrize("entry", ["EPISODE_PARAMETERS", "ACTION_STAGES", "SENSORS"])
+def test_a_changed_scenario_declaration_runs_numpy(monkeypatch, entry):
+    # The kernel implements the built-in scenario entries only: a changed tuple (a draw or
+    # a stage that is another function, a sensor fewer) runs the numpy reference.
+    import dataclasses
+
+    from cotransport_env import task
+
+    entries = getattr(task, entry)
+    first = entries[0]
+    if entry == "EPISODE_PARAMETERS":
+        changed = (dataclasses.replace(first, draw=lambda c, u: first.draw(c, u)), *entries[1:])
+    elif entry == "ACTION_STAGES":
+        changed = (dataclasses.replace(first, apply=lambda s, v: first.apply(s, v)), *entries[1:])
+    else:
+        changed = entries[:1]
+    monkeypatch.setattr(task, entry, changed)
+    assert not task.is_builtin()
+    assert CoTransportEnv(scenario="hard").sim.backend == "numpy"
+    with pytest.raises(ValueError, match="declaration"):
+        CoTransportEnv(scenario="hard", backend="numba")
+
+
 def test_a_declaration_changed_after_construction_changes_neither_backend(monkeypatch):
     from cotransport_env import task
 
@@ -177,12 +226,14 @@ def test_a_declaration_changed_after_construction_changes_neither_backend(monkey
     assert "reward_bonus" not in out[0][4]
 
 
-def test_a_pickled_numba_env_steps_in_a_fresh_process(tmp_path):
+@pytest.mark.parametrize("scenario", ["nominal", "hard"])
+def test_a_pickled_numba_env_steps_in_a_fresh_process(tmp_path, scenario):
     import pickle
     import subprocess
     import sys
 
-    env = CoTransportEnv(backend="numba", dim=3, n_robots=4)
+    # The scenario's hidden parameters and delay line travel with it.
+    env = CoTransportEnv(backend="numba", dim=3, n_robots=4, scenario=scenario)
     env.reset(seed=8)
     env.step(np.full(12, 0.3))
     (tmp_path / "env.pkl").write_bytes(pickle.dumps(env))
@@ -198,3 +249,20 @@ def test_a_pickled_numba_env_steps_in_a_fresh_process(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     np.testing.assert_array_equal(np.frombuffer(bytes.fromhex(out.stdout)), expected)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_a_pickled_scenario_env_steps_on_as_it_would_have(backend):
+    # The sim keeps the scenario's active declaration entries (code) by their positions.
+    import pickle
+
+    env = CoTransportEnv(backend=backend, scenario="hard", failure_window=(0.0, 0.05))
+    env.reset(seed=2)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        env.step(rng.uniform(-1, 1, 6))
+    copy = pickle.loads(pickle.dumps(env))
+    assert copy.sim.backend == backend
+    for t in range(30):
+        a = rng.uniform(-1, 1, 6)
+        same(list(env.step(a)), list(copy.step(a)), f"step {t}")
