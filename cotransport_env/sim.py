@@ -575,6 +575,7 @@ class TransportSim:
             err_norm=err_norm,
             penetration=pen,
             dist2=dist2,
+            team_dist2=self._team_dist2(dist2, steps),
             speed2=np.einsum("bd,bd->b", self.object_vel, self.object_vel),
             lost_steps=self.lost_steps,
             steps=steps,
@@ -613,6 +614,19 @@ class TransportSim:
             termination_code=code,
             reason_names=self._reason_names,
         )
+
+    def _team_dist2(self, dist2: np.ndarray, steps: np.ndarray) -> np.ndarray:
+        """``dist2`` with 0 for the robot that failed before this step (the failure stage
+        held it still from ``steps - 1 >= failure step`` on)."""
+        if not self.config.robot_failure:
+            return dist2
+        robot, step = self.failure[:, 0], self.failure[:, 1]
+        rows = np.flatnonzero((robot >= 0) & (steps - 1 >= step))
+        if rows.size == 0:
+            return dist2
+        out = dist2.copy()
+        out[rows, robot[rows]] = 0.0
+        return out
 
     def _force_spec(self) -> tuple:
         cfg = self.config

@@ -167,8 +167,13 @@ def observation_limits(cfg: TransportConfig) -> dict[str, float]:
     accel_max += cfg.disturbance_force * math.sqrt(cfg.dim)
     vel = cfg.max_object_speed + accel_max * cfg.control_dt
     cb = cfg.command_bounds
+    separation = cfg.max_separation + (cfg.max_robot_speed + vel) * cfg.control_dt
+    if cfg.robot_failure:
+        # A failed robot holds still and is not watched by the workspace rule: the object
+        # moves away from it at most at max_object_speed for the whole episode.
+        separation = max(separation, cfg.max_separation + vel * cfg.episode_seconds)
     limits = {
-        "separation": cfg.max_separation + (cfg.max_robot_speed + vel) * cfg.control_dt,
+        "separation": separation,
         "object_speed": vel,
         "command_speed": cb.speed,
         "command_accel": cb.accel,
@@ -266,6 +271,9 @@ class StepContext:
     steps: np.ndarray  # steps taken in the episode
     action_sq: np.ndarray | None  # mean squared normalised action (None: penalty off)
     terminated: np.ndarray | None = None  # set once the rules have run
+    # (B, N) |p_i - p_o|^2 of the robots the workspace rule watches: a failed robot (the
+    # "failure" scenario) is out of the team and left behind, so it is 0 there.
+    team_dist2: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -335,8 +343,9 @@ TERMINATION_RULES: tuple[TerminationRule, ...] = (
     TerminationRule(
         "separation",
         "a robot farther than ``max_separation`` from the object centre: the workspace "
-        "around the object, which also bounds the observation space",
-        lambda c: ~(min_over_axis1(c.dist2, maximum=True) <= c.config.max_separation**2),
+        "around the object, which also bounds the observation space (a failed robot of the "
+        "``robot_failure`` scenario knob is not watched)",
+        lambda c: ~(min_over_axis1(c.team_dist2, maximum=True) <= c.config.max_separation**2),
     ),
     TerminationRule(
         "object_speed",

@@ -331,3 +331,25 @@ def test_hard_is_every_other_scenario_at_once():
         if name != "hard":
             union.update(task.SCENARIOS[name])
     assert task.SCENARIOS["hard"] == union
+
+
+def test_a_failed_robot_left_behind_does_not_end_the_episode():
+    # The team drives the object away from the failed robot (from step 0 on): the workspace
+    # rule watches the others only, and the observation still lies in its space.
+    env = gym.make("cotransport_env:CoTransport-v1", scenario="failure",
+                   failure_window=(0.0, 0.0), command="constant")  # fmt: skip
+    obs, _ = env.reset(seed=1)
+    from baselines.qp_controller import QPController
+
+    ctrl = QPController(env.unwrapped.config)
+    failed = int(env.unwrapped.world_state()["failure"][0])
+    far = 0.0
+    for _ in range(200):
+        obs, _, te, tr, info = env.step(ctrl.predict(obs)[0])
+        rel = env.unwrapped.layout.unpack(obs)["robot_rel_pos"]
+        far = max(far, float(np.linalg.norm(rel[failed])))
+        assert env.observation_space.contains(obs)
+        if te:
+            assert info["termination_reason"] != "separation"
+            break
+    assert far > env.unwrapped.config.max_separation
