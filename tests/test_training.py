@@ -30,7 +30,7 @@ def _tiny(mode, tmp_path, **kw):
     return main(Args(**{**options, **kw}))
 
 
-@pytest.mark.parametrize("mode", ["single", "residual", "multi"])
+@pytest.mark.parametrize("mode", ["single", "residual", "multi", "mappo"])
 def test_training_smoke_per_mode(mode, tmp_path, monkeypatch):
     # A tiny config so the smoke test runs in seconds.
     small = {
@@ -59,8 +59,26 @@ def test_training_smoke_per_mode(mode, tmp_path, monkeypatch):
     batch = np.stack([obs, obs])
     np.testing.assert_allclose(policy.predict(batch)[0][0], act, atol=1e-6)
     first = json.loads((out / "train_summary.json").read_text())
-    rows = 3 if mode == "multi" else 1  # multi: SB3 counts one step per robot
+    rows = 3 if mode in ("multi", "mappo") else 1  # SB3 counts one step per robot
     assert first["sb3_timesteps"] == first["env_steps"] * rows and first["env_steps"] >= 256
+    # The training-time evaluation played the policy load_run loads, on the seeds
+    # EVAL_ENV_SEED + seed + k: the best evaluation's episodes are the best policy's.
+    from training.train_ppo import EVAL_ENV_SEED
+
+    with np.load(out / "evaluations.npz") as log:
+        returns, errors, wall = log["results"], log["tracking_error"], log["wall_seconds"]
+        assert returns.shape == errors.shape == (len(log["timesteps"]), 2)
+        best = int(np.argmax(returns.mean(axis=1)))
+    assert np.all(np.diff(wall) > 0) and wall[0] > 0
+    seeds = [EVAL_ENV_SEED + 1 + k for k in range(2)]
+    res = evaluate_policy_on(policy, policy.config, seeds)
+    np.testing.assert_allclose(res.returns, returns[best], rtol=1e-9)
+    np.testing.assert_allclose(np.nanmean(res.tracking_error, axis=1), errors[best], rtol=1e-9)
+    header, *lines = (out / "eval_log.csv").read_text().splitlines()
+    assert header.split(",") == ["timesteps", "mean_return", "std_return", "mean_length",
+                                 "env_steps", "mean_tracking_error", "wall_seconds"]  # fmt: skip
+    row = [float(x) for x in lines[best].split(",")]
+    assert row[4] * rows == row[0] and row[5] == pytest.approx(errors[best].mean())
     # Resume from a checkpoint continues the step count in the run's own folder, up to the
     # new total budget.
     ckpt = sorted((out / "checkpoints").glob("rl_model_*_steps.zip"))[-1]
@@ -68,6 +86,24 @@ def test_training_smoke_per_mode(mode, tmp_path, monkeypatch):
     assert out2 == out
     summary = json.loads((out2 / "train_summary.json").read_text())
     assert summary["env_steps"] >= 512
+
+
+def test_an_older_evaluation_log_is_read_on_resume(tmp_path):
+    from training.train_ppo import _History
+
+    # A multi-mode log from before: one entry per agent (3 equal ones per episode), no
+    # tracking errors or wall times.
+    results = np.repeat([[-1.0, -2.0], [-3.0, -4.0]], 3, axis=1)
+    np.savez(tmp_path / "evaluations.npz", timesteps=[96, 192], results=results,
+             ep_lengths=np.full((2, 6), 5))  # fmt: skip
+    history = _History(tmp_path, rows=3)
+    history.load(n_episodes=2)
+    assert history.results == [[-1.0, -2.0], [-3.0, -4.0]] and history.lengths == [[5, 5]] * 2
+    assert np.isnan(history.errors).all() and history.last_wall() == 0.0
+    history.append(288, [-5.0, -6.0], [5, 5], [0.1, 0.2], 3.0)
+    history.write()  # a log of one shape again
+    last = (tmp_path / "eval_log.csv").read_text().splitlines()[-1].split(",")
+    assert [float(x) for x in last] == pytest.approx([288, -5.5, 0.5, 5, 96, 0.15, 3.0])
 
 
 def test_zero_residual_reproduces_the_baseline_exactly():

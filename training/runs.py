@@ -9,9 +9,13 @@ A run folder written by ``training.train_ppo`` holds two kinds of files.
 ``args.json``               the run record (below)
 ``policy_<tag>.npz``        the actor's weights as plain float arrays, and its architecture
 ``normalization_<tag>.npz`` ``VecNormalize``'s statistics saved with that policy
-``evaluations.npz``         ``EvalCallback``'s log (plain arrays); ``eval_log.csv`` the same;
-                            their ``timesteps`` count SB3 steps (agent-steps in multi mode,
-                            ``N`` per env-step), the options count env-steps
+``evaluations.npz``         the training-time evaluations (plain arrays): ``timesteps``,
+                            per episode ``results`` (returns), ``ep_lengths`` and
+                            ``tracking_error`` (its mean), and ``wall_seconds`` (training
+                            time at the evaluation); ``eval_log.csv`` their means per
+                            evaluation, with ``env_steps``; ``timesteps`` count SB3 steps
+                            (agent-steps in multi and mappo modes, ``N`` per env-step), the
+                            options count env-steps
 ``train_summary.json``      env-steps and wall time
 ==========================  ===========================================================
 
@@ -99,7 +103,9 @@ __all__ = [
     "check_same_export",
     "current_env_id",
     "expected_sizes",
+    "export_arrays",
     "export_policy",
+    "exported_policy",
     "make_record",
     "normalization_path",
     "policy_path",
@@ -448,6 +454,17 @@ def export_policy(model, vecnormalize, out_dir: str | Path, tag: str) -> tuple[P
     """
     tag = _check_tag(tag)
     out_dir = Path(out_dir)
+    arrays, norm = export_arrays(model, vecnormalize)
+    p, n = policy_path(out_dir, tag), normalization_path(out_dir, tag)
+    atomic_write_npz(p, **arrays)
+    atomic_write_npz(n, **norm)
+    return p, n
+
+
+def export_arrays(model, vecnormalize) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """The arrays :func:`export_policy` writes into ``policy_<tag>.npz`` and
+    ``normalization_<tag>.npz`` (one new ``export_stamp`` in both), checked by reading the
+    policy's back; ``ValueError`` as there."""
     arrays = _actor_arrays(model)
     norm = _normalization_arrays(vecnormalize, arrays.pop("_row_size"), arrays["_obs_size"])
     del arrays["_obs_size"]
@@ -457,12 +474,19 @@ def export_policy(model, vecnormalize, out_dir: str | Path, tag: str) -> tuple[P
         raise ValueError(f"model.num_timesteps must be an int >= 0, got {steps!r}")
     stamp = np.array(json.dumps({"num_timesteps": int(steps), "export_id": secrets.token_hex(8)}))
     arrays[STAMP_KEY] = norm[STAMP_KEY] = stamp
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
     # The arrays must describe the architecture exactly: check by reading them back.
-    MlpActor.from_arrays({k: np.asarray(v) for k, v in arrays.items()}, "export")
-    p, n = policy_path(out_dir, tag), normalization_path(out_dir, tag)
-    atomic_write_npz(p, **arrays)
-    atomic_write_npz(n, **norm)
-    return p, n
+    MlpActor.from_arrays(arrays, "export")
+    return arrays, norm
+
+
+def exported_policy(model, vecnormalize) -> tuple[MlpActor, ObsNormalization]:
+    """The actor and normalisation that :func:`read_policy` and :func:`read_normalization`
+    would return after :func:`export_policy`, built in memory (no file is written): what
+    ``train_ppo`` evaluates during training, so that the evaluated policy is the one
+    ``load_run`` loads."""
+    arrays, norm = export_arrays(model, vecnormalize)
+    return MlpActor.from_arrays(arrays, "export"), ObsNormalization.from_arrays(norm, "export")
 
 
 def _actor_arrays(model) -> dict:
@@ -588,7 +612,8 @@ def _normalization_arrays(vecnormalize, row_size: int, obs_size: int) -> dict:
                obs_count=np.array(float(rms.count)))  # fmt: skip
     ret = vecnormalize.ret_rms
     out.update(ret_mean=ret.mean, ret_var=ret.var, ret_count=np.array(float(ret.count)))
-    return {k: np.asarray(v, dtype=bool if v.dtype == bool else np.float64) for k, v in out.items()}
+    # copies: the statistics of this moment, not views of VecNormalize's running arrays
+    return {k: np.array(v, dtype=bool if v.dtype == bool else np.float64) for k, v in out.items()}
 
 
 def _load_npz(path: Path, what: str) -> dict[str, np.ndarray]:

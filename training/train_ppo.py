@@ -289,24 +289,39 @@ def _save_sb3(model, venv, out: Path, model_name: str, stats_name: str) -> None:
 
 
 class _History:
-    """The seeded evaluations of a run (``evaluations.npz``, ``eval_log.csv``)."""
+    """The seeded evaluations of a run (``evaluations.npz``, ``eval_log.csv``): per
+    evaluation its SB3 step count, every episode's return, length and mean tracking error,
+    and the training wall time at it."""
 
-    def __init__(self, out: Path):
+    def __init__(self, out: Path, rows: int):
         self.out = out
+        self.rows = rows  # SB3 steps per env-step
         self.timesteps: list[int] = []
         self.results: list[list[float]] = []
         self.lengths: list[list[int]] = []
+        self.errors: list[list[float]] = []
+        self.wall: list[float] = []
 
-    def load(self) -> None:
+    def load(self, n_episodes: int) -> None:
+        """Read a resumed run's log. Logs written before the tracking errors and wall times
+        were recorded get NaN there; multi-mode logs of one entry per agent (``rows`` equal
+        entries per episode, the team's) get one per episode."""
         import numpy as np
 
         path = self.out / "evaluations.npz"
         if not path.is_file():
             return
         with np.load(path, allow_pickle=False) as data:
+            results, lengths = data["results"], data["ep_lengths"]
+            if results.ndim == 2 and results.shape[1] == n_episodes * self.rows != n_episodes:
+                results, lengths = results[:, :: self.rows], lengths[:, :: self.rows]
             self.timesteps = [int(t) for t in data["timesteps"]]
-            self.results = [list(map(float, r)) for r in data["results"]]
-            self.lengths = [list(map(int, n)) for n in data["ep_lengths"]]
+            self.results = [list(map(float, r)) for r in results]
+            self.lengths = [list(map(int, n)) for n in lengths]
+            n = len(self.timesteps)
+            errors = data["tracking_error"] if "tracking_error" in data else np.full(results.shape, np.nan)  # fmt: skip
+            self.errors = [list(map(float, e)) for e in errors]
+            self.wall = list(map(float, data["wall_seconds"] if "wall_seconds" in data else [np.nan] * n))  # fmt: skip
 
     def truncate(self, sb3_steps: int) -> tuple[bool, float]:
         """Drop the evaluations after ``sb3_steps``. Returns whether the best one was
@@ -316,16 +331,24 @@ class _History:
         means = [float(np.mean(r)) for r in self.results]
         best_dropped = bool(means) and self.timesteps[int(np.argmax(means))] > sb3_steps
         keep = [i for i, t in enumerate(self.timesteps) if t <= sb3_steps]
-        self.timesteps = [self.timesteps[i] for i in keep]
-        self.results = [self.results[i] for i in keep]
-        self.lengths = [self.lengths[i] for i in keep]
+        for name in ("timesteps", "results", "lengths", "errors", "wall"):
+            values = getattr(self, name)
+            setattr(self, name, [values[i] for i in keep])
         kept = [means[i] for i in keep]
         return best_dropped, (max(kept) if kept and not best_dropped else -np.inf)
 
-    def append(self, timestep: int, returns, lengths) -> None:
+    def last_wall(self) -> float:
+        """The wall time of the last evaluation kept (0 for none, or none recorded)."""
+        import math
+
+        return self.wall[-1] if self.wall and math.isfinite(self.wall[-1]) else 0.0
+
+    def append(self, timestep: int, returns, lengths, errors, wall: float) -> None:
         self.timesteps.append(int(timestep))
         self.results.append([float(r) for r in returns])
         self.lengths.append([int(n) for n in lengths])
+        self.errors.append([float(e) for e in errors])
+        self.wall.append(float(wall))
 
     def write(self) -> None:
         import numpy as np
@@ -336,13 +359,18 @@ class _History:
             timesteps=np.asarray(self.timesteps, dtype=np.int64),
             results=np.asarray(self.results, dtype=np.float64),
             ep_lengths=np.asarray(self.lengths, dtype=np.int64),
+            tracking_error=np.asarray(self.errors, dtype=np.float64),
+            wall_seconds=np.asarray(self.wall, dtype=np.float64),
         )
         runs.atomic_write_bytes(self.out / "evaluations.npz", buf.getvalue())
         text = io.StringIO()
         w = csv.writer(text, lineterminator="\n")
-        w.writerow(["timesteps", "mean_return", "std_return", "mean_length"])
-        for t, r, n in zip(self.timesteps, self.results, self.lengths, strict=True):
-            w.writerow([t, float(np.mean(r)), float(np.std(r)), float(np.mean(n))])
+        w.writerow(["timesteps", "mean_return", "std_return", "mean_length", "env_steps",
+                    "mean_tracking_error", "wall_seconds"])  # fmt: skip
+        for t, r, n, e, wall in zip(self.timesteps, self.results, self.lengths, self.errors,
+                                    self.wall, strict=True):  # fmt: skip
+            w.writerow([t, float(np.mean(r)), float(np.std(r)), float(np.mean(n)),
+                        t // self.rows, float(np.mean(e)), wall])  # fmt: skip
         runs.atomic_write_text(self.out / "eval_log.csv", text.getvalue())
 
 
@@ -383,9 +411,10 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
     torch.set_num_threads(1)  # two threads on two cores oversubscribe them, up to 10x slower
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.evaluation import evaluate_policy
-    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize, sync_envs_normalization
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
+    from training.evaluation import evaluate_policy_on
+    from training.policies import RunPolicy
     from training.residual import zero_init_policy
 
     args, hp, config, out, gains = plan.args, plan.hp, plan.config, plan.out, plan.gains
@@ -394,19 +423,17 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
 
     # Everything that can fail is built before the first byte is written.
     venv = VecMonitor(make_venv(args, hp, config, hp["n_envs"], gains))
-    # Multi and mappo: every evaluation row (agent of a copy) plays exactly one episode.
-    per_agent = args.mode in runs.PER_AGENT_MODES
-    n_eval_envs = hp["n_eval_episodes"] if per_agent else min(hp["n_eval_episodes"], 8)
-    eval_venv = VecMonitor(make_venv(args, hp, config, n_eval_envs, gains))
     if resume is not None:
         venv = VecNormalize.load(str(resume.stats), venv)
-        eval_venv = VecNormalize.load(str(resume.stats), eval_venv)
     else:
         venv = VecNormalize(venv, gamma=hp["gamma"])
-        eval_venv = VecNormalize(eval_venv, gamma=hp["gamma"])
-    eval_venv.training = False
-    eval_venv.norm_reward = False
     venv.seed(args.seed)
+    # The training-time evaluation plays the policy load_run would load (the exported actor
+    # and statistics, in numpy) on one episode per seed, side by side.
+    eval_seeds = [EVAL_ENV_SEED + args.seed + k for k in range(hp["n_eval_episodes"])]
+    eval_policy = RunPolicy(None, None, args.mode, config, gains=gains,
+                            residual_scale=hp.get("residual_scale"),
+                            observe_others=args.observe_others)  # fmt: skip
     if resume is not None:
         model = PPO.load(str(resume.checkpoint), env=venv, device="cpu",
                          verbose=args.verbose, tensorboard_log=tb_log)  # fmt: skip
@@ -447,10 +474,10 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
             _empty_folder(out)
         out.mkdir(parents=True, exist_ok=True)
         record = dict(plan.record)
-        history = _History(out)
+        history = _History(out, rows)
         best_score, best_valid = -np.inf, False
         if resume is not None:
-            history.load()
+            history.load(hp["n_eval_episodes"])
             best_dropped, best_score = history.truncate(resume.sb3_steps)
             best_valid = bool(history.timesteps) and not best_dropped
             _drop_later_checkpoints(out, resume.sb3_steps)
@@ -492,8 +519,9 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
             return True
 
     class Evaluation(Periodic):
-        """Every evaluation plays the same seeded episodes, so that the best-model choice
-        compares policies, not episodes."""
+        """Every evaluation plays the same seeded episodes (``EVAL_ENV_SEED + seed + k``),
+        deterministically, so that the best-model choice (the highest mean return) compares
+        policies, not episodes."""
 
         def __init__(self, period: int):
             super().__init__(period)
@@ -501,18 +529,17 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
             self.best, self.valid = best_score, best_valid
 
         def fire(self) -> None:
-            sync_envs_normalization(self.training_env, eval_venv)
-            eval_venv.seed(EVAL_ENV_SEED + args.seed)
-            returns, lengths = evaluate_policy(
-                self.model, eval_venv, n_eval_episodes=eval_venv.num_envs if per_agent
-                else hp["n_eval_episodes"], deterministic=True, return_episode_rewards=True,
-            )  # fmt: skip
-            history.append(self.num_timesteps, returns, lengths)
+            eval_policy.actor, eval_policy.normalize = runs.exported_policy(self.model, venv)
+            res = evaluate_policy_on(eval_policy, config, eval_seeds)
+            returns, lengths = res.returns, np.isfinite(res.tracking_error).sum(axis=1)
+            errors = np.nanmean(res.tracking_error, axis=1)
+            history.append(self.num_timesteps, returns, lengths, errors, clock())
             with stops.held():
                 history.write()
             mean = float(np.mean(returns))
             self.logger.record("eval/mean_reward", mean)
             self.logger.record("eval/mean_ep_length", float(np.mean(lengths)))
+            self.logger.record("eval/mean_tracking_error", float(np.mean(errors)))
             self.logger.dump(self.num_timesteps)
             if args.verbose >= 1:
                 print(f"Eval num_timesteps={self.num_timesteps}, episode_reward={mean:.2f}")
@@ -531,6 +558,13 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
             with stops.held():
                 _save_sb3(self.model, venv, folder, f"rl_model_{n}_steps.zip",
                           f"rl_model_vecnormalize_{n}_steps.pkl")  # fmt: skip
+
+    # The wall time of the training-time evaluations: since training started, continued
+    # after a resume from the last evaluation kept.
+    wall_before = history.last_wall()
+
+    def clock() -> float:
+        return wall_before + time.perf_counter() - t0
 
     eval_cb = Evaluation(hp["eval_freq"] * rows)
     callbacks = [eval_cb, Checkpoint(args.checkpoint_freq * rows)]
