@@ -1,7 +1,18 @@
-"""numba-compiled kernels for the built-in command families and starts: a control step
-(``TransportSim.step`` + ``TransportSim.observation`` in one call) and a reset
-(``TransportSim.reset_many`` after the random draws, with the observation, tracking error and
+"""numba-compiled kernels for the built-in command families, starts and scenarios: a control
+step (``TransportSim.act``: the action stages, ``TransportSim.step`` and
+``TransportSim.observation`` in one call) and a reset (``TransportSim.reset_many`` after the
+random draws and the scenario's hidden parameters, with the observation, tracking error and
 penetration of the reset copies).
+
+The nominal task steps with ``control_step``; a scenario (``cotransport_env.task.SCENARIOS``:
+any knob off its neutral value) with ``scenario_step``, which also takes the sim's hidden
+episode parameters and delay line (:data:`cotransport_env.sim.SCENARIO_ARRAYS`) and
+:func:`scenario_spec`: per-robot speed limits, the action delay line, the failing robot, a
+contact gain per copy, drag and the external force (then classical RK4 on ``(q, v)``, as
+``dynamics._step_rk4``), and the sensor noise of ``task.sensor_normals`` on the observation.
+Both are one body (``_step``, inlined by numba into each), so the nominal step pays nothing
+for the scenarios. The hidden parameters are drawn on the host, by the declaration's own
+``EpisodeParameter.draw`` (``TransportSim._draw_parameters``), before ``reset_rows``.
 
 The numpy code of :mod:`cotransport_env.sim` and :mod:`cotransport_env.dynamics` is the
 reference; the kernels here repeat its arithmetic scalar by scalar, in the same order, so that
@@ -29,6 +40,14 @@ of inputs. Those ulps reach the state in 2D and 3D (relative differences of a fe
 multiply-adds (its aarch64 SIMD code does) or uses wider vectors, or numba's ``sin``/``cos``
 differ from numpy's, results may differ by a few ulps (far inside the tests' ``1e-12``).
 
+The scenario step is bitwise equal too, except the sensor noise: its Box-Muller takes
+``np.log`` of the uniforms, and numpy's SIMD ``log`` is 1 ulp apart from libm's in about 0.3%
+of inputs here, so a noisy observation entry differs by an ulp of the noise there (about
+``1e-17``; the state, reward and info are not affected). The external force's ``np.sin``
+equals libm's ``sin`` on this machine; where it does not, the disturbed state differs by a few
+ulps. With libm's ``sin``, ``cos`` and ``log`` in numpy's place the scenario step is bitwise
+equal everywhere (``tests/test_compiled.py`` checks both ways).
+
 numba is optional and imported only by :func:`load_kernels`: ``import cotransport_env.compiled``
 works without it. :data:`AVAILABLE` says whether it can be used (numba imports and
 ``COTRANSPORT_DISABLE_NUMBA`` is not ``1``); reading it imports numba once.
@@ -42,13 +61,16 @@ without a cache (every process compiles them again) and a warning says so.
 Public API
 ----------
 - :data:`AVAILABLE`, :func:`load_kernels` (returns a namespace with ``control_step``,
-  ``reset_rows`` and ``observe``, see :func:`load_kernels`);
+  ``scenario_step``, ``reset_rows`` and ``observe``, see :func:`load_kernels`);
 - :func:`command_spec` ``(command, dim) -> (kind, consts) | None``;
 - :func:`start_spec` ``(config) -> (start_kind, k_start, start_consts) | None`` and
   :func:`reset_uniforms` ``(config) -> (k_start, k_cmd) | None`` (the uniforms per copy that
-  ``reset_rows`` reads, counted by the kernel's own rules); the start codes ``START_RANDOM``,
+  ``reset_rows`` maps to the world, counted by the kernel's own rules); the start codes ``START_RANDOM``,
   ``START_PAPER``;
 - :func:`step_params` ``(config) -> ndarray`` with the entries ``P_*`` (:data:`PARAM_NAMES`);
+- :func:`scenario_spec` ``(config) -> ndarray`` with the entries ``S_*``
+  (:data:`SCENARIO_NAMES`, length :data:`N_SCENARIO`): what ``scenario_step``, ``reset_rows``
+  and ``observe`` evaluate of the scenario;
 - the kind codes ``KIND_PAPER`` .. ``KIND_RANDOM_SMOOTH``;
 - :func:`set_default_backend`, :func:`default_backend`: the per-process default of
   ``TransportSim(backend=None)``.
@@ -82,7 +104,9 @@ __all__ = [
     "KIND_LISSAJOUS",
     "KIND_PAPER",
     "KIND_RANDOM_SMOOTH",
+    "N_SCENARIO",
     "PARAM_NAMES",
+    "SCENARIO_NAMES",
     "START_PAPER",
     "START_RANDOM",
     "TERMINATION_REASONS",
@@ -90,6 +114,7 @@ __all__ = [
     "default_backend",
     "load_kernels",
     "reset_uniforms",
+    "scenario_spec",
     "set_default_backend",
     "start_spec",
     "step_params",
@@ -372,8 +397,10 @@ def scenario_spec(config) -> np.ndarray:
 #   views: numba increments and decrements an array's reference count (an atomic operation)
 #   for each such call or view, even when the call is inlined; with helpers taking arrays
 #   that was 40% of the time and made the kernel slower than numpy. The loop works on one
-#   scratch buffer (allocated once per call) and views of it made once per call, and the
-#   only helper it calls takes scalars (3x faster);
+#   scratch buffer (allocated once per call) and views of it made once per call (a view
+#   costs about 0.1 us: the scenario's lanes are rows of the existing ones), and the only
+#   helpers it calls take scalars (3x faster); the body _step is inlined into its two entry
+#   points by numba (called, it cost the nominal step at B = 1 about 0.5-0.9 us);
 # - one copy's RK4 step is a chain of dependent square roots and divisions (latency-bound),
 #   so the physics steps a group of copies side by side, the copy innermost, indexed by loop
 #   variables only (negative-index wraparound checks then vanish and LLVM vectorises; 2x);
@@ -521,7 +548,7 @@ def _observe(
 # 2**63 terms down to 128 takes 56 splits, two entries each).
 _STACK_ENTRIES = 130
 _STACK_VALUES = 66
-# Copies stepped side by side in the physics (see _control_step).
+# Copies stepped side by side in the physics (see _step).
 _GROUP = 16
 # What the nominal control_step passes _step for the scenario's arrays: read-only constants
 # (numba freezes global arrays), never read since every entry of _NOMINAL is off.
@@ -738,10 +765,10 @@ def _step(
     o_vel = o_q + 4 * nd * gs  # robot velocities: lanes (n, d)
     o_coef = o_vel + nd * gs  # lanes (n + 2): n coefficients, -contact gain, start time
     o_a = o_coef + (n + 2) * gs  # a1..a4: lanes (4, d)
-    # Lanes (9, d): p, v, dp; _step_rk4's stage velocities v, v2, v3, v4; the external
-    # force's amplitude and phase.
+    # Lanes (12, d): p, v, dp; _step_rk4's stage velocities v, v2, v3, v4; the external
+    # force's amplitude and phase, and the force at a substep's three stage times.
     o_p = o_a + 4 * d * gs
-    o_vc = o_p + 9 * d * gs  # per copy of the group: v_c (d), dv_c (d)
+    o_vc = o_p + 12 * d * gs  # per copy of the group: v_c (d), dv_c (d)
     o_dvc = o_vc + d * gs
     o_asq = o_dvc + d * gs  # per copy: action squares (nd)
     o_cmd = o_asq + nd * gs  # per copy: random_smooth terms, v_c,k at 2k nc, dv_c,k at (2k+1) nc
@@ -758,7 +785,7 @@ def _step(
     vel = buf[o_vel : o_vel + nd * gs].reshape((n, d, gs))
     coef = buf[o_coef : o_coef + (n + 2) * gs].reshape((n + 2, gs))
     acc = buf[o_a : o_a + 4 * d * gs].reshape((4, d, gs))
-    pv = buf[o_p : o_p + 9 * d * gs].reshape((9, d, gs))
+    pv = buf[o_p : o_p + 12 * d * gs].reshape((12, d, gs))
     # The sums each copy needs: the action mean, the penetration sum, random_smooth's.
     n_jobs = 0
     j_action = -1
@@ -903,13 +930,29 @@ def _step(
         # qq[1] the midpoint, qq[2] the end point, qq[3] the corrected end point. With drag
         # or an external force, dynamics._step_rk4: classical RK4 on (q, v), qq[1] the
         # stage's point q + c (v_i - v_s) and pv[3:7] the stage velocities v, v2, v3, v4.
+        tau_end = -1.0  # the last substep's end time tau + h
         for sub in range(n_sub):
             tau = sub * h
             if classic:
                 for k in range(d):
                     for g in range(ng):
                         pv[3, k, g] = pv[1, k, g]
-            else:
+            if forced:  # F = A sin(omega (t0 + tau_s) + phi) at tau, tau + h/2, tau + h
+                for j in range(3):
+                    tau_s = tau
+                    if j == 1:
+                        tau_s = tau + half
+                    elif j == 2:
+                        tau_s = tau + h
+                    for k in range(d):
+                        for g in range(ng):
+                            if j == 0 and tau == tau_end:  # the same time: the same value
+                                pv[9, k, g] = pv[11, k, g]
+                            else:
+                                ph = omega * (coef[n + 1, g] + tau_s) + pv[8, k, g]
+                                pv[9 + j, k, g] = pv[7, k, g] * math.sin(ph)
+                tau_end = tau + h
+            if not classic:
                 for i in range(n):
                     for k in range(d):
                         for g in range(ng):
@@ -983,19 +1026,18 @@ def _step(
                             for g in range(ng):
                                 acc[stage, k, g] = qq[src, i, k, g] * coef[i, g] + acc[stage, k, g]
                 if classic:  # _step_rk4's accel: - drag v_s + F(t0 + tau_s); the next v_s
-                    tau_s = tau
+                    row = 9  # F at tau_s: tau, tau + h/2 (stages 1, 2) or tau + h
                     if stage == 1 or stage == 2:
-                        tau_s = tau + half
+                        row = 10
                     elif stage == 3:
-                        tau_s = tau + h
+                        row = 11
                     for k in range(d):
                         for g in range(ng):
                             a = acc[stage, k, g]
                             if drag != 0.0:
                                 a -= drag * pv[3 + stage, k, g]
                             if forced:
-                                ph = omega * (coef[n + 1, g] + tau_s) + pv[8, k, g]
-                                a += pv[7, k, g] * math.sin(ph)
+                                a += pv[row, k, g]
                             acc[stage, k, g] = a
                     if stage < 3:
                         step_c = half if stage < 2 else h
@@ -1046,9 +1088,14 @@ def _step(
             steps[b] = st
             time[b] = st * dt
 
-            # TransportSim.step after the physics, with the observation row.
+            # TransportSim.step after the physics, with the observation row. The workspace
+            # rule (task's "separation") watches the responding robots only: the failed one
+            # (held still by this step's failure stage) counts 0 there (sim._team_dist2).
             dmin = 0.0
             dmax = 0.0
+            left = -1
+            if fails and failure[b, 0] >= 0 and st - 1 >= failure[b, 1]:
+                left = failure[b, 0]
             for i in range(n):
                 x0 = robot_pos[b, i, 0] - object_pos[b, 0]
                 obs[b, i * d] = x0
@@ -1063,14 +1110,15 @@ def _step(
                         obs[b, i * d + 2] = x2
                         t2 = x2 * x2
                 d2 = _dot_short(x0 * x0, t1, t2, d)
+                watched = 0.0 if i == left else d2
                 if i == 0:
                     dmin = d2
-                    dmax = d2
+                    dmax = watched
                 else:  # np.minimum / np.maximum chains: NaN propagates
                     if d2 < dmin or d2 != d2:
                         dmin = d2
-                    if d2 > dmax or d2 != d2:
-                        dmax = d2
+                    if watched > dmax or watched != watched:
+                        dmax = watched
                 pi = radius - math.sqrt(d2)
                 if pi < 0.0:
                     pi = 0.0
@@ -1731,7 +1779,7 @@ def load_kernels() -> types.SimpleNamespace:
     ``control_step(robot_pos, object_pos, object_vel, time, steps, lost_steps, command_params,
     command_vel, command_acc, action, params, kind, consts, obs, reward, terms, err, pen, code,
     terminated, truncated) -> int``
-        One control step of every copy, in place. Inputs: the state arrays of a
+        One control step of every copy of the nominal task, in place. Inputs: the state arrays of a
         ``TransportSim`` (``robot_pos (B, N, d)``, ``object_pos``/``object_vel``/
         ``command_vel``/``command_acc (B, d)`` float64, ``time (B,)`` float64,
         ``steps``/``lost_steps (B,)`` int64, ``command_params (B, P)``), the normalised
@@ -1744,23 +1792,43 @@ def load_kernels() -> types.SimpleNamespace:
         Arrays should be C-contiguous (other layouts work but compile another
         specialisation); inconsistent shapes raise ``ValueError``.
 
+    ``scenario_step(<the 21 arguments of control_step>, contact_gain, speed_scale,
+    action_delay, action_history, failure, force_amplitude, force_phase, noise_key, scenario)
+    -> int``
+        ``control_step`` in a scenario: the sim's hidden parameters (``contact_gain (B,)``,
+        ``speed_scale (B, N)``, ``force_amplitude``/``force_phase (B, d)`` float64,
+        ``action_delay (B,)`` and ``failure (B, 2)`` int64, ``noise_key (B,)`` uint64), its
+        delay line ``action_history (B, D, N, d)`` (shifted in place; ``D`` is
+        ``scenario[S_DELAY_LINE]``) and :func:`scenario_spec`. Arrays of stages, parameters
+        or sensors the scenario leaves off are not read. The action stages act in
+        ``task.ACTION_STAGES`` order on the clipped action times ``max_robot_speed`` (the
+        action penalty reads the clipped action); the observation reads the sensed robot
+        positions and object velocity, the info values the true ones. A delay outside
+        ``[0, D]`` or a failing robot that is not one raises ``ValueError``, before anything
+        moves.
+
     ``reset_rows(u, idx, start_kind, k_start, directions, start_consts, kind, consts,
     robot_pos, object_pos, object_vel, time, steps, lost_steps, command_params, command_vel,
-    command_acc, obs, err, pen) -> None``
+    command_acc, obs, err, pen, noise_key, scenario) -> None``
         ``TransportSim.reset_many(idx, rngs)`` after its draws ``u[j] = rngs[j].random(k_start
-        + k_cmd)`` (``u (m, k_start + k_cmd)`` float64, :func:`reset_uniforms`): the command's
+        + k_cmd + k_params)`` (``u (m, k_start + k_cmd + k_params)`` float64,
+        :func:`reset_uniforms`, ``k_params = scenario[S_PARAMETER_UNIFORMS]``, the hidden
+        parameters' uniforms, which the caller maps to the parameters itself, before this
+        call: the observation reads the episode's ``noise_key``): the command's
         parameters (``from_uniforms`` of ``u[:, k_start:]``) and ``v_c``, ``dv_c`` at ``t =
         0``, the start (``start_kind``, ``k_start``, ``start_consts`` of :func:`start_spec`,
         ``directions (N, d)`` the config's ``direction_matrix``), ``time``, ``steps``,
         ``lost_steps`` zeroed, in rows ``idx (m,)`` int64 of the state arrays (negative
         indices count from the end, as in numpy; out of range: ``IndexError``); ``kind``,
         ``consts`` of :func:`command_spec`. Outputs for the reset rows, read back from the
-        state: ``obs (m, N*d + 4*d)`` (``sim.observation()[idx]``), ``err (m,)``
-        (``|v_o - v_c|``), ``pen (m, N)`` (``sim.penetration()[idx]``). Inconsistent shapes
-        or counts raise ``ValueError`` before anything is written.
+        state: ``obs (m, N*d + 4*d)`` (``sim.observation()[idx]``, with the scenario's sensor
+        noise), ``err (m,)`` (``|v_o - v_c|``), ``pen (m, N)`` (``sim.penetration()[idx]``).
+        Inconsistent shapes or counts raise ``ValueError`` before anything is written.
 
-    ``observe(robot_pos, object_pos, object_vel, command_vel, command_acc, obs) -> None``
-        The observations alone, into ``obs``.
+    ``observe(robot_pos, object_pos, object_vel, command_vel, command_acc, steps, noise_key,
+    scenario, obs) -> None``
+        The observations alone (``sim.observation()``, with the sensor noise of the copies'
+        ``noise_key`` and ``steps``), into ``obs``.
 
     ``cached``: whether the compiled code is cached on disk. Raises ``ImportError`` if numba
     is not importable or disabled (:data:`AVAILABLE` is false).
