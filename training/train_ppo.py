@@ -10,7 +10,17 @@ batch, through the agent-flattening adapter; actor and critic see the robot's ow
 observation), ``mappo`` (the same shared actor with a centralised critic that also sees the
 global state, ``training.mappo``), ``residual`` (the action is the tuned QP baseline's action
 plus a learned residual that starts at zero). Hyperparameters come from
-``training/configs/<mode>.json``; command-line values override them.
+``training/configs/<mode>.json``; command-line values override them. ``--scenario`` (a name
+of ``cotransport_env.task.SCENARIO_NAMES``, default ``nominal``) sets the task of training
+and of the training-time evaluation, and in residual mode which tuned gains the base
+controller uses (``training.gains.tuned_gains_path``).
+
+The training-time evaluation (every ``eval_freq`` env-steps) plays the policy that
+``training.policies.load_run`` would load from the run at that moment (the exported actor
+and statistics, in numpy) on one episode per seed ``EVAL_ENV_SEED + seed + k``,
+``k < n_eval_episodes``; the highest mean return is the best model. ``evaluations.npz`` and
+``eval_log.csv`` record each evaluation's returns, lengths, mean tracking errors and the
+training wall time.
 
 Run folders. ``--out`` belongs to one run: a non-empty folder is refused unless
 ``--overwrite``, which empties it once every argument has been checked, and only a folder
@@ -30,7 +40,8 @@ own runs), ``evaluations.npz`` and ``eval_log.csv`` (the seeded evaluations), ``
 Resume. ``--resume <run>/checkpoints/rl_model_<n>_steps.zip`` (or ``<run>/final_model.zip``,
 ``<run>/best_model.zip``) continues in that run's own folder (``--out`` omitted or the same
 folder; ``--overwrite`` is refused). The new invocation must match the run record: mode, seed,
-observe_others, the env config, the gains and every hyperparameter; only
+observe_others, the env config (``--scenario`` included), the gains and every hyperparameter;
+only
 ``--total-timesteps`` (the run's total, not an increment: it must exceed the steps already
 done), ``--eval-freq``, ``--checkpoint-freq``, ``--progress-bar``, ``--tensorboard`` and
 ``--verbose`` may differ (``--config`` and ``--gains`` may name other files holding the same
