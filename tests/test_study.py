@@ -45,7 +45,7 @@ def test_a_failing_job_stops_the_study_naming_it_and_its_log(tmp_path):
 
 def test_time_to_quality_is_the_first_evaluation_at_the_target(tmp_path):
     (tmp_path / "eval_log.csv").write_text(
-        "timesteps,mean_return,wall_seconds,mean_tracking_error\n"
+        "env_steps,mean_return,wall_seconds,mean_tracking_error\n"
         "100,-9,10.0,0.5\n200,-5,20.0,0.04\n300,-3,30.0,0.01\n400,-4,40.0,0.03\n"
     )
     assert study.time_to_quality(tmp_path, 0.03) == (30.0, 300.0)

@@ -7,8 +7,10 @@ The paper's gains (k_v = 0.5, k_p = 1) are conservative for a sampled-data loop.
 search evaluates the controller on ``--episodes`` episodes of the default task under
 ``--scenario`` (a name of :data:`cotransport_env.task.SCENARIO_NAMES`, default the nominal
 task) with seeds ``GAIN_SEARCH_SEED + k``, the training seeds of every preset (never the
-evaluation suite's seeds), and picks the pair with the lowest mean tracking error among those
-that lose no episode; a finer grid around the winner follows. The result (and the whole table,
+evaluation suite's seeds), and picks the pair with the highest mean return, the env's reward
+that the learners are trained on (where no pair loses an episode, the lowest mean tracking
+error; where every pair loses some, as in the hard scenarios, each loss weighs what it costs
+in the reward); a finer grid around the winner follows. The result (and the whole table,
 with the control period and the scenario) is written as JSON, atomically, to ``--out``
 (default ``outputs/gain_search/`` and the checked-in file's name,
 ``tuned_gains[_<scenario>][_dt<control_dt>].json``). The checked-in files that
@@ -61,8 +63,11 @@ def search(control_dt: float, episodes: int, scenario: str = "nominal") -> dict:
     ]
 
     def best_of(rows):
-        ok = [r for r in rows if r["episodes_lost"] == 0] or rows
-        return min(ok, key=lambda r: r["mean_tracking_error"])
+        # The learners' objective: the mean return of the env's reward (tracking error plus
+        # the termination penalty). Without lost episodes this is the lowest mean tracking
+        # error; where every pair loses some (the hard scenarios), it weighs each loss by
+        # what it costs in the reward, as training does.
+        return max(rows, key=lambda r: r["mean_return"])
 
     b = best_of(table)
     fine = [

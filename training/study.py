@@ -92,7 +92,8 @@ def run_folder(models: Path, scenario: str, mode: str, seed: int) -> Path:
     return models / scenario / mode / f"seed{seed}"
 
 
-def train_jobs(models: Path, seeds: int, modes, scenarios, logs: Path) -> list[Job]:
+def train_jobs(models: Path, seeds: int, modes, scenarios, logs: Path,
+               total_timesteps: int | None = None) -> list[Job]:  # fmt: skip
     jobs = []
     # Seed-major order: with fewer lanes than runs, every (mode, preset) gets its first
     # seeds early, so an interrupted study still has a full table at fewer seeds.
@@ -103,6 +104,8 @@ def train_jobs(models: Path, seeds: int, modes, scenarios, logs: Path) -> list[J
                 argv = [*_python(), "training.train_ppo", "--mode", mode, "--scenario",
                         scenario, "--seed", str(seed), "--out", str(out), "--overwrite",
                         "--no-progress-bar"]  # fmt: skip
+                if total_timesteps is not None:
+                    argv += ["--total-timesteps", str(total_timesteps)]
                 jobs.append(Job(f"train {mode} {scenario} seed {seed}", argv,
                                 logs / f"train_{scenario}_{mode}_seed{seed}.log"))  # fmt: skip
     return jobs
@@ -157,7 +160,7 @@ def _eval_log(folder: Path) -> dict[str, np.ndarray]:
         raise ValueError(f"{path} is missing: {folder} is not a finished train_ppo run")
     lines = path.read_text().strip().splitlines()
     header = lines[0].split(",")
-    need = ("timesteps", "wall_seconds", "mean_tracking_error")
+    need = ("env_steps", "wall_seconds", "mean_tracking_error")
     missing = [c for c in need if c not in header]
     if missing:
         raise ValueError(f"{path} has no column(s) {missing} (written by an older train_ppo)")
@@ -173,7 +176,7 @@ def time_to_quality(folder: Path, target: float) -> tuple[float, float]:
     if hit.size == 0:
         return math.inf, math.inf
     k = int(hit[0])
-    return float(log["wall_seconds"][k]), float(log["timesteps"][k])
+    return float(log["wall_seconds"][k]), float(log["env_steps"][k])
 
 
 def qp_reference_error(folder: Path) -> float:
@@ -188,10 +191,10 @@ def qp_reference_error(folder: Path) -> float:
     record = json.loads((folder / "args.json").read_text())
     config = TransportConfig.from_record(record["env_config"])
     n = int(record["hyperparameters"]["n_eval_episodes"])
-    seeds = [EVAL_ENV_SEED + int(record["seed"]) + k for k in range(n)]
+    seeds = [EVAL_ENV_SEED + int(record["args"]["seed"]) + k for k in range(n)]
     gains = read_gains(None, config.control_dt, scenario=config.scenario)
     res = evaluate_policy_on(QPController(config, **gains), config, seeds)
-    return float(np.mean([e.mean() for e in res.errors]))
+    return float(np.nanmean(res.tracking_error, axis=1).mean())
 
 
 def quality_table(models: Path, seeds: int, modes, scenarios) -> list[dict]:
@@ -220,18 +223,10 @@ def quality_table(models: Path, seeds: int, modes, scenarios) -> list[dict]:
 
 
 def write_quality(rows: list[dict], out: Path) -> None:
-    from baselines.tables import markdown_table, write_csv
+    """``time_to_quality.csv`` and ``.md`` in ``out``."""
+    from baselines.tables import write_table
 
-    write_csv(rows, out / "time_to_quality.csv")
-    text = (
-        f"# Wall time to {QUALITY_FACTOR}x the tuned QP (training-time evaluation)\n\n"
-        "Per mode and training preset: the median over seeds of the wall seconds (and "
-        "env-steps) until the training-time evaluation's mean tracking error first reached "
-        f"{QUALITY_FACTOR} times the tuned QP's on the same episodes (`inf`: not every seed "
-        "reached it); the training speed in env-steps/s. Written by `python -m "
-        "training.study`.\n\n" + markdown_table(rows) + "\n"
-    )
-    atomic_write_text(out / "time_to_quality.md", text)
+    write_table(rows, out / "time_to_quality", "written by python -m training.study")
 
 
 # ---------------------------------------------------------------------------- main
@@ -255,6 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="use the checked-in tuned gains instead of searching them again",
     )
+    p.add_argument("--total-timesteps", type=positive_int, default=None,
+                   help="override every run's budget (a smoke test; the shipped study uses "
+                   "the budgets of training/configs/<mode>.json)")  # fmt: skip
     p.add_argument("--dry-run", action="store_true", help="print the commands only")
     return p
 
@@ -273,7 +271,8 @@ def main(argv=None) -> dict:
     args = build_parser().parse_args(argv)
     logs = args.out / "logs"
     gains = [] if args.skip_gains else gain_jobs(logs)
-    trains = train_jobs(args.models, args.seeds, args.modes, args.train_scenarios, logs)
+    trains = train_jobs(args.models, args.seeds, args.modes, args.train_scenarios, logs,
+                        args.total_timesteps)  # fmt: skip
     compare = compare_job(args.models, args.seeds, args.modes, args.train_scenarios, args.out,
                           logs, args.episodes)  # fmt: skip
     if args.dry_run:
