@@ -10,8 +10,9 @@ episode parameters and delay line (:data:`cotransport_env.sim.SCENARIO_ARRAYS`) 
 :func:`scenario_spec`: per-robot speed limits, the action delay line, the failing robot, a
 contact gain per copy, drag and the external force (then classical RK4 on ``(q, v)``, as
 ``dynamics._step_rk4``), and the sensor noise of ``task.sensor_normals`` on the observation.
-Both are one body (``_step``, inlined by numba into each), so the nominal step pays nothing
-for the scenarios. The hidden parameters are drawn on the host, by the declaration's own
+The nominal kernel is the one from before the scenarios, unchanged (a shared body cost its
+first compile or its step, see ``_scenario_step``); the scenario kernel repeats it with the
+scenario's additions, and the tests hold both to the numpy reference. The hidden parameters are drawn on the host, by the declaration's own
 ``EpisodeParameter.draw`` (``TransportSim._draw_parameters``), before ``reset_rows``.
 
 The numpy code of :mod:`cotransport_env.sim` and :mod:`cotransport_env.dynamics` is the
@@ -398,9 +399,8 @@ def scenario_spec(config) -> np.ndarray:
 #   for each such call or view, even when the call is inlined; with helpers taking arrays
 #   that was 40% of the time and made the kernel slower than numpy. The loop works on one
 #   scratch buffer (allocated once per call) and views of it made once per call (a view
-#   costs about 0.1 us: the scenario's lanes are rows of the existing ones), and the only
-#   helpers it calls take scalars (3x faster); the body _step is inlined into its two entry
-#   points by numba (called, it cost the nominal step at B = 1 about 0.5-0.9 us);
+#   costs about 0.1 us: the scenario kernel's extra lanes are rows of the same views), and
+#   the only helpers it calls take scalars (3x faster);
 # - one copy's RK4 step is a chain of dependent square roots and divisions (latency-bound),
 #   so the physics steps a group of copies side by side, the copy innermost, indexed by loop
 #   variables only (negative-index wraparound checks then vanish and LLVM vectorises; 2x);
@@ -548,13 +548,8 @@ def _observe(
 # 2**63 terms down to 128 takes 56 splits, two entries each).
 _STACK_ENTRIES = 130
 _STACK_VALUES = 66
-# Copies stepped side by side in the physics (see _step).
+# Copies stepped side by side in the physics (see _control_step).
 _GROUP = 16
-# What the nominal control_step passes _step for the scenario's arrays: read-only constants
-# (numba freezes global arrays), never read since every entry of _NOMINAL is off.
-_NOMINAL = np.zeros(N_SCENARIO)
-_NO_FAILURE = np.full((1, 2), -1, dtype=np.int64)
-_NO_KEYS = np.zeros(1, dtype=np.uint64)
 
 
 def _control_step(
@@ -580,15 +575,466 @@ def _control_step(
     terminated,
     truncated,
 ):
-    # The nominal task: _step with every scenario entry off. Its arguments stand in for the
-    # scenario's arrays of the same types (a kernel call costs about 0.1 us per argument,
-    # a third of the single env's compiled step for 9 more).
-    return _step(
-        robot_pos, object_pos, object_vel, time, steps, lost_steps, command_params,
-        command_vel, command_acc, action, params, kind, consts, obs, reward, terms, err, pen,
-        code, terminated, truncated,
-        time, pen, lost_steps, terms, _NO_FAILURE, command_vel, command_vel, _NO_KEYS, _NOMINAL,
-    )  # fmt: skip
+    nb, n, d = robot_pos.shape
+    nd = n * d
+    if (
+        object_pos.shape != (nb, d)
+        or object_vel.shape != (nb, d)
+        or time.shape[0] != nb
+        or steps.shape[0] != nb
+        or lost_steps.shape[0] != nb
+        or command_params.shape[0] != nb
+        or command_vel.shape != (nb, d)
+        or command_acc.shape != (nb, d)
+        or action.shape != (nb, nd)
+        or obs.shape != (nb, nd + 4 * d)
+        or reward.shape[0] != nb
+        or terms.shape != (nb, 4)
+        or err.shape[0] != nb
+        or pen.shape != (nb, n)
+        or code.shape[0] != nb
+        or terminated.shape[0] != nb
+        or truncated.shape[0] != nb
+    ):
+        raise ValueError("control_step: inconsistent array shapes")
+    if params.shape[0] < 14:
+        raise ValueError("control_step: params must have the 14 entries of step_params")
+    _check_kind(kind, consts, d, command_params.shape[1])
+
+    # Nothing moves if an action is not finite.
+    for b in range(nb):
+        for j in range(nd):
+            if not math.isfinite(action[b, j]):
+                return b
+
+    dt = params[0]
+    n_sub = int(params[1])
+    radius = params[2]
+    neg_gain = -params[3]
+    vmax = params[4]
+    w_action = params[5]
+    w_pen = params[6]
+    term_scale = params[7]
+    radius2 = params[8]
+    sep2 = params[9]
+    speed2_max = params[10]
+    tolerance = params[11]
+    lost_limit = int(params[12])
+    episode_steps = int(params[13])
+    # dynamics.step_zoh's constants.
+    h = dt / n_sub
+    half = 0.5 * h
+    c3 = half * half
+    c4 = half * h
+    cp = h * h / 6.0
+    cv = h / 6.0
+    lanes = nb == 1  # numpy's sum over robots at B = 1 (see the module docstring)
+    nc = int(consts[0]) if kind == 4 else 0
+    sqrt_half = math.sqrt(0.5)
+    sqrt2 = math.sqrt(2.0)
+
+    # Copies are stepped in groups of up to _GROUP: the physics runs with the copies of a
+    # group innermost (independent chains of square roots and divisions side by side, which
+    # LLVM also vectorises), everything else copy by copy. One scratch buffer: "lanes"
+    # blocks have a last axis of _GROUP (one entry per copy of the group), the others are
+    # flat at offsets o_*.
+    gs = _GROUP
+    o_q = 0  # q, q_mid, q_end, q_end - a2 c4: lanes (4, n, d)
+    o_vel = o_q + 4 * nd * gs  # robot velocities: lanes (n, d)
+    o_coef = o_vel + nd * gs  # lanes (n)
+    o_a = o_coef + n * gs  # a1..a4: lanes (4, d)
+    o_p = o_a + 4 * d * gs  # p, v, dp: lanes (3, d)
+    o_vc = o_p + 3 * d * gs  # per copy of the group: v_c (d), dv_c (d)
+    o_dvc = o_vc + d * gs
+    o_asq = o_dvc + d * gs  # per copy: action squares (nd)
+    o_cmd = o_asq + nd * gs  # per copy: random_smooth terms, v_c,k at 2k nc, dv_c,k at (2k+1) nc
+    o_pen = o_cmd + 2 * d * nc * gs  # the copy's penetrations (n)
+    o_jobs = o_pen + n  # (start, length, stride per copy of the group) of each sum
+    o_sums = o_jobs + 3 * (2 + 2 * d)
+    o_stack = o_sums + 2 + 2 * d
+    o_vals = o_stack + 3 * _STACK_ENTRIES
+    buf = np.empty(o_vals + _STACK_VALUES)
+    # Views of the lanes blocks, indexed by loop variables only (which lets LLVM drop the
+    # negative-index checks and keep the copies' loops tight).
+    qq = buf[o_q : o_q + 4 * nd * gs].reshape((4, n, d, gs))
+    vel = buf[o_vel : o_vel + nd * gs].reshape((n, d, gs))
+    coef = buf[o_coef : o_coef + n * gs].reshape((n, gs))
+    acc = buf[o_a : o_a + 4 * d * gs].reshape((4, d, gs))
+    pv = buf[o_p : o_p + 3 * d * gs].reshape((3, d, gs))
+    # The sums each copy needs: the action mean, the penetration sum, random_smooth's.
+    n_jobs = 0
+    j_action = -1
+    j_pen = -1
+    if w_action != 0.0:
+        j_action = n_jobs
+        buf[o_jobs + 3 * n_jobs] = o_asq
+        buf[o_jobs + 3 * n_jobs + 1] = nd
+        buf[o_jobs + 3 * n_jobs + 2] = nd
+        n_jobs += 1
+    if w_pen != 0.0:
+        j_pen = n_jobs
+        buf[o_jobs + 3 * n_jobs] = o_pen
+        buf[o_jobs + 3 * n_jobs + 1] = n
+        buf[o_jobs + 3 * n_jobs + 2] = 0
+        n_jobs += 1
+    j_cmd = n_jobs
+    if kind == 4:
+        for k in range(2 * d):
+            buf[o_jobs + 3 * n_jobs] = o_cmd + k * nc
+            buf[o_jobs + 3 * n_jobs + 1] = nc
+            buf[o_jobs + 3 * n_jobs + 2] = 2 * d * nc
+            n_jobs += 1
+
+    for b0 in range(0, nb, gs):
+        ng = min(gs, nb - b0)
+        for g in range(ng):
+            b = b0 + g
+            # Action: clipped, scaled, squared (for (a * a).mean(axis=1)).
+            for i in range(n):
+                for k in range(d):
+                    j = i * d + k
+                    a = action[b, j]
+                    if a > 1.0:
+                        a = 1.0
+                    elif a < -1.0:
+                        a = -1.0
+                    vel[i, k, g] = a * vmax
+                    buf[o_asq + g * nd + j] = a * a
+            # The command at the new time (evaluated before the state moves).
+            t = (steps[b] + 1) * dt
+            ov = o_vc + g * d
+            odv = o_dvc + g * d
+            if kind == 0:  # paper: v = (-s [cos wt, sin wt]) @ basis
+                ms = -consts[0]
+                w = consts[1]
+                wt = w * t
+                c = math.cos(wt)
+                sn = math.sin(wt)
+                x0 = ms * c
+                x1 = ms * sn
+                msw = ms * w
+                y0 = msw * -sn
+                y1 = msw * c
+                buf[ov] = x0 * 1.0 + x1 * 0.0
+                buf[odv] = y0 * 1.0 + y1 * 0.0
+                if d == 2:
+                    buf[ov + 1] = x0 * 0.0 + x1 * 1.0
+                    buf[odv + 1] = y0 * 0.0 + y1 * 1.0
+                elif d == 3:
+                    buf[ov + 1] = x0 * 0.0 + x1 * sqrt_half
+                    buf[ov + 2] = x0 * 0.0 + x1 * sqrt_half
+                    buf[odv + 1] = y0 * 0.0 + y1 * sqrt_half
+                    buf[odv + 2] = y0 * 0.0 + y1 * sqrt_half
+            elif kind == 1:  # constant
+                for k in range(d):
+                    buf[ov + k] = command_params[b, k]
+                    buf[odv + k] = 0.0
+            elif kind == 2:  # circle
+                s = command_params[b, 0]
+                om = command_params[b, 1]
+                th = om * t + command_params[b, 2]
+                c = math.cos(th)
+                sn = math.sin(th)
+                som = s * om
+                for k in range(d):
+                    u = command_params[b, 3 + k]
+                    w = command_params[b, 3 + d + k]
+                    buf[ov + k] = s * (c * u + sn * w)
+                    buf[odv + k] = som * (c * w - sn * u)
+            elif kind == 3:  # lissajous
+                a = command_params[b, 0] / sqrt2
+                om = command_params[b, 1]
+                th = om * t + command_params[b, 2]
+                c1 = math.cos(th)
+                c2 = math.cos(2.0 * th)
+                s1 = math.sin(th)
+                s2 = math.sin(2.0 * th)
+                aom = a * om
+                for k in range(d):
+                    u = command_params[b, 3 + k]
+                    w = command_params[b, 3 + d + k]
+                    buf[ov + k] = a * (c1 * u + c2 * w)
+                    buf[odv + k] = aom * (-s1 * u - 2.0 * s2 * w)
+            else:  # random_smooth: amplitudes, frequencies, phases, each (d, nc); summed below
+                dk = d * nc
+                oc = o_cmd + g * 2 * dk
+                for k in range(d):
+                    for j in range(nc):
+                        idx = k * nc + j
+                        amp = command_params[b, idx]
+                        om = command_params[b, dk + idx]
+                        th = om * t + command_params[b, 2 * dk + idx]
+                        buf[oc + 2 * k * nc + j] = amp * math.sin(th)
+                        buf[oc + (2 * k + 1) * nc + j] = amp * om * math.cos(th)
+            # The state, in relative coordinates.
+            for k in range(d):
+                pv[0, k, g] = object_pos[b, k]
+                pv[1, k, g] = object_vel[b, k]
+            for i in range(n):
+                for k in range(d):
+                    qq[0, i, k, g] = robot_pos[b, i, k] - object_pos[b, k]
+
+        # dynamics.step_zoh: RK4 (Runge-Kutta-Nystrom) in relative coordinates; qq[0] is q,
+        # qq[1] the midpoint, qq[2] the end point, qq[3] the corrected end point.
+        for _ in range(n_sub):
+            for i in range(n):
+                for k in range(d):
+                    for g in range(ng):
+                        w = vel[i, k, g] - pv[1, k, g]
+                        qq[1, i, k, g] = w * half + qq[0, i, k, g]
+                        qq[2, i, k, g] = w * h + qq[0, i, k, g]
+            # The four stages' accelerations a1..a4 (dynamics._acceleration_t) of q, the
+            # midpoint, the corrected midpoint and the corrected end point.
+            for stage in range(4):
+                src = 0
+                if stage == 1:
+                    src = 1
+                elif stage == 2:
+                    src = 1
+                    for i in range(n):
+                        for k in range(d):
+                            for g in range(ng):
+                                qq[1, i, k, g] = qq[1, i, k, g] - acc[0, k, g] * c3
+                elif stage == 3:
+                    src = 3
+                    for i in range(n):
+                        for k in range(d):
+                            for g in range(ng):
+                                qq[3, i, k, g] = qq[2, i, k, g] - acc[1, k, g] * c4
+                for i in range(n):
+                    for g in range(ng):
+                        coef[i, g] = 0.0
+                    for k in range(d):
+                        for g in range(ng):
+                            x = qq[src, i, k, g]
+                            coef[i, g] = x * x + coef[i, g]
+                    for g in range(ng):
+                        c = math.sqrt(coef[i, g])
+                        c += _TINY
+                        c = radius / c
+                        c -= 1.0
+                        if c < 0.0:  # np.maximum(c, 0.0): NaN stays NaN
+                            c = 0.0
+                        coef[i, g] = c * neg_gain
+                for k in range(d):
+                    if lanes:  # B = 1: two lanes (even, odd robots), blocks of 8 unrolled
+                        l0 = 0.0
+                        l1 = 0.0
+                        i = 0
+                        while n - i >= 8:
+                            for r in (6, 4, 2, 0):
+                                l0 = qq[src, i + r, k, 0] * coef[i + r, 0] + l0
+                                l1 = qq[src, i + r + 1, k, 0] * coef[i + r + 1, 0] + l1
+                            i += 8
+                        while i < n:
+                            l0 = qq[src, i, k, 0] * coef[i, 0] + l0
+                            if i + 1 < n:
+                                l1 = qq[src, i + 1, k, 0] * coef[i + 1, 0] + l1
+                            else:
+                                l1 = 0.0 + l1
+                            i += 2
+                        acc[stage, k, 0] = 0.0 + (l0 + l1)
+                    else:  # left to right
+                        for g in range(ng):
+                            acc[stage, k, g] = 0.0
+                        for i in range(n):
+                            for g in range(ng):
+                                acc[stage, k, g] = qq[src, i, k, g] * coef[i, g] + acc[stage, k, g]
+            for k in range(d):
+                for g in range(ng):
+                    a1 = acc[0, k, g]
+                    a2 = acc[1, k, g]
+                    a3 = acc[2, k, g]
+                    a4 = acc[3, k, g]
+                    dp = (a1 + a2 + a3) * cp
+                    pv[2, k, g] = dp
+                    vk = pv[1, k, g]
+                    pv[0, k, g] = pv[0, k, g] + vk * h + dp
+                    pv[1, k, g] = vk + (a1 + a4 + (a2 + a3) * 2.0) * cv
+            for i in range(n):
+                for k in range(d):
+                    for g in range(ng):
+                        qq[0, i, k, g] = qq[2, i, k, g] - pv[2, k, g]
+
+        for g in range(ng):
+            b = b0 + g
+            st = steps[b] + 1
+            for k in range(d):
+                object_pos[b, k] = pv[0, k, g]
+                object_vel[b, k] = pv[1, k, g]
+            for i in range(n):
+                for k in range(d):
+                    robot_pos[b, i, k] = robot_pos[b, i, k] + vel[i, k, g] * dt
+            steps[b] = st
+            time[b] = st * dt
+
+            # TransportSim.step after the physics, with the observation row.
+            dmin = 0.0
+            dmax = 0.0
+            for i in range(n):
+                x0 = robot_pos[b, i, 0] - object_pos[b, 0]
+                obs[b, i * d] = x0
+                t1 = 0.0
+                t2 = 0.0
+                if d > 1:
+                    x1 = robot_pos[b, i, 1] - object_pos[b, 1]
+                    obs[b, i * d + 1] = x1
+                    t1 = x1 * x1
+                    if d > 2:
+                        x2 = robot_pos[b, i, 2] - object_pos[b, 2]
+                        obs[b, i * d + 2] = x2
+                        t2 = x2 * x2
+                d2 = _dot_short(x0 * x0, t1, t2, d)
+                if i == 0:
+                    dmin = d2
+                    dmax = d2
+                else:  # np.minimum / np.maximum chains: NaN propagates
+                    if d2 < dmin or d2 != d2:
+                        dmin = d2
+                    if d2 > dmax or d2 != d2:
+                        dmax = d2
+                pi = radius - math.sqrt(d2)
+                if pi < 0.0:
+                    pi = 0.0
+                pen[b, i] = pi
+                buf[o_pen + i] = pi
+
+            # The sums (numpy's pairwise summation), on the stack: op 0 sums a run (at most
+            # 128 terms directly, longer ones split in two halves, a multiple of 8 first),
+            # op 1 adds the last two values. The same algorithm as _pairwise_sum, written out
+            # here on purpose: a call of a helper that takes arrays costs numba a reference
+            # count update per call and per view, which was 40% of this loop (measured).
+            for jb in range(n_jobs):
+                ej = o_jobs + 3 * jb
+                buf[o_stack] = buf[ej] + g * buf[ej + 2]
+                buf[o_stack + 1] = buf[ej + 1]
+                buf[o_stack + 2] = 0.0
+                top = 1
+                nv = 0
+                while top > 0:
+                    top -= 1
+                    ep = o_stack + 3 * top
+                    s0 = int(buf[ep])
+                    m = int(buf[ep + 1])
+                    if buf[ep + 2] == 1.0:
+                        nv -= 1
+                        buf[o_vals + nv - 1] = buf[o_vals + nv - 1] + buf[o_vals + nv]
+                    elif m < 8:
+                        res = 0.0
+                        for i in range(s0, s0 + m):
+                            res += buf[i]
+                        buf[o_vals + nv] = res
+                        nv += 1
+                    elif m <= 128:
+                        r0 = buf[s0]
+                        r1 = buf[s0 + 1]
+                        r2 = buf[s0 + 2]
+                        r3 = buf[s0 + 3]
+                        r4 = buf[s0 + 4]
+                        r5 = buf[s0 + 5]
+                        r6 = buf[s0 + 6]
+                        r7 = buf[s0 + 7]
+                        i = s0 + 8
+                        stop = s0 + m - m % 8
+                        while i < stop:
+                            r0 += buf[i]
+                            r1 += buf[i + 1]
+                            r2 += buf[i + 2]
+                            r3 += buf[i + 3]
+                            r4 += buf[i + 4]
+                            r5 += buf[i + 5]
+                            r6 += buf[i + 6]
+                            r7 += buf[i + 7]
+                            i += 8
+                        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+                        while i < s0 + m:
+                            res += buf[i]
+                            i += 1
+                        buf[o_vals + nv] = res
+                        nv += 1
+                    else:
+                        m2 = m // 2
+                        m2 -= m2 % 8
+                        buf[ep + 2] = 1.0  # after both halves: add them
+                        buf[ep + 3] = s0 + m2  # right half, summed second
+                        buf[ep + 4] = m - m2
+                        buf[ep + 5] = 0.0
+                        buf[ep + 6] = s0  # left half, summed first
+                        buf[ep + 7] = m2
+                        buf[ep + 8] = 0.0
+                        top += 3
+                buf[o_sums + jb] = buf[o_vals]
+            r_action = 0.0
+            if j_action >= 0:
+                r_action = -w_action * (buf[o_sums + j_action] / nd)
+            r_pen = 0.0
+            if j_pen >= 0:
+                r_pen = -w_pen * buf[o_sums + j_pen]
+            ov = o_vc + g * d
+            odv = o_dvc + g * d
+            if kind == 4:
+                for k in range(d):
+                    buf[ov + k] = buf[o_sums + j_cmd + 2 * k]
+                    buf[odv + k] = buf[o_sums + j_cmd + 2 * k + 1]
+
+            sq_v = 0.0
+            sq_e = 0.0
+            t1 = 0.0
+            t2 = 0.0
+            u1 = 0.0
+            u2 = 0.0
+            for k in range(d):
+                vo = pv[1, k, g]
+                vc = buf[ov + k]
+                e = vo - vc
+                command_vel[b, k] = vc
+                command_acc[b, k] = buf[odv + k]
+                obs[b, nd + k] = vo
+                obs[b, nd + d + k] = vc
+                obs[b, nd + 2 * d + k] = buf[odv + k]
+                obs[b, nd + 3 * d + k] = e
+                if k == 0:
+                    sq_v = vo * vo
+                    sq_e = e * e
+                elif k == 1:
+                    t1 = vo * vo
+                    u1 = e * e
+                else:
+                    t2 = vo * vo
+                    u2 = e * e
+            speed2 = _dot_short(sq_v, t1, t2, d)
+            e_norm = math.sqrt(_dot_short(sq_e, u1, u2, d))
+
+            ls = lost_steps[b] + 1
+            if dmin < radius2 or e_norm < tolerance:
+                ls = 0
+            lost_steps[b] = ls
+            separated = not (dmax <= sep2)
+            too_fast = not (speed2 <= speed2_max)
+            lost = lost_limit >= 0 and ls >= lost_limit
+            ended = separated or too_fast or lost
+            rc = 0
+            if separated:
+                rc = 1
+            elif too_fast:
+                rc = 2
+            elif lost:
+                rc = 3
+            code[b] = rc
+            terminated[b] = ended
+            truncated[b] = st >= episode_steps and not ended
+
+            r_track = -e_norm
+            r_term = 0.0
+            if ended:
+                r_term = term_scale * (episode_steps - st)
+            terms[b, 0] = r_track
+            terms[b, 1] = r_action
+            terms[b, 2] = r_pen
+            terms[b, 3] = r_term
+            err[b] = e_norm
+            reward[b] = r_track + r_action + r_pen + r_term
+    return -1
 
 
 def _scenario_step(
@@ -623,53 +1069,15 @@ def _scenario_step(
     noise_key,
     scenario,
 ):
+    # A second body beside _control_step's, on purpose: one body for both made the nominal
+    # kernel's first compile 4x slower (numba inlining it into each entry point: 6.5 s ->
+    # 27 s, measured), and calling it cost the single env 0.36 us a step. Both bodies are
+    # held to the numpy reference (tests/test_compiled.py), and to each other.
     nb, n, d = robot_pos.shape
     nh = action_history.shape[1]
     if action_history.shape != (nb, nh, n, d):
         raise ValueError("scenario_step: inconsistent array shapes")
     history = action_history.reshape((nb, nh * n * d))  # the delay line, robot by robot
-    return _step(
-        robot_pos, object_pos, object_vel, time, steps, lost_steps, command_params,
-        command_vel, command_acc, action, params, kind, consts, obs, reward, terms, err, pen,
-        code, terminated, truncated,
-        contact_gain, speed_scale, action_delay, history, failure, force_amplitude,
-        force_phase, noise_key, scenario,
-    )  # fmt: skip
-
-
-def _step(
-    robot_pos,
-    object_pos,
-    object_vel,
-    time,
-    steps,
-    lost_steps,
-    command_params,
-    command_vel,
-    command_acc,
-    action,
-    params,
-    kind,
-    consts,
-    obs,
-    reward,
-    terms,
-    err,
-    pen,
-    code,
-    terminated,
-    truncated,
-    contact_gain,
-    speed_scale,
-    action_delay,
-    history,
-    failure,
-    force_amplitude,
-    force_phase,
-    noise_key,
-    scenario,
-):
-    nb, n, d = robot_pos.shape
     nd = n * d
     if (
         object_pos.shape != (nb, d)
@@ -690,9 +1098,9 @@ def _step(
         or terminated.shape[0] != nb
         or truncated.shape[0] != nb
     ):
-        raise ValueError("control_step: inconsistent array shapes")
+        raise ValueError("scenario_step: inconsistent array shapes")
     if params.shape[0] < 14:
-        raise ValueError("control_step: params must have the 14 entries of step_params")
+        raise ValueError("scenario_step: params must have the 14 entries of step_params")
     _check_kind(kind, consts, d, command_params.shape[1])
     # The scenario (scenario_spec): which stages, parameters and sensors are on.
     _check_scenario(scenario)
@@ -1751,9 +2159,6 @@ def _reset_rows(
                 obs[j, nd + 3 * d + k] = vo - command_vel[b, k]
 
 
-# The step's body, inlined into both entry points by numba itself (a call would cost the
-# nominal step about 0.5 us at B = 1: measured).
-_INLINE = {"_step": {"inline": "always"}}
 _HELPERS = (
     "_dot_short",
     "_param_size",
@@ -1767,7 +2172,6 @@ _HELPERS = (
     "_noise_base",
     "_normal_pair",
     "_check_scenario",
-    "_step",
 )
 
 
@@ -1866,7 +2270,7 @@ def load_kernels() -> types.SimpleNamespace:
         g = globals()
         for name in _HELPERS:
             if not hasattr(g[name], "py_func"):
-                g[name] = jit(g[name], **_INLINE.get(name, {}))
+                g[name] = jit(g[name])
         _kernels = types.SimpleNamespace(
             control_step=jit(_control_step),
             scenario_step=jit(_scenario_step),
