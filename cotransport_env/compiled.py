@@ -12,8 +12,9 @@ contact gain per copy, drag and the external force (then classical RK4 on ``(q, 
 ``dynamics._step_rk4``), and the sensor noise of ``task.sensor_normals`` on the observation.
 The nominal kernel is the one from before the scenarios, unchanged (a shared body cost its
 first compile or its step, see ``_scenario_step``); the scenario kernel repeats it with the
-scenario's additions, and the tests hold both to the numpy reference. The hidden parameters are drawn on the host, by the declaration's own
-``EpisodeParameter.draw`` (``TransportSim._draw_parameters``), before ``reset_rows``.
+scenario's additions, and the tests hold both to the numpy reference. The hidden parameters
+are drawn on the host, by the declaration's own ``EpisodeParameter.draw``
+(``TransportSim._draw_parameters``), before ``reset_rows``.
 
 The numpy code of :mod:`cotransport_env.sim` and :mod:`cotransport_env.dynamics` is the
 reference; the kernels here repeat its arithmetic scalar by scalar, in the same order, so that
@@ -66,8 +67,8 @@ Public API
 - :func:`command_spec` ``(command, dim) -> (kind, consts) | None``;
 - :func:`start_spec` ``(config) -> (start_kind, k_start, start_consts) | None`` and
   :func:`reset_uniforms` ``(config) -> (k_start, k_cmd) | None`` (the uniforms per copy that
-  ``reset_rows`` maps to the world, counted by the kernel's own rules); the start codes ``START_RANDOM``,
-  ``START_PAPER``;
+  ``reset_rows`` maps to the world, counted by the kernel's own rules); the start codes
+  ``START_RANDOM``, ``START_PAPER``;
 - :func:`step_params` ``(config) -> ndarray`` with the entries ``P_*`` (:data:`PARAM_NAMES`);
 - :func:`scenario_spec` ``(config) -> ndarray`` with the entries ``S_*``
   (:data:`SCENARIO_NAMES`, length :data:`N_SCENARIO`): what ``scenario_step``, ``reset_rows``

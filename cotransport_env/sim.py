@@ -233,7 +233,10 @@ class TransportSim:
         Only the random draws loop over the copies (each copy owns its generator, so that a
         copy of the vector env replays a single env seeded the same way); everything else is
         vectorised over the reset copies, or one compiled call. Draw order per copy: start,
-        then command.
+        command, then the scenario's hidden parameters (in
+        :data:`~cotransport_env.task.EPISODE_PARAMETERS` order), all from one
+        ``rng.random`` call; the delay line of a reset copy is emptied. Both backends draw the
+        hidden parameters with the same ``EpisodeParameter.draw`` (:meth:`_draw_parameters`).
         """
         cfg = self.config
         idx = np.asarray(indices, dtype=np.intp)
