@@ -424,6 +424,8 @@ SCENARIO_CASES = [
         PaperCommand(),
         dict(start="paper", max_separation=3.0, action_delay=(2, 2), failure_window=(0.0, 0.1)),
     ),
+    # 9 robots: at B = 1 the force's sum over robots runs in blocks of 8 (see compiled).
+    ("hard", 2, 9, CircleCommand(), dict(failure_window=(0.0, 0.1), max_separation=3.0)),
     ("nominal", 2, 3, CircleCommand(), dict(disturbance_period=3.0)),  # nothing on
 ]
 
@@ -640,7 +642,8 @@ def test_scenario_spec_is_what_the_sim_evaluates(case):
 
 @pytest.mark.parametrize("batch", [1, 20])
 def test_scenario_step_with_everything_off_is_control_step(kernels, batch):
-    # One body behind both entry points: with the nominal spec scenario_step is control_step.
+    # Two bodies (see compiled._scenario_step): with the nominal spec, scenario_step is
+    # control_step, bitwise.
     cfg = _config(2, 3, CircleCommand(), dict(action_penalty=0.1, penetration_penalty=1.0))
     sims = [TransportSim(cfg, batch_size=batch) for _ in range(2)]
     for sim in sims:
