@@ -310,12 +310,11 @@ def test_every_scenario_passes_gymnasiums_checker_and_stays_in_its_space(scenari
             obs, _ = env.reset()
 
 
-def test_the_compiled_kernel_runs_only_the_nominal_task():
-    assert TransportSim(TransportConfig(scenario="noisy")).backend == "numpy"
-    with pytest.raises(ValueError, match="scenario 'noisy'"):
-        TransportSim(TransportConfig(scenario="noisy"), backend="numba")
-    explicit_neutral = TransportConfig(scenario="delayed", action_delay=(0, 0))
-    assert TransportSim(explicit_neutral).backend == TransportSim(TransportConfig()).backend
+def test_a_scenario_runs_on_the_default_backend_and_neutral_knobs_are_nominal():
+    default = TransportSim(TransportConfig()).backend
+    for name in task.SCENARIO_NAMES:
+        assert TransportSim(TransportConfig(scenario=name)).backend == default
+    assert TransportConfig(scenario="delayed", action_delay=(0, 0)).is_nominal
 
 
 def test_the_qp_baseline_is_given_the_nominal_model():
