@@ -30,23 +30,18 @@ test: $(VENV)/.test
 	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q
 
-# The shipped runs keep only their data files (the zips and pickles are code, for --resume of
-# one's own runs; the wheel ships none, tests/test_packaging.py checks it).
-# Regenerates the checked-in models (about 45 min on 2 cores): tuned gains for 0.05 s and 0.01 s,
-# then one run per mode.
+# The whole benchmark (docs/results/study) and the shipped runs (training/models/<preset>/<mode>/
+# seed<k>, data files only: the zips and pickles are code, for --resume of one's own runs; the
+# wheel ships none, tests/test_packaging.py checks it): gain searches on every scenario, every
+# seed of every (mode, training preset), the comparison on every scenario, the wall-time table;
+# then the 0.01 s gains and table (the same policies at a finer control period).
 # The checked-in files are replaced explicitly: --write-configs (tuned gains), --overwrite (runs).
-train: $(VENV)/.demo
-	$(PY) -m training.gain_search --write-configs
-	$(PY) -m training.gain_search --control-dt 0.01 --write-configs
-	for mode in single multi residual; do \
-		$(PY) -m training.train_ppo --mode $$mode --seed 0 --out training/models/$$mode --overwrite --no-progress-bar || exit 1; \
-		rm -rf training/models/$$mode/checkpoints training/models/$$mode/*.zip training/models/$$mode/*.pkl; \
-	done
-
-# The whole benchmark (docs/results/study): gain searches on every scenario, every seed of
-# every (mode, training preset), the comparison on every scenario, the wall-time table.
 study: $(VENV)/.demo
 	$(PY) -m training.study --jobs 2 --seeds 5
+	$(PY) -m training.gain_search --control-dt 0.01 --write-configs
+	$(PY) -m training.compare --control-dt 0.01 --no-plots --out docs/results/dt0.01
+
+train: study
 
 lint: $(VENV)/.test
 	$(VENV)/bin/ruff check .
@@ -72,6 +67,7 @@ bench: $(BENCH_VENV)/.ok
 	$(BENCH_VENV)/bin/python -m benchmarks.throughput
 	$(BENCH_VENV)/bin/python -m benchmarks.startup
 	$(BENCH_VENV)/bin/python -m benchmarks.torchrl_env
+	$(BENCH_VENV)/bin/python -m benchmarks.scenarios
 
 clean:
 	rm -rf $(VENV) $(BENCH_VENV) build dist *.egg-info

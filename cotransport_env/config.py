@@ -372,8 +372,8 @@ class TransportConfig:
 
     @property
     def is_nominal(self) -> bool:
-        """Whether every scenario knob is neutral: the paper's model exactly (what the
-        compiled kernel implements), whatever the ``scenario`` name says."""
+        """Whether every scenario knob is neutral: the paper's model exactly, whatever the
+        ``scenario`` name says (the compiled backend then runs its nominal kernel)."""
         return all(getattr(self, k.name) == k.neutral for k in task.KNOBS)
 
     # ------------------------------------------------------------------ derived quantities

@@ -137,8 +137,9 @@ class CoTransportEnv(gym.Env):
     ``backend`` does not change what an episode returns (the two agree to 1e-12, the step
     bitwise, a reset within an ulp: ``tests/test_compiled.py``, ``tests/test_compiled_envs.py``);
     numba runs the
-    built-in command families and the nominal task, numpy everything (user command classes, a
-    changed ``cotransport_env.task``, a scenario with a knob off its neutral value). ``env.unwrapped.sim.backend`` says which one runs.
+    built-in command families, the built-in task and every built-in scenario, numpy everything
+    (user command classes, a changed ``cotransport_env.task``). ``env.unwrapped.sim.backend``
+    says which one runs.
 
     ## Version History
 

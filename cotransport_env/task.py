@@ -481,8 +481,9 @@ STARTS: dict[str, StartRule] = {
 # ---------------------------------------------------------------------------- scenarios
 # Where the model-based baseline's assumptions fail: each knob is a TransportConfig field,
 # each scenario a named set of knob values (the config's ``scenario``). The neutral value
-# of every knob is the nominal task, which the compiled kernel implements; a config with any
-# knob off its neutral value runs the numpy reference (TransportSim chooses).
+# of every knob is the nominal task. The compiled kernel implements these entries as they are
+# declared here (its scenario_step mirrors them; tests/test_compiled.py holds the two equal);
+# a changed entry runs the numpy reference (TransportSim chooses).
 @dataclass(frozen=True)
 class Knob:
     """One scenario knob: a :class:`~cotransport_env.config.TransportConfig` field whose

@@ -176,18 +176,19 @@ def test_runs_with_the_same_label_are_told_apart_by_their_path(model, tmp_path):
 def test_the_default_table_has_exactly_the_shipped_runs(tmp_path, monkeypatch, capsys):
     assert compare.MODELS_DIR == REPO / "training" / "models"
     models = tmp_path / "models"
-    for name in ("single", "multi", "residual", "extra"):
+    for name in (*compare.SHIPPED_RUNS, "extra"):
         (models / name).mkdir(parents=True)
         for file in compare.SHIPPED_FILES:
             (models / name / file).write_text("{}")
-    assert compare.shipped_runs(models) == [models / n for n in ("single", "multi", "residual")]
-    (models / "multi" / "args.json").unlink()
-    with pytest.raises(ValueError, match=r"multi/args\.json is missing"):
+    assert compare.shipped_runs(models) == [models / n for n in compare.SHIPPED_RUNS]
+    second = compare.SHIPPED_RUNS[1]
+    (models / second / "args.json").unlink()
+    with pytest.raises(ValueError, match=rf"{second}/args\.json is missing"):
         compare.shipped_runs(models)
     monkeypatch.setattr(compare, "MODELS_DIR", models)
     out = tmp_path / "results"
     err = _refused(capsys, ["--episodes", "1", "--no-plots", "--no-tuned", "--out", str(out)])
-    assert str(models / "multi" / "args.json") in err
+    assert str(models / second / "args.json") in err
     assert not out.exists()
 
 
@@ -516,17 +517,19 @@ def test_scenario_labels_say_what_the_scenario_does_not(model, tmp_path):
 
 def test_the_default_table_finds_seed_folders_of_the_shipped_modes(tmp_path):
     models = tmp_path / "models"
-    layout = {"single": ["seed0", "seed1", "seed10", "seed2"], "multi": [""], "residual": ["seed0"]}
+    first, second, *rest = compare.SHIPPED_RUNS
+    layout = {first: ["seed0", "seed1", "seed10", "seed2"], second: [""]}
+    layout.update({name: ["seed0"] for name in rest})
     for mode, seeds in layout.items():
         for seed in seeds:
             (models / mode / seed).mkdir(parents=True)
             for file in compare.SHIPPED_FILES:
                 (models / mode / seed / file).write_text("{}")
-    assert compare.shipped_runs(models) == [models / n for n in ("single", "multi", "residual")]
-    seeds = compare.seed_folders(models / "single")
+    assert compare.shipped_runs(models) == [models / n for n in compare.SHIPPED_RUNS]
+    seeds = compare.seed_folders(models / first)
     assert [p.name for p in seeds] == ["seed0", "seed1", "seed2", "seed10"]
-    assert compare.run_group(models / "single").runs == seeds
-    assert compare.run_group(models / "multi").runs == [models / "multi"]
-    (models / "single" / "seed2" / "policy_best.npz").unlink()
-    with pytest.raises(ValueError, match=r"single/seed2/policy_best\.npz is missing"):
+    assert compare.run_group(models / first).runs == seeds
+    assert compare.run_group(models / second).runs == [models / second]
+    (models / first / "seed2" / "policy_best.npz").unlink()
+    with pytest.raises(ValueError, match=rf"{first}/seed2/policy_best\.npz is missing"):
         compare.shipped_runs(models)

@@ -13,22 +13,28 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("cotransport_env", "baselines", "training", "benchmarks")
-SHIPPED = ("single", "multi", "residual")
 SCRIPTS = {
     "cotransport-reproduce": "baselines.reproduce_paper:cli",
     "cotransport-train": "training.train_ppo:cli",
     "cotransport-compare": "training.compare:cli",
+    "cotransport-study": "training.study:cli",
 }
+RUN_FILES = ("args.json", "policy_best.npz", "normalization_best.npz", "train_summary.json",
+             "eval_log.csv", "evaluations.npz")  # fmt: skip
 
 
 def _data_files() -> list[str]:
-    """What must ship: every config, and the shipped runs' data files."""
+    """What must ship: every config, and every data file of the shipped runs (each run of
+    the default table, the seeds of a group included)."""
+    from training import compare
+
     files = [f"training/configs/{p.name}" for p in (REPO / "training/configs").glob("*.json")]
     files.append("training/models/README.md")
-    for mode in SHIPPED:
-        for name in ("args.json", "policy_best.npz", "normalization_best.npz",
-                     "train_summary.json", "eval_log.csv", "evaluations.npz"):  # fmt: skip
-            files.append(f"training/models/{mode}/{name}")
+    runs = [r for g in compare.shipped_runs() for r in (compare.seed_folders(g) or [g])]
+    assert len(runs) >= len(compare.SHIPPED_RUNS)
+    for run in runs:
+        for name in RUN_FILES:
+            files.append((run / name).relative_to(REPO).as_posix())
     return sorted(files)
 
 
@@ -123,8 +129,15 @@ def test_console_scripts_run_from_the_installed_wheel(wheel, tmp_path):
     rows = [line.split("|")[1].strip() for line in table.splitlines() if line.startswith("| ")]
     assert rows[0] == "policy" and "QP, paper gains (set 1)" in rows
     assert any(r.startswith("QP, tuned gains (k_v=") for r in rows), rows
-    for mode in SHIPPED:
-        assert any(r.startswith(f"PPO {mode}") for r in rows), (mode, rows)
+    from training import compare
+
+    for name in compare.SHIPPED_RUNS:  # "<preset>/<mode>": one row each
+        preset, mode = name.split("/")
+        label = compare.MODE_LABELS.get(mode, f"PPO {mode}")
+        trained_on = f"trained on scenario={preset}"
+        assert any(
+            r.startswith(label) and ((trained_on in r) == (preset != "nominal")) for r in rows
+        ), (name, rows)
     assert "set 1: steady |v_o - v_c| mean" in result["text"]["cotransport-reproduce"]
     import cotransport_env
 

@@ -202,7 +202,8 @@ SCENARIO_SETS = ("scenario", *(knob.name for knob in task.KNOBS))
 _PHYSICS_STEP = ("physics_dt", "n_substeps")
 #: The policies of the default table, in this order, in ``training/models/``
 #: (:func:`shipped_runs`): each a run folder or a folder of seed runs ``seed*/``.
-SHIPPED_RUNS = ("single", "multi", "residual")
+SHIPPED_RUNS = ("nominal/single", "nominal/residual", "nominal/mappo", "hard/single",
+                "hard/residual", "hard/mappo")  # fmt: skip
 #: What a shipped run folder must hold (what ``load_run`` reads).
 SHIPPED_FILES = ("args.json", "policy_best.npz", "normalization_best.npz")
 MODELS_DIR = Path(__file__).resolve().parent / "models"
@@ -744,8 +745,8 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--runs", type=Path, nargs="*", action="extend", default=None,
                         help="run folders or folders of seed runs (seed*/), one row each; "
                         "repeatable (default without --runs and --group: the shipped "
-                        "training/models/{single,multi,residual}; none after --runs: no "
-                        "trained policy)")  # fmt: skip
+                        f"training/models/{{{','.join(SHIPPED_RUNS)}}}; none after --runs: "
+                        "no trained policy)")  # fmt: skip
     parser.add_argument("--group", type=Path, nargs="+", action="append", default=[],
                         metavar="RUN", help="run folders of one policy trained with different "
                         "seeds, one row (repeatable)")  # fmt: skip
