@@ -12,7 +12,8 @@ from training import study
 
 
 def test_dry_run_lists_every_gain_search_run_and_the_comparison(capsys, tmp_path):
-    study.main(["--dry-run", "--seeds", "2", "--models", str(tmp_path), "--out", str(tmp_path)])
+    study.main(["--dry-run", "--seeds", "2", "--models", str(tmp_path), "--out", str(tmp_path),
+                "--per-preset-seeds", "0"])  # fmt: skip
     lines = capsys.readouterr().out.strip().splitlines()
     gains = [line for line in lines if "training.gain_search" in line]
     trains = [line for line in lines if "training.train_ppo" in line]
@@ -65,3 +66,34 @@ def test_strip_run_keeps_the_data_files_only(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == [
         "args.json", "eval_log.csv", "policy_best.npz"
     ]  # fmt: skip
+
+
+def test_the_per_preset_step_trains_each_other_scenario_and_compares_on_it(capsys, tmp_path):
+    study.main(
+        [
+            "--dry-run",
+            "--steps",
+            "per-preset",
+            "--per-preset-seeds",
+            "2",
+            "--models",
+            str(tmp_path / "m"),
+            "--scratch",
+            str(tmp_path / "s"),
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    lines = capsys.readouterr().out.strip().splitlines()
+    presets = [s for s in SCENARIO_NAMES if s not in study.TRAIN_SCENARIOS]
+    trains = [line for line in lines if "training.train_ppo" in line]
+    compares = [line for line in lines if "training.compare" in line]
+    assert len(trains) == 2 * len(presets) and len(compares) == len(presets)
+    assert not [line for line in lines if "gain_search" in line]
+    for preset, line in zip(presets, compares, strict=True):
+        assert f"--scenario {preset} " in line
+        groups = line.split("--runs ")[1].split()
+        assert groups[0] == str(tmp_path / "s" / "per_preset" / preset / "single")
+        assert groups[1:] == [str(tmp_path / "m" / t / "single") for t in study.TRAIN_SCENARIOS]
+    with pytest.raises(ValueError, match="per-preset-seeds"):
+        study.main(["--dry-run", "--per-preset-seeds", "-1"])

@@ -18,6 +18,10 @@ runs is exactly what a user can run by hand; every command is printed and logged
 4. :func:`time_to_quality`: per mode and training preset, the wall time until the
    training-time evaluation's mean tracking error first reaches :data:`QUALITY_FACTOR` times
    the tuned QP's on the same episodes; ``time_to_quality.md``/``.csv`` in ``--out``.
+5. One policy for every preset or one per preset? ``--per-preset-seeds`` seeds of
+   :data:`PER_PRESET_MODE` trained on each other scenario (into ``--scratch``, not shipped),
+   each compared on its own scenario with the same mode trained on the nominal and the hard
+   preset (``training.compare --scenario P``); ``per_preset.md``/``.csv`` in ``--out``.
 
 ``--jobs`` processes run side by side (default 2, the cores of the machine this was measured
 on; each training process uses one torch thread). The study's wall time per step is written to
@@ -55,6 +59,9 @@ MODES = ("single", "residual", "mappo")
 TRAIN_SCENARIOS = ("nominal", "hard")
 #: "Quality" for the wall-time criterion: this many times the tuned QP's error.
 QUALITY_FACTOR = 1.5
+#: The mode of the per-preset experiment (step 5).
+PER_PRESET_MODE = "single"
+DEFAULT_SCRATCH = Path("outputs/study")
 MODELS_DIR = Path(__file__).resolve().parent / "models"
 DEFAULT_OUT = Path("docs/results/study")
 #: What a run keeps in the repository (the rest is code or scratch: see the README).
@@ -253,8 +260,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--total-timesteps", type=positive_int, default=None,
                    help="override every run's budget (a smoke test; the shipped study uses "
                    "the budgets of training/configs/<mode>.json)")  # fmt: skip
+    p.add_argument("--per-preset-seeds", type=int, default=2,
+                   help="step 5: seeds per preset (0: skip the step)")  # fmt: skip
+    p.add_argument("--scratch", type=Path, default=DEFAULT_SCRATCH,
+                   help="where step 5's runs go (not shipped)")  # fmt: skip
+    p.add_argument(
+        "--steps",
+        nargs="+",
+        choices=STEPS,
+        default=list(STEPS),
+        help="which steps to run (a later step reads what the earlier ones wrote)",
+    )
     p.add_argument("--dry-run", action="store_true", help="print the commands only")
     return p
+
+
+STEPS = ("gains", "train", "compare", "quality", "per-preset")
 
 
 def compare_job(models: Path, seeds: int, modes, scenarios, out: Path, logs: Path,
@@ -267,16 +288,75 @@ def compare_job(models: Path, seeds: int, modes, scenarios, out: Path, logs: Pat
     return Job("compare", argv, logs / "compare.log")
 
 
+def per_preset_scenarios(train_scenarios) -> list[str]:
+    return [s for s in SCENARIO_NAMES if s not in train_scenarios]
+
+
+def per_preset_jobs(args, logs: Path) -> tuple[list[Job], list[Job]]:
+    """Step 5's training runs and comparisons."""
+    trains, compares = [], []
+    runs = args.scratch / "per_preset"
+    presets = per_preset_scenarios(args.train_scenarios)
+    for seed in range(args.per_preset_seeds):
+        for preset in presets:
+            out = run_folder(runs, preset, PER_PRESET_MODE, seed)
+            argv = [*_python(), "training.train_ppo", "--mode", PER_PRESET_MODE, "--scenario",
+                    preset, "--seed", str(seed), "--out", str(out), "--overwrite",
+                    "--no-progress-bar"]  # fmt: skip
+            if args.total_timesteps is not None:
+                argv += ["--total-timesteps", str(args.total_timesteps)]
+            trains.append(Job(f"train {PER_PRESET_MODE} {preset} seed {seed} (per preset)",
+                              argv, logs / f"per_preset_{preset}_seed{seed}.log"))  # fmt: skip
+    if args.per_preset_seeds == 0:
+        return trains, compares
+    for preset in presets:
+        groups = [runs / preset / PER_PRESET_MODE]
+        groups += [args.models / t / PER_PRESET_MODE for t in args.train_scenarios]
+        argv = [*_python(), "training.compare", "--scenario", preset, "--no-plots", "--out",
+                str(args.out / "per_preset" / preset), "--runs", *map(str, groups)]  # fmt: skip
+        if args.episodes is not None:
+            argv += ["--episodes", str(args.episodes)]
+        compares.append(Job(f"compare {preset} (per preset)", argv,
+                            logs / f"per_preset_compare_{preset}.log"))  # fmt: skip
+    return trains, compares
+
+
+PER_PRESET_COLUMNS = ("scenario", "policy", "seeds", "mean_tracking_error", "iqm_tracking_error",
+                      "iqm_tracking_error_ci_low", "iqm_tracking_error_ci_high",
+                      "rel_diff_to_tuned_qp", "rel_diff_to_tuned_qp_ci_low",
+                      "rel_diff_to_tuned_qp_ci_high", "episodes_lost")  # fmt: skip
+
+
+def per_preset_table(out: Path, presets) -> list[dict]:
+    """The tuned QP's and the learned rows of each per-preset comparison (its results.csv)."""
+    import csv
+
+    rows = []
+    for preset in presets:
+        path = out / "per_preset" / preset / "results.csv"
+        with open(path, newline="") as f:
+            for row in csv.DictReader(f):
+                label = row["policy"]
+                if label.startswith("QP, tuned") or label.startswith(("PPO", "MAPPO")):
+                    rows.append({k: row[k] for k in PER_PRESET_COLUMNS})
+    return rows
+
+
 def main(argv=None) -> dict:
     args = build_parser().parse_args(argv)
     logs = args.out / "logs"
-    gains = [] if args.skip_gains else gain_jobs(logs)
+    if args.per_preset_seeds < 0:
+        raise ValueError(f"--per-preset-seeds must be >= 0, got {args.per_preset_seeds}")
+    steps = set(args.steps)
+    gains = [] if args.skip_gains or "gains" not in steps else gain_jobs(logs)
     trains = train_jobs(args.models, args.seeds, args.modes, args.train_scenarios, logs,
-                        args.total_timesteps)  # fmt: skip
+                        args.total_timesteps) if "train" in steps else []  # fmt: skip
     compare = compare_job(args.models, args.seeds, args.modes, args.train_scenarios, args.out,
                           logs, args.episodes)  # fmt: skip
+    compares = [compare] if "compare" in steps else []
+    pp_trains, pp_compares = per_preset_jobs(args, logs) if "per-preset" in steps else ([], [])
     if args.dry_run:
-        for job in [*gains, *trains, compare]:
+        for job in [*gains, *trains, *compares, *pp_trains, *pp_compares]:
             print(job.command_line())
         return {}
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -285,20 +365,39 @@ def main(argv=None) -> dict:
     t = time.perf_counter()
     summary["gain_search_seconds"] = run_jobs(gains, args.jobs, env)
     summary["gain_search_wall"] = time.perf_counter() - t
-    t = time.perf_counter()
-    summary["train_seconds"] = run_jobs(trains, args.jobs, env)
-    summary["train_wall"] = time.perf_counter() - t
-    for scenario in args.train_scenarios:
-        for mode in args.modes:
-            for k in range(args.seeds):
-                strip_run(run_folder(args.models, scenario, mode, k))
-    t = time.perf_counter()
-    run_jobs([compare], 1, env)
-    summary["compare_wall"] = time.perf_counter() - t
-    write_quality(quality_table(args.models, args.seeds, args.modes, args.train_scenarios),
-                  args.out)  # fmt: skip
+    if trains:
+        t = time.perf_counter()
+        summary["train_seconds"] = run_jobs(trains, args.jobs, env)
+        summary["train_wall"] = time.perf_counter() - t
+        for scenario in args.train_scenarios:
+            for mode in args.modes:
+                for k in range(args.seeds):
+                    strip_run(run_folder(args.models, scenario, mode, k))
+    if compares:
+        t = time.perf_counter()
+        run_jobs(compares, 1, env)
+        summary["compare_wall"] = time.perf_counter() - t
+    if "quality" in steps:
+        rows = quality_table(args.models, args.seeds, args.modes, args.train_scenarios)
+        write_quality(rows, args.out)
+    if pp_trains or pp_compares:
+        t = time.perf_counter()
+        summary["per_preset_train_seconds"] = run_jobs(pp_trains, args.jobs, env)
+        summary["per_preset_compare_seconds"] = run_jobs(pp_compares, args.jobs, env)
+        summary["per_preset_wall"] = time.perf_counter() - t
+        from baselines.tables import write_table
+
+        rows = per_preset_table(args.out, per_preset_scenarios(args.train_scenarios))
+        write_table(rows, args.out / "per_preset", "written by python -m training.study")
     summary["total_wall"] = time.perf_counter() - start
-    atomic_write_text(args.out / "study_summary.json", json.dumps(summary, indent=2) + "\n")
+    # A partial rerun (--steps) adds to the summary of the whole study.
+    path = args.out / "study_summary.json"
+    if path.is_file() and set(steps) != set(STEPS):
+        summary = {
+            **json.loads(path.read_text()),
+            **{f"{k}": v for k, v in summary.items() if k not in ("jobs", "seeds")},
+        }
+    atomic_write_text(path, json.dumps(summary, indent=2) + "\n")
     print(f"[study] done in {summary['total_wall'] / 60:.1f} min; tables in {args.out}/")
     return summary
 
