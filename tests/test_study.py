@@ -97,3 +97,31 @@ def test_the_per_preset_step_trains_each_other_scenario_and_compares_on_it(capsy
         assert groups[1:] == [str(tmp_path / "m" / t / "single") for t in study.TRAIN_SCENARIOS]
     with pytest.raises(ValueError, match="per-preset-seeds"):
         study.main(["--dry-run", "--per-preset-seeds", "-1"])
+
+
+def test_goals_are_read_off_the_results(tmp_path):
+    import csv
+
+    cols = ["scenario", "policy", "mean_tracking_error", "rel_diff_to_tuned_qp",
+            "rel_diff_to_tuned_qp_ci_low", "rel_diff_to_tuned_qp_ci_high",
+            "diff_to_tuned_qp_ci_high"]  # fmt: skip
+    rows = []
+    for scenario in ("nominal", *study.GOAL_SCENARIOS):
+        rows.append([scenario, "QP, tuned gains (k_v=1)", 0.10, 0, 0, 0, 0])
+        rows.append([scenario, "zero", 0.01, -0.9, -0.95, -0.85, -0.05])  # not learned
+        # mismatch: 35% below with the CI below zero; elsewhere 20% below, or CI across 0.
+        rel, high = {"mismatch": (-0.35, -0.01), "delayed": (-0.4, 0.002)}.get(
+            scenario, (-0.2, -0.01)
+        )
+        rows.append([scenario, "PPO single", 0.1 * (1 + rel), rel, rel - 0.05, rel + 0.05, high])
+        rows.append([scenario, "MAPPO", 0.1 * (1 + rel) * 1.6, 0, 0, 0, 0])
+    with open(tmp_path / "results.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        w.writerows(rows)
+    goals = {g["goal"].split(":")[0] + (" " + g["policy"] if g["goal"].startswith("nominal") else ""): g["met"]
+             for g in study.goal_rows(tmp_path)}  # fmt: skip
+    assert goals == {"mismatch": "yes", "delayed": "no", "disturbed": "no", "hard": "no",
+                     "nominal PPO single": "yes", "nominal MAPPO": "no"}  # fmt: skip
+    with pytest.raises(ValueError, match=r"results\.csv is missing"):
+        study.goal_rows(tmp_path / "none")

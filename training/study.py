@@ -18,6 +18,7 @@ runs is exactly what a user can run by hand; every command is printed and logged
 4. :func:`time_to_quality`: per mode and training preset, the wall time until the
    training-time evaluation's mean tracking error first reaches :data:`QUALITY_FACTOR` times
    the tuned QP's on the same episodes; ``time_to_quality.md``/``.csv`` in ``--out``.
+   :func:`goal_rows` reads the issue's goals off ``results.csv``: ``goals.md``/``.csv``.
 5. One policy for every preset or one per preset? ``--per-preset-seeds`` seeds of
    :data:`PER_PRESET_MODE` trained on each other scenario (into ``--scratch``, not shipped),
    each compared on its own scenario with the same mode trained on the nominal and the hard
@@ -321,6 +322,70 @@ def per_preset_jobs(args, logs: Path) -> tuple[list[Job], list[Job]]:
     return trains, compares
 
 
+#: The scenarios where the best learned policy should be 30% below the tuned QP.
+GOAL_SCENARIOS = ("mismatch", "delayed", "disturbed", "hard")
+GOAL_MARGIN = 0.30
+
+
+def _results(out: Path) -> list[dict]:
+    import csv
+
+    path = out / "results.csv"
+    if not path.is_file():
+        raise ValueError(f"{path} is missing: run the study's compare step first")
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _learned(label: str) -> bool:
+    return label.startswith(("PPO ", "MAPPO"))
+
+
+def goal_rows(out: Path) -> list[dict]:
+    """The goals of the benchmark, read off the comparison's ``results.csv`` in ``out``.
+
+    - On each of :data:`GOAL_SCENARIOS`: the learned row with the lowest mean tracking error
+      (any mode, any training preset; picking the best of several rows favours it a little)
+      at least :data:`GOAL_MARGIN` below the tuned QP's mean, and the 95% CI of the paired
+      difference below zero.
+    - On ``nominal``: PPO single (trained on nominal) within 1.5x the tuned QP's mean error,
+      and MAPPO (trained on nominal) within 1.5x PPO single's.
+    """
+    rows = _results(out)
+    goals = []
+    for scenario in GOAL_SCENARIOS:
+        mine = [r for r in rows if r["scenario"] == scenario]
+        qp = next(r for r in mine if r["policy"].startswith("QP, tuned"))
+        best = min((r for r in mine if _learned(r["policy"])),
+                   key=lambda r: float(r["mean_tracking_error"]))  # fmt: skip
+        rel = float(best["rel_diff_to_tuned_qp"])
+        met = rel <= -GOAL_MARGIN and float(best["diff_to_tuned_qp_ci_high"]) < 0
+        goals.append({
+            "goal": f"{scenario}: best learned >= {GOAL_MARGIN:.0%} below the tuned QP, CI < 0",
+            "policy": best["policy"],
+            "value": f"{float(best['mean_tracking_error']):.4g} vs {float(qp['mean_tracking_error']):.4g} m/s: "
+                     f"{rel:+.1%} [{float(best['rel_diff_to_tuned_qp_ci_low']):+.1%}, "
+                     f"{float(best['rel_diff_to_tuned_qp_ci_high']):+.1%}]",
+            "met": "yes" if met else "no",
+        })  # fmt: skip
+    nominal = {r["policy"]: r for r in rows if r["scenario"] == "nominal"}
+    qp = next(r for k, r in nominal.items() if k.startswith("QP, tuned"))
+    for label, ref_label, what in (("PPO single", None, "the tuned QP"),
+                                   ("MAPPO", "PPO single", "PPO single")):  # fmt: skip
+        if label not in nominal:
+            continue
+        ref = qp if ref_label is None else nominal[ref_label]
+        ratio = float(nominal[label]["mean_tracking_error"]) / float(ref["mean_tracking_error"])
+        goals.append({
+            "goal": f"nominal: {label} within 1.5x {what}",
+            "policy": label,
+            "value": f"{ratio:.2f}x ({float(nominal[label]['mean_tracking_error']):.4g} vs "
+                     f"{float(ref['mean_tracking_error']):.4g} m/s)",
+            "met": "yes" if ratio <= 1.5 else "no",
+        })  # fmt: skip
+    return goals
+
+
 PER_PRESET_COLUMNS = ("scenario", "policy", "seeds", "mean_tracking_error", "iqm_tracking_error",
                       "iqm_tracking_error_ci_low", "iqm_tracking_error_ci_high",
                       "rel_diff_to_tuned_qp", "rel_diff_to_tuned_qp_ci_low",
@@ -380,6 +445,9 @@ def main(argv=None) -> dict:
     if "quality" in steps:
         rows = quality_table(args.models, args.seeds, args.modes, args.train_scenarios)
         write_quality(rows, args.out)
+        from baselines.tables import write_table
+
+        write_table(goal_rows(args.out), args.out / "goals", "written by python -m training.study")
     if pp_trains or pp_compares:
         t = time.perf_counter()
         summary["per_preset_train_seconds"] = run_jobs(pp_trains, args.jobs, env)
