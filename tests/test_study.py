@@ -125,3 +125,29 @@ def test_goals_are_read_off_the_results(tmp_path):
                      "nominal PPO single": "yes", "nominal MAPPO": "no"}  # fmt: skip
     with pytest.raises(ValueError, match=r"results\.csv is missing"):
         study.goal_rows(tmp_path / "none")
+
+
+def test_the_overview_has_one_row_per_mode_and_training_preset(tmp_path):
+    import csv
+
+    cols = ["scenario", "policy", "mean_tracking_error", "rel_diff_to_tuned_qp",
+            "episodes_lost", "episodes"]  # fmt: skip
+    rows = [
+        ["nominal", "QP, tuned gains (k_v=1)", 0.01, "", 0, 25],
+        ["nominal", "PPO single", 0.02, 1.0, 0, 125],
+        ["nominal", "PPO single, trained on scenario=hard", 0.04, 3.0, 5, 125],
+        ["hard", "QP, tuned gains (k_v=2)", 0.5, "", 3, 25],
+        ["hard", "PPO single, trained on scenario=nominal", 0.6, 0.2, 10, 125],
+        ["hard", "PPO single", 0.25, -0.5, 0, 125],
+    ]
+    with open(tmp_path / "results.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        w.writerows(rows)
+    table = {r["policy"]: r for r in study.overview_rows(tmp_path)}
+    assert list(table) == ["QP, tuned gains (per scenario)", "PPO single, trained on nominal",
+                           "PPO single, trained on hard"]  # fmt: skip
+    assert table["QP, tuned gains (per scenario)"]["hard"] == "0.5000, 3/25 lost"
+    assert table["PPO single, trained on nominal"]["nominal"] == "0.0200 (+100%)"
+    assert table["PPO single, trained on nominal"]["hard"] == "0.6000 (+20%), 10/125 lost"
+    assert table["PPO single, trained on hard"]["hard"] == "0.2500 (-50%)"

@@ -386,6 +386,31 @@ def goal_rows(out: Path) -> list[dict]:
     return goals
 
 
+def overview_rows(out: Path) -> list[dict]:
+    """One row per policy, one column per scenario: the mean tracking error (m/s) and, for
+    the learned and QP rows, the paired difference to that scenario's tuned QP in percent,
+    with the episodes lost; from ``results.csv``."""
+    rows = _results(out)
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    table: dict[str, dict] = {}
+    for r in rows:
+        label = r["policy"]
+        if label.startswith("QP, tuned"):
+            label = "QP, tuned gains (per scenario)"
+        elif _learned(label):
+            # "PPO single" on its own training preset, "PPO single, trained on scenario=X"
+            # elsewhere: one row per (mode, training preset).
+            base, _, trained = label.partition(", trained on scenario=")
+            label = f"{base}, trained on {trained or r['scenario']}"
+        cell = f"{float(r['mean_tracking_error']):.4f}"
+        rel = r.get("rel_diff_to_tuned_qp", "")
+        if rel not in ("", "nan") and not r["policy"].startswith("QP, tuned"):
+            cell += f" ({float(rel):+.0%})"
+        cell += f", {r['episodes_lost']}/{r['episodes']} lost" if r["episodes_lost"] != "0" else ""
+        table.setdefault(label, {"policy": label})[r["scenario"]] = cell
+    return [{"policy": v["policy"], **{s: v.get(s, "") for s in scenarios}} for v in table.values()]
+
+
 PER_PRESET_COLUMNS = ("scenario", "policy", "seeds", "mean_tracking_error", "iqm_tracking_error",
                       "iqm_tracking_error_ci_low", "iqm_tracking_error_ci_high",
                       "rel_diff_to_tuned_qp", "rel_diff_to_tuned_qp_ci_low",
@@ -448,6 +473,8 @@ def main(argv=None) -> dict:
         from baselines.tables import write_table
 
         write_table(goal_rows(args.out), args.out / "goals", "written by python -m training.study")
+        write_table(overview_rows(args.out), args.out / "overview",
+                    "written by python -m training.study")  # fmt: skip
     if pp_trains or pp_compares:
         t = time.perf_counter()
         summary["per_preset_train_seconds"] = run_jobs(pp_trains, args.jobs, env)
