@@ -53,6 +53,7 @@ def _run(folder: Path, model, mode="single", seed=None, hyperparameters=None,
         kw["args"] = {"mode": mode, "seed": seed, "out": str(folder)}
     config = TransportConfig(**config_kwargs)
     record = runs.make_record(mode=mode, config=config, hyperparameters=hyperparameters, **kw)
+    record["run_id"] = f"{seed}-{folder.name}"  # train_ppo stamps a random one per run
     runs.write_record(folder, record)
     return folder
 

@@ -212,8 +212,9 @@ MODELS_DIR = Path(__file__).resolve().parent / "models"
 #: that shapes training is recorded again as what it gave: ``env_config``,
 #: ``hyperparameters``, ``gains``, ``mode``, ``observe_others``, ...), ``gains_source`` where
 #: the gains came from (their values are compared), ``resumed_from`` a resumption's history
-#: (the budget is in ``hyperparameters``), ``conversion`` an old-format run's original.
-GROUP_MAY_DIFFER = ("args", "gains_source", "resumed_from", "conversion")
+#: (the budget is in ``hyperparameters``), ``conversion`` an old-format run's original,
+#: ``run_id`` the random id every run stamps into its record and model zips.
+GROUP_MAY_DIFFER = ("args", "gains_source", "resumed_from", "conversion", "run_id")
 # Subfolders of a folder of seed runs.
 _SEED_FOLDER = re.compile(r"seed(\d*)")
 
