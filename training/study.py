@@ -85,6 +85,15 @@ def _python() -> list[str]:
     return [sys.executable, "-m"]
 
 
+def _shown(path: Path) -> str:
+    """``path`` relative to the working folder where it lies inside it (the commands are
+    written into the result files: no machine's absolute paths there)."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def gain_jobs(logs: Path) -> list[Job]:
     return [
         Job(
@@ -110,7 +119,7 @@ def train_jobs(models: Path, seeds: int, modes, scenarios, logs: Path,
             for mode in modes:
                 out = run_folder(models, scenario, mode, seed)
                 argv = [*_python(), "training.train_ppo", "--mode", mode, "--scenario",
-                        scenario, "--seed", str(seed), "--out", str(out), "--overwrite",
+                        scenario, "--seed", str(seed), "--out", _shown(out), "--overwrite",
                         "--no-progress-bar"]  # fmt: skip
                 if total_timesteps is not None:
                     argv += ["--total-timesteps", str(total_timesteps)]
@@ -285,7 +294,7 @@ def compare_job(models: Path, seeds: int, modes, scenarios, out: Path, logs: Pat
     if episodes is not None:
         argv += ["--episodes", str(episodes)]
     # One row per (preset, mode): its folder of seed<k>/ runs.
-    argv += ["--runs", *(str(models / s / m) for s in scenarios for m in modes)]
+    argv += ["--runs", *(_shown(models / s / m) for s in scenarios for m in modes)]
     return Job("compare", argv, logs / "compare.log")
 
 
@@ -302,7 +311,7 @@ def per_preset_jobs(args, logs: Path) -> tuple[list[Job], list[Job]]:
         for preset in presets:
             out = run_folder(runs, preset, PER_PRESET_MODE, seed)
             argv = [*_python(), "training.train_ppo", "--mode", PER_PRESET_MODE, "--scenario",
-                    preset, "--seed", str(seed), "--out", str(out), "--overwrite",
+                    preset, "--seed", str(seed), "--out", _shown(out), "--overwrite",
                     "--no-progress-bar"]  # fmt: skip
             if args.total_timesteps is not None:
                 argv += ["--total-timesteps", str(args.total_timesteps)]
@@ -314,7 +323,7 @@ def per_preset_jobs(args, logs: Path) -> tuple[list[Job], list[Job]]:
         groups = [runs / preset / PER_PRESET_MODE]
         groups += [args.models / t / PER_PRESET_MODE for t in args.train_scenarios]
         argv = [*_python(), "training.compare", "--scenario", preset, "--no-plots", "--out",
-                str(args.out / "per_preset" / preset), "--runs", *map(str, groups)]  # fmt: skip
+                _shown(args.out / "per_preset" / preset), "--runs", *map(_shown, groups)]  # fmt: skip
         if args.episodes is not None:
             argv += ["--episodes", str(args.episodes)]
         compares.append(Job(f"compare {preset} (per preset)", argv,
