@@ -16,32 +16,18 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 
 import cotransport_env  # noqa: F401  (registers CoTransport-v1)
+from benchmarks.throughput import _rate
 from cotransport_env.task import SCENARIO_NAMES
 from cotransport_env.vector_env import CoTransportVectorEnv
 
 POOL = 64  # pre-drawn random action batches, cycled
 BACKENDS = ("numba", "numpy")
-
-
-def _rate(step: Callable[[int], None], batch: int, seconds: float) -> float:
-    """Env-steps per second of ``step(i)``, which advances ``batch`` envs by one step."""
-    step(0)  # warm-up (allocations, lazy set-up)
-    n, t0 = 0, time.perf_counter()
-    while True:
-        for i in range(10):
-            step(n + i)
-        n += 10
-        elapsed = time.perf_counter() - t0
-        if elapsed >= seconds:
-            return n * batch / elapsed
 
 
 def single_env_case(scenario: str, backend: str):

@@ -329,11 +329,18 @@ def test_one_scenario_writes_every_column_and_the_labels(tmp_path):
     table = _table(out)
     labels = [r["policy"] for r in table]
     assert labels == [r["policy"] for r in rows]
-    starts = ["QP, paper gains", "QP, tuned", "PPO single", ("PPO multi", "MAPPO"),
-              "PPO residual", "zero"]  # fmt: skip
-    assert len(labels) == len(starts)
-    for label, start in zip(labels, starts, strict=True):
-        assert label.startswith(start), (label, start)
+    # The shipped groups in their order (compare.SHIPPED_RUNS: "<preset>/<mode>"), between
+    # the QP rows and the zero policy; a group trained on another preset says so.
+    shipped = []
+    for name in compare.SHIPPED_RUNS:
+        preset, mode = name.split("/")
+        label = compare.MODE_LABELS[mode]
+        shipped.append(label if preset == "nominal" else f"{label}, trained on scenario={preset}")
+    assert labels[0].startswith("QP, paper gains") and labels[1].startswith("QP, tuned")
+    assert labels[2:-1] == shipped and labels[-1] == "zero"
+    assert {"PPO single", "PPO residual"} <= set(labels) and (
+        "MAPPO" in labels or "PPO multi" in labels
+    )
     assert {r["scenario"] for r in table} == {"nominal"}
     by = {r["policy"].split(" (")[0]: r for r in rows}
     for r in rows:

@@ -17,11 +17,10 @@ import pytest
 
 from cotransport_env import ENV_ID, TransportConfig, agent_observations
 from cotransport_env.config import V0_OVERRIDES
-from training import runs
+from training import compare, runs
 from training.policies import compose, load_run
 
 REPO = Path(__file__).resolve().parents[1]
-SHIPPED = ("single", "multi", "residual")
 GAINS = {"velocity_gain": 4.0, "position_gain": 10.0}
 
 
@@ -253,10 +252,16 @@ def test_a_pickle_inside_an_npz_is_refused_not_run(tmp_path, single_run):
 
 
 def test_shipped_runs_are_data_and_load_without_torch_or_sb3():
-    for mode in SHIPPED:
-        names = {p.name for p in (REPO / "training" / "models" / mode).iterdir()}
+    models = REPO / "training" / "models"
+    runs = sorted(p.parent for p in models.glob("*/*/seed*/args.json"))
+    # Every shipped group (<preset>/<mode>) with its seeds, and nothing else.
+    assert {r.parent.relative_to(models).as_posix() for r in runs} == set(compare.SHIPPED_RUNS)
+    assert len(runs) >= 5 * len(compare.SHIPPED_RUNS)
+    for run in runs:
+        names = {p.name for p in run.iterdir()}
         assert {"args.json", "policy_best.npz", "normalization_best.npz"} <= names
-        assert not [n for n in names if n.endswith((".zip", ".pkl"))], (mode, names)
+        assert not [n for n in names if n.endswith((".zip", ".pkl"))], (run, names)
+    rel = [r.relative_to(models).as_posix() for r in runs]
     code = f"""
 import sys, warnings
 for name in ("torch", "stable_baselines3", "cloudpickle"):
@@ -267,20 +272,20 @@ from training.policies import load_run
 from training.runs import read_record
 env = cotransport_env.CoTransportEnv()
 obs, _ = env.reset(seed=0)
-for mode in {SHIPPED!r}:
-    run = {str(REPO / "training" / "models")!r} + "/" + mode
+for name in {rel!r}:
+    run = {str(models)!r} + "/" + name
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         policy = load_run(run, allow_env_id=read_record(run)["env_id"])
     act, _ = policy.predict(obs)
     assert act.shape == (6,) and np.all(np.abs(act) <= 1), act
-    print(mode, policy.mode, "ok")
+    print(name.split("/")[1], policy.mode, "ok")
 """
     out = subprocess.run(
         [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=False
     )
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == [w for m in SHIPPED for w in (m, m, "ok")]
+    assert out.stdout.split() == [w for r in rel for w in (r.split("/")[1],) * 2 + ("ok",)]
 
 
 def test_best_false_without_a_final_policy_names_the_missing_file(single_run, tmp_path):

@@ -420,24 +420,43 @@ def overview_rows(out: Path) -> list[dict]:
     return [{"policy": v["policy"], **{s: v.get(s, "") for s in scenarios}} for v in table.values()]
 
 
-PER_PRESET_COLUMNS = ("scenario", "policy", "seeds", "mean_tracking_error", "iqm_tracking_error",
-                      "iqm_tracking_error_ci_low", "iqm_tracking_error_ci_high",
-                      "rel_diff_to_tuned_qp", "rel_diff_to_tuned_qp_ci_low",
-                      "rel_diff_to_tuned_qp_ci_high", "episodes_lost")  # fmt: skip
+def _with_ci(row: dict, key: str, pct: bool = False) -> str:
+    v = [float(row[key + s]) for s in ("", "_ci_low", "_ci_high")]
+    if pct:
+        return f"{v[0]:+.1%} [{v[1]:+.1%}, {v[2]:+.1%}]"
+    return f"{v[0]:.4f} [{v[1]:.4f}, {v[2]:.4f}]"
 
 
 def per_preset_table(out: Path, presets) -> list[dict]:
-    """The tuned QP's and the learned rows of each per-preset comparison (its results.csv)."""
+    """The tuned QP's and the learned rows of each per-preset comparison (its results.csv),
+    formatted: mean, IQM with its 95% CI, the paired difference to the tuned QP with its CI."""
     import csv
 
     rows = []
     for preset in presets:
         path = out / "per_preset" / preset / "results.csv"
+        if not path.is_file():
+            raise ValueError(f"{path} is missing: the per-preset comparison did not run")
         with open(path, newline="") as f:
-            for row in csv.DictReader(f):
-                label = row["policy"]
-                if label.startswith("QP, tuned") or label.startswith(("PPO", "MAPPO")):
-                    rows.append({k: row[k] for k in PER_PRESET_COLUMNS})
+            for r in csv.DictReader(f):
+                label = r["policy"]
+                if not (label.startswith("QP, tuned") or _learned(label)):
+                    continue
+                if _learned(label):
+                    base, _, trained = label.partition(", trained on scenario=")
+                    label = f"{base}, trained on {trained or preset}"
+
+                qp = label.startswith("QP, tuned")
+                rows.append({
+                    "scenario": preset,
+                    "policy": label,
+                    "seeds": r["seeds"],
+                    "mean (m/s)": f"{float(r['mean_tracking_error']):.4f}",
+                    "IQM [95% CI]": _with_ci(r, "iqm_tracking_error"),
+                    "vs tuned QP [95% CI]": "reference" if qp
+                    else _with_ci(r, "rel_diff_to_tuned_qp", pct=True),
+                    "lost": f"{r['episodes_lost']}/{r['episodes']}",
+                })  # fmt: skip
     return rows
 
 
@@ -461,9 +480,10 @@ def main(argv=None) -> dict:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     args.out.mkdir(parents=True, exist_ok=True)
     summary, start = {"jobs": args.jobs, "seeds": args.seeds}, time.perf_counter()
-    t = time.perf_counter()
-    summary["gain_search_seconds"] = run_jobs(gains, args.jobs, env)
-    summary["gain_search_wall"] = time.perf_counter() - t
+    if gains:
+        t = time.perf_counter()
+        summary["gain_search_seconds"] = run_jobs(gains, args.jobs, env)
+        summary["gain_search_wall"] = time.perf_counter() - t
     if trains:
         t = time.perf_counter()
         summary["train_seconds"] = run_jobs(trains, args.jobs, env)
