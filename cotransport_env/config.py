@@ -97,6 +97,8 @@ def _check_knob(knob, value):
         raise ValueError(f"{name} must be (lo, hi) with lo <= hi, got {value!r}")
     if name != "failure_window" and lo == 0.0:
         raise ValueError(f"{name} must be (lo, hi) with 0 < lo <= hi, got {value!r}")
+    if name == "contact_gain_scale" and hi > 1e6 * lo:
+        raise ValueError(f"{name} must span at most six decades (hi <= 1e6 lo), got {value!r}")
     return _bounded(name, lo), _bounded(name, hi)
 
 
@@ -234,6 +236,11 @@ class TransportConfig:
         omega_max = math.sqrt(self.contact_gain * self.contact_gain_scale[1] * self.n_robots)
         if self.physics_dt is None:
             n_sub = max(1, math.ceil(self.control_dt * omega_max / DEFAULT_STEP_PHASE - 1e-9))
+            # The drag's own rate too (h * object_drag <= the same phase; RK4 on -c v is
+            # unstable from h c = 2.785 on). The scenarios' drag (0.5 1/s) never binds.
+            n_sub = max(
+                n_sub, math.ceil(self.control_dt * self.object_drag / DEFAULT_STEP_PHASE - 1e-9)
+            )
         else:
             pdt = _positive("physics_dt", self.physics_dt)
             ratio = self.control_dt / pdt
@@ -245,6 +252,12 @@ class TransportConfig:
                     f"number of substeps (control_dt / physics_dt = {ratio!r})"
                 )
             phase = self.control_dt / n_sub * omega_max
+            if self.control_dt / n_sub * self.object_drag > MAX_STEP_PHASE:
+                raise ValueError(
+                    f"physics_dt={pdt!r} is too coarse for object_drag={self.object_drag}: "
+                    f"physics_dt * object_drag = {self.control_dt / n_sub * self.object_drag:.3g} "
+                    f"must be <= {MAX_STEP_PHASE} (physics_dt=None chooses it for you)"
+                )
             if phase > MAX_STEP_PHASE:
                 raise ValueError(
                     f"physics_dt={pdt!r} is too coarse for contact_gain={self.contact_gain} and "
@@ -267,6 +280,12 @@ class TransportConfig:
                 "supported (use a smaller control_dt or contact_gain)"
             )
         set_("n_substeps", int(n_sub))
+        # The external force must be resolved by the RK4 substeps.
+        if self.disturbance_force > 0 and self.disturbance_period < 4 * self.substep_dt:
+            raise ValueError(
+                f"disturbance_period={self.disturbance_period!r} must be at least 4 physics "
+                f"substeps ({4 * self.substep_dt:.3g} s), or the force is not integrated"
+            )
         steps = round(self.episode_seconds / self.control_dt)
         if steps < 1:
             raise ValueError(
@@ -458,6 +477,19 @@ class TransportConfig:
             )
         kwargs = dict(record)
         kwargs["command"] = VelocityCommand.from_record(record["command"])
+        # A knob the record holds at its scenario's value was (as far as a record can tell)
+        # not given: leave it to the scenario, so that replace(scenario=...) derives it again.
+        scenario = kwargs.get("scenario", "nominal")
+        if scenario in task.SCENARIOS:
+            preset = task.knob_values(scenario)
+            for knob in task.KNOBS:
+                if knob.name in kwargs:
+                    try:
+                        same = _check_knob(knob, kwargs[knob.name]) == preset[knob.name]
+                    except (TypeError, ValueError):
+                        same = False  # the constructor names the bad value
+                    if same:
+                        kwargs[knob.name] = None
         try:
             config = cls(**kwargs)
         except TypeError as exc:

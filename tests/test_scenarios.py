@@ -352,3 +352,33 @@ def test_a_failed_robot_left_behind_does_not_end_the_episode():
             assert info["termination_reason"] != "separation"
             break
     assert far > env.unwrapped.config.max_separation
+
+
+def test_knobs_that_would_overflow_or_go_unresolved_are_refused_or_resolved():
+    with pytest.raises(ValueError, match="six decades"):
+        TransportConfig(contact_gain_scale=(5e-324, 1.0))
+    with pytest.raises(ValueError, match="disturbance_period"):
+        TransportConfig(disturbance_force=0.5, disturbance_period=1e-300)
+    # A strong drag gets substeps of its own (RK4 on -c v is unstable from h c = 2.785 on).
+    cfg = TransportConfig(object_drag=300.0)
+    assert cfg.substep_dt * cfg.object_drag <= 0.3
+    env = gym.make("cotransport_env:CoTransport-v1", object_drag=300.0)
+    obs, _ = env.reset(seed=0)
+    for _ in range(100):
+        obs, _, te, tr, _ = env.step(env.action_space.sample())
+        assert env.observation_space.contains(obs)
+        if te or tr:
+            obs, _ = env.reset()
+    with pytest.raises(ValueError, match="object_drag"):
+        TransportConfig(object_drag=300.0, physics_dt=0.025)
+
+
+def test_a_config_loaded_from_its_record_replaces_like_the_original():
+    for cfg in (
+        TransportConfig(scenario="hard"),
+        TransportConfig(scenario="delayed", action_delay=(3, 3)),
+    ):
+        loaded = TransportConfig.from_record(cfg.to_record())
+        assert loaded == cfg
+        for name in task.SCENARIO_NAMES:
+            assert loaded.replace(scenario=name) == cfg.replace(scenario=name)

@@ -219,8 +219,11 @@ def quality_table(models: Path, seeds: int, modes, scenarios) -> list[dict]:
     for scenario in scenarios:
         for mode in modes:
             folders = [run_folder(models, scenario, mode, k) for k in range(seeds)]
-            target = QUALITY_FACTOR * qp_reference_error(folders[0])
-            times = [time_to_quality(f, target) for f in folders]
+            # Each seed's evaluation plays its own episodes (EVAL_ENV_SEED + seed + k): each
+            # is held to the tuned QP on those.
+            targets = [QUALITY_FACTOR * qp_reference_error(f) for f in folders]
+            target = float(np.mean(targets))
+            times = [time_to_quality(f, t) for f, t in zip(folders, targets, strict=True)]
             walls = np.array([t[0] for t in times])
             reached = np.isfinite(walls)
             summaries = [json.loads((f / "train_summary.json").read_text()) for f in folders]
@@ -228,7 +231,7 @@ def quality_table(models: Path, seeds: int, modes, scenarios) -> list[dict]:
             rows.append({
                 "train_scenario": scenario,
                 "mode": mode,
-                "target_error": target,
+                "mean_target_error": target,
                 "seeds_reached": f"{int(reached.sum())}/{seeds}",
                 "median_seconds_to_target": float(np.median(walls)) if reached.all() else math.inf,
                 "median_env_steps_to_target": float(np.median([t[1] for t in times]))
@@ -517,9 +520,10 @@ def main(argv=None) -> dict:
     # A partial rerun (--steps) adds to the summary of the whole study.
     path = args.out / "study_summary.json"
     if path.is_file() and set(steps) != set(STEPS):
+        summary[f"wall_of_steps_{'+'.join(args.steps)}"] = summary.pop("total_wall")
         summary = {
             **json.loads(path.read_text()),
-            **{f"{k}": v for k, v in summary.items() if k not in ("jobs", "seeds")},
+            **{k: v for k, v in summary.items() if k not in ("jobs", "seeds")},
         }
     atomic_write_text(path, json.dumps(summary, indent=2) + "\n")
     print(f"[study] done in {summary['total_wall'] / 60:.1f} min; tables in {args.out}/")
