@@ -18,11 +18,11 @@ import argparse
 import statistics
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 
 import cotransport_env  # noqa: F401  (registers CoTransport-v1)
 from benchmarks.throughput import _rate
+from benchmarks.throughput import single_env_case as throughput_single_env_case
 from cotransport_env.task import SCENARIO_NAMES
 from cotransport_env.vector_env import CoTransportVectorEnv
 
@@ -31,17 +31,7 @@ BACKENDS = ("numba", "numpy")
 
 
 def single_env_case(scenario: str, backend: str):
-    env = gym.make("CoTransport-v1", scenario=scenario, backend=backend)
-    env.reset(seed=0)
-    assert env.unwrapped.sim.backend == backend
-    acts = np.random.default_rng(0).uniform(-1, 1, (POOL, *env.action_space.shape))
-    acts = acts.astype(np.float32)
-
-    def step(i):
-        _, _, term, trunc, _ = env.step(acts[i % POOL])
-        if term or trunc:
-            env.reset()
-
+    step, _, _ = throughput_single_env_case(backend, scenario=scenario)
     return step
 
 

@@ -46,8 +46,8 @@ def _rate(step: Callable[[int], None], batch: int, seconds: float) -> float:
             return n * batch / elapsed
 
 
-def single_env_case(backend=None):
-    env = gym.make("CoTransport-v1", backend=backend)
+def single_env_case(backend=None, **env_kwargs):
+    env = gym.make("CoTransport-v1", backend=backend, **env_kwargs)
     env.reset(seed=0)
     acts = np.random.default_rng(0).uniform(-1, 1, (POOL, *env.action_space.shape))
     acts = acts.astype(np.float32)

@@ -623,12 +623,11 @@ class TransportSim:
         held it still from ``steps - 1 >= failure step`` on)."""
         if not self.config.robot_failure:
             return dist2
-        robot, step = self.failure[:, 0], self.failure[:, 1]
-        rows = np.flatnonzero((robot >= 0) & (steps - 1 >= step))
+        rows, robots = task.failed_rows(self.failure, steps - 1)
         if rows.size == 0:
             return dist2
         out = dist2.copy()
-        out[rows, robot[rows]] = 0.0
+        out[rows, robots] = 0.0
         return out
 
     def _force_spec(self) -> tuple:

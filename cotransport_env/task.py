@@ -73,6 +73,7 @@ __all__ = [
     "TerminationRule",
     "agent_fields",
     "current",
+    "failed_rows",
     "info_keys",
     "knob_values",
     "observation_limits",
@@ -672,12 +673,21 @@ def _delay_stage(sim, vel: np.ndarray) -> np.ndarray:
     return out
 
 
+def failed_rows(failure: np.ndarray, steps_before: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(rows, robots)``: the copies whose robot has failed for a control step that starts
+    after ``steps_before`` steps (``failure`` is the :data:`EPISODE_PARAMETERS` entry: the
+    robot, -1 for none, and the step it holds still from), and that robot of each. The
+    failure stage and the workspace rule (``StepContext.team_dist2``) both ask this."""
+    robot, step = failure[:, 0], failure[:, 1]
+    rows = np.flatnonzero((robot >= 0) & (steps_before >= step))
+    return rows, robot[rows]
+
+
 def _failure_stage(sim, vel: np.ndarray) -> np.ndarray:
-    robot, step = sim.failure[:, 0], sim.failure[:, 1]
-    rows = np.flatnonzero((robot >= 0) & (sim.steps >= step))
+    rows, robots = failed_rows(sim.failure, sim.steps)
     if rows.size:
         vel = vel.copy()
-        vel[rows, robot[rows]] = 0.0
+        vel[rows, robots] = 0.0
     return vel
 
 

@@ -146,14 +146,20 @@ def test_episodes_are_paired_by_id_not_by_position():
 def test_the_ci_of_the_difference_covers_the_true_difference():
     # Per episode a hard and an easy part shared by both policies (which pairing cancels),
     # plus each run's own noise; the true mean difference is 0.2.
-    rng, trials, covered = _rng(7), 80, 0
+    rng, trials, covered, widths, estimates = _rng(7), 80, 0, [], []
     for k in range(trials):
         episode = rng.normal(0, 3, size=30)
         y = (5 + episode + rng.normal(0, 0.5, size=30))[None]
         x = 4.8 + episode + rng.normal(0, 0.5, size=(2, 30))
         c = st.compare_with_reference(x, y, reps=300, seed=k)
         covered += c.difference.low <= -0.2 <= c.difference.high
+        widths.append(c.difference.high - c.difference.low)
+        estimates.append(c.difference.estimate)
     assert 0.85 <= covered / trials <= 1.0, covered
+    # Not covering by being wide: the width matches the estimate's spread across experiments
+    # (and the pairing removed the episodes' spread of 3, which would make it about 3 wide).
+    ratio = np.mean(widths) / (2 * 1.96 * np.std(estimates, ddof=1))
+    assert 0.7 < ratio < 1.4, ratio
 
 
 def test_a_deterministic_pair_still_gets_an_interval_over_episodes():
