@@ -19,7 +19,7 @@ $(VENV)/.demo: $(VENV)/.torch pyproject.toml
 	touch $@
 
 $(VENV)/.test: $(VENV)/.torch pyproject.toml
-	$(PIP) install --quiet -e ".[test,plot,torchrl]" torch==2.13.0
+	$(PIP) install --quiet -e ".[test,plot,torchrl,benchmarl,rllib]" torch==2.13.0
 	touch $@
 
 demo: $(VENV)/.demo
@@ -58,7 +58,7 @@ $(BENCH_VENV)/.ok: pyproject.toml
 	$(PYTHON) -m venv $(BENCH_VENV)
 	$(BENCH_VENV)/bin/python -m pip install --quiet --upgrade pip
 	$(BENCH_VENV)/bin/python -m pip install --quiet torch==2.13.0
-	$(BENCH_VENV)/bin/python -m pip install --quiet -e ".[bench,torchrl]" "scipy>=1.11" torch==2.13.0
+	$(BENCH_VENV)/bin/python -m pip install --quiet -e ".[bench,torchrl,benchmarl,rllib,train]" "scipy>=1.11" torch==2.13.0
 	touch $@
 
 bench: $(BENCH_VENV)/.ok
