@@ -5,9 +5,8 @@
 Random actions, drawn in advance from a pool (so the RNG is not timed), for
 ``CoTransportTorchRLEnv`` (``step_and_maybe_reset``, TorchRL's own rollout loop, with partial
 resets), ``CoTransportVectorEnv`` (default NextStep autoreset) and torchrl's ``GymWrapper``
-over the vector env with SameStep autoreset (through a subclass without the string info key
-``termination_reason``, which torchrl's Gym info reader cannot hold). Torch threads are set
-to 1. Each figure is the median of ``--repeats`` measurements, interleaved (every env once per
+over the vector env with SameStep autoreset (the mode torchrl accepts besides Disabled; it
+reads the numeric infos too). Torch threads are set to 1. Each figure is the median of ``--repeats`` measurements, interleaved (every env once per
 repeat), and the ratio TorchRL env / vector env is taken from the same run.
 """
 
@@ -26,26 +25,6 @@ from cotransport_env.torchrl import CoTransportTorchRLEnv
 from cotransport_env.vector_env import CoTransportVectorEnv
 
 POOL = 16  # pre-drawn random action batches, cycled
-
-
-class _NoReasonVectorEnv(CoTransportVectorEnv):
-    """The vector env without the string-valued ``termination_reason`` info key."""
-
-    _drop = ("termination_reason", "_termination_reason")
-
-    def _clean(self, info):
-        info = {k: v for k, v in info.items() if k not in self._drop}
-        if "final_info" in info:
-            info["final_info"] = self._clean(info["final_info"])
-        return info
-
-    def reset(self, **kwargs):
-        obs, info = super().reset(**kwargs)
-        return obs, self._clean(info)
-
-    def step(self, actions):
-        *out, info = super().step(actions)
-        return (*out, self._clean(info))
 
 
 def _rate(step: Callable[[int], None], batch: int, seconds: float) -> float:
@@ -87,7 +66,7 @@ def _torchrl(k: int) -> Callable[[int], None]:
 
 
 def _gym_wrapper(k: int) -> Callable[[int], None]:
-    env = GymWrapper(_NoReasonVectorEnv(num_envs=k, autoreset_mode="SameStep"))
+    env = GymWrapper(CoTransportVectorEnv(num_envs=k, autoreset_mode="SameStep"))
     env.set_seed(0)
     state = {"td": env.reset()}
     shape = env.full_action_spec["action"].shape

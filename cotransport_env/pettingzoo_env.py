@@ -144,13 +144,18 @@ class CoTransportParallelEnv(ParallelEnv):
     One shared team reward, the single env's (``-|v_o - v_c|`` plus the optional action and
     penetration penalties plus the termination term), given to every agent. Each agent's
     info holds the single env's info keys (the reward terms, ``tracking_error``,
-    ``object_position``, ...); the arrays in them are shared between agents (do not modify).
+    ``object_position``, ...) except the string ``termination_reason``; the arrays in them
+    are shared between agents (do not modify). The infos are numeric, with the same keys at
+    reset and at every step (:func:`cotransport_env.task.numeric_info_keys`; the reward terms
+    are 0.0 at reset), so that ``torchrl.envs.libs.pettingzoo.PettingZooWrapper(env,
+    use_mask=False)`` runs on this env.
 
     ## Episode End
 
     As in ``CoTransport-v1``, for all agents at once (see its "Episode End" for the rules):
-    termination by one of the rules of ``cotransport_env.TERMINATION_REASONS``, named in every
-    agent's ``info["termination_reason"]`` (``""`` on other steps); truncation after
+    termination by one of the rules of ``cotransport_env.TERMINATION_REASONS``, coded in every
+    agent's ``info["termination_code"]`` (``k`` for ``TERMINATION_REASONS[k - 1]``, 0 on
+    other steps); truncation after
     ``round(episode_seconds / control_dt)`` steps (PettingZoo's ``max_cycles``). After that
     step ``agents`` is empty until ``reset``. Stepping a done agent of the AEC env with an
     action other than ``None`` raises ``ValueError`` (and changes nothing).
@@ -179,6 +184,9 @@ class CoTransportParallelEnv(ParallelEnv):
 
     ## Version History
 
+    - v1 (0.4.x, infos only; dynamics, rewards and episode ends unchanged): the infos are
+      numeric and the same at reset and step (``termination_code`` in place of the string
+      ``termination_reason``; the reward terms at reset as 0.0).
     - v1: an episode ends only when it does not track the command: the lost-contact rule
       counts only steps with no robot in contact *and* ``|v_o - v_c| >= tracking_tolerance``
       (v0 counted every step without contact, so an object coasting at a constant command
@@ -243,6 +251,8 @@ class CoTransportParallelEnv(ParallelEnv):
         }
         self._state: np.ndarray | None = None
         decl = self._team.sim.declaration
+        self._string_keys = frozenset(f.name for f in decl.info_fields if f.kind == "str")
+        self._reward_names = tuple(t.name for t in decl.reward_terms)
         _, self._gather, self._dir_slice = _agent_gather(
             cfg.n_robots, cfg.dim, self.observe_others, decl.observation, decl.agent_constants
         )
@@ -329,6 +339,11 @@ class CoTransportParallelEnv(ParallelEnv):
         per = obs[self._gather]
         per[:, self._dir_slice] = self.directions
         observations = dict(zip(self.possible_agents, per, strict=True))
+        # Numeric, the same keys at reset and step (what TorchRL's PettingZooWrapper needs:
+        # it builds its info specs from the reset's infos and tensors from every value).
+        info = {k: v for k, v in info.items() if k not in self._string_keys}
+        for name in self._reward_names:
+            info.setdefault(name, 0.0)
         infos = {a: info.copy() for a in self.possible_agents}
         return observations, infos
 

@@ -86,7 +86,8 @@ class _BatchedSB3VecEnv(VecEnv):
         if ended.any():
             final = np.stack(list(info["final_obs"][ended]))
             final_batch = self._to_batch_obs(final)
-            reasons = info["final_info"]["termination_reason"]
+            codes = info["final_info"]["termination_code"]
+            names = ("", *self.vector_env.sim.declaration.reasons)
             per = self.num_envs // self.copies
             for j, k in enumerate(np.flatnonzero(ended)):
                 time_limit = bool(trunc[k] and not term[k])
@@ -94,7 +95,7 @@ class _BatchedSB3VecEnv(VecEnv):
                     infos[k * per + i] = {
                         "terminal_observation": final_batch[j * per + i],
                         "TimeLimit.truncated": time_limit,
-                        "termination_reason": str(reasons[k]),
+                        "termination_reason": names[int(codes[k])],
                     }
         return batch_obs, self._per_copy_to_batch(rew), dones, infos
 

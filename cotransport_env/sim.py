@@ -493,6 +493,7 @@ class TransportSim:
             "penetration": out.pen[index].copy(),
             "time": float(self.time[index]),
             "termination_reason": TERMINATION_REASONS[code - 1] if code else "",
+            "termination_code": code,
             names[0]: tracking,
             names[1]: action,
             names[2]: penetration,
@@ -667,16 +668,32 @@ class TransportSim:
             return self._no_reasons
         return res.termination_reason
 
-    def info(self, res: StepResult | None = None) -> dict[str, np.ndarray]:
+    def termination_codes(self, res: StepResult | None) -> np.ndarray:
+        """``(B,)`` int64: 0 for none (and at reset), ``k`` for the ``k``-th termination rule
+        of the declaration (``TERMINATION_REASONS[k - 1]`` for the built-in task)."""
+        if res is None or res.termination_code is self._no_codes:
+            return np.zeros(self.batch_size, dtype=np.int64)
+        return res.termination_code.astype(np.int64)
+
+    def info(self, res: StepResult | None = None, numeric: bool = False) -> dict[str, np.ndarray]:
         """The batched info arrays every env reports (one builder for all of them): the
         :data:`~cotransport_env.task.INFO_FIELDS`, and after a step the reward terms.
 
         Without ``res`` (at reset) the reward terms are absent and ``tracking_error`` and
         ``penetration`` are computed from the state; with it they come from the step.
+        ``numeric=True`` gives the batched envs' keys
+        (:func:`~cotransport_env.task.numeric_info_keys`): no string field, and the reward
+        terms at reset too, as zeros.
         """
-        info = {f.name: f.value(self, res) for f in self.declaration.info_fields}
+        fields = self.declaration.info_fields
+        if numeric:
+            fields = [f for f in fields if f.kind != "str"]
+        info = {f.name: f.value(self, res) for f in fields}
         if res is not None:
             info.update(res.terms)
+        elif numeric:
+            for term in self.declaration.reward_terms:
+                info[term.name] = np.zeros(self.batch_size)
         return info
 
     def info_row(self, index: int, res: StepResult | None = None) -> dict[str, Any]:
@@ -687,6 +704,8 @@ class TransportSim:
             value = f.value(self, res)[index]
             if f.kind == "scalar":
                 value = float(value)
+            elif f.kind == "code":
+                value = int(value)
             elif f.kind == "str":
                 value = str(value)
             out[f.name] = value
@@ -790,6 +809,9 @@ class WorldRows:
 
     def termination_reasons(self, res) -> np.ndarray:
         return self._no_reasons
+
+    def termination_codes(self, res) -> np.ndarray:
+        return np.zeros(self.batch_size, dtype=np.int64)
 
 
 class ResetRows(WorldRows):

@@ -76,6 +76,7 @@ __all__ = [
     "failed_rows",
     "info_keys",
     "knob_values",
+    "numeric_info_keys",
     "observation_limits",
     "sensor_normals",
 ]
@@ -370,11 +371,12 @@ TERMINATION_REASONS: tuple[str, ...] = tuple(r.name for r in TERMINATION_RULES)
 @dataclass(frozen=True)
 class InfoField:
     """One ``info`` key besides the reward terms. ``per_robot``/``vector``/scalar as the
-    shape (``None`` for a string). ``value(sim, ctx)``: batched, from the state after a
-    reset (``ctx is None``) or a step."""
+    shape, ``"code"`` an int, ``"str"`` a string (only the single env reports those: the
+    batched envs' infos are numeric, see :func:`numeric_info_keys`). ``value(sim, ctx)``:
+    batched, from the state after a reset (``ctx is None``) or a step."""
 
     name: str
-    kind: str  # "scalar", "vector", "per_robot" or "str"
+    kind: str  # "scalar", "vector", "per_robot", "code" or "str"
     unit: str
     meaning: str
     value: Callable[[Any, Any], np.ndarray]
@@ -403,13 +405,28 @@ INFO_FIELDS: tuple[InfoField, ...] = (
         "the rule that ended the episode (see Episode End), ``\"\"`` on every other step",
         lambda s, r: s.termination_reasons(r), True,
     ),
+    InfoField(
+        "termination_code", "code", "-",
+        "the same as an int: 0 on every other step, ``k`` for ``TERMINATION_REASONS[k - 1]``",
+        lambda s, r: s.termination_codes(r), True,
+    ),
 )  # fmt: skip
 
 
 def info_keys(step: bool = True) -> tuple[str, ...]:
-    """The ``info`` keys of a step (``step=True``) or of a reset (no reward terms)."""
+    """The single env's ``info`` keys of a step (``step=True``) or of a reset (no reward
+    terms)."""
     keys = tuple(f.name for f in INFO_FIELDS)
     return keys + tuple(t.name for t in REWARD_TERMS) if step else keys
+
+
+def numeric_info_keys() -> tuple[str, ...]:
+    """The ``info`` keys of the vector and PettingZoo envs, the same at reset and at step
+    (the reward terms are 0.0 at reset): every value a number or a numeric array, which is
+    what TorchRL's ``GymWrapper`` and ``PettingZooWrapper`` can hold. The termination reason
+    is reported as ``termination_code`` (0 none, ``k``: ``TERMINATION_REASONS[k - 1]``)."""
+    keys = tuple(f.name for f in INFO_FIELDS if f.kind != "str")
+    return keys + tuple(t.name for t in REWARD_TERMS)
 
 
 # ---------------------------------------------------------------------------- reset

@@ -266,11 +266,7 @@ class CoTransportTorchRLEnv(EnvBase):
         action = tensordict.get((GROUP, "action"))
         actions = action.detach().cpu().numpy().astype(np.float64).reshape(self.num_envs, -1)
         state, reward, terminated, truncated, info = self.vector_env.step(actions)
-        code = np.zeros(self.num_envs, dtype=np.int64)
-        if terminated.any():
-            reasons = info["termination_reason"]
-            for j, name in enumerate(self._reasons, start=1):
-                code[reasons == name] = j
+        code = info["termination_code"]
         return self._output(state, info["tracking_error"], code, reward, terminated, truncated)
 
     def close(self, *, raise_if_closed: bool = True) -> None:

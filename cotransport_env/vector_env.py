@@ -28,10 +28,18 @@ class CoTransportVectorEnv(VectorEnv):
     >>> obs.shape, infos["tracking_error"].shape
     ((1024, 24), (1024,))
 
-    Spaces, reward, info keys, termination and truncation are those of
+    Spaces, reward, termination and truncation are those of
     :class:`~cotransport_env.gym_env.CoTransportEnv`, batched: observations ``(K, obs_dim)``,
     actions ``(K, N*dim)``, each info key an array with a leading ``K`` axis plus Gymnasium's
     ``"_key"`` mask saying which sub-envs carry it.
+
+    Infos are numeric, with the same keys at reset and at every step
+    (:func:`cotransport_env.task.numeric_info_keys`), so that TorchRL's ``GymWrapper`` can
+    hold them: the single env's keys without its string ``termination_reason``, whose int
+    ``termination_code`` says the same (0 none, ``k``: ``TERMINATION_REASONS[k - 1]``), and
+    the reward terms already at reset, as 0.0 with their ``"_key"`` masks False (as for a
+    sub-env NextStep just reset). ``torchrl.envs.GymWrapper(env)`` runs with
+    ``autoreset_mode="SameStep"`` or ``"Disabled"`` (torchrl refuses NextStep).
 
     Seeding: ``reset(seed=s)`` seeds sub-env ``k`` with ``s + k`` (a list gives one seed per
     sub-env), exactly as :class:`gymnasium.vector.SyncVectorEnv` seeds its copies, so sub-env
@@ -112,6 +120,8 @@ class CoTransportVectorEnv(VectorEnv):
         self._reward_keys = frozenset(t.name for t in self.sim.declaration.reward_terms)
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
         self._ended = np.zeros(self.num_envs, dtype=bool)
+        self._no_rows = np.zeros(self.num_envs, dtype=bool)
+        self._no_rows.flags.writeable = False
         self._needs_reset = True
         self.render_indices = self._check_render_indices(render_indices)
         self._renderers: list[Renderer] = []
@@ -200,7 +210,8 @@ class CoTransportVectorEnv(VectorEnv):
         self._reset_rows(indices, [seeds[k] for k in indices])
         self._ended[indices] = False
         self._needs_reset = False
-        info = self._masked(self.sim.info(None))
+        # The reward terms are there (0.0) but no sub-env carries one: their masks are False.
+        info = self._masked(self._info(None), rows=self._no_rows, only_rewards=True)
         return self.sim.observation(), info
 
     # ------------------------------------------------------------------ step
@@ -242,7 +253,7 @@ class CoTransportVectorEnv(VectorEnv):
 
         ended = terminated | truncated
         if mode == AutoresetMode.SAME_STEP and ended.any():
-            step_info = self.sim.info(res)
+            step_info = self._info(res)
             obs = res.observation
             final_obs = np.empty(self.num_envs, dtype=object)
             for k in np.flatnonzero(ended):
@@ -261,7 +272,7 @@ class CoTransportVectorEnv(VectorEnv):
             reward,
             terminated,
             truncated,
-            self._masked(self.sim.info(res)),
+            self._masked(self._info(res)),
         )
 
     def _after_step(self) -> None:
@@ -302,11 +313,11 @@ class CoTransportVectorEnv(VectorEnv):
 
         Entries read from the world are right for every row already (the reset rows' world is
         the new start); the ones the step computed are recomputed for the reset rows only."""
-        info = self.sim.info(res)
+        info = self._info(res)
         idx = np.flatnonzero(reset_rows)
-        start = fresh.info(None)
+        start = fresh.info(None, numeric=True)
         for f in self.sim.declaration.info_fields:
-            if f.from_step:
+            if f.from_step and f.name in info:
                 value = np.array(info[f.name])  # a copy: the step's arrays may be shared
                 value[idx] = start[f.name]
                 info[f.name] = value
@@ -318,19 +329,20 @@ class CoTransportVectorEnv(VectorEnv):
         obs[idx] = fresh.observation()
         return obs
 
+    def _info(self, res) -> dict:
+        return self.sim.info(res, numeric=True)
+
     def _masked(self, info: dict, rows: np.ndarray | None = None, only_rewards=False) -> dict:
         """Add Gymnasium's ``"_key"`` masks (which sub-envs carry ``key``): ``rows`` for every
         key (or, with ``only_rewards``, for the reward terms only), all sub-envs otherwise.
-        Values outside the mask are zeroed (``""`` for the reason) so that nothing stale is
-        reported."""
+        Values outside the mask are zeroed so that nothing stale is reported."""
         everyone = np.ones(self.num_envs, dtype=bool)
         out = {}
         for key, value in info.items():
             mask = everyone
             if rows is not None and (not only_rewards or key in self._reward_keys):
                 mask = rows
-                fill = "" if value.dtype == object else 0.0
-                value = np.where(mask.reshape((-1,) + (1,) * (value.ndim - 1)), value, fill)
+                value = np.where(mask.reshape((-1,) + (1,) * (value.ndim - 1)), value, 0)
             out[key] = value
             out["_" + key] = mask
         return out

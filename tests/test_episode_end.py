@@ -37,11 +37,15 @@ def rollout(config, policy, seeds, steps=None):
             ("pen", info["penetration"]),
             ("term", term & alive),
             ("trunc", trunc & alive),
-            ("reason", np.where(alive, info["termination_reason"], "")),
+            ("reason", np.where(alive, REASON_NAMES[info["termination_code"]], "")),
         ):
             rec[key].append(np.array(val))
         alive &= ~(term | trunc)
     return {k: np.array(v) for k, v in rec.items()}
+
+
+# The batched envs code the reason: k for TERMINATION_REASONS[k - 1], 0 for none.
+REASON_NAMES = np.array(["", *TERMINATION_REASONS], dtype=object)
 
 
 def qp_policy(config):
@@ -163,13 +167,14 @@ def test_each_rule_is_named_and_the_reason_is_empty_otherwise():
     assert TERMINATION_REASONS == ("separation", "object_speed", "lost_contact")
 
 
-def test_reason_is_batched_in_the_vector_env_and_per_agent_in_pettingzoo():
+def test_reason_is_coded_in_the_vector_env_and_per_agent_in_pettingzoo():
     n = 6
     for mode in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
         venv = CoTransportVectorEnv(n, autoreset_mode=mode)
         obs, info = venv.reset(seed=0)
-        assert info["termination_reason"].tolist() == [""] * n
-        assert info["_termination_reason"].all()
+        assert "termination_reason" not in info  # numeric infos (TorchRL's wrappers)
+        assert info["termination_code"].tolist() == [0] * n
+        assert info["_termination_code"].all()
         rng = np.random.default_rng(0)
         singles = [gym.make("cotransport_env:CoTransport-v1").unwrapped for _ in range(n)]
         for k, e in enumerate(singles):
@@ -184,22 +189,23 @@ def test_reason_is_batched_in_the_vector_env_and_per_agent_in_pettingzoo():
                     continue
                 _, _, t1, tr1, i1 = e.step(zeros[k])
                 assert t1 == term[k]
-                assert (step_info["termination_reason"][k] if t1 else "") == i1[
-                    "termination_reason"
-                ]
+                code = int(step_info["termination_code"][k]) if t1 else 0
+                assert REASON_NAMES[code] == i1["termination_reason"]
+                assert code == i1["termination_code"]
                 if t1:
                     seen.add(i1["termination_reason"])
         assert seen and seen <= set(TERMINATION_REASONS)
 
     par = cotransport_v1.parallel_env()
     obs, infos = par.reset(seed=0)
-    assert {i["termination_reason"] for i in infos.values()} == {""}
+    assert {i["termination_code"] for i in infos.values()} == {0}
     while par.agents:  # robot 0 drives away along its contact direction
         obs, rew, term, trunc, infos = par.step(
             {a: par.unwrapped.directions[i] * (i == 0) for i, a in enumerate(par.agents)}
         )
     assert all(term.values())
-    assert {i["termination_reason"] for i in infos.values()} == {"separation"}
+    code = TERMINATION_REASONS.index("separation") + 1
+    assert {i["termination_code"] for i in infos.values()} == {code}
 
 
 def test_sb3_adapters_report_the_reason_of_ended_copies():

@@ -20,6 +20,7 @@ from cotransport_env.pettingzoo_env import (
     CoTransportParallelEnv,
     agent_observations,
 )
+from cotransport_env.task import REWARD_TERMS
 
 # (dim, N) from 2 to 8 robots, N >= dim + 1; 1D N=4 has repeated directions (+1, -1, +1, -1).
 SHAPES = [(1, 2), (1, 4), (2, 3), (2, 4), (2, 8), (3, 4), (3, 5), (3, 8)]
@@ -141,8 +142,12 @@ def test_matches_single_env_step_for_step(dim, n, observe_others):
         np.testing.assert_array_equal(env.state(), s_obs)
         assert env.state_space.contains(env.state())
         for a in agents:
-            assert infos[a].keys() == s_info.keys()
-            for k, v in s_info.items():
+            # the single env's infos, numeric (no string reason, reward terms 0.0 at reset)
+            expected = {k: v for k, v in s_info.items() if k != "termination_reason"}
+            for term in REWARD_TERMS:
+                expected.setdefault(term.name, 0.0)
+            assert infos[a].keys() == expected.keys()
+            for k, v in expected.items():
                 np.testing.assert_array_equal(infos[a][k], v)
         action = rng.uniform(-1.2, 1.2, (n, dim))  # some out of range: clipped in both
         obs, rew, term, trunc, infos = env.step(dict(zip(agents, action, strict=True)))

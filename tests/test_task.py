@@ -65,16 +65,23 @@ def test_info_keys_are_the_declared_ones_in_every_env():
     _, reward, *_, info = env.step(env.action_space.sample())
     assert set(info) == step_keys
     assert reward == pytest.approx(sum(info[t.name] for t in task.REWARD_TERMS), abs=1e-12)
+    # The batched and PettingZoo envs: numeric, the same keys at reset and step (TorchRL's
+    # wrappers need both), the string reason replaced by its code.
+    numeric = set(task.numeric_info_keys())
+    assert numeric == step_keys - {"termination_reason"}
     vec = CoTransportVectorEnv(num_envs=3)
     _, info = vec.reset(seed=0)
-    assert {k for k in info if not k.startswith("_")} == reset_keys
+    assert {k for k in info if not k.startswith("_")} == numeric
+    assert all(info[k].dtype != object for k in numeric)
+    assert not any(info["_" + t.name].any() for t in task.REWARD_TERMS)  # none carried yet
     _, _, _, _, info = vec.step(vec.action_space.sample())
-    assert {k for k in info if not k.startswith("_")} == step_keys
+    assert {k for k in info if not k.startswith("_")} == numeric
     par = cotransport_v1.parallel_env()
     _, infos = par.reset(seed=0)
-    assert all(set(i) == reset_keys for i in infos.values())
+    assert all(set(i) == numeric for i in infos.values())
+    assert all(i[t.name] == 0.0 for i in infos.values() for t in task.REWARD_TERMS)
     _, _, _, _, infos = par.step({a: par.action_space(a).sample() for a in par.agents})
-    assert all(set(i) == step_keys for i in infos.values())
+    assert all(set(i) == numeric for i in infos.values())
 
 
 def test_termination_reasons_are_reported():
@@ -154,7 +161,9 @@ def test_a_termination_rule_added_in_one_place_is_reported_and_the_first_rule_wi
     vec.reset(seed=0)
     for _ in range(3):
         *_, term, _, info = vec.step(np.zeros(vec.action_space.shape))
-    assert term.all() and list(info["final_info"]["termination_reason"]) == ["too_late"] * 3
+    # the vector env codes it: k for the k-th rule
+    code = [r.name for r in task.TERMINATION_RULES].index("too_late") + 1
+    assert term.all() and list(info["final_info"]["termination_code"]) == [code] * 3
 
 
 def test_fields_read_any_world_array_at_reset_and_autoreset(monkeypatch):

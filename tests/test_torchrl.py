@@ -12,7 +12,7 @@ from torchrl.envs import GymWrapper  # noqa: E402
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper  # noqa: E402
 from torchrl.envs.utils import check_env_specs  # noqa: E402
 
-from cotransport_env import TERMINATION_REASONS, CoTransportEnv, cotransport_v1  # noqa: E402
+from cotransport_env import CoTransportEnv  # noqa: E402
 from cotransport_env.pettingzoo_env import (  # noqa: E402
     CoTransportParallelEnv,
     agent_observations,
@@ -56,10 +56,7 @@ def test_check_env_specs(kwargs):
 def _vector_step_reference(vec, actions):
     """One step of the vector env (autoreset disabled) as the TorchRL env reports it."""
     obs, reward, terminated, truncated, info = vec.step(actions)
-    code = np.zeros(vec.num_envs, dtype=np.int64)
-    for j, name in enumerate(TERMINATION_REASONS, start=1):
-        code[info["termination_reason"] == name] = j
-    return obs, reward, terminated, truncated, info["tracking_error"], code
+    return obs, reward, terminated, truncated, info["tracking_error"], info["termination_code"]
 
 
 def test_steps_match_vector_env():
@@ -188,66 +185,99 @@ def test_bad_arguments():
 
 
 # ---------------------------------------------------------------- TorchRL's own wrappers
-# The vector env without its string info key, until the TorchRL issue makes the infos numeric
-# (one definition, the benchmark's).
-from benchmarks.torchrl_env import _NoReasonVectorEnv  # noqa: E402
+# Our vector and PettingZoo envs report numeric infos with the same keys at reset and step,
+# which is what TorchRL's GymWrapper and PettingZooWrapper need.
 
 
-def test_gym_wrapper_over_the_vector_env():
-    # Disabled autoreset (torchrl's preferred mode): partial resets through reset_mask.
+def test_gym_wrapper_refuses_next_step_autoreset():
+    with pytest.raises(RuntimeError, match="SAME_STEP or DISABLED"):
+        GymWrapper(CoTransportVectorEnv(num_envs=3))
+
+
+def test_gym_wrapper_same_step_gives_the_vector_envs_numbers():
+    k, seed = 3, 5
+    env = GymWrapper(CoTransportVectorEnv(num_envs=k, autoreset_mode="SameStep", **SHORT))
+    vec = CoTransportVectorEnv(num_envs=k, autoreset_mode="SameStep", **SHORT)
+    check_env_specs(env, seed=0)
+    env.set_seed(seed)  # resets with the seed (torchrl's rule); the next reset draws again
+    td = env.reset()
+    vec.reset(seed=seed)
+    obs, _ = vec.reset()
+    np.testing.assert_array_equal(td["observation"].numpy(), obs)
+    rng = np.random.default_rng(0)
+    n_ends = 0
+    for _ in range(30):
+        actions = rng.uniform(-1, 1, (k, 6)).astype(np.float32)
+        td["action"] = torch.from_numpy(actions)
+        td, td_next = env.step_and_maybe_reset(td)
+        obs, reward, terminated, truncated, info = vec.step(actions)
+        ended = terminated | truncated
+        # "next" is the step's own result (the final observation and info of an ended
+        # sub-env); the next root is the reset's.
+        final_obs, final = obs.copy(), dict(info)
+        if ended.any():
+            n_ends += int(ended.sum())
+            final_obs[ended] = np.stack(info["final_obs"][ended])
+            final = {key: np.where(ended, info["final_info"][key], info[key]) for key in
+                     ("tracking_error", "termination_code", "reward_tracking")}  # fmt: skip
+        nxt = td["next"]
+        np.testing.assert_array_equal(nxt["observation"].numpy(), final_obs)
+        np.testing.assert_array_equal(td_next["observation"].numpy(), obs)
+        np.testing.assert_array_equal(nxt["reward"].numpy()[:, 0], reward.astype(np.float32))
+        np.testing.assert_array_equal(nxt["terminated"].numpy()[:, 0], terminated)
+        np.testing.assert_array_equal(nxt["truncated"].numpy()[:, 0], truncated)
+        for key in ("tracking_error", "termination_code", "reward_tracking"):
+            np.testing.assert_array_equal(nxt[key].numpy(), final[key])
+        td = td_next
+    assert n_ends >= k
+
+
+def test_gym_wrapper_disabled_autoreset_runs():
+    # Disabled: torchrl resets ended sub-envs through reset_mask.
     env = GymWrapper(CoTransportVectorEnv(num_envs=3, autoreset_mode="Disabled", **SHORT))
     assert env.batch_size == torch.Size([3])
     td = env.rollout(20, break_when_any_done=False)
     assert td["next", "done"].any()
-    # Default NextStep: refused by torchrl.
-    with pytest.raises(RuntimeError, match="SAME_STEP or DISABLED"):
-        GymWrapper(CoTransportVectorEnv(num_envs=3))
-    # SameStep: torchrl's info reader fails on our string info key (torchrl 0.15)...
-    with pytest.raises(KeyError, match="termination_reason"):
-        GymWrapper(CoTransportVectorEnv(num_envs=3, autoreset_mode="SameStep"))
-    # ... and runs once that key is gone.
-    env = GymWrapper(_NoReasonVectorEnv(num_envs=3, autoreset_mode="SameStep", **SHORT))
-    td = env.rollout(20, break_when_any_done=False)
-    assert td["next", "done"].any()
-    assert td["next", "reward"].shape == (3, 20, 1)
+    # torchrl registers no info reader in this mode (it reads infos only with SameStep)
+    assert "tracking_error" not in td["next"].keys()
 
 
-def test_pettingzoo_wrapper_crashes_on_our_infos():
-    # torchrl 0.15 builds the info specs from the reset's infos with torch.as_tensor(value):
-    # our string termination_reason fails there (torchrl 0.11 got further and failed at the
-    # first step, on the reward terms missing from the reset infos).
-    with pytest.raises(TypeError, match="invalid data type 'str'"):
-        PettingZooWrapper(cotransport_v1.parallel_env(), use_mask=False)
-
-
-class _TorchRLInfoParallelEnv(CoTransportParallelEnv):
-    """The fix proposed for our PettingZoo env, tried here: the same numeric info keys at
-    reset and step (reward terms 0.0 at reset; the termination reason as an int code)."""
-
-    def _per_agent(self, obs, info):
-        info = dict(info)
-        for term in self._team.sim.declaration.reward_terms:
-            info.setdefault(term.name, 0.0)
-        reason = info.pop("termination_reason")
-        info["termination_code"] = TERMINATION_REASONS.index(reason) + 1 if reason else 0
-        return super()._per_agent(obs, info)
-
-
-def test_pettingzoo_wrapper_with_consistent_infos():
-    # Without the string, but with the reset infos lacking the reward terms: the crash of
-    # the issue, in PettingZooWrapper._step.
-    class StringFree(CoTransportParallelEnv):
-        def _per_agent(self, obs, info):
-            return super()._per_agent(
-                obs, {k: v for k, v in info.items() if k != "termination_reason"}
-            )
-
-    env = PettingZooWrapper(StringFree(), use_mask=False)
-    with pytest.raises(TypeError, match="'NoneType' object does not support item assignment"):
-        env.rollout(2)
-
-    env = PettingZooWrapper(_TorchRLInfoParallelEnv(**SHORT), use_mask=False, seed=0)
+def test_pettingzoo_wrapper_gives_the_parallel_envs_numbers():
+    env = PettingZooWrapper(CoTransportParallelEnv(**SHORT), use_mask=False, seed=3)
+    par = CoTransportParallelEnv(**SHORT)
     check_env_specs(env, seed=0)
-    td = env.rollout(30, break_when_any_done=False)
-    assert td["next", "robot", "reward"].shape == (30, 3, 1)
-    assert td["next", "done"].any()
+    env.set_seed(3)  # resets with the seed
+    par.reset(seed=3)
+    td = env.reset()
+    observations, _ = par.reset()
+    agents = par.possible_agents
+    rng = np.random.default_rng(0)
+    n_ends, codes = 0, set()
+    for _ in range(40):
+        np.testing.assert_array_equal(
+            td["robot", "observation"].numpy(), np.stack([observations[a] for a in agents])
+        )
+        actions = rng.uniform(-1, 1, (3, 2)).astype(np.float32)
+        td["robot", "action"] = torch.from_numpy(actions)
+        td, td_next = env.step_and_maybe_reset(td)
+        observations, rewards, terms, truncs, infos = par.step(
+            dict(zip(agents, actions, strict=True))
+        )
+        nxt = td["next", "robot"]
+        np.testing.assert_array_equal(
+            nxt["observation"].numpy(), np.stack([observations[a] for a in agents])
+        )
+        np.testing.assert_array_equal(
+            nxt["reward"].numpy()[:, 0], np.float32([rewards[a] for a in agents])
+        )
+        np.testing.assert_array_equal(nxt["terminated"].numpy()[:, 0], [terms[a] for a in agents])
+        for key in ("tracking_error", "termination_code", "reward_tracking", "reward_termination"):
+            np.testing.assert_array_equal(
+                nxt["info", key].numpy(), np.float32([infos[a][key] for a in agents])
+            )
+        if not par.agents:
+            n_ends += 1
+            codes.add(infos[agents[0]]["termination_code"])
+            observations, _ = par.reset()
+        td = td_next
+    assert n_ends >= 2 and codes - {0}  # across episode ends, some by termination

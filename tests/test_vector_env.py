@@ -66,9 +66,9 @@ def test_sub_env_equals_single_env_across_episode_boundaries(kwargs):
             assert info["tracking_error"][i] == pytest.approx(inf["tracking_error"], abs=1e-12)
             for key in ("reward_tracking", "reward_termination"):
                 assert info["_" + key][i] == (key in inf)
-            # the reason: the same str, present in every row (as SyncVectorEnv gives it)
-            assert info["termination_reason"][i] == inf["termination_reason"]
-            assert info["_termination_reason"][i]
+            # the reason, coded, present in every row (SyncVectorEnv gives the single's str)
+            assert info["termination_code"][i] == inf["termination_code"]
+            assert info["_termination_code"][i]
             reasons.add(inf["termination_reason"])
             done[i] = te or tr
     assert boundaries >= 2 * k  # the comparison really crossed episode ends
