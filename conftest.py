@@ -12,3 +12,6 @@ collect_ignore = (
 # cotransport_env/torchrl.py needs the torchrl extra.
 if importlib.util.find_spec("torchrl") is None:
     collect_ignore.append("cotransport_env/torchrl.py")
+# cotransport_env/benchmarl needs the benchmarl extra.
+if importlib.util.find_spec("benchmarl") is None:
+    collect_ignore.append("cotransport_env/benchmarl")

@@ -92,6 +92,7 @@ __all__ = [
     "OLD_FORMAT_ENV_ID",
     "PER_AGENT_MODES",
     "TAGS",
+    "TANH_NORMAL_POLICY",
     "MlpActor",
     "ObsNormalization",
     "atomic_write_bytes",
@@ -129,6 +130,12 @@ MODES = ("single", "multi", "residual", "mappo")
 PER_AGENT_MODES = ("multi", "mappo")
 # The architecture this loader can run: what training/configs/*.json train.
 SUPPORTED_ACTIVATIONS = {"Tanh": "tanh"}
+#: The second architecture (``MlpActor``'s ``policy`` key): an MLP whose output is split into
+#: a location and a scale (softplus), squashed by a tanh onto the action bounds; what
+#: BenchMARL/TorchRL train (``NormalParamExtractor`` + ``TanhNormal``).
+TANH_NORMAL_POLICY = "TanhNormalMlp"
+#: Its hidden activations (numpy functions by name).
+TANH_NORMAL_ACTIVATIONS = ("tanh", "relu")
 REQUIRED_RECORD_KEYS = (
     "format_version",
     "env_id",
@@ -655,20 +662,44 @@ def _read_stamp(data: dict[str, np.ndarray], source) -> dict:
 
 
 class MlpActor:
-    """The actor of an SB3 ``MlpPolicy`` in numpy: ``tanh`` hidden layers, a linear mean,
-    a state-independent ``log_std``; float32 like the torch original."""
+    """A policy network of a run in numpy, float32 like the torch original. Two
+    architectures (the ``policy`` key of the file's ``architecture`` JSON):
+
+    - ``"MlpPolicy"`` (SB3's, and RLlib's PPO export): ``tanh`` hidden layers, a linear mean,
+      a state-independent ``log_std``; actions are the mean (or a Gaussian sample) clipped
+      to the action bounds.
+    - ``"TanhNormalMlp"`` (:data:`TANH_NORMAL_POLICY`; BenchMARL's and TorchRL's continuous
+      actors): hidden layers (``tanh`` or ``relu``), then a linear layer to ``2 * m`` outputs
+      split into ``loc`` and ``s``; ``scale = max(softplus(s + scale_shift) + scale_min,
+      scale_lb)`` (tensordict's ``NormalParamExtractor`` with ``biased_softplus``); the action
+      is ``mid + half * clip(tanh(u), -(1 - eps), 1 - eps)`` with ``u = loc`` (deterministic:
+      TorchRL's ``TanhNormal.deterministic_sample``) or ``u = loc + scale * N(0, 1)`` (a
+      sample), ``mid``/``half`` the centre and half-width of ``[action_low, action_high]``.
+      Arrays: ``hidden_<k>_weight``/``_bias``, ``output_weight`` ``(2m, h)``, ``output_bias``,
+      ``action_low``, ``action_high``.
+    """
 
     def __init__(self, hidden, action, log_std, low, high, architecture: dict,
-                 stamp: dict | None = None):  # fmt: skip
+                 stamp: dict | None = None, scale=None):  # fmt: skip
         self.stamp = stamp  # the export_stamp of its file (check_same_export)
         self.hidden = hidden  # [(W, b)], W of shape (out, in) as in torch.nn.Linear
-        self.action = action
-        self.log_std = log_std
-        self.std = np.exp(log_std)
+        self.action = action  # (W, b) of the output layer
+        self.log_std = log_std  # MlpPolicy only (None for TanhNormalMlp)
+        self.std = None if log_std is None else np.exp(log_std)
         self.low, self.high = low, high
         self.architecture = architecture
+        self.policy = architecture.get("policy", "MlpPolicy")
         self.obs_size = int(architecture["obs_size"])
         self.action_size = int(architecture["action_size"])
+        self._activation = np.tanh
+        if architecture.get("activation") == "relu":
+            self._activation = _relu
+        # TanhNormalMlp: (shift, min, lower bound) of the scale, the tanh's clamp, the bounds
+        self._scale = scale
+        if self.policy == TANH_NORMAL_POLICY:
+            self._lim = np.float32(1.0 - architecture["tanh_eps"])
+            self._mid = ((high + low) / 2).astype(np.float32)
+            self._half = ((high - low) / 2).astype(np.float32)
 
     @classmethod
     def from_arrays(cls, data: dict[str, np.ndarray], source) -> MlpActor:
@@ -686,13 +717,26 @@ class MlpActor:
             fail(f"architecture is not JSON: {exc}")
         if not isinstance(arch, dict):
             fail("architecture is not a JSON object")
-        checks = {
-            "format_version": FORMAT_VERSION,
-            "policy": "MlpPolicy",
-            "activation": "tanh",
-            "distribution": "diag_gaussian",
-            "output": "clip",
-        }
+        tanh_normal = arch.get("policy") == TANH_NORMAL_POLICY
+        if tanh_normal:
+            checks = {
+                "format_version": FORMAT_VERSION,
+                "distribution": "tanh_normal",
+                "output": "tanh_affine",
+            }
+            if arch.get("activation") not in TANH_NORMAL_ACTIVATIONS:
+                fail(
+                    f"unsupported architecture: activation = {arch.get('activation')!r} "
+                    f"(supported: {list(TANH_NORMAL_ACTIVATIONS)})"
+                )
+        else:
+            checks = {
+                "format_version": FORMAT_VERSION,
+                "policy": "MlpPolicy",
+                "activation": "tanh",
+                "distribution": "diag_gaussian",
+                "output": "clip",
+            }
         for key, want in checks.items():
             if arch.get(key) != want:
                 fail(f"unsupported architecture: {key} = {arch.get(key)!r} (supported: {want!r})")
@@ -702,7 +746,10 @@ class MlpActor:
         if not all(isinstance(s, int) and not isinstance(s, bool) and s >= 1 for s in sizes):
             fail(f"bad sizes in architecture: net_arch_pi {net!r}, obs/action sizes")
         expected = {f"hidden_{k}_{p}" for k in range(len(net)) for p in ("weight", "bias")}
-        expected |= {"action_weight", "action_bias", "log_std", "action_low", "action_high"}
+        if tanh_normal:
+            expected |= {"output_weight", "output_bias", "action_low", "action_high"}
+        else:
+            expected |= {"action_weight", "action_bias", "log_std", "action_low", "action_high"}
         expected.add("architecture")
         stamp = _read_stamp(data, source)
         expected.add(STAMP_KEY)
@@ -729,29 +776,68 @@ class MlpActor:
                 )
             )
         m = sizes[-1]
-        action = (arr("action_weight", (m, sizes[-2])), arr("action_bias", (m,)))
         low, high = arr("action_low", (m,)), arr("action_high", (m,))
         if not np.all(low < high):
             fail("action_low must be below action_high")
-        return cls(layers, action, arr("log_std", (m,)), low, high, arch, stamp)
+        if not tanh_normal:
+            action = (arr("action_weight", (m, sizes[-2])), arr("action_bias", (m,)))
+            return cls(layers, action, arr("log_std", (m,)), low, high, arch, stamp)
+        output = (arr("output_weight", (2 * m, sizes[-2])), arr("output_bias", (2 * m,)))
+        scale = []
+        for key, lowest in (("scale_shift", -math.inf), ("scale_min", 0.0), ("scale_lb", 0.0)):
+            v = arch.get(key)
+            if not (_finite_number(v) and v >= lowest):
+                fail(f"architecture: {key} must be a finite number >= {lowest}, got {v!r}")
+            scale.append(np.float32(v))
+        eps = arch.get("tanh_eps")
+        if not (_finite_number(eps) and 0.0 <= eps < 1.0):
+            fail(f"architecture: tanh_eps must be a number in [0, 1), got {eps!r}")
+        return cls(layers, output, None, low, high, arch, stamp, scale=tuple(scale))
 
-    def mean(self, obs: np.ndarray) -> np.ndarray:
-        """The Gaussian's mean for ``(B, obs_size)`` inputs (the network output, unclipped)."""
+    def _features(self, obs: np.ndarray) -> np.ndarray:
         x = np.asarray(obs, dtype=np.float32)
         for w, b in self.hidden:
-            x = np.tanh(x @ w.T + b)
+            x = self._activation(x @ w.T + b)
         w, b = self.action
         return x @ w.T + b
 
+    def mean(self, obs: np.ndarray) -> np.ndarray:
+        """For ``(B, obs_size)`` inputs: the Gaussian's mean (the network output, unclipped;
+        for ``TanhNormalMlp`` the location ``loc`` before the tanh)."""
+        out = self._features(obs)
+        return out[..., : self.action_size] if self._scale is not None else out
+
+    def loc_scale(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``TanhNormalMlp``: the Normal's ``loc`` and ``scale`` before the tanh."""
+        if self._scale is None:
+            raise ValueError(f"loc_scale is defined for {TANH_NORMAL_POLICY} only")
+        out = self._features(obs)
+        loc, s = out[..., : self.action_size], out[..., self.action_size :]
+        shift, smin, lb = self._scale
+        scale = np.logaddexp(np.float32(0), s + shift).astype(np.float32) + smin
+        return loc, np.maximum(scale, lb)
+
     def act(self, obs: np.ndarray, deterministic: bool = True, rng=None) -> np.ndarray:
-        """SB3's ``predict`` for a Box action space: the mean (or a sample, mean +
-        ``exp(log_std)`` times standard normals from ``rng``), clipped to the action bounds."""
+        """The policy's action for ``(B, obs_size)`` inputs. ``MlpPolicy``: SB3's ``predict``
+        for a Box action space, the mean (or a sample, mean + ``exp(log_std)`` times standard
+        normals from ``rng``) clipped to the action bounds. ``TanhNormalMlp``: the tanh of the
+        location (or of a sample of the Normal) mapped onto the bounds (class docstring)."""
+        if not deterministic and rng is None:
+            raise ValueError("stochastic actions need a generator (rng)")
+        if self._scale is not None:
+            loc, scale = self.loc_scale(obs)
+            if not deterministic:
+                loc = loc + scale * rng.standard_normal(loc.shape).astype(np.float32)
+            t = np.clip(np.tanh(loc), -self._lim, self._lim)
+            return self._mid + self._half * t
         mu = self.mean(obs)
         if not deterministic:
-            if rng is None:
-                raise ValueError("stochastic actions need a generator (rng)")
             mu = mu + self.std * rng.standard_normal(mu.shape).astype(np.float32)
         return np.clip(mu, self.low, self.high)
+
+
+def _relu(x: np.ndarray) -> np.ndarray:
+    return np.maximum(x, np.float32(0))
 
 
 class ObsNormalization:

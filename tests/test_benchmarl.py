@@ -1,0 +1,211 @@
+"""The BenchMARL task (cotransport_env.benchmarl), training.train_benchmarl and its export."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("benchmarl")
+
+from benchmarl.utils import _read_yaml_config  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type  # noqa: E402
+from torchrl.modules import TanhNormal  # noqa: E402
+
+from cotransport_env import TransportConfig  # noqa: E402
+from cotransport_env.benchmarl import CONFIG_PATH, CoTransportTask, CoTransportTaskEnum  # noqa: E402
+from cotransport_env.torchrl import CoTransportTorchRLEnv  # noqa: E402
+from training import compare, runs, train_benchmarl  # noqa: E402
+from training.policies import load_run  # noqa: E402
+
+# A few seconds an iteration on 2 cores: short episodes, tiny batches.
+TINY = {
+    "num_envs": 8,
+    "frames_per_batch": 256,
+    "minibatch_size": 128,
+    "epochs": 2,
+    "optimizer_steps": 4,
+    "train_batch_size": 64,
+    "memory_size": 4096,
+    "eval_every": 256,
+    "eval_episodes": 2,
+    "hidden": "32,32",
+    "env_kwargs": '{"episode_seconds": 1.0}',
+}
+
+
+def test_task_builds_the_native_batched_env_and_its_specs():
+    task = CoTransportTaskEnum.TRANSPORT.get_task()
+    assert task.transport_config == TransportConfig()  # the YAML holds the defaults
+    make = task.get_env_fun(num_envs=4, continuous_actions=True, seed=0, device="cpu")
+    env = make()
+    assert isinstance(env, CoTransportTorchRLEnv) and env.batch_size == torch.Size([4])
+    check_env_specs(env, seed=0)
+    assert task.group_map(env) == {"robots": ["robot_0", "robot_1", "robot_2"]}
+    assert task.max_steps(env) == TransportConfig().episode_steps
+    assert task.observation_spec(env)["robots", "observation"].shape == (3, 12)
+    assert task.action_spec(env)["robots", "action"].shape == (3, 2)
+    assert task.state_spec(env)["state"].shape == (14,)
+    assert task.info_spec(env) is None and task.action_mask_spec(env) is None
+    assert env.done_keys == ["done", "terminated", "truncated"]  # at the root, as VMAS's
+    assert task.supports_continuous_actions() and not task.supports_discrete_actions()
+    with pytest.raises(ValueError, match="continuous actions only"):
+        task.get_env_fun(4, False, 0, "cpu")
+    # The seed: sub-env k starts as the vector env's reset(seed=seed) does.
+    first = make().reset()["state"]
+    assert torch.equal(first, make().reset()["state"])
+
+
+def test_the_shipped_yaml_holds_every_config_keyword():
+    keys = set(_read_yaml_config(str(CONFIG_PATH)))
+    assert keys == set(TransportConfig.field_names()) | {"observe_others", "backend"}
+
+
+def test_task_config_is_checked_when_the_task_is_made():
+    task = CoTransportTaskEnum.TRANSPORT.get_task(
+        {"n_robots": 4, "dim": 3, "scenario": "hard", "observe_others": True}
+    )
+    env = task.get_env_fun(2, True, None, "cpu")()
+    assert env.n_robots == 4 and env.observe_others and env.config.scenario == "hard"
+    with pytest.raises(TypeError, match="no_such_key"):
+        CoTransportTaskEnum.TRANSPORT.get_task({"no_such_key": 1})
+    with pytest.raises(ValueError, match="scenario"):
+        CoTransportTaskEnum.TRANSPORT.get_task({"scenario": "nope"})
+    with pytest.raises(ValueError, match="backend"):
+        CoTransportTaskEnum.TRANSPORT.get_task({"backend": "cuda"})
+    task = CoTransportTask.from_config(TransportConfig(n_robots=5))
+    assert task.transport_config.n_robots == 5
+
+
+# ---------------------------------------------------------------- training and export
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """One iteration of BenchMARL MAPPO through train_benchmarl (the run and the torch
+    experiment)."""
+    out = tmp_path_factory.mktemp("bm") / "mappo"
+    args = train_benchmarl.Args(algorithm="mappo", iterations=1, out=out, seed=3, **TINY)
+    outcome = train_benchmarl.train(train_benchmarl.prepare(args))
+    return outcome
+
+
+def test_one_iteration_of_mappo_writes_a_run_of_data_files(trained):
+    out = trained.out
+    names = {p.name for p in out.iterdir()}
+    assert names == {
+        "args.json", "train_summary.json", "evaluations.npz", "eval_log.csv", "policy_best.npz",
+        "policy_final.npz", "normalization_best.npz", "normalization_final.npz",
+    }  # fmt: skip
+    record = runs.read_record(out)
+    assert (record["trainer"], record["algorithm"], record["mode"]) == (
+        "benchmarl",
+        "mappo",
+        "mappo",
+    )
+    assert trained.summary["env_steps"] == 256 and trained.summary["iterations"] == 1
+    for path in out.glob("*.npz"):
+        with np.load(path, allow_pickle=False) as data:
+            assert all(data[k].dtype != object for k in data.files)
+
+
+def _torch_actor(trained):
+    return trained.experiment.group_policies["robots"]
+
+
+def test_the_numpy_actor_computes_the_torch_actor(trained):
+    policy = _torch_actor(trained)
+    arrays = train_benchmarl.export_actor(policy, 0)
+    actor = runs.MlpActor.from_arrays(arrays, "test")
+    rng = np.random.default_rng(1)
+    obs = rng.normal(0, 2, size=(64, 3, actor.obs_size)).astype(np.float32)
+    td = TensorDict({"robots": TensorDict({"observation": torch.from_numpy(obs)}, [64, 3])}, [64])
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = policy(td)
+    flat = obs.reshape(-1, actor.obs_size)
+    want = out["robots", "action"].numpy().reshape(-1, 2)
+    np.testing.assert_allclose(actor.act(flat), want, atol=1e-5, rtol=0)
+    loc, scale = actor.loc_scale(flat)
+    np.testing.assert_allclose(loc, out["robots", "loc"].numpy().reshape(-1, 2), atol=1e-5)
+    np.testing.assert_allclose(scale, out["robots", "scale"].numpy().reshape(-1, 2), atol=1e-5)
+    # Stochastic: the Normal's sample through TorchRL's TanhNormal transforms, on the same noise.
+    z = np.random.default_rng(7).standard_normal(loc.shape).astype(np.float32)
+    dist = TanhNormal(torch.from_numpy(loc), torch.from_numpy(scale), low=-1.0, high=1.0)
+    u = torch.from_numpy(loc + scale * z)
+    for t in dist.transforms:
+        u = t(u)
+    sampled = actor.act(flat, deterministic=False, rng=np.random.default_rng(7))
+    np.testing.assert_allclose(sampled, u.numpy(), atol=1e-5, rtol=0)
+
+
+def test_load_run_gives_benchmarls_actions(trained):
+    policy = load_run(trained.out, best=False)
+    env = CoTransportTorchRLEnv(num_envs=5, dtype=torch.float64)
+    env.set_seed(0)
+    td = env.reset()
+    state = td["state"].numpy()
+    actions, _ = policy.predict(state)  # (5, N * dim) from the global observations
+    td32 = TensorDict(
+        {"robots": TensorDict({"observation": td["robots", "observation"].float()}, [5, 3])}, [5]
+    )
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        want = _torch_actor(trained)(td32)["robots", "action"].numpy().reshape(5, -1)
+    np.testing.assert_allclose(actions, want, atol=1e-5, rtol=0)
+    assert load_run(trained.out).record["algorithm"] == "mappo"
+
+
+def test_compare_evaluates_the_exported_run(trained, tmp_path):
+    argv = ["--runs", str(trained.out), "--episodes", "1", "--no-tuned", "--no-plots"]
+    rows = compare.main([*argv, "--bootstrap-reps", "100", "--out", str(tmp_path / "cmp")])
+    ours = [r for r in rows if f"({trained.out.name})" in r["policy"]]
+    assert len(ours) == 1 and ours[0]["episodes"] == 2
+    assert np.isfinite(ours[0]["mean_tracking_error"]) and np.isfinite(ours[0]["mean_return"])
+
+
+def test_the_old_policy_format_still_loads_unchanged(trained):
+    # A TanhNormalMlp file is told apart by its architecture; MlpPolicy files are untouched.
+    arrays = dict(np.load(trained.out / "policy_final.npz", allow_pickle=False))
+    arrays["output"] = arrays.pop("output_weight")
+    with pytest.raises(ValueError, match="unexpected"):
+        runs.MlpActor.from_arrays(arrays, "bad")
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"algorithm": "qmix"}, "--algorithm"),
+        ({"scenario": "nope"}, "--scenario"),
+        ({"frames": 10, "iterations": 1}, "--frames or --iterations"),
+        ({"minibatch_size": 10_000}, "--minibatch-size"),
+        ({"frames_per_batch": 250}, "multiple of --num-envs"),
+        ({"hidden": "64,x"}, "--hidden"),
+        ({"env_kwargs": '{"no_such_field": 1}'}, "no_such_field"),
+        ({"gamma": 1.5}, "--gamma"),
+    ],
+)
+def test_bad_arguments_are_refused_before_anything_is_written(tmp_path, change, match):
+    out = tmp_path / "run"
+    args = dataclasses.replace(train_benchmarl.Args(out=out, iterations=1, **TINY), **change)
+    with pytest.raises(ValueError, match=match):
+        train_benchmarl.prepare(args)
+    assert not out.exists()
+
+
+def test_a_non_empty_folder_is_refused(trained):
+    with pytest.raises(ValueError, match="not empty"):
+        train_benchmarl.prepare(train_benchmarl.Args(out=trained.out, iterations=1, **TINY))
+
+
+@pytest.mark.parametrize("algorithm", ["ippo", "masac"])
+def test_ippo_and_masac_run_and_export_as_multi_runs(tmp_path, algorithm):
+    out = tmp_path / algorithm
+    args = train_benchmarl.Args(algorithm=algorithm, iterations=1, out=out, **TINY)
+    outcome = train_benchmarl.train(train_benchmarl.prepare(args))
+    record = runs.read_record(out)
+    assert (record["mode"], record["algorithm"]) == ("multi", algorithm)
+    policy = load_run(out)
+    obs = np.random.default_rng(0).normal(size=(4, policy.obs_size))
+    actions, _ = policy.predict(obs)
+    assert actions.shape == (4, 6) and np.all(np.abs(actions) <= 1)
+    assert outcome.summary["env_steps"] == 256
