@@ -161,6 +161,10 @@ TUNED_LABEL = "QP, tuned gains"
 #: Row labels of the trained modes (another mode: ``PPO <mode>``).
 MODE_LABELS = {"single": "PPO single", "multi": "PPO multi", "residual": "PPO residual",
                "mappo": "MAPPO"}  # fmt: skip
+#: How the label of a run trained by another library starts (the record's ``trainer``; SB3's
+#: runs, ``"sb3"`` or no ``trainer``, use :data:`MODE_LABELS`): ``RLlib PPO single``,
+#: ``BenchMARL MAPPO`` (the record's ``algorithm``, upper-cased).
+TRAINER_LABELS = {"rllib": "RLlib", "benchmarl": "BenchMARL"}
 #: The seed of every bootstrap (the same inputs give the same table).
 BOOTSTRAP_SEED = 0
 
@@ -415,12 +419,43 @@ def check_seed_group(group: RunGroup, records: list[dict]) -> list[int | None]:
     return seeds
 
 
+def _mode_label(policy) -> str:
+    """The start of a run's row label: its mode's (:data:`MODE_LABELS`), or for a run of
+    another library that library and the algorithm (:data:`TRAINER_LABELS`)."""
+    record = getattr(policy, "record", None) or {}
+    trainer = record.get("trainer", "sb3")
+    if trainer in (None, "sb3"):
+        return MODE_LABELS.get(policy.mode, f"PPO {policy.mode}")
+    if trainer not in TRAINER_LABELS:
+        raise ValueError(
+            f"run record trainer {trainer!r} is not one this package knows "
+            f"({['sb3', *TRAINER_LABELS]})"
+        )
+    algorithm = str(record.get("algorithm") or "ppo").upper()
+    if trainer == "rllib":
+        return f"{TRAINER_LABELS[trainer]} {algorithm} {policy.mode}"
+    return f"{TRAINER_LABELS[trainer]} {algorithm}"
+
+
+def _default_group_name(policy) -> str:
+    """The folder name a run's label need not repeat: its mode (``single``), or for another
+    library's run ``<trainer>_<mode>`` (RLlib: ``rllib_single``) or ``<trainer>_<algorithm>``
+    (BenchMARL: ``benchmarl_mappo``), as the shipped runs are laid out."""
+    record = getattr(policy, "record", None) or {}
+    trainer = record.get("trainer", "sb3")
+    if trainer in (None, "sb3"):
+        return policy.mode
+    if trainer == "rllib":
+        return f"rllib_{policy.mode}"
+    return f"{trainer}_{record.get('algorithm')}"
+
+
 def _run_label(group: RunGroup, policy, differences: dict, by_path: bool) -> str:
-    mode = MODE_LABELS.get(policy.mode, f"PPO {policy.mode}")
+    mode = _mode_label(policy)
     if by_path:
         label = f"{mode} ({group.path})"
     else:
-        label = mode + ("" if group.name == policy.mode else f" ({group.name})")
+        label = mode + ("" if group.name == _default_group_name(policy) else f" ({group.name})")
     if "control_dt" in differences:
         label += f", trained at dt={_fmt(differences['control_dt'][0])}"
     if policy.env_id != current_env_id():

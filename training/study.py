@@ -350,7 +350,7 @@ def _results(out: Path) -> list[dict]:
 
 
 def _learned(label: str) -> bool:
-    return label.startswith(("PPO ", "MAPPO"))
+    return label.startswith(("PPO ", "MAPPO", "RLlib ", "BenchMARL "))
 
 
 def goal_rows(out: Path) -> list[dict]:
