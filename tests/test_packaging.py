@@ -18,6 +18,8 @@ SCRIPTS = {
     "cotransport-train": "training.train_ppo:cli",
     "cotransport-compare": "training.compare:cli",
     "cotransport-study": "training.study:cli",
+    "cotransport-train-rllib": "training.train_rllib:cli",
+    "cotransport-train-benchmarl": "training.train_benchmarl:cli",
 }
 RUN_FILES = ("args.json", "policy_best.npz", "normalization_best.npz", "train_summary.json",
              "eval_log.csv", "evaluations.npz")  # fmt: skip
@@ -30,7 +32,10 @@ def _data_files() -> list[str]:
 
     files = [f"training/configs/{p.name}" for p in (REPO / "training/configs").glob("*.json")]
     files.append("training/models/README.md")
-    runs = [r for g in compare.shipped_runs() for r in (compare.seed_folders(g) or [g])]
+    files.append("cotransport_env/benchmarl/conf/transport.yaml")
+    groups = [*compare.shipped_runs(), *(REPO / "training/models/nominal").glob("rllib_*")]
+    groups += (REPO / "training/models/nominal").glob("benchmarl_*")
+    runs = [r for g in groups for r in (compare.seed_folders(g) or [g])]
     assert len(runs) >= len(compare.SHIPPED_RUNS)
     for run in runs:
         for name in RUN_FILES:

@@ -292,3 +292,38 @@ def test_export_refuses_what_it_cannot_run():
         train_rllib.module_arrays(
             build(fcnet_hiddens=[8], fcnet_activation="relu", free_log_std=True), obs, act, 0
         )
+
+
+def test_sigterm_ends_training_after_the_iteration_and_saves_the_run(tmp_path):
+    """ray.init installs a SIGTERM handler that ends the driver at once; train_rllib takes it
+    over: the run is saved, marked interrupted, exit status 143."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    hp = _config_file(tmp_path, iterations=100_000)
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "training.train_rllib", "--config", str(hp), "--out", str(out),
+         "--env-kwargs", json.dumps(ENV)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 240
+        while not (out / "eval_log.csv").is_file():  # training has begun
+            if proc.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"training did not start: {proc.communicate()[1][-2000:]}")
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["interrupted"] and summary["signal"] == "SIGTERM"
+    assert 1 <= summary["iterations"] < 100_000
+    load_run(out, best=False)  # the final policy was exported

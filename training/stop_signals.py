@@ -34,17 +34,21 @@ class StopSignals:
     signal stays ignored, and off the main thread nothing changes (signals go to the main
     thread)."""
 
-    def __init__(self):
+    def __init__(self, replace_any: bool = False):
         self.raising = False
         self.caught: list[int] = []
         self._previous: dict[int, Any] = {}
+        # True: replace any Python-level handler but SIG_IGN (ray.init installs a SIGTERM
+        # handler that ends the driver at once; training.train_rllib takes it over)
+        self.replace_any = replace_any
 
     def __enter__(self) -> StopSignals:
         if threading.current_thread() is not threading.main_thread():
             return self
         defaults = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL}
         for signum in STOP_SIGNALS:
-            if signal.getsignal(signum) is defaults[signum]:
+            current = signal.getsignal(signum)
+            if current is defaults[signum] or (self.replace_any and current is not signal.SIG_IGN):
                 self._previous[signum] = signal.signal(signum, self._handler)
         return self
 

@@ -753,15 +753,12 @@ def train(plan: Plan) -> dict:
     obs_space, act_space = _spaces(plan)
     eval_seeds = [EVAL_ENV_SEED + args.seed + k for k in range(hp["n_eval_episodes"])]
     eval_policy = RunPolicy(None, None, args.mode, config)
-    started = False
-    with StopSignals() as stops:
-        try:
-            _init_ray(plan)
-            started = True
-            algo = algorithm_config(plan).build_algo()
-            _init_policy_head(algo, args.mode, hp["log_std_init"])
-            if stops.caught:
-                raise KeyboardInterrupt
+    _init_ray(plan)
+    try:
+        algo = algorithm_config(plan).build_algo()
+        _init_policy_head(algo, args.mode, hp["log_std_init"])
+        # ray.init installed a SIGTERM handler that ends the driver at once: taken over.
+        with StopSignals(replace_any=True) as stops:
             if plan.empty_out:
                 _empty_folder(out)
             out.mkdir(parents=True, exist_ok=True)
@@ -821,9 +818,8 @@ def train(plan: Plan) -> dict:
                                        json.dumps(summary, indent=2) + "\n")  # fmt: skip
             algo.stop()
             return summary
-        finally:
-            if started:
-                ray.shutdown()
+    finally:
+        ray.shutdown()
 
 
 def main(args: Args) -> Path:
