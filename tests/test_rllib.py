@@ -221,6 +221,8 @@ def test_bad_arguments_write_nothing(tmp_path):
         ({"scenario": "nope"}, "scenario"),
         ({"env_kwargs": '{"n_robots": 0}'}, "n_robots"),
         ({"env_kwargs": '{"control_dt": 0.1}'}, "control_dt"),
+        ({"num_cpus": 1}, "needs 2 CPUs"),
+        ({"num_cpus": 2, "address": "auto"}, "--num-cpus"),
     ]
     for changes, match in bad:
         args = _args(tmp_path, "single", "x")

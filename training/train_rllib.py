@@ -411,19 +411,25 @@ def prepare(args: Args) -> Plan:
         raise ValueError(f"--seed must be <= {MAX_SEED}, got {args.seed}")
     if args.verbose not in (0, 1):
         raise ValueError(f"--verbose must be 0 or 1, got {args.verbose!r}")
-    missing = [m for m, what in (("ray", "ray[rllib]"), ("torch", "torch")) if not _have_module(m)]
-    if missing or not _have_module("ray.rllib"):
+    if not (_have_module("ray") and _have_module("ray.rllib") and _have_module("torch")):
         raise ValueError(
             "train_rllib needs Ray RLlib and torch: pip install 'cotransport-env[rllib]' "
             "(beside a pinned torch, as the README says)"
         )
     hp = _load_hp(args)
     config = env_config(args)
-    if args.mode == "multi" and config.n_robots < 1:  # pragma: no cover - config refuses it
-        raise ValueError("multi mode needs robots")
     address = _ray_address(args)
-    if address is not None and args.num_cpus is not None:
-        raise ValueError("--num-cpus sets up a local Ray; it cannot be combined with --address")
+    if args.num_cpus is not None:
+        if address is not None:
+            raise ValueError("--num-cpus sets up a local Ray; it cannot be combined with --address")
+        if isinstance(args.num_cpus, bool) or not isinstance(args.num_cpus, int):
+            raise ValueError(f"--num-cpus must be an int, got {args.num_cpus!r}")
+        if args.num_cpus < args.num_env_runners + 1:
+            raise ValueError(
+                f"--num-cpus {args.num_cpus}: the run needs {args.num_env_runners + 1} CPUs "
+                f"({args.num_env_runners} env runners and the driver); RLlib would wait for "
+                "them forever"
+            )
     import ray
 
     record = runs.make_record(
