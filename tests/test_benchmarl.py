@@ -61,7 +61,11 @@ def test_task_builds_the_native_batched_env_and_its_specs():
 
 def test_the_shipped_yaml_holds_every_config_keyword():
     keys = set(_read_yaml_config(str(CONFIG_PATH)))
-    assert keys == set(TransportConfig.field_names()) | {"observe_others", "backend"}
+    assert keys == set(TransportConfig.field_names()) | {
+        "observe_others",
+        "backend",
+        "reward_scale",
+    }
 
 
 def test_task_config_is_checked_when_the_task_is_made():

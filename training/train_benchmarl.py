@@ -8,6 +8,16 @@ The experiment runs on the native batched TorchRL env (:mod:`cotransport_env.ben
 (BenchMARL's ``share_policy_params``) and, for MAPPO and MASAC, a centralised critic on the
 global ``state``. Torch runs on one thread (two threads on two cores oversubscribe them).
 
+Two defaults differ from BenchMARL's own, because BenchMARL normalises neither rewards nor
+advantages and starts its actor at a standard deviation of 1: ``--reward-scale 0.05`` (the
+learner's reward is the env's times this, a TorchRL ``RewardScaling`` on the training env;
+the termination penalty is hundreds of times a step's reward, and unscaled MAPPO collapsed to
+losing the object within a dozen steps, then its weights went NaN) and ``--init-scale 0.37``
+(SB3 MAPPO's ``log_std_init`` of -1). The seeded evaluations and everything that loads the
+run use the env's own reward. Weights that go non-finite stop training with
+:class:`TrainingDiverged` (exit status 1); ``train_summary.json`` then says
+``"diverged": true`` and the run keeps its best evaluated policy, no final one.
+
 Run folder (``--out``): the rules of ``training.train_ppo``. It belongs to one run: a
 non-empty folder is refused unless ``--overwrite``, which empties it only when it is a run
 folder holding nothing a run does not write (``training.train_checks``); every argument is
@@ -61,6 +71,7 @@ __all__ = [
     "Args",
     "Outcome",
     "Plan",
+    "TrainingDiverged",
     "build_parser",
     "cli",
     "export_actor",
@@ -125,7 +136,22 @@ class Args:
     memory_size: int = field(
         default=200_000, metadata={"help": "off-policy (MASAC): replay buffer frames"}
     )
-    lr: float = field(default=6e-4, metadata={"help": "learning rate"})
+    lr: float = field(default=3e-4, metadata={"help": "learning rate"})
+    reward_scale: float = field(
+        default=0.05,
+        metadata={
+            "help": "the learner's reward is the env's times this (BenchMARL normalises "
+            "neither rewards nor advantages; our evaluations use the env's reward)"
+        },
+    )
+    init_scale: float = field(
+        default=0.37,
+        metadata={
+            "help": "the actor's initial standard deviation before the tanh (BenchMARL's "
+            "biased_softplus scale mapping; 0.37 = exp(-1), SB3 MAPPO's log_std_init -1; "
+            "BenchMARL's default 1.0 flings the robots off the object at random)"
+        },
+    )
     gamma: float = field(default=0.98, metadata={"help": "discount"})
     lmbda: float = field(default=0.95, metadata={"help": "on-policy: GAE lambda"})
     max_grad_norm: float = field(default=0.5, metadata={"help": "gradient norm clip"})
@@ -161,7 +187,15 @@ POSITIVE_INT_OPTIONS = (
     "frames", "iterations", "num_envs", "frames_per_batch", "minibatch_size", "epochs",
     "optimizer_steps", "train_batch_size", "memory_size", "eval_every", "eval_episodes",
 )  # fmt: skip
-FLOAT_OPTIONS = ("lr", "gamma", "lmbda", "max_grad_norm", "control_dt")
+FLOAT_OPTIONS = (
+    "lr",
+    "reward_scale",
+    "init_scale",
+    "gamma",
+    "lmbda",
+    "max_grad_norm",
+    "control_dt",
+)
 DEFAULT_FRAMES = 1_500_000
 
 
@@ -248,7 +282,7 @@ def prepare(args: Args) -> Plan:
         value = getattr(args, name)
         if value is not None:
             _positive("--" + name.replace("_", "-"), value)
-    for name in ("lr", "max_grad_norm"):
+    for name in ("lr", "max_grad_norm", "init_scale", "reward_scale"):
         _positive("--" + name.replace("_", "-"), getattr(args, name), float)
     for name in ("gamma", "lmbda"):
         value = getattr(args, name)
@@ -295,6 +329,8 @@ def prepare(args: Args) -> Plan:
                 "gamma",
                 "lmbda",
                 "max_grad_norm",
+                "init_scale",
+                "reward_scale",
                 "eval_every",
                 "eval_episodes",
             )
@@ -499,11 +535,13 @@ def _experiment(plan: Plan, folder: Path, callbacks):
     algorithm = getattr(algorithms, ALGORITHMS[args.algorithm][0]).get_from_yaml()
     if hasattr(algorithm, "lmbda"):
         algorithm.lmbda = hp["lmbda"]
+    # softplus(x + bias) + 0.01 with softplus(bias) + 0.01 = init_scale at x = 0
+    algorithm.scale_mapping = f"biased_softplus_{hp['init_scale']}"
     model = MlpConfig.get_from_yaml()
     model.num_cells = list(plan.hidden)
     critic = MlpConfig.get_from_yaml()
     critic.num_cells = list(plan.hidden)
-    task = CoTransportTask.from_config(plan.config)
+    task = CoTransportTask.from_config(plan.config, reward_scale=hp["reward_scale"])
     return Experiment(task=task, algorithm_config=algorithm, model_config=model,
                       critic_model_config=critic, seed=args.seed, config=cfg,
                       callbacks=callbacks)  # fmt: skip
@@ -526,6 +564,10 @@ class _SeededEvaluation(_Callback):
     def on_train_end(self, training_td, group):
         if self.hook is not None:
             self.hook(self.experiment)
+
+
+class TrainingDiverged(RuntimeError):
+    """Training produced non-finite actions (train_summary.json says ``"diverged": true``)."""
 
 
 @dataclass
@@ -583,7 +625,29 @@ def train(plan: Plan) -> Outcome:
         out.mkdir(parents=True, exist_ok=True)
         runs.write_record(out, plan.record)
         start[0] = time.perf_counter()
-        experiment.run()
+        try:
+            experiment.run()
+        except ValueError as exc:
+            if "finite" not in str(exc):
+                raise
+            # The actor's weights went NaN/inf: the env refuses its actions. The run keeps
+            # what its evaluations exported (best); there is no final policy.
+            frames = int(experiment.total_frames)
+            summary = {
+                "trainer": "benchmarl",
+                "algorithm": args.algorithm,
+                "env_steps": frames,
+                "wall_seconds": time.perf_counter() - start[0],
+                "diverged": True,
+                "error": str(exc),
+                "best_mean_return": state["best"] if math.isfinite(state["best"]) else None,
+            }
+            runs.atomic_write_json(out / "train_summary.json", summary)
+            raise TrainingDiverged(
+                f"BenchMARL {args.algorithm} diverged after {frames} env-steps (non-finite "
+                f"actions); {out} keeps the best policy of its evaluations, no final one "
+                "(try a smaller --lr)"
+            ) from None
         wall = time.perf_counter() - start[0]
         frames = int(experiment.total_frames)
         final = export_actor(experiment.group_policies[GROUP], frames)
@@ -623,7 +687,11 @@ def cli(argv=None) -> None:
         plan = prepare(args)
     except (ValueError, TypeError) as exc:
         parser.error(str(exc))
-    summary = train(plan).summary
+    try:
+        summary = train(plan).summary
+    except TrainingDiverged as exc:
+        print(exc, file=sys.stderr)
+        sys.exit(1)
     print(plan.out)
     print(
         f"{summary['env_steps']} env-steps in {summary['wall_seconds']:.1f} s "

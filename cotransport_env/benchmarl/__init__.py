@@ -10,7 +10,9 @@ the root, which BenchMARL's algorithms expand to the group (as for VMAS); the gl
 only. Episodes last ``episode_steps`` (``max_steps``).
 
 The task config is every :class:`~cotransport_env.config.TransportConfig` keyword plus
-``observe_others`` and ``backend``; its defaults ship as ``conf/transport.yaml`` beside this
+``observe_others``, ``backend`` and ``reward_scale`` (the learner's reward is the env's
+times this, a ``RewardScaling`` transform; BenchMARL normalises neither rewards nor
+advantages, and the termination penalty is hundreds of times a step's reward); its defaults ship as ``conf/transport.yaml`` beside this
 module (:data:`CONFIG_PATH`)::
 
     from benchmarl.algorithms import MappoConfig
@@ -31,6 +33,7 @@ for a bad value), not when BenchMARL first builds an env.
 from __future__ import annotations
 
 import copy
+import math
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +52,7 @@ __all__ = ["CONFIG_PATH", "ENV_NAME", "CoTransportTask", "CoTransportTaskEnum", 
 ENV_NAME = "cotransport"
 #: The shipped task config: every keyword at its default.
 CONFIG_PATH = Path(__file__).parent / "conf" / "transport.yaml"
-_EXTRA_KEYS = ("observe_others", "backend")
+_EXTRA_KEYS = ("observe_others", "backend", "reward_scale")
 
 
 def _plain(value):
@@ -85,6 +88,9 @@ def task_config(config: dict[str, Any]) -> tuple[TransportConfig, dict[str, Any]
     backend = extra.get("backend")
     if backend not in (None, "numba", "numpy"):
         raise ValueError(f"backend must be 'numba', 'numpy' or null, got {backend!r}")
+    scale = extra.get("reward_scale", 1.0)
+    if isinstance(scale, bool) or not isinstance(scale, int | float) or not 0 < scale < math.inf:
+        raise ValueError(f"reward_scale must be a finite number > 0, got {scale!r}")
     return cfg, extra
 
 
@@ -98,7 +104,11 @@ class CoTransportTask(TaskClass):
 
     @classmethod
     def from_config(
-        cls, config: TransportConfig, observe_others: bool = False, backend: str | None = None
+        cls,
+        config: TransportConfig,
+        observe_others: bool = False,
+        backend: str | None = None,
+        reward_scale: float = 1.0,
     ) -> CoTransportTask:
         """The task on an existing ``TransportConfig`` (its ``config`` attribute holds the
         config's record, ``TransportConfig.to_record()``, plus the env keywords)."""
@@ -108,10 +118,16 @@ class CoTransportTask(TaskClass):
         TaskClass.__init__(
             task,
             "transport",
-            {**config.to_record(), "observe_others": observe_others, "backend": backend},
+            {
+                **config.to_record(),
+                "observe_others": observe_others,
+                "backend": backend,
+                "reward_scale": reward_scale,
+            },
         )
         task.transport_config = config
-        _, task.env_kwargs = task_config({"observe_others": observe_others, "backend": backend})
+        extra = {"observe_others": observe_others, "backend": backend, "reward_scale": reward_scale}
+        _, task.env_kwargs = task_config(extra)
         return task
 
     def get_env_fun(self, num_envs: int, continuous_actions: bool, seed: int | None, device):
@@ -121,7 +137,7 @@ class CoTransportTask(TaskClass):
                 "algorithm with continuous actions (e.g. MAPPO, IPPO, MASAC)"
             )
         config = copy.deepcopy(self.transport_config)
-        kwargs = dict(self.env_kwargs)
+        kwargs = {k: v for k, v in self.env_kwargs.items() if k != "reward_scale"}
 
         def make_env() -> CoTransportTorchRLEnv:
             env = CoTransportTorchRLEnv(num_envs, config=config, device=device, **kwargs)
@@ -130,6 +146,17 @@ class CoTransportTask(TaskClass):
             return env
 
         return make_env
+
+    def get_env_transforms(self, env: EnvBase) -> list:
+        """A ``RewardScaling`` of the robots' reward by ``reward_scale`` when it is not 1
+        (what the learner sees; the env's own reward, and every evaluation through our
+        envs, stay unscaled)."""
+        scale = float(self.env_kwargs.get("reward_scale", 1.0))
+        if scale == 1.0:
+            return []
+        from torchrl.envs import RewardScaling
+
+        return [RewardScaling(loc=0.0, scale=scale, in_keys=[(GROUP, "reward")])]
 
     def supports_continuous_actions(self) -> bool:
         return True

@@ -42,3 +42,5 @@ failure_window: null
 observe_others: false
 # "numba", "numpy" or null (numba where it covers the config)
 backend: null
+# the learner's reward is the env's times this (evaluations through our envs are unscaled)
+reward_scale: 1.0
