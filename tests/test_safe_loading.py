@@ -254,9 +254,13 @@ def test_a_pickle_inside_an_npz_is_refused_not_run(tmp_path, single_run):
 def test_shipped_runs_are_data_and_load_without_torch_or_sb3():
     models = REPO / "training" / "models"
     runs = sorted(p.parent for p in models.glob("*/*/seed*/args.json"))
-    # Every shipped group (<preset>/<mode>) with its seeds, and nothing else.
-    assert {r.parent.relative_to(models).as_posix() for r in runs} == set(compare.SHIPPED_RUNS)
-    assert len(runs) >= 5 * len(compare.SHIPPED_RUNS)
+    # Every shipped group (<preset>/<mode>) of train_ppo with its seeds, and nothing else;
+    # runs of other trainers (record key "trainer": RLlib, BenchMARL) are shipped beside them.
+    study = [
+        r for r in runs if json.loads((r / "args.json").read_text()).get("trainer", "sb3") == "sb3"
+    ]
+    assert {r.parent.relative_to(models).as_posix() for r in study} == set(compare.SHIPPED_RUNS)
+    assert len(study) >= 5 * len(compare.SHIPPED_RUNS)
     for run in runs:
         names = {p.name for p in run.iterdir()}
         assert {"args.json", "policy_best.npz", "normalization_best.npz"} <= names
@@ -285,7 +289,11 @@ for name in {rel!r}:
         [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=False
     )
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == [w for r in rel for w in (r.split("/")[1],) * 2 + ("ok",)]
+    # train_ppo's runs sit in a folder named after their mode; the others' mode is recorded
+    modes = [json.loads((models / r / "args.json").read_text())["mode"] for r in rel]
+    assert all(r.split("/")[1] == m for r, m in zip(rel, modes, strict=True) if models / r in study)
+    assert out.stdout.split() == [w for r, m in zip(rel, modes, strict=True)
+                                  for w in (r.split("/")[1], m, "ok")]  # fmt: skip
 
 
 def test_best_false_without_a_final_policy_names_the_missing_file(single_run, tmp_path):
