@@ -151,7 +151,9 @@ class CoTransportEnv(gym.Env):
       command's speed bound plus ``tracking_tolerance``. ``CoTransport-v0`` is still
       registered (``tracking_tolerance=0`` gives v0's rule exactly). Package 0.4.0 added the
       ``scenario`` keyword and its knobs; the default ``"nominal"`` returns the same episodes
-      as before, so the version stays v1.
+      as before, so the version stays v1. Package 0.5.0 added ``info["termination_code"]``
+      (the reason as an int) beside ``termination_reason``; the batched envs report the code
+      only (episodes unchanged, still v1).
     - v0: initial release.
     """
 
