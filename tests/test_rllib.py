@@ -99,17 +99,23 @@ def test_exported_actor_is_what_rllib_acts_with(tmp_path):
             # outputs with these (RLlib then fails to stack them)
             episodes = algo.env_runner.sample(num_timesteps=40, explore=False, force_reset=True)
             n = 0
+            # The episodes hold the module's actions; the env got them clipped to the
+            # action bounds (clip_actions=True), which is what predict returns.
             for ep in episodes:
                 if isinstance(ep, MultiAgentEpisode):
+                    # per agent observations: the multi-mode predict maps the team's to these
+                    # (agent_observations, held to the PettingZoo env's in test_parallel_env)
                     for aid, sa in ep.agent_episodes.items():
                         obs, act = np.asarray(sa.get_observations()), np.asarray(sa.get_actions())
                         want = policy.actor.act(obs[: len(act)], deterministic=True)
-                        np.testing.assert_allclose(act, want, atol=1e-5, err_msg=aid)
+                        sent = np.clip(act, -1.0, 1.0)
+                        np.testing.assert_allclose(sent, want, atol=1e-5, err_msg=aid)
                         n += len(act)
                 else:
                     obs, act = np.asarray(ep.get_observations()), np.asarray(ep.get_actions())
                     got, _ = policy.predict(obs[: len(act)], deterministic=True)
-                    np.testing.assert_allclose(got, act, atol=1e-5)
+                    sent = np.clip(act, -1.0, 1.0)
+                    np.testing.assert_allclose(got, sent, atol=1e-5)
                     n += len(act)
             assert n >= 40
             algo.stop()
@@ -329,3 +335,27 @@ def test_sigterm_ends_training_after_the_iteration_and_saves_the_run(tmp_path):
     assert summary["interrupted"] and summary["signal"] == "SIGTERM"
     assert 1 <= summary["iterations"] < 100_000
     load_run(out, best=False)  # the final policy was exported
+
+
+def test_env_runners_do_not_replay_each_others_streams():
+    """RLlib seeds runner w with seed + w and its copy k with + k: runner 2's copies would
+    replay runner 1's. The creators give every (runner, copy) its own stream, reproducibly."""
+    from ray.rllib.env.env_context import EnvContext
+
+    record = TransportConfig().to_record()
+
+    def vector(worker, seed):
+        env = train_rllib.make_vector_env(EnvContext({"config": record, "num_envs": 4}, worker))
+        return env.reset(seed=seed)[0]
+
+    starts = np.concatenate([vector(1, 7 + 1), vector(2, 7 + 2)])  # as RLlib seeds them
+    assert len({row.tobytes() for row in starts}) == 8
+    np.testing.assert_array_equal(vector(1, 8), vector(1, 8))
+
+    def agents(worker, seed):
+        env = train_rllib.make_multi_agent_env(EnvContext({"config": record}, worker))
+        return env.reset(seed=seed)[0]["robot_0"]
+
+    # copy 1 of runner 1 and copy 0 of runner 2 both get seed 7 + 2 from RLlib
+    assert not np.array_equal(agents(1, 7 + 2), agents(2, 7 + 2))
+    np.testing.assert_array_equal(agents(2, 9), agents(2, 9))

@@ -35,7 +35,8 @@ argument checked before anything is written. It holds ``args.json`` (the run rec
 ``policy_final.npz``, ``normalization_*.npz``: the actor network read out of RLlib's module,
 in the format ``training.policies.load_run`` reads, so ``training.compare --runs`` evaluates
 the run without Ray and without unpickling anything), ``evaluations.npz`` and
-``eval_log.csv`` (the seeded training-time evaluations, as train_ppo's), ``train_summary.json``
+``eval_log.csv`` (the seeded training-time evaluations, as train_ppo's: ``timesteps`` counts
+agent-steps, N per env-step, in multi mode, ``env_steps`` env-steps), ``train_summary.json``
 (env-steps, wall time, env-steps/s) and ``rllib_checkpoint/``: RLlib's own checkpoint, for
 continuing in RLlib (``Algorithm.from_checkpoint``). That checkpoint is code: its state files
 are pickles and it rebuilds the algorithm's classes from their pickled specs, so load only
@@ -194,16 +195,49 @@ def _reward_scale(ctx) -> float:
     return float(dict(ctx).get("reward_scale", 1.0))
 
 
+def _worker_index(ctx) -> int:
+    """The env runner's index (0: the driver's), from RLlib's ``EnvContext``."""
+    return int(getattr(ctx, "worker_index", None) or dict(ctx).get("worker_index", 0) or 0)
+
+
+def worker_seeds(seed: int, worker_index: int, n: int) -> list[int]:
+    """The seeds of ``n`` env copies of env runner ``worker_index`` whose first reset RLlib
+    seeds with ``seed``: drawn from ``SeedSequence([seed, worker_index])``. RLlib seeds runner
+    ``w`` with ``config.seed + w`` and its copies ``+ k`` (our vector env too), so runner 2's
+    copies would replay runner 1's shifted by one; these streams differ between runners and
+    copies and still follow from the one seed.
+
+    >>> worker_seeds(0, 1, 3) == worker_seeds(0, 1, 3), worker_seeds(1, 0, 2) == worker_seeds(0, 1, 2)
+    (True, False)
+    """
+    return [
+        int(s) for s in np.random.SeedSequence([int(seed), int(worker_index)]).generate_state(n)
+    ]
+
+
 def make_vector_env(ctx):
     """RLlib's creator of the single-agent env: ``CoTransportVectorEnv`` with
     ``ctx["num_envs"]`` copies (what RLlib passes through ``vector_entry_point``) on the
     config record ``ctx["config"]``, its rewards times ``ctx["reward_scale"]`` (default 1;
-    gymnasium's ``TransformReward`` vector wrapper)."""
+    gymnasium's ``TransformReward`` vector wrapper), a seeded reset seeding its copies with
+    :func:`worker_seeds` of the env runner."""
+    from gymnasium.vector import VectorWrapper
     from gymnasium.wrappers.vector import TransformReward
 
     from cotransport_env.vector_env import CoTransportVectorEnv
 
+    class WorkerSeeds(VectorWrapper):
+        def __init__(self, env, worker_index: int):
+            super().__init__(env)
+            self.worker_index = worker_index
+
+        def reset(self, *, seed=None, options=None):
+            if isinstance(seed, int | np.integer) and not isinstance(seed, bool):
+                seed = worker_seeds(seed, self.worker_index, self.num_envs)
+            return self.env.reset(seed=seed, options=options)
+
     env = CoTransportVectorEnv(num_envs=int(dict(ctx).get("num_envs", 1)), config=_config_from(ctx))
+    env = WorkerSeeds(env, _worker_index(ctx))
     scale = _reward_scale(ctx)
     return env if scale == 1.0 else TransformReward(env, lambda r: r * scale)
 
@@ -211,23 +245,32 @@ def make_vector_env(ctx):
 def make_multi_agent_env(ctx):
     """RLlib's creator of the multi-agent env: the PettingZoo parallel env on the config
     record ``ctx["config"]``, in RLlib's ``ParallelPettingZooEnv``, its rewards times
-    ``ctx["reward_scale"]`` (default 1)."""
+    ``ctx["reward_scale"]`` (default 1); a seeded reset (RLlib gives copy ``k`` of runner
+    ``w`` the seed ``config.seed + w + k``) is seeded ``worker_seeds(seed, w, 1)[0]``, so no
+    two copies of a run share a stream."""
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
     from cotransport_env.pettingzoo_env import CoTransportParallelEnv
 
-    class ScaledRewards(ParallelPettingZooEnv):
-        def __init__(self, env, scale: float):
+    class RLlibParallelEnv(ParallelPettingZooEnv):
+        def __init__(self, env, scale: float, worker_index: int):
             super().__init__(env)
             self.reward_scale = scale
+            self.worker_index = worker_index
+
+        def reset(self, *, seed=None, options=None):
+            if isinstance(seed, int | np.integer) and not isinstance(seed, bool):
+                seed = worker_seeds(seed, self.worker_index, 1)[0]
+            return super().reset(seed=seed, options=options)
 
         def step(self, action_dict):
             obs, rew, term, trunc, info = super().step(action_dict)
-            return obs, {a: r * self.reward_scale for a, r in rew.items()}, term, trunc, info
+            if self.reward_scale != 1.0:
+                rew = {a: r * self.reward_scale for a, r in rew.items()}
+            return obs, rew, term, trunc, info
 
     env = CoTransportParallelEnv(config=_config_from(ctx))
-    scale = _reward_scale(ctx)
-    return ParallelPettingZooEnv(env) if scale == 1.0 else ScaledRewards(env, scale)
+    return RLlibParallelEnv(env, _reward_scale(ctx), _worker_index(ctx))
 
 
 # ------------------------------------------------------------------------------------ checks
@@ -510,9 +553,10 @@ def _actor_layers(module) -> tuple[list, Any, Any, float]:
     return layers, pi.log_std, clip
 
 
-def module_arrays(module, observation_space, action_space, env_steps: int) -> dict:
+def module_arrays(module, observation_space, action_space, num_timesteps: int) -> dict:
     """The arrays of ``policy_<tag>.npz`` (``training.runs.MlpActor``'s format) for RLlib's
-    PPO ``module``, stamped with ``env_steps``; checked against the module's own forward
+    PPO ``module``, stamped with ``num_timesteps`` (the run's steps, agent-steps in multi
+    mode, as train_ppo's stamps); checked against the module's own forward
     pass on random observations (``ValueError`` if the two differ by more than 1e-5)."""
     import gymnasium as gym
     import ray
@@ -551,7 +595,7 @@ def module_arrays(module, observation_space, action_space, env_steps: int) -> di
         "trained_with": f"ray[rllib] {ray.__version__} PPO (DefaultPPOTorchRLModule, actor)",
     }
     arrays["architecture"] = np.array(json.dumps(architecture))
-    stamp = {"num_timesteps": int(env_steps), "export_id": secrets.token_hex(8)}
+    stamp = {"num_timesteps": int(num_timesteps), "export_id": secrets.token_hex(8)}
     arrays[runs.STAMP_KEY] = np.array(json.dumps(stamp))
     actor = runs.MlpActor.from_arrays(arrays, "RLlib export")
     # The export must compute what the module computes.
@@ -573,11 +617,13 @@ def module_arrays(module, observation_space, action_space, env_steps: int) -> di
     return arrays
 
 
-def export_module(module, observation_space, action_space, out: Path, tag: str, env_steps: int):
+def export_module(
+    module, observation_space, action_space, out: Path | None, tag: str, num_timesteps: int
+):
     """Write ``policy_<tag>.npz`` and ``normalization_<tag>.npz`` (no observation
     normalisation, the same export stamp) for RLlib's ``module``; returns the actor
     (``training.runs.MlpActor``) and the normalisation."""
-    arrays = module_arrays(module, observation_space, action_space, env_steps)
+    arrays = module_arrays(module, observation_space, action_space, num_timesteps)
     norm = {"norm_obs": np.array(False), "norm_reward": np.array(False),
             runs.STAMP_KEY: arrays[runs.STAMP_KEY]}  # fmt: skip
     if out is not None:
@@ -675,6 +721,10 @@ def _spaces(plan: Plan):
     return env.observation_space(agent), env.action_space(agent)
 
 
+class ClusterError(ValueError):
+    """The Ray cluster cannot run the plan (no cluster at the address, too few CPUs)."""
+
+
 def _init_ray(plan: Plan) -> None:
     import ray
 
@@ -682,7 +732,7 @@ def _init_ray(plan: Plan) -> None:
     if plan.address is None:
         cpus = plan.args.num_cpus or max(os.cpu_count() or 1, needed)
         if cpus < needed:
-            raise ValueError(
+            raise ClusterError(
                 f"--num-cpus {cpus}: the run needs {needed} CPUs ({plan.args.num_env_runners} env "
                 "runners and the driver); RLlib would wait for them forever"
             )
@@ -692,11 +742,11 @@ def _init_ray(plan: Plan) -> None:
         try:
             ray.init(address=plan.address, log_to_driver=plan.args.verbose >= 1)
         except ConnectionError as exc:
-            raise ValueError(f"--address {plan.address}: {exc}") from None
+            raise ClusterError(f"--address {plan.address}: {exc}") from None
         have = float(ray.cluster_resources().get("CPU", 0))
         if have < needed:
             ray.shutdown()
-            raise ValueError(
+            raise ClusterError(
                 f"the cluster at {plan.address} has {have:g} CPUs; the run needs {needed} "
                 f"({plan.args.num_env_runners} env runners and the driver): RLlib would wait "
                 "for them forever"
@@ -769,7 +819,9 @@ def train(plan: Plan) -> dict:
                 _empty_folder(out)
             out.mkdir(parents=True, exist_ok=True)
             runs.write_record(out, plan.record)
-            history = _History(out, 1)
+            # timesteps in agent-steps (N per env-step in multi mode), as train_ppo's logs
+            rows = config.n_robots if args.mode == "multi" else 1
+            history = _History(out, rows)
             best = -np.inf
             steps, t0 = 0, time.perf_counter()
             iterations_done = 0
@@ -781,18 +833,18 @@ def train(plan: Plan) -> dict:
                 if (it + 1) % hp["eval_every"] == 0 or last:
                     module = _module(algo, args.mode)
                     eval_policy.actor, eval_policy.normalize = export_module(
-                        module, obs_space, act_space, None, "best", steps
+                        module, obs_space, act_space, None, "best", steps * rows
                     )
                     res = evaluate_policy_on(eval_policy, config, eval_seeds)
                     returns = res.returns
                     lengths = np.isfinite(res.tracking_error).sum(axis=1)
                     errors = np.nanmean(res.tracking_error, axis=1)
-                    history.append(steps, returns, lengths, errors, time.perf_counter() - t0)
+                    history.append(steps * rows, returns, lengths, errors, time.perf_counter() - t0)
                     with stops.held():
                         history.write()
                         if float(np.mean(returns)) > best:
                             best = float(np.mean(returns))
-                            export_module(module, obs_space, act_space, out, "best", steps)
+                            export_module(module, obs_space, act_space, out, "best", steps * rows)
                     if args.verbose:
                         print(f"iteration {it + 1}: {steps} env-steps, eval return "
                               f"{np.mean(returns):.2f}, error {np.mean(errors):.4f} m/s",
@@ -804,7 +856,7 @@ def train(plan: Plan) -> dict:
             wall = time.perf_counter() - t0
             with stops.held():
                 module = _module(algo, args.mode)
-                export_module(module, obs_space, act_space, out, "final", steps)
+                export_module(module, obs_space, act_space, out, "final", steps * rows)
                 algo.save_to_path(str((out / CHECKPOINT_DIR).resolve()))
                 signum = stops.first() if stops.caught else None
                 summary = {
@@ -812,6 +864,7 @@ def train(plan: Plan) -> dict:
                     "mode": args.mode,
                     "iterations": iterations_done,
                     "env_steps": steps,
+                    "timesteps": steps * rows,  # agent-steps in multi mode
                     "wall_seconds": wall,
                     "env_steps_per_second": steps / wall if wall > 0 else None,
                     "num_env_runners": args.num_env_runners,
@@ -847,7 +900,7 @@ def cli(argv=None) -> None:
         parser.error(str(exc))
     try:
         summary = train(plan)
-    except ValueError as exc:  # the cluster refused the run (CPUs, address)
+    except ClusterError as exc:  # the cluster refused the run (CPUs, address): nothing written
         parser.error(str(exc))
     except KeyboardInterrupt:
         print("interrupted before training started; nothing was written", file=sys.stderr)
