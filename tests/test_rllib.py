@@ -258,6 +258,18 @@ def test_run_folders_are_never_mixed(trained, tmp_path):
     sb3_run = Path(compare.__file__).parent / "models" / "nominal" / "single" / "seed0"
     with pytest.raises(ValueError, match="trainer 'sb3'"):
         train_rllib._check_overwritable(sb3_run, tmp_path / "hp.json")
+    # nor do train_ppo's and train_benchmarl's --overwrite empty another trainer's run
+    from training.train_checks import _check_overwritable
+
+    rllib_data_only = tmp_path / "rllib_copy"
+    rllib_data_only.mkdir()
+    for name in ("args.json", "policy_best.npz", "normalization_best.npz"):
+        (rllib_data_only / name).write_bytes((trained["single"] / name).read_bytes())
+    with pytest.raises(ValueError, match="trainer 'rllib'"):
+        _check_overwritable(rllib_data_only, [])
+    with pytest.raises(ValueError, match="trainer 'sb3'"):
+        _check_overwritable(sb3_run, [], trainer="benchmarl")
+    _check_overwritable(sb3_run, [])  # train_ppo's own run: allowed (nothing is emptied here)
     plan = train_rllib.prepare(
         train_rllib.Args(mode="single", out=trained["single"], overwrite=True)
     )

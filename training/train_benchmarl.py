@@ -375,7 +375,7 @@ def prepare(args: Args) -> Plan:
             )
         if Path.cwd().resolve().is_relative_to(out.resolve()):
             raise ValueError(f"--overwrite: {out} contains the working directory")
-        _check_overwritable(out, [])
+        _check_overwritable(out, [], trainer="benchmarl")
         empty_out = True
     return Plan(args, hp, config, record, out, empty_out, hidden)
 

@@ -315,9 +315,10 @@ def _foreign_files(out: Path) -> list[str]:
     return foreign
 
 
-def _check_overwritable(out: Path, inputs: list[tuple[str, Path]]) -> None:
-    """``--overwrite`` empties only a folder train_ppo wrote (a run record, nothing a run does
-    not write), and never one holding the run's own inputs."""
+def _check_overwritable(out: Path, inputs: list[tuple[str, Path]], trainer: str = "sb3") -> None:
+    """``--overwrite`` empties only a folder this trainer wrote (a run record whose
+    ``trainer`` is ``trainer``, ``"sb3"`` for train_ppo's, which may have none; nothing a run
+    does not write), and never one holding the run's own inputs."""
     resolved = out.resolve()
     for what, path in inputs:
         if path is not None and Path(path).resolve().is_relative_to(resolved):
@@ -327,7 +328,7 @@ def _check_overwritable(out: Path, inputs: list[tuple[str, Path]]) -> None:
             )
     path = out / "args.json"
     try:
-        runs.read_record(out)
+        record = runs.read_record(out)
     except ValueError as exc:
         if not _old_format_record(path):
             reason = str(exc)
@@ -341,6 +342,13 @@ def _check_overwritable(out: Path, inputs: list[tuple[str, Path]]) -> None:
             raise ValueError(
                 f"--overwrite: {out} is not a training run folder ({reason}); refusing to empty it"
             ) from None
+    else:
+        found = record.get("trainer") or "sb3"
+        if found != trainer:
+            raise ValueError(
+                f"--overwrite: {out} holds a run of trainer {found!r}, not one this command "
+                f"({trainer!r}) wrote; refusing to empty it"
+            )
     foreign = _foreign_files(out)
     if foreign:
         shown = ", ".join(foreign[:10]) + (f" and {len(foreign) - 10} more" if len(foreign) > 10 else "")  # fmt: skip
