@@ -184,7 +184,7 @@ class CoTransportParallelEnv(ParallelEnv):
 
     ## Version History
 
-    - v1 (0.4.x, infos only; dynamics, rewards and episode ends unchanged): the infos are
+    - v1 (package 0.5.0, infos only; dynamics, rewards and episode ends unchanged): the infos are
       numeric and the same at reset and step (``termination_code`` in place of the string
       ``termination_reason``; the reward terms at reset as 0.0).
     - v1: an episode ends only when it does not track the command: the lost-contact rule

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -55,7 +56,11 @@ def test_task_builds_the_native_batched_env_and_its_specs():
     with pytest.raises(ValueError, match="continuous actions only"):
         task.get_env_fun(4, False, 0, "cpu")
     # The seed: sub-env k starts as the vector env's reset(seed=seed) does.
+    from cotransport_env.vector_env import CoTransportVectorEnv
+
     first = make().reset()["state"]
+    want, _ = CoTransportVectorEnv(num_envs=4).reset(seed=0)
+    np.testing.assert_array_equal(first.numpy(), want.astype(np.float32))  # float32 specs
     assert torch.equal(first, make().reset()["state"])
 
 
@@ -168,11 +173,23 @@ def test_compare_evaluates_the_exported_run(trained, tmp_path):
 
 
 def test_the_old_policy_format_still_loads_unchanged(trained):
-    # A TanhNormalMlp file is told apart by its architecture; MlpPolicy files are untouched.
+    # A TanhNormalMlp file is told apart by its architecture; MlpPolicy files are untouched:
+    # a shipped SB3 run loads and acts as its arrays say (tanh layers, the mean clipped).
     arrays = dict(np.load(trained.out / "policy_final.npz", allow_pickle=False))
     arrays["output"] = arrays.pop("output_weight")
     with pytest.raises(ValueError, match="unexpected"):
         runs.MlpActor.from_arrays(arrays, "bad")
+    sb3_run = Path(compare.__file__).parent / "models" / "nominal" / "single" / "seed0"
+    policy = load_run(sb3_run)
+    assert policy.actor.architecture["policy"] == "MlpPolicy"
+    data = dict(np.load(sb3_run / "policy_best.npz", allow_pickle=False))
+    obs = np.random.default_rng(0).uniform(-1, 1, (16, policy.obs_size)).astype(np.float32)
+    x = policy.normalize(obs)
+    for k in range(len(policy.actor.hidden)):
+        x = np.tanh(x @ data[f"hidden_{k}_weight"].T + data[f"hidden_{k}_bias"])
+    mean = x @ data["action_weight"].T + data["action_bias"]
+    want = np.clip(mean, data["action_low"], data["action_high"])
+    np.testing.assert_allclose(policy.predict(obs)[0], want, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize(
@@ -186,6 +203,7 @@ def test_the_old_policy_format_still_loads_unchanged(trained):
         ({"hidden": "64,x"}, "--hidden"),
         ({"env_kwargs": '{"no_such_field": 1}'}, "no_such_field"),
         ({"gamma": 1.5}, "--gamma"),
+        ({"init_scale": 0.005}, "--init-scale must exceed 0.01"),
     ],
 )
 def test_bad_arguments_are_refused_before_anything_is_written(tmp_path, change, match):

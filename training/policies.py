@@ -74,13 +74,16 @@ def compose(base: np.ndarray, residual: np.ndarray, scale: float) -> np.ndarray:
 
 
 class RunPolicy:
-    """A trained PPO run as a policy on the single-agent observations of its env config
-    (one observation or a batch), with SB3's ``predict`` protocol.
+    """A trained run (SB3's PPO, RLlib's PPO or a BenchMARL algorithm) as a policy on the
+    single-agent observations of its env config (one observation or a batch), with SB3's
+    ``predict`` protocol.
 
-    ``predict(obs, deterministic=True)`` is what SB3's ``model.predict`` returns for the
-    normalised observation: the Gaussian's mean clipped to the action bounds;
-    ``deterministic=False`` samples ``mean + exp(log_std) * N(0, 1)`` (then clipped) from the
-    policy's own generator (``seed`` here or :meth:`seed`). Attributes: ``mode``, ``config``
+    ``predict(obs, deterministic=True)`` is what the trainer's own policy sends to the env for
+    the normalised observation: for an ``MlpPolicy`` file (SB3, RLlib) the Gaussian's mean
+    clipped to the action bounds, and ``deterministic=False`` samples ``mean + exp(log_std) *
+    N(0, 1)`` (then clipped); for a ``TanhNormalMlp`` file (BenchMARL) the tanh of the
+    location mapped onto the bounds, or a ``TanhNormal`` sample (:class:`training.runs.MlpActor`).
+    Samples come from the policy's own generator (``seed`` here or :meth:`seed`). Attributes: ``mode``, ``config``
     (the recorded ``TransportConfig``), ``record`` (the run record), ``env_id``, ``actor``
     (:class:`training.runs.MlpActor`), ``normalize`` (:class:`training.runs.ObsNormalization`).
     """

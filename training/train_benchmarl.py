@@ -38,10 +38,11 @@ anything:
   ``best``); ``timesteps`` count agent-steps (``N`` per env-step) as in multi and mappo runs;
 - ``train_summary.json``: frames (env-steps), iterations, wall time, env-steps/s.
 
-BenchMARL's own experiment folder (its logs and checkpoints) is a temporary folder, removed
-at the end: BenchMARL checkpoints are ``torch.save`` pickles, i.e. code, which nothing here
-writes into a run folder or reads back. ``--benchmarl-dir`` keeps that folder for you
-(trusted input only: load only your own checkpoints).
+BenchMARL's own experiment folder is a temporary folder, removed at the end. This command
+runs it with no loggers and no checkpoints, so it holds BenchMARL's ``config.pkl`` (a pickle,
+i.e. code) and nothing this package writes into a run folder or reads back; BenchMARL
+checkpoints, were they turned on, are ``torch.save`` pickles too. ``--benchmarl-dir`` keeps
+that folder for you (trusted input only).
 """
 
 from __future__ import annotations
@@ -177,8 +178,8 @@ class Args:
     benchmarl_dir: Path | None = field(
         default=None,
         metadata={
-            "help": "keep BenchMARL's experiment folder (logs, torch pickles) here; default: "
-            "a temporary folder, removed"
+            "help": "keep BenchMARL's experiment folder (its config.pkl, a pickle) here; "
+            "default: a temporary folder, removed"
         },
     )
 
@@ -284,6 +285,12 @@ def prepare(args: Args) -> Plan:
             _positive("--" + name.replace("_", "-"), value)
     for name in ("lr", "max_grad_norm", "init_scale", "reward_scale"):
         _positive("--" + name.replace("_", "-"), getattr(args, name), float)
+    if args.init_scale <= 0.01:
+        # biased_softplus_X adds a minimum scale of 0.01: a smaller X would start at 0.01
+        raise ValueError(
+            f"--init-scale must exceed 0.01 (BenchMARL's scale mapping adds a minimum of 0.01), "
+            f"got {args.init_scale}"
+        )
     for name in ("gamma", "lmbda"):
         value = getattr(args, name)
         if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value <= 1:
@@ -381,11 +388,11 @@ def prepare(args: Args) -> Plan:
 
 
 # ---------------------------------------------------------------------------------- export
-def export_actor(policy, env_steps: int) -> dict[str, np.ndarray]:
+def export_actor(policy, num_timesteps: int) -> dict[str, np.ndarray]:
     """The arrays of ``policy_<tag>.npz`` (``training.runs.MlpActor``, architecture
     ``TanhNormalMlp``) for BenchMARL's shared continuous actor ``policy`` (a
     ``ProbabilisticActor``: its ``Mlp`` model with shared parameters, ``NormalParamExtractor``
-    with a biased softplus, ``TanhNormal`` on bounded actions), stamped with ``env_steps``.
+    with a biased softplus, ``TanhNormal`` on bounded actions), stamped with ``num_timesteps`` (agent-steps).
     Checked against the torch actor's deterministic action on random observations (1e-5):
     ``ValueError`` naming what this exporter does not support, or a mismatch."""
     import benchmarl
@@ -476,7 +483,7 @@ def export_actor(policy, env_steps: int) -> dict[str, np.ndarray]:
         "trained_with": f"benchmarl {benchmarl.__version__} (shared actor of group {GROUP!r})",
     }
     arrays["architecture"] = np.array(json.dumps(architecture))
-    stamp = {"num_timesteps": int(env_steps), "export_id": secrets.token_hex(8)}
+    stamp = {"num_timesteps": int(num_timesteps), "export_id": secrets.token_hex(8)}
     arrays[runs.STAMP_KEY] = np.array(json.dumps(stamp))
     actor = runs.MlpActor.from_arrays(arrays, "BenchMARL export")
     # The export must compute what the torch actor computes.
@@ -566,6 +573,10 @@ class _SeededEvaluation(_Callback):
             self.hook(self.experiment)
 
 
+class _NonFinite(Exception):
+    """The actor's weights hold NaN or infinity (found before an evaluation)."""
+
+
 class TrainingDiverged(RuntimeError):
     """Training produced non-finite actions (train_summary.json says ``"diverged": true``)."""
 
@@ -593,8 +604,15 @@ def train(plan: Plan) -> Outcome:
     start = [time.perf_counter()]
     history = _History(out, n)
 
+    def weights_finite(experiment) -> bool:
+        policy = experiment.group_policies[GROUP]
+        return all(bool(torch.isfinite(p).all()) for p in policy.parameters())
+
     def evaluate(experiment, frames: int) -> None:
-        arrays = export_actor(experiment.group_policies[GROUP], frames)
+        if not weights_finite(experiment):
+            raise _NonFinite
+        # stamped in agent-steps, as the history (and train_ppo's multi-agent runs)
+        arrays = export_actor(experiment.group_policies[GROUP], frames * n)
         actor = runs.MlpActor.from_arrays(arrays, "BenchMARL export")
         norm = runs.ObsNormalization.from_arrays(_normalization(arrays), "BenchMARL export")
         policy = RunPolicy(actor, norm, mode, config)
@@ -627,11 +645,11 @@ def train(plan: Plan) -> Outcome:
         start[0] = time.perf_counter()
         try:
             experiment.run()
-        except ValueError as exc:
-            if "finite" not in str(exc):
+        except (ValueError, _NonFinite) as exc:
+            if weights_finite(experiment):
                 raise
-            # The actor's weights went NaN/inf: the env refuses its actions. The run keeps
-            # what its evaluations exported (best); there is no final policy.
+            # The actor's weights went NaN/inf: the env refuses its actions, or an evaluation
+            # found them. The run keeps what its evaluations exported (best); no final policy.
             frames = int(experiment.total_frames)
             summary = {
                 "trainer": "benchmarl",
@@ -639,7 +657,7 @@ def train(plan: Plan) -> Outcome:
                 "env_steps": frames,
                 "wall_seconds": time.perf_counter() - start[0],
                 "diverged": True,
-                "error": str(exc),
+                "error": str(exc) or "non-finite actor weights",
                 "best_mean_return": state["best"] if math.isfinite(state["best"]) else None,
             }
             runs.atomic_write_json(out / "train_summary.json", summary)
@@ -650,7 +668,7 @@ def train(plan: Plan) -> Outcome:
             ) from None
         wall = time.perf_counter() - start[0]
         frames = int(experiment.total_frames)
-        final = export_actor(experiment.group_policies[GROUP], frames)
+        final = export_actor(experiment.group_policies[GROUP], frames * n)
         _write_export(out, "final", final)
         if state["best_arrays"] is None:  # no evaluation ran: the final one is the best
             _write_export(out, "best", final)
