@@ -314,22 +314,26 @@ def test_export_refuses_what_it_cannot_run():
         )
 
 
-def test_sigterm_ends_training_after_the_iteration_and_saves_the_run(tmp_path):
+@pytest.mark.parametrize(("signame", "runners"), [("SIGTERM", 0), ("SIGINT", 1)])
+def test_a_signal_ends_training_after_the_iteration_and_saves_the_run(tmp_path, signame, runners):
     """ray.init installs a SIGTERM handler that ends the driver at once; train_rllib takes it
-    over: the run is saved, marked interrupted, exit status 143."""
+    over: the run is saved, marked interrupted, exit status 128 + the signal. SIGINT goes to
+    the whole process group, as Ctrl-C in a terminal sends it (env runners included)."""
     import os
     import signal
     import subprocess
     import sys
     import time
 
+    signum = getattr(signal, signame)
     hp = _config_file(tmp_path, iterations=100_000)
     out = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     proc = subprocess.Popen(
         [sys.executable, "-m", "training.train_rllib", "--config", str(hp), "--out", str(out),
-         "--env-kwargs", json.dumps(ENV)],
+         "--env-kwargs", json.dumps(ENV), "--num-env-runners", str(runners)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        start_new_session=True,
     )  # fmt: skip
     try:
         deadline = time.monotonic() + 240
@@ -337,14 +341,17 @@ def test_sigterm_ends_training_after_the_iteration_and_saves_the_run(tmp_path):
             if proc.poll() is not None or time.monotonic() > deadline:
                 pytest.fail(f"training did not start: {proc.communicate()[1][-2000:]}")
             time.sleep(0.2)
-        proc.send_signal(signal.SIGTERM)
+        if signum == signal.SIGINT:
+            os.killpg(proc.pid, signum)
+        else:
+            proc.send_signal(signum)
         _, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 128 + signum, err[-2000:]
     summary = json.loads((out / "train_summary.json").read_text())
-    assert summary["interrupted"] and summary["signal"] == "SIGTERM"
+    assert summary["interrupted"] and summary["signal"] == signame
     assert 1 <= summary["iterations"] < 100_000
     load_run(out, best=False)  # the final policy was exported
 
