@@ -73,3 +73,22 @@ def read_json_object(path: Path, what: str) -> dict:
     if not isinstance(data, dict):
         raise ValueError(f"{what}: {path} must hold a JSON object, got {type(data).__name__}")
     return data
+
+
+def add_dataclass_options(parser: argparse.ArgumentParser, cls, convert) -> None:
+    """One ``--flag-name`` per field of the dataclass ``cls`` (``help`` and optional
+    ``choices`` in the field's metadata): a bool default is an on/off pair
+    (``BooleanOptionalAction``), any other field takes ``convert(field)`` as its argparse
+    ``type`` and shows its default in the help. ``train_ppo`` and ``train_benchmarl`` build
+    their parsers from their ``Args`` this way."""
+    import dataclasses
+
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(f.default, bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
+                                help=f.metadata["help"])  # fmt: skip
+            continue
+        kwargs = {"choices": f.metadata["choices"]} if "choices" in f.metadata else {}
+        parser.add_argument(flag, type=convert(f), default=f.default, **kwargs,
+                            help=f"{f.metadata['help']} (default: {f.default})")  # fmt: skip

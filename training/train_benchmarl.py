@@ -48,7 +48,6 @@ that folder for you (trusted input only).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import secrets
@@ -63,7 +62,7 @@ import numpy as np
 
 from cotransport_env.task import SCENARIO_NAMES
 from training import runs
-from training.cli import positive_int
+from training.cli import add_dataclass_options, positive_int
 from training.train_checks import MAX_SEED, _check_overwritable, env_config
 from training.train_ppo import EVAL_ENV_SEED, _empty_folder, _History
 
@@ -206,24 +205,19 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Run folders: see the module docstring "
         "(python -c 'import training.train_benchmarl as t; help(t)').",
     )
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(f.default, bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
-                                help=f.metadata["help"])  # fmt: skip
-            continue
-        conv = str
+
+    def convert(f):
         if f.name in POSITIVE_INT_OPTIONS:
-            conv = positive_int
-        elif f.name in FLOAT_OPTIONS:
-            conv = float
-        elif f.name == "seed":
-            conv = int
-        elif f.name in ("out", "benchmarl_dir"):
-            conv = Path
-        kwargs = {"choices": f.metadata["choices"]} if "choices" in f.metadata else {}
-        parser.add_argument(flag, type=conv, default=f.default, **kwargs,
-                            help=f"{f.metadata['help']} (default: {f.default})")  # fmt: skip
+            return positive_int
+        if f.name in FLOAT_OPTIONS:
+            return float
+        if f.name == "seed":
+            return int
+        if f.name in ("out", "benchmarl_dir"):
+            return Path
+        return str
+
+    add_dataclass_options(parser, Args, convert)
     return parser
 
 

@@ -68,7 +68,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import io
 import json
 import pickle
@@ -81,7 +80,7 @@ from pathlib import Path
 
 from cotransport_env.task import SCENARIO_NAMES
 from training import runs
-from training.cli import positive_int
+from training.cli import add_dataclass_options, positive_int
 from training.stop_signals import (
     EXIT_INTERRUPTED,
     EXIT_TERMINATED,
@@ -228,27 +227,18 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Run folders, resuming and Ctrl-C: see the module docstring "
         "(python -c 'import training.train_ppo as t; help(t)').",
     )
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(f.default, bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
-                                help=f.metadata["help"])  # fmt: skip
-            continue
+
+    def convert(f):
+        if f.name in POSITIVE_INT_OPTIONS:
+            return positive_int
         # Annotations are strings here (postponed evaluation): "Path | None", "int", ...
         annotation = str(f.type)
-        conv = next(
-            (
-                t
-                for name, t in (("Path", Path), ("int", int), ("float", float))
-                if name in annotation
-            ),
-            str,
-        )
-        if f.name in POSITIVE_INT_OPTIONS:
-            conv = positive_int
-        kwargs = {"choices": f.metadata["choices"]} if "choices" in f.metadata else {}
-        parser.add_argument(flag, type=conv, default=f.default, **kwargs,
-                            help=f"{f.metadata['help']} (default: {f.default})")  # fmt: skip
+        for name, t in (("Path", Path), ("int", int), ("float", float)):
+            if name in annotation:
+                return t
+        return str
+
+    add_dataclass_options(parser, Args, convert)
     return parser
 
 
