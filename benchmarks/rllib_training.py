@@ -29,7 +29,6 @@ from training import train_rllib
 
 
 def rllib_rate(mode: str, runners: int, iterations: int) -> float:
-    import ray
     from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME
 
     with tempfile.TemporaryDirectory() as tmp:  # prepare checks a run folder; none is written
@@ -47,7 +46,6 @@ def rllib_rate(mode: str, runners: int, iterations: int) -> float:
         steps = result[ENV_RUNNER_RESULTS][NUM_ENV_STEPS_SAMPLED_LIFETIME] - steps0
     finally:
         algo.stop()
-    del ray
     return steps / wall
 
 

@@ -60,10 +60,8 @@ def test_two_iterations_write_a_run_folder(trained, mode):
     assert {p.name for p in out.iterdir()} == set(train_rllib.RUN_FILES) | {"rllib_checkpoint"}
     summary = json.loads((out / "train_summary.json").read_text())
     assert summary["iterations"] == 2 and not summary["interrupted"]
-    # two iterations of at least 64 env-steps each (RLlib samples whole fragments)
-    assert summary["env_steps"] >= 2 * SMALL["train_batch_size_per_learner"] // (
-        3 if mode == "multi" else 1
-    )
+    # two iterations of at least a batch each (train_batch_size counts env-steps, multi too)
+    assert summary["env_steps"] >= 2 * SMALL["train_batch_size_per_learner"]
     log = (out / "eval_log.csv").read_text().splitlines()
     assert len(log) == 1 + 2  # header, one evaluation per iteration
     record = json.loads((out / "args.json").read_text())
@@ -253,13 +251,14 @@ def test_run_folders_are_never_mixed(trained, tmp_path):
     with pytest.raises(ValueError, match="not empty"):
         train_rllib.prepare(_args(tmp_path, "single", "busy"))
     # --overwrite empties only a folder train_rllib wrote
-    with pytest.raises(ValueError, match="not an RLlib run folder"):
+    with pytest.raises(ValueError, match="not a training run folder"):
         train_rllib.prepare(_args(tmp_path, "single", "busy", overwrite=True))
+    from training.train_checks import _check_overwritable
+
     sb3_run = Path(compare.__file__).parent / "models" / "nominal" / "single" / "seed0"
     with pytest.raises(ValueError, match="trainer 'sb3'"):
-        train_rllib._check_overwritable(sb3_run, tmp_path / "hp.json")
+        _check_overwritable(sb3_run, [], trainer="rllib", own_dirs=("rllib_checkpoint",))
     # nor do train_ppo's and train_benchmarl's --overwrite empty another trainer's run
-    from training.train_checks import _check_overwritable
 
     rllib_data_only = tmp_path / "rllib_copy"
     rllib_data_only.mkdir()

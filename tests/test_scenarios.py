@@ -296,18 +296,24 @@ def test_pettingzoo_agents_see_the_noisy_observation():
         np.testing.assert_array_equal(own, vec.layout.unpack(vobs[0])["robot_rel_pos"][i])
 
 
+def _assert_random_steps_stay_in_space(env, steps: int) -> None:
+    """``steps`` random actions from a seeded reset (resetting at episode ends): every
+    observation lies in the observation space."""
+    obs, _ = env.reset(seed=0)
+    for _ in range(steps):
+        obs, _, te, tr, _ = env.step(env.action_space.sample())
+        assert env.observation_space.contains(obs)
+        if te or tr:
+            obs, _ = env.reset()
+
+
 @pytest.mark.parametrize("scenario", NON_NOMINAL)
 def test_every_scenario_passes_gymnasiums_checker_and_stays_in_its_space(scenario):
     from gymnasium.utils.env_checker import check_env
 
     env = gym.make("cotransport_env:CoTransport-v1", scenario=scenario)
     check_env(env.unwrapped, skip_render_check=True)
-    obs, _ = env.reset(seed=0)
-    for _ in range(200):
-        obs, _, te, tr, _ = env.step(env.action_space.sample())
-        assert env.observation_space.contains(obs)
-        if te or tr:
-            obs, _ = env.reset()
+    _assert_random_steps_stay_in_space(env, 200)
 
 
 def test_a_scenario_runs_on_the_default_backend_and_neutral_knobs_are_nominal():
@@ -363,12 +369,7 @@ def test_knobs_that_would_overflow_or_go_unresolved_are_refused_or_resolved():
     cfg = TransportConfig(object_drag=300.0)
     assert cfg.substep_dt * cfg.object_drag <= 0.3
     env = gym.make("cotransport_env:CoTransport-v1", object_drag=300.0)
-    obs, _ = env.reset(seed=0)
-    for _ in range(100):
-        obs, _, te, tr, _ = env.step(env.action_space.sample())
-        assert env.observation_space.contains(obs)
-        if te or tr:
-            obs, _ = env.reset()
+    _assert_random_steps_stay_in_space(env, 100)
     with pytest.raises(ValueError, match="object_drag"):
         TransportConfig(object_drag=300.0, physics_dt=0.025)
 

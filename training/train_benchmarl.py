@@ -374,8 +374,6 @@ def prepare(args: Args) -> Plan:
                 f"--out {out} is not empty; a run folder holds one run: pick another folder or "
                 "pass --overwrite to replace the run in it"
             )
-        if Path.cwd().resolve().is_relative_to(out.resolve()):
-            raise ValueError(f"--overwrite: {out} contains the working directory")
         _check_overwritable(out, [], trainer="benchmarl")
         empty_out = True
     return Plan(args, hp, config, record, out, empty_out, hidden)

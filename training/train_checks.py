@@ -281,8 +281,10 @@ def _old_format_record(path: Path) -> bool:
     )
 
 
-def _foreign_files(out: Path) -> list[str]:
-    """The entries of ``out`` that a training run does not write (relative paths)."""
+def _foreign_files(out: Path, own_dirs: tuple[str, ...] = ()) -> list[str]:
+    """The entries of ``out`` that a training run does not write (relative paths).
+    ``own_dirs``: top-level folders of another trainer's own layout (``train_rllib``'s
+    ``rllib_checkpoint``), accepted without looking into them."""
     foreign = []
 
     def allowed(path: Path, parts: tuple[str, ...]) -> bool:
@@ -291,7 +293,7 @@ def _foreign_files(out: Path) -> list[str]:
             return True
         if len(parts) == 1:
             if path.is_dir() and not path.is_symlink():
-                return name in ("checkpoints", "tb")
+                return name in ("checkpoints", "tb", *own_dirs)
             return name in RUN_FILES
         if parts[0] == "checkpoints":
             return (
@@ -308,18 +310,26 @@ def _foreign_files(out: Path) -> list[str]:
             parts = (*prefix, path.name)
             if not allowed(path, parts):
                 foreign.append("/".join(parts) + ("/" if path.is_dir() else ""))
-            elif path.is_dir() and not path.is_symlink():
+            elif path.is_dir() and not path.is_symlink() and parts[0] not in own_dirs:
                 walk(path, parts)
 
     walk(out, ())
     return foreign
 
 
-def _check_overwritable(out: Path, inputs: list[tuple[str, Path]], trainer: str = "sb3") -> None:
+def _check_overwritable(
+    out: Path,
+    inputs: list[tuple[str, Path]],
+    trainer: str = "sb3",
+    own_dirs: tuple[str, ...] = (),
+) -> None:
     """``--overwrite`` empties only a folder this trainer wrote (a run record whose
     ``trainer`` is ``trainer``, ``"sb3"`` for train_ppo's, which may have none; nothing a run
-    does not write), and never one holding the run's own inputs."""
+    does not write but the folders ``own_dirs``), and never one holding the run's own inputs
+    or the working directory. train_ppo, train_rllib and train_benchmarl all check here."""
     resolved = out.resolve()
+    if Path.cwd().resolve().is_relative_to(resolved):
+        raise ValueError(f"--overwrite: {out} contains the working directory")
     for what, path in inputs:
         if path is not None and Path(path).resolve().is_relative_to(resolved):
             raise ValueError(
@@ -349,7 +359,7 @@ def _check_overwritable(out: Path, inputs: list[tuple[str, Path]], trainer: str 
                 f"--overwrite: {out} holds a run of trainer {found!r}, not one this command "
                 f"({trainer!r}) wrote; refusing to empty it"
             )
-    foreign = _foreign_files(out)
+    foreign = _foreign_files(out, own_dirs)
     if foreign:
         shown = ", ".join(foreign[:10]) + (f" and {len(foreign) - 10} more" if len(foreign) > 10 else "")  # fmt: skip
         raise ValueError(
@@ -627,8 +637,6 @@ def prepare(args: Args) -> Plan:
                 f"--out {out} is not empty; a run folder holds one run: pick another folder, "
                 "pass --overwrite to replace the run in it, or --resume one of its checkpoints"
             )
-        if Path.cwd().resolve().is_relative_to(out.resolve()):
-            raise ValueError(f"--overwrite: {out} contains the working directory")
         inputs = [("--config" if args.config is not None else "the hyperparameter file",
                    Path(args.config) if args.config is not None
                    else CONFIG_DIR / f"{args.mode}.json")]  # fmt: skip

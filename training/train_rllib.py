@@ -399,50 +399,10 @@ def _have_module(name: str) -> bool:
     return importlib.util.find_spec(name) is not None
 
 
-def _foreign_files(out: Path) -> list[str]:
-    """The entries of ``out`` that an RLlib run does not write (``rllib_checkpoint/`` is
-    RLlib's own layout and is not looked into)."""
-    foreign = []
-    for path in sorted(out.iterdir()):
-        if path.name == CHECKPOINT_DIR and path.is_dir() and not path.is_symlink():
-            continue
-        if path.name in RUN_FILES and path.is_file():
-            continue
-        foreign.append(path.name + ("/" if path.is_dir() else ""))
-    return foreign
-
-
-def _check_overwritable(out: Path, config_file: Path) -> None:
-    if config_file.resolve().is_relative_to(out.resolve()):
-        raise ValueError(
-            f"--overwrite would delete the hyperparameter file {config_file}: it lies inside "
-            f"--out {out}; move it out of the run folder first"
-        )
-    if Path.cwd().resolve().is_relative_to(out.resolve()):
-        raise ValueError(f"--overwrite: {out} contains the working directory")
-    try:
-        record = runs.read_record(out)
-    except ValueError as exc:
-        raise ValueError(
-            f"--overwrite: {out} is not an RLlib run folder ({exc}); refusing to empty it"
-        ) from None
-    if record.get("trainer") != "rllib":
-        raise ValueError(
-            f"--overwrite: {out} holds a run of trainer {record.get('trainer', 'sb3')!r}, not one "
-            "train_rllib wrote; refusing to empty it"
-        )
-    foreign = _foreign_files(out)
-    if foreign:
-        raise ValueError(
-            f"--overwrite: {out} holds files an RLlib run does not write: {', '.join(foreign[:10])}"
-            "; refusing to empty it"
-        )
-
-
 def prepare(args: Args) -> Plan:
     """Check every argument and read every input; write nothing, start nothing.
     ``ValueError`` says what is wrong."""
-    from training.train_checks import env_config
+    from training.train_checks import _check_overwritable, env_config
 
     if args.mode not in MODES:
         raise ValueError(f"--mode must be one of {MODES}, got {args.mode!r}")
@@ -497,7 +457,10 @@ def prepare(args: Args) -> Plan:
         config_file = (
             Path(args.config) if args.config is not None else CONFIG_DIR / f"rllib_{args.mode}.json"
         )
-        _check_overwritable(out, config_file)
+        _check_overwritable(
+            out, [("the hyperparameter file", config_file)], trainer="rllib",
+            own_dirs=(CHECKPOINT_DIR,),
+        )  # fmt: skip
         empty_out = True
     return Plan(args, hp, config, record, out, empty_out, address)
 
