@@ -20,6 +20,10 @@ from cotransport_env.task import SCENARIO_NAMES
 from training import compare, gains, runs
 from training.evaluation import evaluation_suite
 from training.policies import load_run
+from training.trainers.sb3.checks import LABELS
+from training.trainers.sb3.export import export_policy
+
+SINGLE = {"label": "PPO single", "group_name": "single"}
 
 REPO = Path(__file__).resolve().parents[1]
 GAINS = {"velocity_gain": 4.0, "position_gain": 10.0}
@@ -47,12 +51,13 @@ def _run(folder: Path, model, mode="single", seed=None, hyperparameters=None,
     """A run folder (best policy only) whose record says it was trained on ``config_kwargs``
     (with ``seed``: and that seed, as ``train_ppo`` records it)."""
     folder.mkdir(parents=True)
-    runs.export_policy(model, None, folder, "best")
+    export_policy(model, None, folder, "best")
     kw = {"gains": GAINS, "residual_scale": 0.3} if mode == "residual" else {}
     if seed is not None:
         kw["args"] = {"mode": mode, "seed": seed, "out": str(folder)}
     config = TransportConfig(**config_kwargs)
-    record = runs.make_record(mode=mode, config=config, hyperparameters=hyperparameters, **kw)
+    record = runs.make_record(mode=mode, config=config, hyperparameters=hyperparameters,
+                              label=LABELS[mode], group_name=mode, **kw)  # fmt: skip
     record["run_id"] = f"{seed}-{folder.name}"  # train_ppo stamps a random one per run
     runs.write_record(folder, record)
     return folder
@@ -208,13 +213,13 @@ def test_policy_and_statistics_of_different_exports_are_refused(model, tmp_path)
     vn.reset()
     run = tmp_path / "run"
     run.mkdir()
-    runs.export_policy(model, vn, run, "best")
-    runs.write_record(run, runs.make_record(mode="single", config=TransportConfig()))
+    export_policy(model, vn, run, "best")
+    runs.write_record(run, runs.make_record(mode="single", config=TransportConfig(), **SINGLE))
     old_statistics = (run / "normalization_best.npz").read_bytes()
     # Training goes on and exports a new best while a reader is between the two files.
     for _ in range(3):
         vn.step(np.zeros((1, 6), np.float32))
-    runs.export_policy(model, vn, run, "best")
+    export_policy(model, vn, run, "best")
     load_run(run)
     new_statistics = (run / "normalization_best.npz").read_bytes()
     (run / "normalization_best.npz").write_bytes(old_statistics)
@@ -334,7 +339,7 @@ def test_one_scenario_writes_every_column_and_the_labels(tmp_path):
     shipped = []
     for name in compare.SHIPPED_RUNS:
         preset, mode = name.split("/")
-        label = compare.MODE_LABELS[mode]
+        label = LABELS[mode]
         shipped.append(label if preset == "nominal" else f"{label}, trained on scenario={preset}")
     assert labels[0].startswith("QP, paper gains") and labels[1].startswith("QP, tuned")
     assert labels[2:-1] == shipped and labels[-1] == "zero"

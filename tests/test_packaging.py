@@ -12,14 +12,17 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+# The source folders copied to build the wheel (benchmarks/ too: the wheel must leave it out).
 PACKAGES = ("cotransport_env", "baselines", "training", "benchmarks")
+#: What the wheel installs at the top of site-packages: the three packages, nothing generic.
+TOP_LEVEL = {"cotransport_env", "baselines", "training"}
 SCRIPTS = {
     "cotransport-reproduce": "baselines.reproduce_paper:cli",
-    "cotransport-train": "training.train_ppo:cli",
-    "cotransport-compare": "training.compare:cli",
-    "cotransport-study": "training.study:cli",
-    "cotransport-train-rllib": "training.train_rllib:cli",
-    "cotransport-train-benchmarl": "training.train_benchmarl:cli",
+    "cotransport-train": "training.trainers.sb3.train:cli",
+    "cotransport-compare": "training.evaluation.compare:cli",
+    "cotransport-study": "training.evaluation.study:cli",
+    "cotransport-train-rllib": "training.trainers.rllib:cli",
+    "cotransport-train-benchmarl": "training.trainers.benchmarl:cli",
 }
 RUN_FILES = ("args.json", "policy_best.npz", "normalization_best.npz", "train_summary.json",
              "eval_log.csv", "evaluations.npz")  # fmt: skip
@@ -71,7 +74,15 @@ def test_the_wheel_holds_configs_and_shipped_runs_and_no_code_files(wheel):
         scripts = z.read(entry_points).decode()
     missing = [f for f in _data_files() if f not in names]
     assert not missing, f"not in the wheel: {missing}"
-    assert {"training/runs.py", "training/convert_run.py", "training/policies.py"} <= names
+    assert {"training/runs/__init__.py", "training/convert_run.py", "training/policies.py"} <= names
+    # the old module paths (python -m training.train_ppo, ...) ship beside the new rooms
+    assert {
+        "training/train_ppo.py",
+        "training/compare.py",
+        "training/trainers/sb3/train.py",
+    } <= names
+    top = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
+    assert top == TOP_LEVEL, f"top-level names in the wheel: {sorted(top)}"
     assert not [n for n in names if n.endswith((".zip", ".pkl"))]
     assert not [n for n in names if n.startswith(("tests/", "docs/"))]
     for name, target in SCRIPTS.items():
@@ -135,10 +146,11 @@ def test_console_scripts_run_from_the_installed_wheel(wheel, tmp_path):
     assert rows[0] == "policy" and "QP, paper gains (set 1)" in rows
     assert any(r.startswith("QP, tuned gains (k_v=") for r in rows), rows
     from training import compare
+    from training.trainers.sb3.checks import LABELS
 
     for name in compare.SHIPPED_RUNS:  # "<preset>/<mode>": one row each
         preset, mode = name.split("/")
-        label = compare.MODE_LABELS.get(mode, f"PPO {mode}")
+        label = LABELS[mode]
         trained_on = f"trained on scenario={preset}"
         assert any(
             r.startswith(label) and ((trained_on in r) == (preset != "nominal")) for r in rows

@@ -253,11 +253,11 @@ def test_run_folders_are_never_mixed(trained, tmp_path):
     # --overwrite empties only a folder train_rllib wrote
     with pytest.raises(ValueError, match="not a training run folder"):
         train_rllib.prepare(_args(tmp_path, "single", "busy", overwrite=True))
-    from training.train_checks import _check_overwritable
+    from training.runs import check_overwritable
 
     sb3_run = Path(compare.__file__).parent / "models" / "nominal" / "single" / "seed0"
     with pytest.raises(ValueError, match="trainer 'sb3'"):
-        _check_overwritable(sb3_run, [], trainer="rllib", own_dirs=("rllib_checkpoint",))
+        check_overwritable(sb3_run, [], trainer="rllib", own_dirs=("rllib_checkpoint",))
     # nor do train_ppo's and train_benchmarl's --overwrite empty another trainer's run
 
     rllib_data_only = tmp_path / "rllib_copy"
@@ -265,10 +265,10 @@ def test_run_folders_are_never_mixed(trained, tmp_path):
     for name in ("args.json", "policy_best.npz", "normalization_best.npz"):
         (rllib_data_only / name).write_bytes((trained["single"] / name).read_bytes())
     with pytest.raises(ValueError, match="trainer 'rllib'"):
-        _check_overwritable(rllib_data_only, [])
+        check_overwritable(rllib_data_only, [])
     with pytest.raises(ValueError, match="trainer 'sb3'"):
-        _check_overwritable(sb3_run, [], trainer="benchmarl")
-    _check_overwritable(sb3_run, [])  # train_ppo's own run: allowed (nothing is emptied here)
+        check_overwritable(sb3_run, [], trainer="benchmarl")
+    check_overwritable(sb3_run, [])  # train_ppo's own run: allowed (nothing is emptied here)
     plan = train_rllib.prepare(
         train_rllib.Args(mode="single", out=trained["single"], overwrite=True)
     )

@@ -19,6 +19,14 @@ from cotransport_env import ENV_ID, TransportConfig, agent_observations
 from cotransport_env.config import V0_OVERRIDES
 from training import compare, runs
 from training.policies import compose, load_run
+from training.trainers.sb3.checks import LABELS
+from training.trainers.sb3.export import export_policy
+
+
+def _labels(mode: str) -> dict:
+    """The row label and group name train_ppo records for ``mode``."""
+    return {"label": LABELS[mode], "group_name": mode}
+
 
 REPO = Path(__file__).resolve().parents[1]
 GAINS = {"velocity_gain": 4.0, "position_gain": 10.0}
@@ -62,12 +70,12 @@ def _write_run(folder, mode, model, vn, config=None, observe_others=False, **rec
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     for tag in runs.TAGS:
-        runs.export_policy(model, vn, folder, tag)
+        export_policy(model, vn, folder, tag)
     kw = {"gains": GAINS, "residual_scale": 0.3} if mode == "residual" else {}
     runs.write_record(
         folder,
         runs.make_record(mode=mode, config=config, observe_others=observe_others, **kw,
-                         **record_kw),
+                         **{**_labels(mode), **record_kw}),
     )  # fmt: skip
     return folder
 
@@ -333,6 +341,7 @@ def test_record_round_trip_and_layout(tmp_path):
         hyperparameters={"n_envs": 4},
         observe_others=True,
         gains=GAINS,  # dropped outside residual mode
+        **_labels("multi"),
     )
     runs.write_record(tmp_path, record)
     back = runs.read_record(tmp_path)
@@ -341,9 +350,9 @@ def test_record_round_trip_and_layout(tmp_path):
     assert back["env_config"] == config.to_record() and back["args"]["out"] == str(tmp_path)
     assert (back["obs_size"], back["action_size"], back["gains"]) == (16, 2, None)
     with pytest.raises(ValueError, match="gains and residual_scale"):
-        runs.make_record(mode="residual", config=config)
+        runs.make_record(mode="residual", config=config, **_labels("residual"))
     with pytest.raises(ValueError, match="mode must be one of"):
-        runs.make_record(mode="ppo", config=config)
+        runs.make_record(mode="ppo", config=config, **_labels("single"))
     bad = dict(record, obs_size=0)
     with pytest.raises(ValueError, match="obs_size"):
         runs.write_record(tmp_path / "x", bad)
@@ -461,12 +470,12 @@ def test_export_refuses_what_the_loader_cannot_run(tmp_path):
     relu = PPO("MlpPolicy", venv, device="cpu",
                policy_kwargs={"net_arch": [8], "activation_fn": torch.nn.ReLU})  # fmt: skip
     with pytest.raises(ValueError, match="unsupported layer ReLU"):
-        runs.export_policy(relu, None, tmp_path, "best")
+        export_policy(relu, None, tmp_path, "best")
     sde = PPO("MlpPolicy", venv, device="cpu", use_sde=True, policy_kwargs={"net_arch": [8]})
     with pytest.raises(ValueError, match="gSDE"):
-        runs.export_policy(sde, None, tmp_path, "best")
+        export_policy(sde, None, tmp_path, "best")
     with pytest.raises(ValueError, match="tag must be one of"):
-        runs.export_policy(relu, None, tmp_path, "last")
+        export_policy(relu, None, tmp_path, "last")
     assert list(tmp_path.iterdir()) == []  # nothing half-written
 
 
@@ -480,8 +489,10 @@ def test_dict_net_arch_and_no_normalization_export_and_load(tmp_path):
         model = PPO("MlpPolicy", venv, device="cpu", seed=k, policy_kwargs={"net_arch": arch})
         folder = tmp_path / f"run{k}"
         folder.mkdir()
-        runs.export_policy(model, None, folder, "best")
-        runs.write_record(folder, runs.make_record(mode="single", config=TransportConfig()))
+        export_policy(model, None, folder, "best")
+        runs.write_record(
+            folder, runs.make_record(mode="single", config=TransportConfig(), **_labels("single"))
+        )
         policy = load_run(folder)
         obs = _observations(TransportConfig(), n=8)
         ref = model.predict(obs.astype(np.float32), deterministic=True)[0]

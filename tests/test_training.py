@@ -89,14 +89,14 @@ def test_training_smoke_per_mode(mode, tmp_path, monkeypatch):
 
 
 def test_an_older_evaluation_log_is_read_on_resume(tmp_path):
-    from training.train_ppo import _History
+    from training.runs import History
 
     # A multi-mode log from before: one entry per agent (3 equal ones per episode), no
     # tracking errors or wall times.
     results = np.repeat([[-1.0, -2.0], [-3.0, -4.0]], 3, axis=1)
     np.savez(tmp_path / "evaluations.npz", timesteps=[96, 192], results=results,
              ep_lengths=np.full((2, 6), 5))  # fmt: skip
-    history = _History(tmp_path, rows=3)
+    history = History(tmp_path, rows=3)
     history.load(n_episodes=2)
     assert history.results == [[-1.0, -2.0], [-3.0, -4.0]] and history.lengths == [[5, 5]] * 2
     assert np.isnan(history.errors).all() and history.last_wall() == 0.0

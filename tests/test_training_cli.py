@@ -17,7 +17,7 @@ import pytest
 
 import cotransport_env
 from training import compare, gain_search, render, train_checks, train_ppo
-from training.gains import read_gains
+from training.evaluation.gains import read_gains
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -254,8 +254,8 @@ def test_main_raises_value_error_for_a_bad_argument(tmp_path):
 def test_a_missing_optional_package_is_named_before_anything_is_written(
     tmp_path, capsys, monkeypatch, option, module, fragment
 ):
-    real = train_checks._have_module
-    monkeypatch.setattr(train_checks, "_have_module", lambda name: name != module and real(name))
+    real = train_checks.have_module
+    monkeypatch.setattr(train_checks, "have_module", lambda name: name != module and real(name))
     hp = _write(tmp_path / "hp.json", TINY_HP)
     _refused(capsys, [*_argv(hp, tmp_path / "run"), option], module, fragment)
     assert not (tmp_path / "run").exists()
@@ -403,7 +403,7 @@ def test_resume_checks_the_checkpoint_itself_not_only_the_invocation(base, tmp_p
 
 def test_the_docs_say_exactly_which_options_a_resume_may_change(run, monkeypatch):
     folder, hp = run
-    monkeypatch.setattr(train_checks, "_have_module", lambda name: True)  # --tensorboard's import
+    monkeypatch.setattr(train_checks, "have_module", lambda name: True)  # --tensorboard's import
     ckpt = folder / "checkpoints" / "rl_model_32_steps.zip"
     argv = _argv(hp, None, "--resume", str(ckpt), "--total-timesteps", "128")
     changes = {

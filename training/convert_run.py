@@ -36,6 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from training import runs
+from training.trainers.sb3.checks import LABELS
+from training.trainers.sb3.export import export_policy
 
 DATA_FILES = ("train_summary.json", "eval_log.csv", "evaluations.npz")
 SOURCES = {
@@ -184,7 +186,7 @@ def convert_run(run_dir: str | Path, out: str | Path | None = None) -> Path:
     try:
         checks = {}
         for tag, (model, vecnormalize) in loaded.items():
-            runs.export_policy(model, vecnormalize, stage, tag)
+            export_policy(model, vecnormalize, stage, tag)
             actor = runs.read_policy(stage, tag)
             normalize = runs.read_normalization(stage, tag)
             runs.check_same_export(stage, tag, actor, normalize)
@@ -201,6 +203,8 @@ def convert_run(run_dir: str | Path, out: str | Path | None = None) -> Path:
             observe_others=bool(args.get("observe_others", False)),
             residual_scale=hp.get("residual_scale"),
             env_id=runs.OLD_FORMAT_ENV_ID,
+            label=LABELS[mode],
+            group_name=mode,
             package_version=None,  # the old record did not say
             conversion={
                 "tool": "python -m training.convert_run",

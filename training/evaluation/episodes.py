@@ -27,6 +27,7 @@ from cotransport_env import TransportConfig
 from cotransport_env.vector_env import CoTransportVectorEnv
 
 __all__ = [
+    "EVAL_ENV_SEED",
     "EVAL_SEED",
     "GAIN_SEARCH_SEED",
     "STEADY_FROM_SECONDS",
@@ -36,8 +37,14 @@ __all__ = [
     "summarize_episodes",
 ]
 
+#: The comparison suite's first episode seed (``training.compare``).
 EVAL_SEED = 1_000_000
+#: The gain search's first episode seed (``training.gain_search``).
 GAIN_SEARCH_SEED = 2_000_000
+#: Every trainer's training-time evaluation plays the episodes ``EVAL_ENV_SEED + seed + k``
+#: (``seed`` the training seed): disjoint from the training envs' (``seed + k``) and from the
+#: comparison suite's.
+EVAL_ENV_SEED = 10_000
 #: The steady-state window of every evaluated episode: t >= 5 s (steps from ``5 / control_dt``).
 STEADY_FROM_SECONDS = 5.0
 

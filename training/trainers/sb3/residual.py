@@ -1,0 +1,85 @@
+"""Residual RL on top of the QP baseline: ``action = clip(qp(obs) + scale * residual, -1, 1)``.
+
+- :class:`ResidualActionWrapper` wraps a single Gymnasium env (usable on its own).
+- :class:`ResidualVecEnv` wraps an SB3 ``VecEnv`` over the batched core; the base actions of
+  all sub-envs come from one batched controller call.
+
+The learned part starts at zero: :func:`zero_init_policy` zeroes the last layer of an SB3
+policy's action mean, so at the start of training the deterministic policy *is* the baseline.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+from stable_baselines3.common.vec_env import VecEnvWrapper
+
+from cotransport_env.config import check_positive
+from training.policies import compose  # one definition for training and loading
+
+__all__ = ["ResidualActionWrapper", "ResidualVecEnv", "zero_init_policy"]
+
+
+def _check_scale(scale: float) -> float:
+    return check_positive("residual scale", scale)
+
+
+class ResidualActionWrapper(gym.Wrapper):
+    """The agent's action is a residual on top of ``controller``'s action for the current
+    observation. The action space is unchanged (``[-1, 1]^(N*dim)``, scaled by ``scale``)."""
+
+    def __init__(self, env: gym.Env, controller, scale: float = 0.3):
+        super().__init__(env)
+        self.controller = controller
+        self.scale = _check_scale(scale)
+        self._obs = None
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self._obs = obs
+        return obs, info
+
+    def step(self, action):
+        if self._obs is None:
+            raise RuntimeError("call reset() before step()")
+        base, _ = self.controller.predict(self._obs)
+        obs, reward, term, trunc, info = self.env.step(compose(base, action, self.scale))
+        self._obs = obs
+        return obs, reward, term, trunc, info
+
+
+class ResidualVecEnv(VecEnvWrapper):
+    """SB3 ``VecEnv`` wrapper: the batched counterpart of :class:`ResidualActionWrapper`."""
+
+    def __init__(self, venv, controller, scale: float = 0.3):
+        super().__init__(venv)
+        self.controller = controller
+        self.scale = _check_scale(scale)
+        self._obs = None
+
+    def reset(self):
+        self._obs = self.venv.reset()
+        return self._obs
+
+    def step_async(self, actions):
+        if self._obs is None:
+            raise RuntimeError("call reset() before step()")
+        base, _ = self.controller.predict(self._obs)
+        self.venv.step_async(compose(base, actions, self.scale))
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        self._obs = obs  # after SB3-style autoreset: the next episode's first observation
+        return obs, rewards, dones, infos
+
+
+def zero_init_policy(model, log_std: float | None = None) -> None:
+    """Make ``model``'s deterministic action exactly zero at the start (residual starts at the
+    baseline), optionally with a smaller initial exploration noise ``exp(log_std)``."""
+    import torch
+
+    net = model.policy.action_net
+    with torch.no_grad():
+        net.weight.zero_()
+        net.bias.zero_()
+        if log_std is not None and hasattr(model.policy, "log_std"):
+            model.policy.log_std.fill_(log_std)
