@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -179,7 +178,7 @@ def test_the_old_policy_format_still_loads_unchanged(trained):
     arrays["output"] = arrays.pop("output_weight")
     with pytest.raises(ValueError, match="unexpected"):
         runs.MlpActor.from_arrays(arrays, "bad")
-    sb3_run = Path(compare.__file__).parent / "models" / "nominal" / "single" / "seed0"
+    sb3_run = compare.MODELS_DIR / "nominal" / "single" / "seed0"
     policy = load_run(sb3_run)
     assert policy.actor.architecture["policy"] == "MlpPolicy"
     data = dict(np.load(sb3_run / "policy_best.npz", allow_pickle=False))

@@ -255,7 +255,7 @@ def test_run_folders_are_never_mixed(trained, tmp_path):
         train_rllib.prepare(_args(tmp_path, "single", "busy", overwrite=True))
     from training.runs import check_overwritable
 
-    sb3_run = Path(compare.__file__).parent / "models" / "nominal" / "single" / "seed0"
+    sb3_run = compare.MODELS_DIR / "nominal" / "single" / "seed0"
     with pytest.raises(ValueError, match="trainer 'sb3'"):
         check_overwritable(sb3_run, [], trainer="rllib", own_dirs=("rllib_checkpoint",))
     # nor do train_ppo's and train_benchmarl's --overwrite empty another trainer's run

@@ -62,7 +62,7 @@ def main(argv=None) -> dict[str, dict[str, float]]:
         summary[name] = {"tracking_error": float(np.mean(errs)), "return": float(np.mean(rets))}
         print(f"| {name} | {np.mean(errs):.3f} | {np.mean(rets):.1f} | {lost}/{args.episodes} |")
     if not args.no_compare:
-        from training.compare import main as compare
+        from training.evaluation.compare import main as compare
 
         print("\nComparison on the evaluation suite (python -m training.compare):\n")
         compare(["--out", args.out])

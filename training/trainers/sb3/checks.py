@@ -23,7 +23,7 @@ from training.runs import check_output_folder
 from training.trainers.common import MAX_SEED, env_config, have_module
 
 if TYPE_CHECKING:
-    from training.trainers.sb3.train import Args
+    from training.trainers.sb3.args import Args
 
 
 MODES = runs.MODES  # single, multi, residual, mappo

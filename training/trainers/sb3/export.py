@@ -12,6 +12,7 @@ import numpy as np
 from training.runs.export import (
     MlpActor,
     ObsNormalization,
+    check_tag,
     stamped_export,
     write_export,
 )
