@@ -4,6 +4,7 @@ another's private name, the run-folder package imports no training library, and 
 module imports a command-line script by its old path."""
 
 import ast
+import json
 from pathlib import Path
 
 import pytest
@@ -146,3 +147,75 @@ def test_an_old_module_path_is_the_new_module(alias):
         ("training.trainers.", "training.evaluation.", "training.runs.")
     )
     assert module.__file__ != str(REPO / "training" / f"{alias}.py")
+
+
+def _toy_run(folder: Path, label: str, group: str, seed: int) -> None:
+    """What a new trainer's adapter does: its own arrays of an MlpActor, written through
+    training.runs with its record (its label and group name, its trainer name)."""
+    import numpy as np
+
+    from cotransport_env import TransportConfig
+    from training import runs
+
+    config = TransportConfig()
+    obs_size, action_size = runs.expected_sizes(config, "single")
+    rng = np.random.default_rng(seed)
+    arch = {"format_version": runs.FORMAT_VERSION, "policy": "MlpPolicy", "net_arch_pi": [8],
+            "activation": "tanh", "obs_size": obs_size, "action_size": action_size,
+            "distribution": "diag_gaussian", "output": "clip"}  # fmt: skip
+    actor = {
+        "hidden_0_weight": rng.normal(0, 0.1, (8, obs_size)).astype(np.float32),
+        "hidden_0_bias": np.zeros(8, np.float32),
+        "action_weight": rng.normal(0, 0.1, (action_size, 8)).astype(np.float32),
+        "action_bias": np.zeros(action_size, np.float32),
+        "log_std": np.zeros(action_size, np.float32),
+        "action_low": -np.ones(action_size, np.float32),
+        "action_high": np.ones(action_size, np.float32),
+        "architecture": np.array(json.dumps(arch)),
+    }
+    folder.mkdir(parents=True)
+    arrays, norm = runs.stamped_export(actor, None, 123, "toy export")
+    runs.write_export(folder, "best", arrays, norm)
+    record = runs.make_record(mode="single", config=config, args={"seed": seed}, label=label,
+                              group_name=group, trainer="toy", algorithm="hill climbing")  # fmt: skip
+    runs.write_record(folder, record)
+
+
+def test_a_new_trainer_is_its_adapter_alone_compare_shows_its_runs_by_their_record(tmp_path):
+    """No module of evaluation/ or runs/ names the toy trainer, yet its seed group loads and is
+    a row labelled as its record says (the folder name is its group name, so not repeated)."""
+    from cotransport_env import TransportConfig
+    from training.evaluation import compare
+
+    group = tmp_path / "toy_hc"
+    for seed in (0, 1):
+        _toy_run(group / f"seed{seed}", "Toy hill climbing", "toy_hc", seed)
+    rows = compare.build_policies(TransportConfig(), [group], 0.05, include_random=False)
+    assert "Toy hill climbing" in rows and len(rows["Toy hill climbing"]) == 2
+    other = tmp_path / "elsewhere"
+    _toy_run(other / "seed0", "Toy hill climbing", "toy_hc", 0)
+    rows = compare.build_policies(TransportConfig(), [other], 0.05, include_random=False)
+    assert "Toy hill climbing (elsewhere)" in rows
+
+
+@pytest.mark.parametrize("bad", ["two\nlines", "", 7])
+def test_a_row_label_is_one_printable_line(tmp_path, bad):
+    with pytest.raises(ValueError, match="label must be a non-empty one-line string"):
+        _toy_run(tmp_path / "run", bad, "toy", 0)
+
+
+def test_an_old_record_gets_the_label_its_trainer_gave_and_a_newline_is_refused():
+    from training import runs
+
+    assert runs.row_label({"mode": "residual"}) == "PPO residual"
+    assert runs.group_name({"mode": "mappo"}) == "mappo"
+    rllib = {"trainer": "rllib", "algorithm": "ppo", "mode": "multi"}
+    assert (runs.row_label(rllib), runs.group_name(rllib)) == ("RLlib PPO multi", "rllib_multi")
+    marl = {"trainer": "benchmarl", "algorithm": "mappo", "mode": "multi"}
+    assert (runs.row_label(marl), runs.group_name(marl)) == ("BenchMARL MAPPO", "benchmarl_mappo")
+    with pytest.raises(ValueError, match="one-line"):
+        runs.row_label(
+            {"trainer": "benchmarl", "algorithm": "mappo\n| injected |", "mode": "multi"}
+        )
+    with pytest.raises(ValueError, match="carries no row label"):
+        runs.row_label({"trainer": "toy", "mode": "single"})
