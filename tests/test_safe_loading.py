@@ -259,6 +259,84 @@ def test_a_pickle_inside_an_npz_is_refused_not_run(tmp_path, single_run):
     assert not marker.exists()
 
 
+def _add_npy_member(path: Path, name: str, header: dict, data: bytes = b"") -> None:
+    """Append a member to an .npz whose .npy header declares ``header`` (shape, dtype) and
+    holds only ``data``: what a file would claim, whatever it really contains."""
+    import io
+    import zipfile
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"fortran_order": False, **header})
+    with zipfile.ZipFile(path, "a") as z:
+        z.writestr(f"{name}.npy", buf.getvalue() + data)
+
+
+def test_an_npz_is_checked_from_its_headers_before_any_data_is_read(tmp_path, single_run):
+    """A 4 GiB array declared in a few bytes is refused from its header (nothing is allocated:
+    a file of a few MB used to take 4 GB and 24 s); so is a member of an unknown name."""
+    import tracemalloc
+
+    folder, _, _ = single_run
+    run = _copy_run(folder, tmp_path / "run")
+    _add_npy_member(run / "policy_best.npz", "action_bias_extra", {"shape": (8,), "descr": "<f4"})
+    with pytest.raises(ValueError, match=r"unexpected member 'action_bias_extra\.npy'"):
+        load_run(run)
+    run = _copy_run(folder, tmp_path / "big")
+    _add_npy_member(run / "policy_best.npz", "hidden_9_weight", {"shape": (2**30,), "descr": "<f4"})
+    tracemalloc.start()
+    with pytest.raises(
+        ValueError, match=r"hidden_9_weight: declares \(1073741824,\) float32 \(4096 MiB\)"
+    ):
+        load_run(run)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 64 * 2**20, peak
+    run = _copy_run(folder, tmp_path / "dtype")
+    _add_npy_member(
+        run / "normalization_best.npz", "gamma", {"shape": (), "descr": "|V8"}, b"\0" * 8
+    )
+    with pytest.raises(ValueError, match=r"normalization_best\.npz.*gamma: dtype \|V8"):
+        load_run(run)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"clip_obs": 1e300}, r"clip_obs must lie in \[0.001, 10000\]"),
+        ({"epsilon": 1e-300}, r"epsilon must lie in \[1e-12, 1\]"),
+        ({"clip_obs": 0.0}, "clip_obs must lie in"),
+    ],
+)
+def test_statistics_that_would_overflow_the_actor_are_refused_at_load(
+    tmp_path, single_run, change, message
+):
+    folder, _, _ = single_run
+    run = _copy_run(folder, tmp_path / "run")
+    with np.load(run / "normalization_best.npz") as f:
+        arrays = {k: f[k] for k in f.files}
+    arrays["obs_var"] = np.zeros_like(arrays["obs_var"])
+    arrays.update({k: np.array(v) for k, v in change.items()})
+    np.savez(run / "normalization_best.npz", **arrays)
+    with pytest.raises(ValueError, match=message):
+        load_run(run)
+
+
+def test_weights_whose_actions_overflow_are_refused_before_any_episode(tmp_path, single_run):
+    """Finite weights can still give inf or NaN actions: load_run plays the policy on
+    observations over its space (the bounds and inside) and refuses it, naming the file."""
+    folder, _, _ = single_run
+    run = _copy_run(folder, tmp_path / "run")
+    with np.load(run / "policy_best.npz") as f:
+        arrays = {k: f[k] for k in f.files}
+    w = arrays["hidden_0_weight"]  # finite, but sums of +-3e38 overflow to inf - inf = NaN
+    arrays["hidden_0_weight"] = np.where(np.indices(w.shape).sum(axis=0) % 2, 3e38, -3e38).astype(
+        w.dtype
+    )
+    np.savez(run / "policy_best.npz", **arrays)
+    with pytest.raises(ValueError, match=r"policy_best\.npz: the policy's actions are not finite"):
+        load_run(run)
+
+
 def test_shipped_runs_are_data_and_load_without_torch_or_sb3():
     models = REPO / "training" / "models"
     runs = sorted(p.parent for p in models.glob("*/*/seed*/args.json"))

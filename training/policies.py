@@ -180,7 +180,7 @@ def load_run(
     # Two files, each atomic: check they come from one export (not a new policy with the
     # statistics of the previous best, as a read during training could see).
     runs.check_same_export(run_dir, tag, actor, normalize)
-    return RunPolicy(
+    policy = RunPolicy(
         actor,
         normalize,
         record["mode"],
@@ -191,3 +191,31 @@ def load_run(
         record=record,
         seed=seed,
     )
+    _probe(policy, path)
+    return policy
+
+
+#: Observations :func:`load_run` probes a loaded policy on (its space's corners and inside).
+N_PROBES = 64
+
+
+def _probe(policy: RunPolicy, path: Path) -> None:
+    """``ValueError`` naming the file unless the policy's actions are finite on observations
+    spread over its env's observation space (the bounds, the origin and uniform draws): weights
+    and statistics that load but overflow (huge weights, a clip of 1e300) are refused here,
+    before any episode."""
+    from cotransport_env.sim import TransportSim
+
+    bound = TransportSim(policy.config, backend="numpy").observation_bounds()
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1.0, 1.0, (N_PROBES, bound.size)) * bound
+    obs[0], obs[1], obs[2] = 0.0, bound, -bound
+    with np.errstate(all="ignore"):
+        actions, _ = policy.predict(obs, deterministic=True)
+    bad = ~np.isfinite(actions).all(axis=1)
+    if bad.any():
+        raise ValueError(
+            f"{path}: the policy's actions are not finite on {int(bad.sum())} of {N_PROBES} "
+            "observations inside its env's observation space (weights or statistics that "
+            "overflow); refusing it before any episode"
+        )
