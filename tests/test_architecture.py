@@ -219,3 +219,10 @@ def test_an_old_record_gets_the_label_its_trainer_gave_and_a_newline_is_refused(
         )
     with pytest.raises(ValueError, match="carries no row label"):
         runs.row_label({"trainer": "toy", "mode": "single"})
+
+
+def test_the_run_records_legacy_evaluation_seed_is_the_trainers():
+    from training.evaluation import EVAL_ENV_SEED
+    from training.runs import record
+
+    assert record._LEGACY_EVAL_SEED == EVAL_ENV_SEED

@@ -546,3 +546,28 @@ def test_the_default_table_finds_seed_folders_of_the_shipped_modes(tmp_path):
     (models / first / "seed2" / "policy_best.npz").unlink()
     with pytest.raises(ValueError, match=rf"{first}/seed2/policy_best\.npz is missing"):
         compare.shipped_runs(models)
+
+
+def test_a_suite_on_the_episodes_a_run_was_evaluated_or_selected_on_is_refused(tmp_path, capsys):
+    """The shipped seed 0's training-time evaluations (EVAL_ENV_SEED + 0 + k) chose its
+    policy_best: a suite on them is refused naming the range and the row; so are the training
+    envs' first episodes (seed + k). Old records (no seeds_used) get theirs from the seed and
+    the hyperparameters."""
+    from training.evaluation import EVAL_ENV_SEED
+
+    shipped = compare.MODELS_DIR / "nominal" / "single"
+    record = runs.read_record(shipped / "seed0")
+    n_eval = record["hyperparameters"]["n_eval_episodes"]
+    assert [EVAL_ENV_SEED, EVAL_ENV_SEED + n_eval] in runs.seeds_used(record)
+    out = tmp_path / "results"
+    argv = ["--runs", str(shipped), "--no-tuned", "--no-plots", "--out", str(out)]
+    err = _refused(capsys, [*argv, "--seed-base", str(EVAL_ENV_SEED - 1), "--episodes", "8"])
+    assert f"reach into seeds {EVAL_ENV_SEED}..{EVAL_ENV_SEED + n_eval - 1}" in err, err
+    assert "'PPO single'" in err and "seed 0" in err
+    err = _refused(capsys, [*argv, "--seed-base", "2", "--episodes", "1"])
+    assert "reach into seeds" in err and "seed 0" in err  # seed 0's copies start at seeds 0..
+    assert not out.exists()
+    new = runs.make_record(mode="single", config=TransportConfig(), seeds_used=[[5, 9]], **SINGLE)
+    assert runs.seeds_used(new) == [[5, 9]]
+    with pytest.raises(ValueError, match="seed ranges"):
+        runs.make_record(mode="single", config=TransportConfig(), seeds_used=[[9, 5]], **SINGLE)

@@ -111,6 +111,7 @@ from baselines.qp_controller import PAPER_GAINS, QPController
 from baselines.tables import markdown_table, write_csv
 from cotransport_env import task
 from training import MODELS_DIR
+from training import runs as runs_module
 from training.cli import positive_int, read_json_object
 from training.evaluation import (
     EVAL_SEED,
@@ -840,6 +841,19 @@ def main(argv=None) -> list[dict]:
                                                 groups=args.group)  # fmt: skip
         except ValueError as exc:
             parser.error(str(exc))
+    # A suite on the episodes a run was trained, evaluated or selected on scores it on them.
+    for scenario_policies in policies.values():
+        for label, members in scenario_policies.items():
+            for policy in members:
+                record = getattr(policy, "record", None)
+                for lo, hi in runs_module.seeds_used(record) if record else ():
+                    if args.seed_base < hi and lo < last:
+                        parser.error(
+                            f"--seed-base {args.seed_base}: the suite's seeds {args.seed_base}.."
+                            f"{last - 1} reach into seeds {lo}..{hi - 1}, which the run of row "
+                            f"{label!r} (seed {record['args'].get('seed')}) trained, evaluated or "
+                            "selected its policy on"
+                        )
     try:  # tried, not guessed: a folder that cannot be written fails now, not after the suite
         check_output_folder(args.out, "--out")
         args.out.mkdir(parents=True, exist_ok=True)

@@ -350,6 +350,9 @@ def prepare(args: Args) -> Plan:
             hyperparameters=hp,
             label=f"BenchMARL {args.algorithm.upper()}",
             group_name=f"benchmarl_{args.algorithm}",
+            seeds_used=[
+                [EVAL_ENV_SEED + args.seed, EVAL_ENV_SEED + args.seed + hp["eval_episodes"]]
+            ],
             trainer="benchmarl",
             algorithm=args.algorithm,
             benchmarl_version=benchmarl.__version__,

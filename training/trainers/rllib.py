@@ -433,6 +433,7 @@ def prepare(args: Args) -> Plan:
         hyperparameters=hp,
         label=f"RLlib PPO {args.mode}",
         group_name=f"rllib_{args.mode}",
+        seeds_used=[[EVAL_ENV_SEED + args.seed, EVAL_ENV_SEED + args.seed + hp["n_eval_episodes"]]],
         trainer="rllib",
         algorithm="ppo",
         ray_version=ray.__version__,

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 from training import CONFIG_DIR, runs
 from training.cli import finite_number, read_json_object
+from training.evaluation.episodes import EVAL_ENV_SEED
 from training.evaluation.gains import read_gains, tuned_gains_path
 from training.runs import check_output_folder
 from training.trainers.common import MAX_SEED, env_config, have_module
@@ -450,6 +451,10 @@ def prepare(args: Args) -> Plan:
             residual_scale=hp.get("residual_scale"),
             label=LABELS[args.mode],
             group_name=args.mode,
+            seeds_used=[
+                [args.seed, args.seed + hp["n_envs"]],
+                [EVAL_ENV_SEED + args.seed, EVAL_ENV_SEED + args.seed + hp["n_eval_episodes"]],
+            ],
             gains_source=gains_source,
         )
     except (TypeError, ValueError) as exc:
