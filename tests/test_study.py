@@ -11,37 +11,67 @@ from cotransport_env.task import SCENARIO_NAMES
 from training import study
 
 
+def _dry(capsys, argv) -> list[str]:
+    study.main(["--dry-run", *argv])
+    return capsys.readouterr().out.strip().splitlines()
+
+
 def test_dry_run_lists_every_gain_search_run_and_the_comparison(capsys, tmp_path):
-    study.main(["--dry-run", "--seeds", "2", "--models", str(tmp_path), "--out", str(tmp_path),
-                "--per-preset-seeds", "0"])  # fmt: skip
-    lines = capsys.readouterr().out.strip().splitlines()
+    lines = _dry(capsys, ["--seeds", "2", "--out", str(tmp_path), "--per-preset-seeds", "0"])
     gains = [line for line in lines if "training.gain_search" in line]
     trains = [line for line in lines if "training.train_ppo" in line]
     assert len(gains) == len(SCENARIO_NAMES)
+    assert all(f"--out {tmp_path / 'configs'}/tuned_gains" in line for line in gains)
     assert len(trains) == 2 * len(study.MODES) * len(study.TRAIN_SCENARIOS)
     for mode in study.MODES:
         for scenario in study.TRAIN_SCENARIOS:
-            for seed in (0, 1):
-                folder = tmp_path / scenario / mode / f"seed{seed}"
+            for seed in (0, 1):  # trained in a staging folder beside its place
+                folder = tmp_path / "models" / scenario / mode / f".seed{seed}.incomplete"
                 assert sum(f"--out {folder} " in line for line in trains) == 1
     # Seed-major: every (mode, preset) has seed 0 before any has seed 1.
     first_seed1 = next(k for k, line in enumerate(trains) if "--seed 1 " in line)
     assert first_seed1 == len(study.MODES) * len(study.TRAIN_SCENARIOS)
     compare = lines[-1]
     assert "training.compare" in compare and "--scenario all" in compare
-    groups = compare.split("--runs ")[1].split()
-    assert groups == [str(tmp_path / s / m) for s in study.TRAIN_SCENARIOS for m in study.MODES]
+    assert f"--gains-dir {tmp_path / 'configs'}" in compare
+    groups = [g.split() for g in compare.split(" # ")[0].split("--group ")[1:]]
+    assert groups == [[str(tmp_path / "models" / s / m / f"seed{k}") for k in (0, 1)]
+                      for s in study.TRAIN_SCENARIOS for m in study.MODES]  # fmt: skip
+    assert all(line.startswith("run ") for line in lines)  # nothing there yet
 
 
-def test_a_failing_job_stops_the_study_naming_it_and_its_log(tmp_path):
-    ok = study.Job("ok", [sys.executable, "-c", "print('fine')"], tmp_path / "ok.log")
-    bad = study.Job("bad", [sys.executable, "-c", "import sys; print('boom'); sys.exit(3)"],
-                    tmp_path / "bad.log")  # fmt: skip
-    never = study.Job("never", [sys.executable, "-c", "print('x')"], tmp_path / "never.log")
-    with pytest.raises(RuntimeError, match=r"bad failed with exit status 3(.|\n)*boom"):
-        study.run_jobs([ok, bad, never], 1, {})
-    assert (tmp_path / "ok.log").read_text().strip() == "fine"
-    assert not (tmp_path / "never.log").exists()
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--per-preset-seeds", "-1"], "--per-preset-seeds: must be an integer >= 0, got -1"),
+        (["--jobs", "1000"], "--jobs 1000: this machine has"),
+        (["--modes", "single,ppo"], "--modes: 'single,ppo': give a comma-separated list of"),
+        (["--scenarios", "nominal,nominal"], "names one twice"),
+        (["--budget-scale", "0"], "--budget-scale: must be a number in (0, 100]"),
+        (["--backend", "ray", "--address", "127.0.0.1:1"], "no Ray cluster answers there"),
+    ],
+)
+def test_bad_arguments_are_usage_errors(capsys, tmp_path, argv, message):
+    with pytest.raises(SystemExit) as exc:
+        study.main([*argv, "--out", str(tmp_path / "s")])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
+
+
+def test_the_budget_scale_multiplies_the_budget_and_the_evaluation_period(capsys, tmp_path):
+    import json
+
+    from training import CONFIG_DIR
+
+    hp = json.loads((CONFIG_DIR / "residual.json").read_text())
+    lines = _dry(capsys, ["--modes", "residual", "--scenarios", "hard", "--seeds", "1",
+                          "--budget-scale", "0.5", "--skip-gains", "--out", str(tmp_path)])  # fmt: skip
+    (train,) = [line for line in lines if "train_ppo" in line]
+    assert f"--total-timesteps {round(hp['total_timesteps'] * 0.5)} " in train
+    assert f"--eval-freq {round(hp['eval_freq'] * 0.5)}" in train
+    assert "--gains" not in train  # --skip-gains: the checked-in tuned gains, train_ppo's default
+    assert not [line for line in lines if "gain_search" in line]
 
 
 def test_time_to_quality_is_the_first_evaluation_at_the_target(tmp_path):
@@ -69,34 +99,24 @@ def test_strip_run_keeps_the_data_files_only(tmp_path):
 
 
 def test_the_per_preset_step_trains_each_other_scenario_and_compares_on_it(capsys, tmp_path):
-    study.main(
-        [
-            "--dry-run",
-            "--steps",
-            "per-preset",
-            "--per-preset-seeds",
-            "2",
-            "--models",
-            str(tmp_path / "m"),
-            "--scratch",
-            str(tmp_path / "s"),
-            "--out",
-            str(tmp_path),
-        ]
-    )
-    lines = capsys.readouterr().out.strip().splitlines()
+    lines = _dry(capsys, ["--per-preset-seeds", "2", "--seeds", "1", "--out", str(tmp_path),
+                          "--skip-gains"])  # fmt: skip
     presets = [s for s in SCENARIO_NAMES if s not in study.TRAIN_SCENARIOS]
-    trains = [line for line in lines if "training.train_ppo" in line]
-    compares = [line for line in lines if "training.compare" in line]
+    trains = [line for line in lines if "training.train_ppo" in line and "scratch" in line]
+    compares = [
+        line for line in lines if "training.compare" in line and "--scenario all" not in line
+    ]
     assert len(trains) == 2 * len(presets) and len(compares) == len(presets)
-    assert not [line for line in lines if "gain_search" in line]
     for preset, line in zip(presets, compares, strict=True):
         assert f"--scenario {preset} " in line
-        groups = line.split("--runs ")[1].split()
-        assert groups[0] == str(tmp_path / "s" / "per_preset" / preset / "single")
-        assert groups[1:] == [str(tmp_path / "m" / t / "single") for t in study.TRAIN_SCENARIOS]
-    with pytest.raises(ValueError, match="per-preset-seeds"):
-        study.main(["--dry-run", "--per-preset-seeds", "-1"])
+        groups = [g.split() for g in line.split(" # ")[0].split("--group ")[1:]]
+        assert groups[0] == [
+            str(tmp_path / "scratch" / "per_preset" / preset / "single" / f"seed{k}")
+            for k in (0, 1)
+        ]
+        assert groups[1:] == [
+            [str(tmp_path / "models" / t / "single" / "seed0")] for t in study.TRAIN_SCENARIOS
+        ]
 
 
 def test_goals_are_read_off_the_results(tmp_path):
@@ -151,3 +171,146 @@ def test_the_overview_has_one_row_per_mode_and_training_preset(tmp_path):
     assert table["PPO single, trained on nominal"]["nominal"] == "0.0200 (+100%)"
     assert table["PPO single, trained on nominal"]["hard"] == "0.6000 (+20%), 10/125 lost"
     assert table["PPO single, trained on hard"]["hard"] == "0.2500 (-50%)"
+
+
+# --------------------------------------------------------------------- the study, run for real
+TINY = ["--scenarios", "nominal", "--modes", "single", "--seeds", "2", "--budget-scale", "0.002",
+        "--skip-gains", "--per-preset-seeds", "0", "--episodes", "2", "--no-plots"]  # fmt: skip
+
+
+def _files(folder):
+    return {p.relative_to(folder).as_posix(): p.stat().st_mtime_ns
+            for p in sorted(folder.rglob("*")) if p.is_file()}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """Two short training runs and one comparison on the local pool."""
+    root = tmp_path_factory.mktemp("study") / "local"
+    summary = study.main([*TINY, "--out", str(root)])
+    return root, summary
+
+
+def test_a_tiny_study_runs_end_to_end_and_a_second_invocation_does_nothing(tiny, capsys):
+    import csv
+
+    root, summary = tiny
+    assert summary["counts"] == {"done": 3}
+    jobs = summary["jobs"]
+    assert {k: v["status"] for k, v in jobs.items()} == {
+        "train/nominal/single/seed0": "done", "train/nominal/single/seed1": "done",
+        "compare": "done"}  # fmt: skip
+    assert all(v["where"] == "local" and v["wall_seconds"] > 0 for v in jobs.values())
+    single = root / "models" / "nominal" / "single"
+    assert sorted(p.name for p in single.iterdir()) == ["seed0", "seed1"]  # no staging left
+    for k in (0, 1):  # data files only, in place
+        names = {p.name for p in (single / f"seed{k}").iterdir()}
+        assert {"args.json", "policy_best.npz", "train_summary.json"} <= names
+        assert not [n for n in names if n.endswith((".zip", ".pkl"))]
+    with open(root / "results" / "results.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    learned = [r for r in rows if r["policy"].startswith("PPO single")]
+    assert len(learned) == 7 and all(r["seeds"] == "2" for r in learned)  # every scenario
+    assert (root / "results" / "time_to_quality.md").is_file()
+    before = _files(root)
+    again = study.main([*TINY, "--out", str(root)])
+    assert again["counts"] == {"kept": 3}
+    after = _files(root)
+    assert {k: v for k, v in after.items() if "study_summary" not in k} == {
+        k: v for k, v in before.items() if "study_summary" not in k}  # fmt: skip
+    # the kept runs keep their wall times
+    assert (
+        again["jobs"]["train/nominal/single/seed0"]["wall_seconds"]
+        == jobs["train/nominal/single/seed0"]["wall_seconds"]
+    )
+    # a changed input is stale: another budget redoes the runs (shown by --dry-run)
+    capsys.readouterr()
+    lines = _dry(capsys, [*[a if a != "0.002" else "0.003" for a in TINY], "--out", str(root)])
+    assert [line.split()[0] for line in lines] == ["run", "run", "run"]
+    assert "hyperparameters differs" in lines[0]
+
+
+def test_the_ray_backend_gives_the_same_runs(tiny, tmp_path):
+    """The same study as Ray tasks on a local Ray: the same policy arrays (one torch thread,
+    the same seeds; the export stamps differ)."""
+    import numpy as np
+
+    pytest.importorskip("ray")  # the rllib extra, which make test installs
+    local, _ = tiny
+    root = tmp_path / "ray"
+    summary = study.main([*TINY, "--backend", "ray", "--num-cpus", "2", "--out", str(root)])
+    assert summary["counts"] == {"done": 3} and summary["backend"] == "ray"
+    assert all(v["where"].startswith("ray:") for v in summary["jobs"].values())
+    for k in (0, 1):
+        for name in ("policy_best.npz", "policy_final.npz", "normalization_final.npz"):
+            a = np.load(local / "models" / "nominal" / "single" / f"seed{k}" / name)
+            b = np.load(root / "models" / "nominal" / "single" / f"seed{k}" / name)
+            assert a.files == b.files
+            for key in a.files:
+                if key != "export_stamp":
+                    np.testing.assert_array_equal(a[key], b[key], err_msg=f"seed{k}/{name}:{key}")
+
+
+def test_a_failed_job_is_retried_once_then_reported_and_what_needs_it_does_not_run(
+    tmp_path, monkeypatch, capsys
+):
+    real = study.train_jobs
+
+    def failing(*args, **kwargs):
+        jobs = real(*args, **kwargs)
+        jobs[1].argv = ["training.no_such_tool"]  # exits 1 at once
+        return jobs
+
+    monkeypatch.setattr(study, "train_jobs", failing)
+    root = tmp_path / "s"
+    with pytest.raises(RuntimeError) as exc:
+        study.main([*TINY, "--budget-scale", "0.0005", "--out", str(root)])
+    message = str(exc.value)
+    assert "1 job(s) failed twice" in message and "train single nominal seed 1 (exit 1)" in message
+    assert "No module named training.no_such_tool" in message
+    assert "not run, they need those: compare" in message
+    import json
+
+    summary = json.loads((root / "results" / "study_summary.json").read_text())
+    jobs = summary["jobs"]
+    assert jobs["train/nominal/single/seed1"]["status"] == "failed"
+    assert jobs["train/nominal/single/seed1"]["attempts"] == 2
+    assert jobs["train/nominal/single/seed0"]["status"] == "done"
+    assert jobs["compare"]["status"] == "blocked"
+    assert not (root / "results" / "results.csv").exists()  # never a smaller table
+
+
+def test_ctrl_c_stops_the_study_and_its_jobs_cleanly_and_the_next_run_continues(tmp_path):
+    import json
+    import os
+    import signal
+    import subprocess
+    import time
+
+    root = tmp_path / "s"
+    argv = [*TINY, "--budget-scale", "0.05", "--out", str(root)]
+    env = {**os.environ, "PYTHONPATH": str(study.Path(study.__file__).resolve().parents[3])}
+    proc = subprocess.Popen([sys.executable, "-m", "training.study", *argv], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
+    staging = root / "models" / "nominal" / "single" / ".seed0.incomplete"
+    deadline = time.monotonic() + 120
+    while not (staging / "args.json").is_file():  # training has started
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)  # the study alone, not its process group
+    out = proc.communicate(timeout=120)[0].decode()
+    assert proc.returncode == 130, out
+    assert "stopped by signal 2; run the same command again to continue" in out
+    summary = json.loads((root / "results" / "study_summary.json").read_text())
+    statuses = {k: v["status"] for k, v in summary["jobs"].items()}
+    assert statuses["train/nominal/single/seed0"] == "interrupted"
+    assert statuses["compare"] in ("pending", "blocked")
+    # the jobs ended with the study (they wrote their interrupted summary; nothing runs on)
+    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    assert str(staging) not in ps
+    assert json.loads((staging / "train_summary.json").read_text())["interrupted"]
+    assert not (root / "models" / "nominal" / "single" / "seed0").exists()  # never installed
+    lines = subprocess.run([sys.executable, "-m", "training.study", *argv, "--dry-run"], env=env,
+                           capture_output=True, text=True, check=True).stdout.splitlines()  # fmt: skip
+    assert [line.split()[0] for line in lines] == ["run", "run", "run"]
+    assert "no run yet" in lines[0]  # started again from scratch

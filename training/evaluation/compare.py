@@ -99,9 +99,12 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import re
 import shlex
+import shutil
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -124,7 +127,7 @@ from training.evaluation import (
     statistics,
     summarize_episodes,
 )
-from training.evaluation.gains import read_gains
+from training.evaluation.gains import read_gains, tuned_gains_path
 from training.policies import RandomPolicy, ZeroPolicy, load_run
 from training.runs import check_output_folder, current_env_id, group_name, row_label
 
@@ -215,7 +218,7 @@ SHIPPED_FILES = ("args.json", "policy_best.npz", "normalization_best.npz")
 #: the gains came from (their values are compared), ``resumed_from`` a resumption's history
 #: (the budget is in ``hyperparameters``), ``conversion`` an old-format run's original,
 #: ``run_id`` the random id every run stamps into its record and model zips.
-GROUP_MAY_DIFFER = ("args", "gains_source", "resumed_from", "conversion", "run_id")
+GROUP_MAY_DIFFER = ("args", "gains_source", "resumed_from", "conversion", "run_id", "seeds_used")
 # Subfolders of a folder of seed runs.
 _SEED_FOLDER = re.compile(r"seed(\d*)")
 
@@ -348,8 +351,15 @@ def run_group(path: Path) -> RunGroup:
 
 
 def explicit_group(paths) -> RunGroup:
-    """What ``--group RUN RUN ...`` names: these run folders as one group."""
+    """What ``--group RUN RUN ...`` names: these run folders as one group. Seed folders of one
+    folder (``a/single/seed0 a/single/seed1``) are labelled as that folder is with ``--runs``
+    (the study names exactly the seeds it trained this way)."""
     paths = [Path(p) for p in paths]
+    parents = {p.parent for p in paths}
+    if len(parents) == 1 and all(_SEED_FOLDER.fullmatch(p.name) for p in paths):
+        (parent,) = parents
+        return RunGroup(paths, parent.name, str(parent),
+                        "--group " + " ".join(str(p) for p in paths))  # fmt: skip
     return RunGroup(
         paths,
         ", ".join(p.name for p in paths),
@@ -771,6 +781,9 @@ def main(argv=None) -> list[dict]:
                        help="tuned QP gains JSON for every scenario evaluated (default: the "
                        "checked-in training/configs/tuned_gains*.json for --control-dt and "
                        "each scenario)")  # fmt: skip
+    tuned.add_argument("--gains-dir", type=Path, default=None, metavar="DIR",
+                       help="the tuned QP gains of each scenario from DIR (the file names of "
+                       "training/configs/tuned_gains*.json; a study of one's own writes them)")  # fmt: skip
     tuned.add_argument("--no-tuned", action="store_true", help="leave the tuned QP baseline out")
     parser.add_argument("--random", action="store_true", help="also evaluate a random policy")
     parser.add_argument("--allow-env-id", action="append", default=[], metavar="ENV_ID",
@@ -835,7 +848,10 @@ def main(argv=None) -> list[dict]:
             if args.no_tuned:
                 gains = None
             else:
-                gains = _tuned_gains(args.control_dt, args.gains, scenario=scenario)
+                path = args.gains
+                if args.gains_dir is not None:
+                    path = args.gains_dir / tuned_gains_path(args.control_dt, scenario).name
+                gains = _tuned_gains(args.control_dt, path, scenario=scenario)
             policies[scenario] = build_policies(config, runs, args.control_dt, args.random,
                                                 gains=gains, allow_env_id=args.allow_env_id,
                                                 groups=args.group)  # fmt: skip
@@ -854,6 +870,11 @@ def main(argv=None) -> list[dict]:
                             f"{label!r} (seed {record['args'].get('seed')}) trained, evaluated or "
                             "selected its policy on"
                         )
+    out = args.out.resolve()
+    for folder in (out, *out.parents):
+        if (folder / runs_module.RECORD_NAME).is_file():
+            parser.error(f"--out {args.out} lies inside the run folder {folder} (it holds "
+                         f"{runs_module.RECORD_NAME}): a run folder holds one run's files only")  # fmt: skip
     try:  # tried, not guessed: a folder that cannot be written fails now, not after the suite
         check_output_folder(args.out, "--out")
         args.out.mkdir(parents=True, exist_ok=True)
@@ -863,17 +884,27 @@ def main(argv=None) -> list[dict]:
     given = sys.argv[1:] if argv is None else list(argv)
     command = f"python -m training.compare {shlex.join(str(a) for a in given)}".rstrip()
     rows, titles = [], {}
-    for scenario, suite in suites.items():
-        found, paper_runs, scores = run_comparison(suite, policies[scenario], args.bootstrap_reps)
-        rows += found
-        titles[scenario] = (
-            f"{command} (control_dt {args.control_dt:g}, scenario {scenario}): paper scenario "
-            f"+ {args.episodes} seeded random episodes (seeds {args.seed_base}..{last})"
-        )
-        if not args.no_plots:
-            write_plots(paper_runs, args.out, scenario)
-            write_profile(scores, args.out, scenario, args.bootstrap_reps)
-    write_tables(rows, args.out, titles)
+    # Everything goes to a staging folder beside --out and into --out at the end: an
+    # interrupted comparison leaves the previous tables and plots as they were, not a mix.
+    stage = Path(tempfile.mkdtemp(prefix=f".{args.out.name}.compare-", dir=args.out.parent))
+    try:
+        for scenario, suite in suites.items():
+            found, paper_runs, scores = run_comparison(suite, policies[scenario],
+                                                       args.bootstrap_reps)  # fmt: skip
+            rows += found
+            titles[scenario] = (
+                f"{command} (control_dt {args.control_dt:g}, scenario {scenario}): paper "
+                f"scenario + {args.episodes} seeded random episodes (seeds {args.seed_base}.."
+                f"{last})"
+            )
+            if not args.no_plots:
+                write_plots(paper_runs, stage, scenario)
+                write_profile(scores, stage, scenario, args.bootstrap_reps)
+        write_tables(rows, stage, titles)
+        for path in sorted(stage.iterdir()):
+            os.replace(path, args.out / path.name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
     print((args.out / "results.md").read_text())
     return rows
 

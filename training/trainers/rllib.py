@@ -57,10 +57,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import secrets
 import signal
-import socket
 import sys
 import time
 from dataclasses import dataclass
@@ -72,6 +70,7 @@ import numpy as np
 from cotransport_env.task import SCENARIO_NAMES
 from training import CONFIG_DIR, runs
 from training.cli import positive_int
+from training.cluster import ClusterError, init_ray, ray_address
 from training.evaluation.episodes import EVAL_ENV_SEED
 from training.runs.record import is_finite_number as finite
 from training.runs.stop_signals import StopSignals
@@ -114,8 +113,6 @@ RUN_FILES = frozenset({
     "policy_final.npz", "normalization_best.npz", "normalization_final.npz",
 })  # fmt: skip
 CHECKPOINT_DIR = "rllib_checkpoint"
-#: Seconds to wait for a cluster's address to answer before refusing it.
-CONNECT_TIMEOUT_S = 5.0
 
 
 @dataclass
@@ -358,39 +355,6 @@ def _load_hp(args: Args) -> dict:
     return hp
 
 
-def _ray_address(args: Args) -> str | None:
-    """The cluster to join: ``--address``, else ``$RAY_ADDRESS``, else None (a local Ray).
-    ``ValueError`` for a malformed address, or a ``host:port`` nothing answers at."""
-    address = args.address if args.address is not None else os.environ.get("RAY_ADDRESS") or None
-    if address is None:
-        return None
-    origin = "--address" if args.address is not None else "RAY_ADDRESS"
-    if not isinstance(address, str) or not address.strip():
-        raise ValueError(
-            f"{origin} must be 'auto', 'host:port' or 'ray://host:port', got {address!r}"
-        )
-    address = address.strip()
-    if address in ("auto", "local"):
-        return address
-    hostport = address.removeprefix("ray://")
-    host, sep, port = hostport.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ValueError(
-            f"{origin} must be 'auto', 'host:port' or 'ray://host:port' (a port 1..65535), got "
-            f"{address!r}"
-        )
-    # ray.init retries an address nobody listens at for minutes: ask it first.
-    try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S):
-            pass
-    except OSError as exc:
-        raise ValueError(
-            f"{origin} {address}: no Ray cluster answers there ({exc.strerror or exc}); start "
-            "one with `ray start --head` and give the address it prints"
-        ) from None
-    return address
-
-
 def prepare(args: Args) -> Plan:
     """Check every argument and read every input; write nothing, start nothing.
     ``ValueError`` says what is wrong."""
@@ -412,7 +376,7 @@ def prepare(args: Args) -> Plan:
         )
     hp = _load_hp(args)
     config = env_config(args)
-    address = _ray_address(args)
+    address = ray_address(args.address)
     if args.num_cpus is not None:
         if address is not None:
             raise ValueError("--num-cpus sets up a local Ray; it cannot be combined with --address")
@@ -675,36 +639,11 @@ def _spaces(plan: Plan):
     return env.observation_space(agent), env.action_space(agent)
 
 
-class ClusterError(ValueError):
-    """The Ray cluster cannot run the plan (no cluster at the address, too few CPUs)."""
-
-
 def _init_ray(plan: Plan) -> None:
-    import ray
-
     needed = plan.args.num_env_runners + 1  # one CPU per env runner, one for the driver
-    if plan.address is None:
-        cpus = plan.args.num_cpus or max(os.cpu_count() or 1, needed)
-        if cpus < needed:
-            raise ClusterError(
-                f"--num-cpus {cpus}: the run needs {needed} CPUs ({plan.args.num_env_runners} env "
-                "runners and the driver); RLlib would wait for them forever"
-            )
-        ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=plan.args.verbose >= 1,
-                 configure_logging=False)  # fmt: skip
-    else:
-        try:
-            ray.init(address=plan.address, log_to_driver=plan.args.verbose >= 1)
-        except ConnectionError as exc:
-            raise ClusterError(f"--address {plan.address}: {exc}") from None
-        have = float(ray.cluster_resources().get("CPU", 0))
-        if have < needed:
-            ray.shutdown()
-            raise ClusterError(
-                f"the cluster at {plan.address} has {have:g} CPUs; the run needs {needed} "
-                f"({plan.args.num_env_runners} env runners and the driver): RLlib would wait "
-                "for them forever"
-            )
+    what = f"the run ({plan.args.num_env_runners} env runners and the driver)"
+    init_ray(plan.address, needed, what, num_cpus=plan.args.num_cpus,
+             log_to_driver=plan.args.verbose >= 1)  # fmt: skip
     register_envs()
 
 

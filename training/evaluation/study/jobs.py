@@ -1,0 +1,374 @@
+"""The study as a list of jobs, each with the inputs that decide its result, so that a second
+invocation does only what is missing or stale.
+
+A job is one command of this package's own command line (``python -m training.<tool> ...``,
+what a user can run by hand) with its output (a run folder, a gains file, a results folder),
+the jobs it needs first, and how to tell whether its output is current:
+
+- a training run is current when its folder is complete (record, both policy files, a
+  ``train_summary.json`` that is not ``interrupted``, no code files) and its record holds what
+  the job asks for: mode, seed, env config (so the env id, the code version that decides
+  episodes), hyperparameters (the config file with the study's budget), gains (residual mode:
+  the tuned gains it would be given now);
+- a gain search is current when its file records the job's scenario, control period,
+  episodes, seeds and env id;
+- a comparison is current when the study's summary records it done with the same fingerprint:
+  a hash of its command and of every file it reads (records, policy files, gains).
+
+A run is trained into a staging folder beside its place (``.seed<k>.incomplete``), stripped of
+its code files and moved into place only when complete: an interrupted run never replaces a
+finished one, and is started again from scratch next time (the staging folder is emptied).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from cotransport_env.task import SCENARIO_NAMES
+from training import CONFIG_DIR, MODELS_DIR
+from training.evaluation.episodes import GAIN_SEARCH_SEED
+from training.evaluation.gains import DEFAULT_CONTROL_DT, read_gains, tuned_gains_path
+from training.evaluation.study.tables import run_folder
+from training.runs import current_env_id, read_record
+
+#: The learners of the study, in the order of the tables.
+MODES = ("single", "residual", "mappo")
+#: The training presets: the nominal task, and every failure at once (one policy for all).
+TRAIN_SCENARIOS = ("nominal", "hard")
+#: The mode of the per-preset experiment.
+PER_PRESET_MODE = "single"
+#: What a run keeps (the rest is code or scratch: see the README).
+KEEP_SUFFIXES = (".json", ".csv", ".npz")
+#: The gain search's episodes per gain pair (``training.gain_search --episodes``' default).
+GAIN_EPISODES = 64
+#: The files of a finished run (the study checks them before it keeps one).
+RUN_DATA = ("args.json", "policy_best.npz", "normalization_best.npz", "train_summary.json")
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where a study puts things: runs (``models``), tuned gains (``configs``), tables and logs
+    (``results``) and the per-preset runs (``scratch``, not shipped). Without a root, the
+    shipped locations: ``training/models``, ``training/configs``, ``docs/results/study`` and
+    ``outputs/study``; with one, ``ROOT/models``, ``ROOT/configs``, ``ROOT/results``,
+    ``ROOT/scratch``."""
+
+    models: Path
+    configs: Path
+    results: Path
+    scratch: Path
+    shipped: bool
+
+    @classmethod
+    def of(cls, root: Path | None) -> Layout:
+        if root is None:
+            return cls(MODELS_DIR, CONFIG_DIR, Path("docs/results/study"), Path("outputs/study"),
+                       True)  # fmt: skip
+        root = Path(root)
+        return cls(root / "models", root / "configs", root / "results", root / "scratch", False)
+
+    @property
+    def logs(self) -> Path:
+        return self.results / "logs"
+
+    def gains_file(self, scenario: str, skip_gains: bool) -> Path:
+        """The tuned gains of ``scenario`` the study's jobs read: its own search's, or with
+        ``skip_gains`` the checked-in ones."""
+        name = tuned_gains_path(DEFAULT_CONTROL_DT, scenario).name
+        return (CONFIG_DIR if skip_gains else self.configs) / name
+
+
+@dataclass
+class Job:
+    """One command of the study. ``argv`` follows ``python -m``; ``output`` is what it makes;
+    ``deps`` the keys of the jobs it needs first; ``expect`` what a current output holds (see
+    the module docstring); ``staging``: a training run's folder while it trains."""
+
+    key: str
+    label: str
+    kind: str  # "gains", "train", "compare"
+    argv: list[str]
+    log: Path
+    output: Path
+    deps: tuple[str, ...] = ()
+    expect: dict = field(default_factory=dict)
+    staging: Path | None = None
+    reads: tuple[Path, ...] = ()  # the files a comparison's fingerprint hashes (besides runs)
+
+    def command_line(self) -> str:
+        return "python -m " + " ".join(self.argv)
+
+
+def shown(path: Path) -> str:
+    """``path`` relative to the working folder where it lies inside it (commands are written
+    into the result files: no machine's absolute paths there)."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
+def staging_folder(folder: Path) -> Path:
+    return folder.parent / f".{folder.name}.incomplete"
+
+
+# ------------------------------------------------------------------------------ the jobs
+def gain_jobs(layout: Layout) -> list[Job]:
+    jobs = []
+    for s in SCENARIO_NAMES:
+        out = layout.gains_file(s, skip_gains=False)
+        where = ["--write-configs"] if layout.shipped else ["--out", shown(out)]
+        expect = {"control_dt": DEFAULT_CONTROL_DT, "scenario": s, "episodes": GAIN_EPISODES,
+                  "seed_base": GAIN_SEARCH_SEED, "env_id": current_env_id()}  # fmt: skip
+        jobs.append(Job(f"gains/{s}", f"gains {s}", "gains",
+                        ["training.gain_search", "--scenario", s, "--episodes",
+                         str(GAIN_EPISODES), *where],
+                        layout.logs / f"gain_search_{s}.log", out, expect=expect))  # fmt: skip
+    return jobs
+
+
+def _hyperparameters(mode: str, budget_scale: float) -> tuple[dict, list[str]]:
+    """What ``train_ppo`` records as the run's hyperparameters (its config file, comments
+    left out, with the study's budget) and the options that give that budget."""
+    path = CONFIG_DIR / f"{mode}.json"
+    hp = {k: v for k, v in json.loads(path.read_text(encoding="utf-8")).items()
+          if not k.startswith("_")}  # fmt: skip
+    options = []
+    if budget_scale != 1.0:
+        hp["total_timesteps"] = max(1, round(hp["total_timesteps"] * budget_scale))
+        hp["eval_freq"] = max(1, round(hp["eval_freq"] * budget_scale))
+        options = ["--total-timesteps", str(hp["total_timesteps"]), "--eval-freq",
+                   str(hp["eval_freq"])]  # fmt: skip
+    return hp, options
+
+
+def train_job(models: Path, layout: Layout, scenario: str, mode: str, seed: int,
+              budget_scale: float, skip_gains: bool, key_prefix: str = "train") -> Job:  # fmt: skip
+    from cotransport_env import TransportConfig
+
+    out = run_folder(models, scenario, mode, seed)
+    staging = staging_folder(out)
+    hp, budget = _hyperparameters(mode, budget_scale)
+    argv = ["training.train_ppo", "--mode", mode, "--scenario", scenario, "--seed", str(seed),
+            "--out", shown(staging), "--no-progress-bar", *budget]  # fmt: skip
+    deps: tuple[str, ...] = ()
+    gains_file = None
+    if mode == "residual":
+        gains_file = layout.gains_file(scenario, skip_gains)
+        if not layout.shipped and not skip_gains:  # else the checked-in file, train_ppo's default
+            argv += ["--gains", shown(gains_file)]
+        if not skip_gains:
+            deps = (f"gains/{scenario}",)
+    expect = {
+        "mode": mode,
+        "seed": seed,
+        "env_config": TransportConfig(control_dt=DEFAULT_CONTROL_DT, scenario=scenario).to_record(),
+        "env_id": current_env_id(),
+        "hyperparameters": hp,
+        "gains_file": None if gains_file is None else str(gains_file),
+    }
+    name = f"{key_prefix}/{scenario}/{mode}/seed{seed}"
+    return Job(name, f"{key_prefix} {mode} {scenario} seed {seed}", "train", argv,
+               layout.logs / f"{key_prefix}_{scenario}_{mode}_seed{seed}.log", out, deps,
+               expect, staging)  # fmt: skip
+
+
+def train_jobs(layout: Layout, seeds: int, modes, scenarios, budget_scale: float,
+               skip_gains: bool) -> list[Job]:  # fmt: skip
+    # Seed-major order: with fewer lanes than runs, every (mode, preset) gets its first
+    # seeds early.
+    return [train_job(layout.models, layout, s, m, k, budget_scale, skip_gains)
+            for k in range(seeds) for s in scenarios for m in modes]  # fmt: skip
+
+
+def _gains_options(layout: Layout, skip_gains: bool) -> list[str]:
+    if layout.shipped or skip_gains:
+        return []  # the checked-in tuned gains, compare's default
+    return ["--gains-dir", shown(layout.configs)]
+
+
+def compare_job(layout: Layout, seeds: int, modes, scenarios, episodes: int | None,
+                skip_gains: bool, trains: list[Job]) -> Job:  # fmt: skip
+    argv = ["training.compare", "--scenario", "all", "--out", shown(layout.results),
+            *_gains_options(layout, skip_gains)]  # fmt: skip
+    if episodes is not None:
+        argv += ["--episodes", str(episodes)]
+    # One row per (preset, mode): exactly its seeds 0..seeds-1 (never whatever seed<k>/
+    # folders lie there), so a missing seed is an error naming it, not a smaller row.
+    for s in scenarios:
+        for m in modes:
+            argv += ["--group", *(shown(run_folder(layout.models, s, m, k)) for k in range(seeds))]
+    gains = tuple(layout.gains_file(s, skip_gains) for s in SCENARIO_NAMES)
+    deps = tuple(j.key for j in trains) + (() if skip_gains else tuple(f"gains/{s}" for s in SCENARIO_NAMES))  # fmt: skip
+    return Job("compare", "compare", "compare", argv, layout.logs / "compare.log",
+               layout.results / "results.csv", deps, reads=gains)  # fmt: skip
+
+
+def per_preset_scenarios(train_scenarios) -> list[str]:
+    return [s for s in SCENARIO_NAMES if s not in train_scenarios]
+
+
+def per_preset_jobs(layout: Layout, seeds: int, train_scenarios, base_seeds: int,
+                    budget_scale: float, skip_gains: bool,
+                    episodes: int | None) -> tuple[list[Job], list[Job]]:  # fmt: skip
+    """One mode (:data:`PER_PRESET_MODE`) trained on each other preset (into ``scratch``),
+    compared on its own preset with the same mode trained on the training presets."""
+    runs = layout.scratch / "per_preset"
+    presets = per_preset_scenarios(train_scenarios)
+    trains = [train_job(runs, layout, p, PER_PRESET_MODE, k, budget_scale, skip_gains,
+                        key_prefix="per-preset")
+              for k in range(seeds) for p in presets]  # fmt: skip
+    compares = []
+    if seeds == 0:
+        return trains, compares
+    for preset in presets:
+        out = layout.results / "per_preset" / preset
+        argv = ["training.compare", "--scenario", preset, "--no-plots", "--out", shown(out),
+                *_gains_options(layout, skip_gains)]  # fmt: skip
+        if episodes is not None:
+            argv += ["--episodes", str(episodes)]
+        argv += ["--group", *(shown(run_folder(runs, preset, PER_PRESET_MODE, k)) for k in range(seeds))]  # fmt: skip
+        for t in train_scenarios:
+            argv += ["--group", *(shown(run_folder(layout.models, t, PER_PRESET_MODE, k))
+                                  for k in range(base_seeds))]  # fmt: skip
+        deps = tuple(j.key for j in trains if f"/{preset}/" in j.key)
+        deps += tuple(f"train/{t}/{PER_PRESET_MODE}/seed{k}" for t in train_scenarios for k in range(base_seeds))  # fmt: skip
+        if not skip_gains:
+            deps += (f"gains/{preset}",)
+        compares.append(Job(f"per-preset/compare/{preset}", f"compare {preset} (per preset)",
+                            "compare", argv, layout.logs / f"per_preset_compare_{preset}.log",
+                            out / "results.csv", deps,
+                            reads=(layout.gains_file(preset, skip_gains),)))  # fmt: skip
+    return trains, compares
+
+
+# -------------------------------------------------------------------------- is it current?
+def _json(path: Path):
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+
+
+def _same(a, b) -> bool:
+    return json.loads(json.dumps(a)) == json.loads(json.dumps(b))
+
+
+def run_staleness(job: Job) -> str | None:
+    """Why a training job's run folder is not current (``None``: it is, keep it)."""
+    folder = job.output
+    if not folder.is_dir():
+        return "no run yet"
+    missing = [n for n in RUN_DATA if not (folder / n).is_file()]
+    if missing:
+        return f"incomplete run ({', '.join(missing)} missing)"
+    summary = _json(folder / "train_summary.json")
+    if not isinstance(summary, dict) or summary.get("interrupted"):
+        return "the run was interrupted"
+    try:
+        record = read_record(folder)
+    except ValueError as exc:
+        return f"unreadable record ({exc})"
+    e = job.expect
+    found = {
+        "mode": record.get("mode"),
+        "seed": (record.get("args") or {}).get("seed"),
+        "env_config": record.get("env_config"),
+        "env_id": record.get("env_id"),
+        "hyperparameters": record.get("hyperparameters"),
+    }
+    for key, value in found.items():
+        if not _same(value, e[key]):
+            return f"its record's {key} differs from the job's"
+    if e["gains_file"] is not None:
+        try:
+            gains = read_gains(Path(e["gains_file"]), DEFAULT_CONTROL_DT,
+                               scenario=e["env_config"]["scenario"])  # fmt: skip
+        except ValueError:
+            return "its gains file cannot be read"
+        if not _same(record.get("gains"), gains):
+            return "trained with other gains than the tuned gains now"
+    return None
+
+
+def gains_staleness(job: Job) -> str | None:
+    data = _json(job.output)
+    if not isinstance(data, dict):
+        return "no gains file yet"
+    for key, value in job.expect.items():
+        if data.get(key) != value:
+            return f"its {key} is {data.get(key)!r}, the job's {value!r}"
+    return None
+
+
+def _hash_file(h, path: Path) -> None:
+    h.update(str(path).encode())
+    try:
+        h.update(path.read_bytes())
+    except OSError:
+        h.update(b"<missing>")
+
+
+def fingerprint(job: Job) -> str:
+    """A hash of what decides a job's result: its command, and for a comparison every file it
+    reads (each run's record and policy files, the gains), the env id and the package."""
+    import cotransport_env
+
+    h = hashlib.sha256(
+        json.dumps([job.argv, current_env_id(), cotransport_env.__version__]).encode()
+    )
+    if job.kind == "compare":
+        folders = []
+        argv = job.argv
+        for k, a in enumerate(argv):
+            if a == "--group":
+                j = k + 1
+                while j < len(argv) and not argv[j].startswith("--"):
+                    folders.append(Path(argv[j]))
+                    j += 1
+        for folder in folders:
+            for name in ("args.json", "policy_best.npz", "normalization_best.npz"):
+                _hash_file(h, folder / name)
+        for path in job.reads:
+            _hash_file(h, path)
+    return h.hexdigest()
+
+
+# ------------------------------------------------------------------------ after a training
+def strip_run(folder: Path) -> None:
+    """Keep a run's data files only (no checkpoints, zips or pickles, no TensorBoard logs)."""
+    for name in ("checkpoints", "tb"):
+        shutil.rmtree(folder / name, ignore_errors=True)
+    for path in folder.iterdir():
+        if path.is_file() and path.suffix not in KEEP_SUFFIXES:
+            path.unlink()
+
+
+def install_run(job: Job) -> None:
+    """Move a finished run from its staging folder into place (stripped first); a previous
+    run there is replaced only now, when the new one is complete."""
+    staging, out = job.staging, job.output
+    strip_run(staging)
+    old = out.parent / f".{out.name}.old"
+    shutil.rmtree(old, ignore_errors=True)
+    if out.exists():
+        out.rename(old)
+    staging.rename(out)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def expected_seconds(job: Job, previous: dict, done: dict) -> float:
+    """An estimate of a job's wall time: its own from the last study, else the mean of the
+    jobs of its kind done so far (``nan`` when nothing is known)."""
+    entry = previous.get(job.key) or {}
+    wall = entry.get("wall_seconds")
+    if isinstance(wall, int | float) and math.isfinite(wall) and wall > 0:
+        return float(wall)
+    same = [v["wall_seconds"] for v in done.values()
+            if v.get("kind") == job.kind and isinstance(v.get("wall_seconds"), int | float)]  # fmt: skip
+    return float(sum(same) / len(same)) if same else math.nan

@@ -1,0 +1,223 @@
+"""The study's tables read off its runs and comparisons: time to quality (per mode and
+training preset, the wall time until the training-time evaluation reaches the tuned QP's error
+times :data:`QUALITY_FACTOR`), the goals, the overview and the per-preset table."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from training.evaluation.compare import is_learned
+
+#: "Quality" for the wall-time criterion: this many times the tuned QP's error.
+QUALITY_FACTOR = 1.5
+
+
+def run_folder(models: Path, scenario: str, mode: str, seed: int) -> Path:
+    """Where the study keeps seed ``seed`` of ``mode`` trained on ``scenario``."""
+    return models / scenario / mode / f"seed{seed}"
+
+
+def _eval_log(folder: Path) -> dict[str, np.ndarray]:
+    path = folder / "eval_log.csv"
+    if not path.is_file():
+        raise ValueError(f"{path} is missing: {folder} is not a finished train_ppo run")
+    lines = path.read_text().strip().splitlines()
+    header = lines[0].split(",")
+    need = ("env_steps", "wall_seconds", "mean_tracking_error")
+    missing = [c for c in need if c not in header]
+    if missing:
+        raise ValueError(f"{path} has no column(s) {missing} (written by an older train_ppo)")
+    rows = np.array([[float(x) for x in line.split(",")] for line in lines[1:]])
+    return {c: rows[:, header.index(c)] for c in need}
+
+
+def time_to_quality(folder: Path, target: float) -> tuple[float, float]:
+    """``(wall seconds, env-steps)`` until the run's training-time evaluation error first
+    reached ``target`` (``inf`` if it never did), from its ``eval_log.csv``."""
+    log = _eval_log(folder)
+    hit = np.flatnonzero(log["mean_tracking_error"] <= target)
+    if hit.size == 0:
+        return math.inf, math.inf
+    k = int(hit[0])
+    return float(log["wall_seconds"][k]), float(log["env_steps"][k])
+
+
+def qp_reference_error(folder: Path) -> float:
+    """The tuned QP's mean tracking error on the episodes the run's training-time evaluation
+    plays (its recorded config, its evaluation seeds), with that scenario's tuned gains."""
+    from baselines.qp_controller import QPController
+    from cotransport_env import TransportConfig
+    from training.evaluation import evaluate_policy_on
+    from training.evaluation.episodes import EVAL_ENV_SEED
+    from training.evaluation.gains import read_gains
+
+    record = json.loads((folder / "args.json").read_text())
+    config = TransportConfig.from_record(record["env_config"])
+    n = int(record["hyperparameters"]["n_eval_episodes"])
+    seeds = [EVAL_ENV_SEED + int(record["args"]["seed"]) + k for k in range(n)]
+    gains = read_gains(None, config.control_dt, scenario=config.scenario)
+    res = evaluate_policy_on(QPController(config, **gains), config, seeds)
+    return float(np.nanmean(res.tracking_error, axis=1).mean())
+
+
+def quality_table(models: Path, seeds: int, modes, scenarios) -> list[dict]:
+    rows = []
+    for scenario in scenarios:
+        for mode in modes:
+            folders = [run_folder(models, scenario, mode, k) for k in range(seeds)]
+            # Each seed's evaluation plays its own episodes (EVAL_ENV_SEED + seed + k): each
+            # is held to the tuned QP on those.
+            targets = [QUALITY_FACTOR * qp_reference_error(f) for f in folders]
+            target = float(np.mean(targets))
+            times = [time_to_quality(f, t) for f, t in zip(folders, targets, strict=True)]
+            walls = np.array([t[0] for t in times])
+            reached = np.isfinite(walls)
+            summaries = [json.loads((f / "train_summary.json").read_text()) for f in folders]
+            rate = np.mean([s["env_steps"] / s["wall_seconds"] for s in summaries])
+            rows.append({
+                "train_scenario": scenario,
+                "mode": mode,
+                "mean_target_error": target,
+                "seeds_reached": f"{int(reached.sum())}/{seeds}",
+                "median_seconds_to_target": float(np.median(walls)) if reached.all() else math.inf,
+                "median_env_steps_to_target": float(np.median([t[1] for t in times]))
+                if reached.all() else math.inf,
+                "env_steps_per_second": float(rate),
+                "train_seconds_per_run": float(np.mean([s["wall_seconds"] for s in summaries])),
+            })  # fmt: skip
+    return rows
+
+
+def write_quality(rows: list[dict], out: Path) -> None:
+    """``time_to_quality.csv`` and ``.md`` in ``out``."""
+    from baselines.tables import write_table
+
+    write_table(rows, out / "time_to_quality", "written by python -m training.study")
+
+
+GOAL_SCENARIOS = ("mismatch", "delayed", "disturbed", "hard")
+GOAL_MARGIN = 0.30
+
+
+def _results(out: Path) -> list[dict]:
+    import csv
+
+    path = out / "results.csv"
+    if not path.is_file():
+        raise ValueError(f"{path} is missing: run the study's compare step first")
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def goal_rows(out: Path) -> list[dict]:
+    """The goals of the benchmark, read off the comparison's ``results.csv`` in ``out``.
+
+    - On each of :data:`GOAL_SCENARIOS`: the learned row with the lowest mean tracking error
+      (any mode, any training preset; picking the best of several rows favours it a little)
+      at least :data:`GOAL_MARGIN` below the tuned QP's mean, and the 95% CI of the paired
+      difference below zero.
+    - On ``nominal``: PPO single (trained on nominal) within 1.5x the tuned QP's mean error,
+      and MAPPO (trained on nominal) within 1.5x PPO single's.
+    """
+    rows = _results(out)
+    goals = []
+    for scenario in GOAL_SCENARIOS:
+        mine = [r for r in rows if r["scenario"] == scenario]
+        qp = next(r for r in mine if r["policy"].startswith("QP, tuned"))
+        best = min((r for r in mine if is_learned(r["policy"])),
+                   key=lambda r: float(r["mean_tracking_error"]))  # fmt: skip
+        rel = float(best["rel_diff_to_tuned_qp"])
+        met = rel <= -GOAL_MARGIN and float(best["diff_to_tuned_qp_ci_high"]) < 0
+        goals.append({
+            "goal": f"{scenario}: best learned >= {GOAL_MARGIN:.0%} below the tuned QP, CI < 0",
+            "policy": best["policy"],
+            "value": f"{float(best['mean_tracking_error']):.4g} vs {float(qp['mean_tracking_error']):.4g} m/s: "
+                     f"{rel:+.1%} [{float(best['rel_diff_to_tuned_qp_ci_low']):+.1%}, "
+                     f"{float(best['rel_diff_to_tuned_qp_ci_high']):+.1%}]",
+            "met": "yes" if met else "no",
+        })  # fmt: skip
+    nominal = {r["policy"]: r for r in rows if r["scenario"] == "nominal"}
+    qp = next(r for k, r in nominal.items() if k.startswith("QP, tuned"))
+    for label, ref_label, what in (("PPO single", None, "the tuned QP"),
+                                   ("MAPPO", "PPO single", "PPO single")):  # fmt: skip
+        if label not in nominal:
+            continue
+        ref = qp if ref_label is None else nominal[ref_label]
+        ratio = float(nominal[label]["mean_tracking_error"]) / float(ref["mean_tracking_error"])
+        goals.append({
+            "goal": f"nominal: {label} within 1.5x {what}",
+            "policy": label,
+            "value": f"{ratio:.2f}x ({float(nominal[label]['mean_tracking_error']):.4g} vs "
+                     f"{float(ref['mean_tracking_error']):.4g} m/s)",
+            "met": "yes" if ratio <= 1.5 else "no",
+        })  # fmt: skip
+    return goals
+
+
+def overview_rows(out: Path) -> list[dict]:
+    """One row per policy, one column per scenario: the mean tracking error (m/s) and, for
+    the learned and QP rows, the paired difference to that scenario's tuned QP in percent,
+    with the episodes lost; from ``results.csv``."""
+    rows = _results(out)
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    table: dict[str, dict] = {}
+    for r in rows:
+        label = r["policy"]
+        if label.startswith("QP, tuned"):
+            label = "QP, tuned gains (per scenario)"
+        elif is_learned(label):
+            # "PPO single" on its own training preset, "PPO single, trained on scenario=X"
+            # elsewhere: one row per (mode, training preset).
+            base, _, trained = label.partition(", trained on scenario=")
+            label = f"{base}, trained on {trained or r['scenario']}"
+        cell = f"{float(r['mean_tracking_error']):.4f}"
+        rel = r.get("rel_diff_to_tuned_qp", "")
+        if rel not in ("", "nan") and not r["policy"].startswith("QP, tuned"):
+            cell += f" ({float(rel):+.0%})"
+        cell += f", {r['episodes_lost']}/{r['episodes']} lost" if r["episodes_lost"] != "0" else ""
+        table.setdefault(label, {"policy": label})[r["scenario"]] = cell
+    return [{"policy": v["policy"], **{s: v.get(s, "") for s in scenarios}} for v in table.values()]
+
+
+def _with_ci(row: dict, key: str, pct: bool = False) -> str:
+    v = [float(row[key + s]) for s in ("", "_ci_low", "_ci_high")]
+    if pct:
+        return f"{v[0]:+.1%} [{v[1]:+.1%}, {v[2]:+.1%}]"
+    return f"{v[0]:.4f} [{v[1]:.4f}, {v[2]:.4f}]"
+
+
+def per_preset_table(out: Path, presets) -> list[dict]:
+    """The tuned QP's and the learned rows of each per-preset comparison (its results.csv),
+    formatted: mean, IQM with its 95% CI, the paired difference to the tuned QP with its CI."""
+    import csv
+
+    rows = []
+    for preset in presets:
+        path = out / "per_preset" / preset / "results.csv"
+        if not path.is_file():
+            raise ValueError(f"{path} is missing: the per-preset comparison did not run")
+        with open(path, newline="") as f:
+            for r in csv.DictReader(f):
+                label = r["policy"]
+                if not (label.startswith("QP, tuned") or is_learned(label)):
+                    continue
+                if is_learned(label):
+                    base, _, trained = label.partition(", trained on scenario=")
+                    label = f"{base}, trained on {trained or preset}"
+
+                qp = label.startswith("QP, tuned")
+                rows.append({
+                    "scenario": preset,
+                    "policy": label,
+                    "seeds": r["seeds"],
+                    "mean (m/s)": f"{float(r['mean_tracking_error']):.4f}",
+                    "IQM [95% CI]": _with_ci(r, "iqm_tracking_error"),
+                    "vs tuned QP [95% CI]": "reference" if qp
+                    else _with_ci(r, "rel_diff_to_tuned_qp", pct=True),
+                    "lost": f"{r['episodes_lost']}/{r['episodes']}",
+                })  # fmt: skip
+    return rows
