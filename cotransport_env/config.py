@@ -5,15 +5,37 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
+from typing import Any
 
 import numpy as np
 
-from cotransport_env import task
 from cotransport_env.commands import CommandBounds, VelocityCommand, make_command
 from cotransport_env.geometry import check_contact_directions, default_contact_directions
 
-__all__ = ["ENV_ID", "START_MODES", "V0_OVERRIDES", "TransportConfig", "check_positive"]
+# The knobs carry their own validators; the config does not import the task (which imports
+# the config): tests/test_config_geometry.py checks that it does not.
+from cotransport_env.knobs import (
+    KNOBS,
+    MAX_ACTION_DELAY,
+    MAX_MAGNITUDE,
+    SCENARIOS,
+    ScenarioKnobs,
+    knob_values,
+)
+from cotransport_env.knobs import bounded as _bounded
+from cotransport_env.knobs import non_negative as _non_negative
+from cotransport_env.knobs import positive as _positive
+
+__all__ = [
+    "ENV_ID",
+    "MAX_ACTION_DELAY",
+    "MAX_MAGNITUDE",
+    "START_MODES",
+    "V0_OVERRIDES",
+    "TransportConfig",
+    "check_positive",
+]
 
 #: The current Gymnasium id; run records carry it (see the Version History of CoTransportEnv).
 ENV_ID = "CoTransport-v1"
@@ -35,12 +57,8 @@ DEFAULT_STEP_PHASE = 0.3
 # bouncing contact grew 8.9x in one episode). Between DEFAULT_STEP_PHASE and this it warns.
 MAX_STEP_PHASE = 1.0
 MAX_ROBOTS = 64
-# Lengths, speeds, gains and times above this are refused: their squares and products with
-# the episode length must stay finite floats (1e200 m/s overflowed mid-episode).
-MAX_MAGNITUDE = 1e9
+# MAX_MAGNITUDE (lengths, speeds, gains and times) and MAX_ACTION_DELAY: see cotransport_env.knobs.
 MAX_EPISODE_STEPS = 10**9
-# The action delay line holds this many past actions per copy at most.
-MAX_ACTION_DELAY = 1000
 # RK4 substeps per control step: more means a control_dt or contact_gain far outside the
 # model's range (one step would take seconds).
 MAX_SUBSTEPS = 10_000
@@ -50,65 +68,6 @@ def check_positive(name: str, value) -> float:
     """``value`` as a float if it is a finite real number > 0; else ``TypeError``/``ValueError``
     naming ``name`` (booleans and strings are not numbers here)."""
     return _positive(name, value)
-
-
-def _positive(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
-    value = float(value)
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-    return value
-
-
-def _bounded(name: str, value: float) -> float:
-    if value > MAX_MAGNITUDE:
-        raise ValueError(f"{name} must be <= {MAX_MAGNITUDE:g}, got {value!r}")
-    return value
-
-
-def _check_knob(knob, value):
-    """A scenario knob's value, normalised (tuples of floats or ints, floats, bools), or
-    ``TypeError``/``ValueError`` naming the knob and what it must be."""
-    name = knob.name
-    if knob.type == "bool":
-        if not isinstance(value, bool | np.bool_):
-            raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
-        return bool(value)
-    if knob.type == "float":
-        value = _bounded(name, _non_negative(name, value))
-        if name == "disturbance_period" and value == 0.0:
-            raise ValueError(f"{name} must be > 0, got 0.0")
-        return value
-    try:
-        lo, hi = value
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a pair (lo, hi), got {value!r}") from None
-    if knob.type == "(lo, hi) int":
-        for x in (lo, hi):
-            if isinstance(x, bool) or not isinstance(x, int | np.integer):
-                raise TypeError(f"{name} must be a pair of ints, got {value!r}")
-        lo, hi = int(lo), int(hi)
-        if not 0 <= lo <= hi:
-            raise ValueError(f"{name} must be (lo, hi) with 0 <= lo <= hi, got {value!r}")
-        return lo, hi
-    lo, hi = _non_negative(name, lo), _non_negative(name, hi)
-    if not lo <= hi:
-        raise ValueError(f"{name} must be (lo, hi) with lo <= hi, got {value!r}")
-    if name != "failure_window" and lo == 0.0:
-        raise ValueError(f"{name} must be (lo, hi) with 0 < lo <= hi, got {value!r}")
-    if name == "contact_gain_scale" and hi > 1e6 * lo:
-        raise ValueError(f"{name} must span at most six decades (hi <= 1e6 lo), got {value!r}")
-    return _bounded(name, lo), _bounded(name, hi)
-
-
-def _non_negative(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
-    value = float(value)
-    if not (math.isfinite(value) and value >= 0):
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-    return value
 
 
 @dataclass(frozen=True)
@@ -122,9 +81,13 @@ class TransportConfig:
     ``h sqrt(k_f N) <= 0.3``; 0.025 s at the defaults), ``episode_seconds``.
     Task: ``command`` (a name in :data:`cotransport_env.commands.COMMANDS` or a
     :class:`~cotransport_env.commands.VelocityCommand`), ``start`` (``"random"`` or
-    ``"paper"``). Scenario: ``scenario`` (a name in :data:`cotransport_env.task.SCENARIOS`)
-    and its knobs (:data:`cotransport_env.task.KNOBS`), each ``None`` for the scenario's value.
-    See :class:`cotransport_env.gym_env.CoTransportEnv` for the full table.
+    ``"paper"``, or a start of the task). Scenario: ``scenario`` (a name in
+    :data:`cotransport_env.task.SCENARIOS`, or a scenario of the task) and its knobs
+    (:data:`cotransport_env.knobs.KNOBS`), each ``None`` for the scenario's value; ``knobs``
+    holds them resolved, grouped (:class:`~cotransport_env.knobs.ScenarioKnobs`).
+    ``task``: a :class:`cotransport_env.task.TaskSpec` (what is observed, rewarded, reported,
+    when an episode ends), ``None`` for the built-in one (a config given ``task.BUILTIN``
+    equals one without a task). See :class:`cotransport_env.gym_env.CoTransportEnv` for the full table.
     """
 
     n_robots: int = 3
@@ -148,7 +111,8 @@ class TransportConfig:
     action_penalty: float = 0.0
     penetration_penalty: float = 0.0
     termination_penalty: float = 1.0
-    # Scenario (cotransport_env.task.SCENARIOS) and its knobs: None takes the scenario's value.
+    # Scenario (cotransport_env.knobs.SCENARIOS) and its knobs: None takes the scenario's
+    # value. The same fields as cotransport_env.knobs.ScenarioKnobs, in its order.
     scenario: str = "nominal"
     contact_gain_scale: tuple | None = None
     speed_limit_scale: tuple | None = None
@@ -160,16 +124,46 @@ class TransportConfig:
     disturbance_period: float | None = None
     robot_failure: bool | None = None
     failure_window: tuple | None = None
+    # The task (a cotransport_env.task.TaskSpec; None: the built-in one). An init-only
+    # keyword, not a field: a task is code, not data, so it is neither a record's field nor
+    # a command-line option (field_names); config.task reads it back.
+    task: InitVar[Any] = None
     # Derived (not init arguments): resolved in __post_init__.
     n_substeps: int = field(init=False, repr=False)
     episode_steps: int = field(init=False, repr=False)
+    #: The knobs resolved, grouped (the same values as the flat knob fields).
+    knobs: ScenarioKnobs = field(init=False, repr=False, compare=False)
+    # The task, None where it is the built-in one: compared, so that configs of two tasks
+    # differ (config.task is the task as given).
+    _task: Any = field(init=False, repr=False, default=None)
     # Whether contact_directions was given (replace() re-derives the default otherwise).
     _directions_given: bool = field(init=False, repr=False, compare=False)
     # The scenario knobs given explicitly (replace() re-derives the others from the scenario).
     _knobs_given: frozenset = field(init=False, repr=False, compare=False)
 
-    def __post_init__(self):
+    def __post_init__(self, task):
         set_ = object.__setattr__.__get__(self)  # frozen: normalise fields in place
+        self._resolve_task(set_, task)
+        self._check_numbers(set_)
+        self._resolve_scenario(set_)
+        self._resolve_directions(set_)
+        self._resolve_timing(set_)
+        self._check_command_and_start(set_)
+
+    def _resolve_task(self, set_, task) -> None:
+        # Duck-typed: the config does not import cotransport_env.task (which imports it).
+        if task is not None:
+            if not all(hasattr(task, a) for a in ("is_default", "scenario_presets", "starts")):
+                raise TypeError(
+                    "task must be a cotransport_env.task.TaskSpec (or None for the built-in "
+                    f"task), got {type(task).__name__}"
+                )
+        set_("task", task)
+        # The built-in task given explicitly compares (and records) as no task at all; the
+        # sim still runs exactly the task given (the module's tuples apply to None only).
+        set_("_task", None if task is None or task.is_default() else task)
+
+    def _check_numbers(self, set_) -> None:
         for name in ("n_robots", "dim"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | np.integer):
@@ -210,9 +204,27 @@ class TransportConfig:
         if self.lost_contact_seconds is not None:
             value = _positive("lost_contact_seconds", self.lost_contact_seconds)
             set_("lost_contact_seconds", _bounded("lost_contact_seconds", value))
-        self._resolve_scenario(set_)
 
-        # Contact directions: default or user-given, checked against Theorem 1.
+    def _scenarios(self) -> dict:
+        return SCENARIOS if self._task is None else self._task.scenario_presets()
+
+    def _resolve_scenario(self, set_) -> None:
+        """Check ``scenario`` and fill every knob left ``None`` from it; each knob is checked
+        by its own validator (:class:`~cotransport_env.knobs.ScenarioKnobs`)."""
+        given = {k.name: getattr(self, k.name) for k in KNOBS}
+        knobs = ScenarioKnobs.of_scenario(self.scenario, self._scenarios(), **given)
+        set_("_knobs_given", frozenset(k for k, v in given.items() if v is not None))
+        set_("knobs", knobs)
+        for name, value in knobs.to_dict().items():
+            set_(name, value)
+        if self.contact_gain * self.contact_gain_scale[1] > MAX_MAGNITUDE:
+            raise ValueError(
+                f"contact_gain * contact_gain_scale[1] must be <= {MAX_MAGNITUDE:g}, got "
+                f"{self.contact_gain * self.contact_gain_scale[1]!r}"
+            )
+
+    def _resolve_directions(self, set_) -> None:
+        """Contact directions: default or user-given, checked against Theorem 1."""
         set_("_directions_given", self.contact_directions is not None)
         if self.contact_directions is None:
             dirs = default_contact_directions(self.n_robots, self.dim)
@@ -232,7 +244,9 @@ class TransportConfig:
             check_contact_directions(dirs)
         set_("contact_directions", tuple(tuple(float(x) for x in row) for row in dirs))
 
-        # Timing (for the stiffest contact a scenario can draw).
+    def _resolve_timing(self, set_) -> None:
+        """The RK4 substeps (for the stiffest contact a scenario can draw) and the episode's
+        steps, and the knobs bounded by them (the disturbance's period, the delay)."""
         omega_max = math.sqrt(self.contact_gain * self.contact_gain_scale[1] * self.n_robots)
         if self.physics_dt is None:
             n_sub = max(1, math.ceil(self.control_dt * omega_max / DEFAULT_STEP_PHASE - 1e-9))
@@ -242,37 +256,7 @@ class TransportConfig:
                 n_sub, math.ceil(self.control_dt * self.object_drag / DEFAULT_STEP_PHASE - 1e-9)
             )
         else:
-            pdt = _positive("physics_dt", self.physics_dt)
-            ratio = self.control_dt / pdt
-            n_sub = round(ratio)
-            # 1e-6 relative: a float32 physics_dt (7 digits) still names its whole ratio.
-            if n_sub < 1 or abs(ratio - n_sub) > 1e-6 * max(1.0, ratio):
-                raise ValueError(
-                    f"physics_dt={pdt!r} must divide control_dt={self.control_dt!r} into a whole "
-                    f"number of substeps (control_dt / physics_dt = {ratio!r})"
-                )
-            phase = self.control_dt / n_sub * omega_max
-            if self.control_dt / n_sub * self.object_drag > MAX_STEP_PHASE:
-                raise ValueError(
-                    f"physics_dt={pdt!r} is too coarse for object_drag={self.object_drag}: "
-                    f"physics_dt * object_drag = {self.control_dt / n_sub * self.object_drag:.3g} "
-                    f"must be <= {MAX_STEP_PHASE} (physics_dt=None chooses it for you)"
-                )
-            if phase > MAX_STEP_PHASE:
-                raise ValueError(
-                    f"physics_dt={pdt!r} is too coarse for contact_gain={self.contact_gain} and "
-                    f"n_robots={self.n_robots}: physics_dt * sqrt(contact_gain * n_robots) = "
-                    f"{phase:.3g} must be <= {MAX_STEP_PHASE} (the default picks <= "
-                    f"{DEFAULT_STEP_PHASE}; physics_dt=None chooses it for you)"
-                )
-            if phase > DEFAULT_STEP_PHASE:
-                warnings.warn(
-                    f"physics_dt={pdt!r} gives physics_dt * sqrt(contact_gain * n_robots) = "
-                    f"{phase:.3g} > {DEFAULT_STEP_PHASE}: contacts are integrated less "
-                    "accurately than with the default substep (physics_dt=None)",
-                    UserWarning,
-                    stacklevel=3,
-                )
+            n_sub = self._explicit_substeps(omega_max)
         if n_sub > MAX_SUBSTEPS:
             raise ValueError(
                 f"control_dt={self.control_dt} needs {n_sub} RK4 substeps for contact_gain="
@@ -299,7 +283,47 @@ class TransportConfig:
                 f"control_dt={self.control_dt})"
             )
         set_("episode_steps", int(steps))
+        if self.action_delay[1] >= self.episode_steps:
+            raise ValueError(
+                f"action_delay={self.action_delay} must stay below the episode's "
+                f"{self.episode_steps} steps"
+            )
 
+    def _explicit_substeps(self, omega_max: float) -> int:
+        pdt = _positive("physics_dt", self.physics_dt)
+        ratio = self.control_dt / pdt
+        n_sub = round(ratio)
+        # 1e-6 relative: a float32 physics_dt (7 digits) still names its whole ratio.
+        if n_sub < 1 or abs(ratio - n_sub) > 1e-6 * max(1.0, ratio):
+            raise ValueError(
+                f"physics_dt={pdt!r} must divide control_dt={self.control_dt!r} into a whole "
+                f"number of substeps (control_dt / physics_dt = {ratio!r})"
+            )
+        phase = self.control_dt / n_sub * omega_max
+        if self.control_dt / n_sub * self.object_drag > MAX_STEP_PHASE:
+            raise ValueError(
+                f"physics_dt={pdt!r} is too coarse for object_drag={self.object_drag}: "
+                f"physics_dt * object_drag = {self.control_dt / n_sub * self.object_drag:.3g} "
+                f"must be <= {MAX_STEP_PHASE} (physics_dt=None chooses it for you)"
+            )
+        if phase > MAX_STEP_PHASE:
+            raise ValueError(
+                f"physics_dt={pdt!r} is too coarse for contact_gain={self.contact_gain} and "
+                f"n_robots={self.n_robots}: physics_dt * sqrt(contact_gain * n_robots) = "
+                f"{phase:.3g} must be <= {MAX_STEP_PHASE} (the default picks <= "
+                f"{DEFAULT_STEP_PHASE}; physics_dt=None chooses it for you)"
+            )
+        if phase > DEFAULT_STEP_PHASE:
+            warnings.warn(
+                f"physics_dt={pdt!r} gives physics_dt * sqrt(contact_gain * n_robots) = "
+                f"{phase:.3g} > {DEFAULT_STEP_PHASE}: contacts are integrated less "
+                "accurately than with the default substep (physics_dt=None)",
+                UserWarning,
+                stacklevel=5,
+            )
+        return n_sub
+
+    def _check_command_and_start(self, set_) -> None:
         set_("command", make_command(self.command))
         self.command.validate(self.dim)
         v_max = self.command.checked_bounds().speed
@@ -313,17 +337,9 @@ class TransportConfig:
                 f"speed) must be below {limit}: robots slower than the command cannot keep "
                 "pushing the object"
             )
-        if self.action_delay[1] > MAX_ACTION_DELAY:
-            raise ValueError(
-                f"action_delay must be <= {MAX_ACTION_DELAY} steps, got {self.action_delay}"
-            )
-        if self.action_delay[1] >= self.episode_steps:
-            raise ValueError(
-                f"action_delay={self.action_delay} must stay below the episode's "
-                f"{self.episode_steps} steps"
-            )
-        if self.start not in START_MODES:
-            raise ValueError(f"start must be one of {START_MODES}, got {self.start!r}")
+        starts = START_MODES if self._task is None else tuple(self._task.start_names)
+        if self.start not in starts:
+            raise ValueError(f"start must be one of {starts}, got {self.start!r}")
         if self.start == "paper" and (self.dim, self.n_robots) != (2, 3):
             raise ValueError(
                 "start='paper' is the paper's Section V initial state, defined only for dim=2 and "
@@ -358,42 +374,11 @@ class TransportConfig:
                 "command well would be terminated"
             )
 
-    def _resolve_scenario(self, set_) -> None:
-        """Check ``scenario`` and fill every knob left ``None`` from it; check the knobs."""
-        if not isinstance(self.scenario, str) or self.scenario not in task.SCENARIOS:
-            raise ValueError(
-                f"scenario must be one of {task.SCENARIO_NAMES}, got {self.scenario!r}"
-            )
-        preset = task.knob_values(self.scenario)
-        given = frozenset(k.name for k in task.KNOBS if getattr(self, k.name) is not None)
-        set_("_knobs_given", given)
-        for knob in task.KNOBS:
-            name, value = knob.name, getattr(self, knob.name)
-            if value is None:
-                value = preset[name]
-            set_(name, _check_knob(knob, value))
-        if self.speed_limit_scale[1] > 1.0:
-            raise ValueError(
-                f"speed_limit_scale must lie in (0, 1] (a fraction of max_robot_speed, which "
-                f"scales the action), got {self.speed_limit_scale}"
-            )
-        if self.contact_gain * self.contact_gain_scale[1] > MAX_MAGNITUDE:
-            raise ValueError(
-                f"contact_gain * contact_gain_scale[1] must be <= {MAX_MAGNITUDE:g}, got "
-                f"{self.contact_gain * self.contact_gain_scale[1]!r}"
-            )
-        lo, hi = self.failure_window
-        if not 0.0 <= lo <= hi <= 1.0:
-            raise ValueError(
-                f"failure_window must be (lo, hi) with 0 <= lo <= hi <= 1 (fractions of the "
-                f"episode), got {self.failure_window}"
-            )
-
     @property
     def is_nominal(self) -> bool:
         """Whether every scenario knob is neutral: the paper's model exactly, whatever the
         ``scenario`` name says (the compiled backend then runs its nominal kernel)."""
-        return all(getattr(self, k.name) == k.neutral for k in task.KNOBS)
+        return self.knobs.is_nominal
 
     # ------------------------------------------------------------------ derived quantities
     @property
@@ -427,7 +412,7 @@ class TransportConfig:
         kwargs = self.to_kwargs()
         if not self._directions_given:
             kwargs["contact_directions"] = None
-        for knob in task.KNOBS:
+        for knob in KNOBS:
             if knob.name not in self._knobs_given:
                 kwargs[knob.name] = None
         return type(self).from_kwargs(**{**kwargs, **changes})
@@ -437,9 +422,19 @@ class TransportConfig:
         :meth:`~cotransport_env.commands.VelocityCommand.to_record`), resolved: the contact
         directions and the command are written out, so the record rebuilds this exact config
         whatever a later version's defaults are. ``ValueError`` for a user command class (code
-        cannot be recorded as data)."""
+        cannot be recorded as data), and for a config with a ``task`` other than the built-in
+        one (a task's entries are functions: a record holds data, and loading a record must not
+        run code from it; rebuild the task where the run is loaded and pass it again)."""
+        if self._task is not None:
+            raise ValueError(
+                f"a config with task={self._task!r} cannot be recorded: a task other than the "
+                "built-in one is code (its observation fields, reward terms and rules are "
+                "functions), and a record holds data only; record runs of the built-in task, or "
+                "rebuild your task where the run is loaded and pass it as task="
+            )
         record = {}
-        for name, value in self.to_kwargs().items():
+        for name in self.field_names():
+            value = getattr(self, name)
             if name == "command":
                 value = value.to_record()
             elif name == "contact_directions":
@@ -462,7 +457,7 @@ class TransportConfig:
         n_substeps = record.pop("n_substeps", None)  # optional: older records lack it
         # Fields added after a record could be written: their absence means the value that
         # reproduces that record's (older) task, which is the default.
-        missing_ok = {"scenario", *(k.name for k in task.KNOBS)}
+        missing_ok = {"scenario", *(k.name for k in KNOBS)}
         unknown = sorted(set(record) - names)
         missing = sorted(names - set(record) - missing_ok)
         if unknown or missing:
@@ -480,12 +475,12 @@ class TransportConfig:
         # A knob the record holds at its scenario's value was (as far as a record can tell)
         # not given: leave it to the scenario, so that replace(scenario=...) derives it again.
         scenario = kwargs.get("scenario", "nominal")
-        if scenario in task.SCENARIOS:
-            preset = task.knob_values(scenario)
-            for knob in task.KNOBS:
+        if isinstance(scenario, str) and scenario in SCENARIOS:
+            preset = knob_values(scenario)
+            for knob in KNOBS:
                 if knob.name in kwargs:
                     try:
-                        same = _check_knob(knob, kwargs[knob.name]) == preset[knob.name]
+                        same = knob.validate(kwargs[knob.name]) == preset[knob.name]
                     except (TypeError, ValueError):
                         same = False  # the constructor names the bad value
                     if same:
@@ -503,10 +498,16 @@ class TransportConfig:
         return config
 
     def to_kwargs(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
+        """The keywords that build this config again: every field, and ``task`` where it is
+        not the built-in one."""
+        kwargs = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
+        if self.task is not None:
+            kwargs["task"] = self.task
+        return kwargs
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
+        """The data fields (a record's, the command line's): every keyword but ``task``."""
         return tuple(f.name for f in dataclasses.fields(cls) if f.init)
 
     @classmethod
@@ -532,9 +533,8 @@ class TransportConfig:
     @classmethod
     def from_kwargs(cls, **kwargs) -> TransportConfig:
         """Build a config, raising ``TypeError`` that lists valid names on an unknown keyword."""
-        unknown = sorted(set(kwargs) - set(cls.field_names()))
+        valid = (*cls.field_names(), "task")
+        unknown = sorted(set(kwargs) - set(valid))
         if unknown:
-            raise TypeError(
-                f"unknown config keyword(s) {unknown}; valid keywords: {list(cls.field_names())}"
-            )
+            raise TypeError(f"unknown config keyword(s) {unknown}; valid keywords: {list(valid)}")
         return cls(**kwargs)

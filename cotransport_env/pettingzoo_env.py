@@ -29,6 +29,7 @@ from pettingzoo.utils import OrderEnforcingWrapper
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
 from cotransport_env import task
+from cotransport_env import task as _task  # agent_observations' keyword is named task
 from cotransport_env.checks import as_action, check_render_mode, validate_action
 from cotransport_env.config import TransportConfig
 from cotransport_env.gym_env import CoTransportEnv
@@ -50,6 +51,7 @@ def agent_observations(
     global_obs: np.ndarray,
     directions: np.ndarray | TransportConfig,
     observe_others: bool = False,
+    task: _task.TaskSpec | None = None,
 ) -> np.ndarray:
     """Every agent's observation from batched single-agent observations.
 
@@ -58,16 +60,21 @@ def agent_observations(
     directions ``l_i`` (``config.direction_matrix``) or the :class:`TransportConfig` itself.
     Returns a new ``(B, N, size)`` array whose row ``[b, i]`` is robot ``i``'s observation in
     :class:`AgentObsLayout` order: one fancy-indexing gather plus one broadcast write, no
-    Python loop over the batch or the agents.
+    Python loop over the batch or the agents. ``task``: the task whose layouts to use
+    (default the config's, or with bare directions the built-in one).
     """
+    decl = task
     if isinstance(directions, TransportConfig):
+        if decl is None:
+            decl = _task.of(directions)
         directions = directions.direction_matrix
+    if decl is None:
+        decl = _task.current()
     dirs = np.asarray(directions, dtype=np.float64)
     if dirs.ndim != 2:
         raise ValueError(f"directions must have shape (n_robots, dim), got {dirs.shape}")
     n_robots, dim = dirs.shape
     obs = np.asarray(global_obs, dtype=np.float64)
-    decl = task.current()
     size, gather, const = _agent_gather(
         n_robots, dim, bool(observe_others), decl.observation, decl.agent_constants
     )
@@ -240,6 +247,7 @@ class CoTransportParallelEnv(ParallelEnv):
             self.state_space.high[None],
             np.full_like(self.directions, dir_bound),
             self.observe_others,
+            decl,
         )[0].max(axis=0)
         # One space object per agent, created once: seeding one must not reseed another.
         self.observation_spaces = {

@@ -115,8 +115,8 @@ class TransportSim:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.config = cfg = config
         self.batch_size = b = int(batch_size)
-        # The task as it is now, read by this sim for its whole life (task.Declaration).
-        self.declaration = decl = task.current()
+        # The config's task, read by this sim for its whole life (task.TaskSpec).
+        self.declaration = decl = task.of(cfg)
         self._reason_names = np.array(["", *decl.reasons], dtype=object)
         self.layout = ObsLayout(cfg.n_robots, cfg.dim, decl.observation)
         self.directions = cfg.direction_matrix
@@ -142,9 +142,11 @@ class TransportSim:
             )
         self._tolerance = cfg.tracking_tolerance
         # The scenario (task.SCENARIOS): hidden per-episode parameters, action stages, noise.
+        # Each drawn parameter is the array sim.episode_<name> (EpisodeParameter.array), named
+        # apart from the config field it is drawn around (config.contact_gain, ...).
         for p in decl.episode_parameters:
             value = np.full((b, *p.shape(cfg)), p.neutral(cfg), dtype=p.dtype)
-            setattr(self, p.name, value)
+            setattr(self, p.array, value)
         self._episode_params = tuple(p for p in decl.episode_parameters if p.active(cfg))
         self._param_uniforms = tuple(p.n_uniforms(cfg) for p in self._episode_params)
         self._stages = tuple(st for st in decl.action_stages if st.active(cfg))
@@ -213,7 +215,7 @@ class TransportSim:
         """Per-component bound ``B`` with every observation inside ``[-B, B]``: each field's
         entry of :func:`~cotransport_env.task.observation_limits` (see there why the state
         returned at termination is still inside)."""
-        limits = task.observation_limits(self.config)
+        limits = task.observation_limits(self.config, self.declaration)
         bound = np.empty(self.layout.size)
         for f in self.declaration.observation:
             bound[getattr(self.layout, f.name)] = limits[f.bound]
@@ -288,7 +290,7 @@ class TransportSim:
         EpisodeParameter`'s ``draw``, vectorised), and an empty delay line; both backends."""
         cfg = self.config
         for p, k in zip(self._episode_params, self._param_uniforms, strict=True):
-            getattr(self, p.name)[idx] = p.draw(cfg, u[:, offset : offset + k])
+            getattr(self, p.array)[idx] = p.draw(cfg, u[:, offset : offset + k])
             offset += k
         self.action_history[idx] = 0.0
 
@@ -308,7 +310,7 @@ class TransportSim:
             kind, consts,
             self.robot_pos, self.object_pos, self.object_vel, self.time, self.steps,
             self.lost_steps, self.command_params, self.command_vel, self.command_acc,
-            obs, err, pen, self.noise_key, self._reset_scenario,
+            obs, err, pen, self.episode_noise_key, self._reset_scenario,
         )  # fmt: skip
         return ResetRows(self, idx, obs, err, pen)
 
@@ -471,8 +473,9 @@ class TransportSim:
                 actions, params, kind, consts,
                 out.obs, out.reward, out.terms, out.err, out.pen, out.code, out.terminated,
                 out.truncated,
-                self.contact_gain, self.speed_scale, self.action_delay, self.action_history,
-                self.failure, self.force_amplitude, self.force_phase, self.noise_key,
+                self.episode_contact_gain, self.episode_speed_scale, self.episode_action_delay,
+                self.action_history, self.episode_failure, self.episode_force_amplitude,
+                self.episode_force_phase, self.episode_noise_key,
                 self._scenario,
             )  # fmt: skip
         if bad >= 0:
@@ -556,7 +559,7 @@ class TransportSim:
             cfg.control_dt,
             cfg.n_substeps,
             cfg.contact_radius,
-            self.contact_gain if self._gain_varies else cfg.contact_gain,
+            self.episode_contact_gain if self._gain_varies else cfg.contact_gain,
             cfg.object_drag,
             self._force_spec() if self._force else None,
         )
@@ -624,7 +627,7 @@ class TransportSim:
         held it still from ``steps - 1 >= failure step`` on)."""
         if not self.config.robot_failure:
             return dist2
-        rows, robots = task.failed_rows(self.failure, steps - 1)
+        rows, robots = task.failed_rows(self.episode_failure, steps - 1)
         if rows.size == 0:
             return dist2
         out = dist2.copy()
@@ -634,7 +637,7 @@ class TransportSim:
     def _force_spec(self) -> tuple:
         cfg = self.config
         omega = 2.0 * np.pi / cfg.disturbance_period
-        return (self.force_amplitude, self.force_phase, omega, self.time)
+        return (self.episode_force_amplitude, self.episode_force_phase, omega, self.time)
 
     # ------------------------------------------------------------------ observation
     def observation(self) -> np.ndarray:
@@ -739,7 +742,7 @@ class TransportSim:
         }
         # The scenario's hidden parameters of this episode (none in the nominal task).
         for p in self._episode_params:
-            state[p.name] = getattr(self, p.name)[index].copy()
+            state[p.array] = getattr(self, p.array)[index].copy()
         return state
 
 
@@ -752,7 +755,7 @@ class _Sensed:
         cfg = world.config
         for stream, sensor in world._sensors:
             true = getattr(world, sensor.state)
-            z = task.sensor_normals(world.noise_key, world.steps, stream, true[0].size)
+            z = task.sensor_normals(world.episode_noise_key, world.steps, stream, true[0].size)
             setattr(self, sensor.state, true + getattr(cfg, sensor.knob) * z.reshape(true.shape))
 
 
@@ -774,14 +777,14 @@ STATE_ARRAYS = (
 #: line ``action_history``), in the order the compiled ``scenario_step`` takes them after
 #: the state, the step's inputs and its outputs.
 SCENARIO_ARRAYS = (
-    "contact_gain",
-    "speed_scale",
-    "action_delay",
+    "episode_contact_gain",
+    "episode_speed_scale",
+    "episode_action_delay",
     "action_history",
-    "failure",
-    "force_amplitude",
-    "force_phase",
-    "noise_key",
+    "episode_failure",
+    "episode_force_amplitude",
+    "episode_force_phase",
+    "episode_noise_key",
 )
 
 
@@ -798,7 +801,7 @@ class WorldRows:
         for name in STATE_ARRAYS:
             setattr(self, name, getattr(sim, name)[idx])
         for p in sim._episode_params:
-            setattr(self, p.name, getattr(sim, p.name)[idx])
+            setattr(self, p.array, getattr(sim, p.array)[idx])
         self._no_reasons = np.full(idx.size, "", dtype=object)
 
     observation = TransportSim.observation

@@ -1,7 +1,8 @@
 """The task, declared once: what each env observes, rewards, reports and when an episode ends.
 
 The simulation core (:mod:`cotransport_env.sim`) moves the world: robots, object, time, the
-command. This module says what the *task* is, as data:
+command. This module says what the *task* is, as a value: a :class:`TaskSpec`, whose built-in
+instance :data:`BUILTIN` is made of these tuples:
 
 - :data:`OBSERVATION`: the fields of the single-agent observation, in layout order, each with
   its shape, unit, meaning, bound and how it is read from the state;
@@ -12,26 +13,31 @@ command. This module says what the *task* is, as data:
   ``info["termination_reason"]`` reports them;
 - :data:`INFO_FIELDS`: the other ``info`` keys;
 - :data:`STARTS`: the start distributions (``start=`` of the config);
-- :data:`SCENARIOS` and :data:`KNOBS`: where the model-based baseline's assumptions fail
-  (``scenario=`` of the config), evaluated through :data:`EPISODE_PARAMETERS` (hidden
-  per-episode parameters of the world), :data:`ACTION_STAGES` (what happens to an action on
-  its way to the robots) and :data:`SENSORS` (noise on what the observation reads).
+- :data:`SCENARIOS` and :data:`KNOBS` (from :mod:`cotransport_env.knobs`, with the knobs'
+  validators): where the model-based baseline's assumptions fail (``scenario=`` of the
+  config), evaluated through :data:`EPISODE_PARAMETERS` (hidden per-episode parameters of the
+  world, held by the sim as ``sim.episode_<name>``), :data:`ACTION_STAGES` (what happens to
+  an action on its way to the robots) and :data:`SENSORS` (noise on what the observation reads).
 
 :class:`Layout` (``ObsLayout``, ``AgentObsLayout``), the observation bounds, the info keys and
-the reference tables in the env docstrings are all derived from these tuples, so adding an
-observation field or a reward term is one entry here (the README's "Adding a term" says how,
-and ``tests/test_task.py`` checks that the derived pieces agree).
+the reference tables in the env docstrings are all derived from a task, so adding an
+observation field or a reward term is one entry in a task value:
+``TransportConfig(task=BUILTIN.extend(observation=(field,)))`` (the README's "Adding a term"
+says how, and ``tests/test_task.py`` checks that the derived pieces agree). A config without a
+``task`` runs the built-in one (:func:`of`).
 
-The compiled fast path (:mod:`cotransport_env.compiled`) implements this declaration for the
-built-in task; :func:`is_builtin` tells the core whether the declaration is still that one
-(if not, the numpy reference runs).
+The compiled fast path (:mod:`cotransport_env.compiled`) implements the built-in task;
+:meth:`TaskSpec.is_builtin` tells the core whether a task is still that one (if not, the numpy
+reference runs).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import textwrap
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -39,6 +45,17 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from cotransport_env.dynamics import min_over_axis1
+from cotransport_env.knobs import (
+    BUILTIN_SCENARIOS,
+    KNOBS,
+    SCENARIO_NAMES,
+    SCENARIOS,
+    Knob,
+    Scenario,
+    ScenarioKnobs,
+    knob_values,
+)
+from cotransport_env.knobs import SCENARIO_TEXT as _SCENARIO_TEXT
 
 if TYPE_CHECKING:
     from cotransport_env.config import TransportConfig
@@ -46,6 +63,7 @@ if TYPE_CHECKING:
 __all__ = [
     "ACTION_STAGES",
     "AGENT_CONSTANTS",
+    "BUILTIN",
     "EPISODE_PARAMETERS",
     "INFO_FIELDS",
     "KNOBS",
@@ -67,17 +85,22 @@ __all__ = [
     "ObsField",
     "ObsLayout",
     "RewardTerm",
+    "Scenario",
+    "ScenarioKnobs",
     "SensorNoise",
     "StartRule",
     "StepContext",
+    "TaskSpec",
     "TerminationRule",
     "agent_fields",
+    "builtin",
     "current",
     "failed_rows",
     "info_keys",
     "knob_values",
     "numeric_info_keys",
     "observation_limits",
+    "of",
     "sensor_normals",
 ]
 
@@ -155,9 +178,9 @@ def agent_fields(
     return tuple(out)
 
 
-def observation_limits(cfg: TransportConfig) -> dict[str, float]:
+def observation_limits(cfg: TransportConfig, spec: TaskSpec | None = None) -> dict[str, float]:
     """The bound of each kind of observed quantity, so that every observation the env
-    returns lies inside its space.
+    returns lies inside its space (``spec``: the task, default the config's, :func:`of`).
 
     Non-terminal states have ``|p_i - p_o| <= max_separation`` and
     ``|v_o| <= max_object_speed``; one control step changes ``|v_o|`` by at most
@@ -183,7 +206,7 @@ def observation_limits(cfg: TransportConfig) -> dict[str, float]:
         "direction": 1.0,
     }
     # Sensor noise is truncated at 3 sigma (sensor_normals).
-    for sensor in SENSORS:
+    for sensor in (of(cfg) if spec is None else spec).sensors:
         for key in sensor.bounds:
             limits[key] += 3.0 * getattr(cfg, sensor.knob)
     return limits
@@ -413,20 +436,22 @@ INFO_FIELDS: tuple[InfoField, ...] = (
 )  # fmt: skip
 
 
-def info_keys(step: bool = True) -> tuple[str, ...]:
+def info_keys(step: bool = True, spec: TaskSpec | None = None) -> tuple[str, ...]:
     """The single env's ``info`` keys of a step (``step=True``) or of a reset (no reward
-    terms)."""
-    keys = tuple(f.name for f in INFO_FIELDS)
-    return keys + tuple(t.name for t in REWARD_TERMS) if step else keys
+    terms), for the task ``spec`` (default this module's, :func:`current`)."""
+    spec = current() if spec is None else spec
+    keys = tuple(f.name for f in spec.info_fields)
+    return keys + tuple(t.name for t in spec.reward_terms) if step else keys
 
 
-def numeric_info_keys() -> tuple[str, ...]:
+def numeric_info_keys(spec: TaskSpec | None = None) -> tuple[str, ...]:
     """The ``info`` keys of the vector and PettingZoo envs, the same at reset and at step
     (the reward terms are 0.0 at reset): every value a number or a numeric array, which is
     what TorchRL's ``GymWrapper`` and ``PettingZooWrapper`` can hold. The termination reason
     is reported as ``termination_code`` (0 none, ``k``: ``TERMINATION_REASONS[k - 1]``)."""
-    keys = tuple(f.name for f in INFO_FIELDS if f.kind != "str")
-    return keys + tuple(t.name for t in REWARD_TERMS)
+    spec = current() if spec is None else spec
+    keys = tuple(f.name for f in spec.info_fields if f.kind != "str")
+    return keys + tuple(t.name for t in spec.reward_terms)
 
 
 # ---------------------------------------------------------------------------- reset
@@ -497,102 +522,17 @@ STARTS: dict[str, StartRule] = {
 
 
 # ---------------------------------------------------------------------------- scenarios
-# Where the model-based baseline's assumptions fail: each knob is a TransportConfig field,
-# each scenario a named set of knob values (the config's ``scenario``). The neutral value
-# of every knob is the nominal task. The compiled kernel implements these entries as they are
-# declared here (its scenario_step mirrors them; tests/test_compiled.py holds the two equal);
-# a changed entry runs the numpy reference (TransportSim chooses).
-@dataclass(frozen=True)
-class Knob:
-    """One scenario knob: a :class:`~cotransport_env.config.TransportConfig` field whose
-    ``neutral`` value is the nominal task."""
-
-    name: str
-    neutral: Any
-    type: str
-    unit: str
-    meaning: str
-
-
-KNOBS: tuple[Knob, ...] = (
-    Knob("contact_gain_scale", (1.0, 1.0), "(lo, hi)", "-",
-         "per episode, the contact gain is ``contact_gain`` times a log-uniform draw from "
-         "``[lo, hi]`` (hidden; controllers are given ``contact_gain``)"),
-    Knob("speed_limit_scale", (1.0, 1.0), "(lo, hi)", "-",
-         "per episode and robot, the robot's speed is its action times ``max_robot_speed`` "
-         "times a uniform draw from ``[lo, hi]`` (``hi <= 1``; hidden)"),
-    Knob("position_noise", 0.0, "float", "m",
-         "standard deviation of the Gaussian noise (truncated at 3 sigma) on each observed "
-         "robot position, independent per step and component"),
-    Knob("velocity_noise", 0.0, "float", "m/s",
-         "the same on the observed object velocity (also in ``tracking_error``)"),
-    Knob("action_delay", (0, 0), "(lo, hi) int", "steps",
-         "per episode, actions take effect this many control steps late (uniform integer "
-         "draw; robots hold still until the first action arrives)"),
-    Knob("object_drag", 0.0, "float", "1/s",
-         "linear drag on the object, ``dv_o/dt += -object_drag v_o``"),
-    Knob("disturbance_force", 0.0, "float", "m/s^2",
-         "external force on the object (per unit mass): per axis ``A_k sin(2 pi t / "
-         "disturbance_period + phi_k)`` with ``A_k`` uniform in ``[-F, F]`` and ``phi_k`` "
-         "uniform per episode (hidden)"),
-    Knob("disturbance_period", 10.0, "float", "s", "period of the external force"),
-    Knob("robot_failure", False, "bool", "-",
-         "per episode one robot (uniform) stops responding and holds zero velocity from a "
-         "time drawn uniformly from ``failure_window`` on (hidden)"),
-    Knob("failure_window", (0.25, 0.75), "(lo, hi)", "episode",
-         "when the robot fails, as fractions of the episode (``0 <= lo <= hi <= 1``)"),
-)  # fmt: skip
-
-_HARD = {
-    "contact_gain_scale": (0.5, 2.0),
-    "speed_limit_scale": (0.6, 1.0),
-    "position_noise": 0.02,
-    "velocity_noise": 0.03,
-    "action_delay": (1, 2),
-    "object_drag": 0.5,
-    "disturbance_force": 0.5,
-    "robot_failure": True,
-}
-
-#: The named scenarios (``scenario=`` of the config): knob values on top of the neutral ones.
-#: Noise: 0.02 m is 2.5% of the contact distance ``D + D_o`` = 0.8 m; 0.03 m/s is 3% of the
-#: command speeds of the default circle family (about 1 m/s).
-SCENARIOS: dict[str, dict[str, Any]] = {
-    "nominal": {},
-    "mismatch": {k: _HARD[k] for k in ("contact_gain_scale", "speed_limit_scale")},
-    "noisy": {k: _HARD[k] for k in ("position_noise", "velocity_noise")},
-    "delayed": {"action_delay": _HARD["action_delay"]},
-    "disturbed": {k: _HARD[k] for k in ("object_drag", "disturbance_force")},
-    "failure": {"robot_failure": True},
-    "hard": dict(_HARD),
-}
-SCENARIO_NAMES: tuple[str, ...] = tuple(SCENARIOS)
-_SCENARIO_TEXT = {
-    "nominal": "the paper's model exactly (every knob neutral)",
-    "mismatch": "unknown contact stiffness and robot speed limits",
-    "noisy": "noisy position and velocity sensing",
-    "delayed": "actions act 1-2 control steps late",
-    "disturbed": "drag and a slowly varying external force on the object",
-    "failure": "one robot stops responding mid-episode",
-    "hard": "all of the above at once",
-}
-
-
-def knob_values(scenario: str) -> dict[str, Any]:
-    """Every knob's value in ``scenario`` (neutral unless the scenario sets it).
-
-    >>> knob_values("delayed")["action_delay"], knob_values("delayed")["object_drag"]
-    ((1, 2), 0.0)
-    """
-    if scenario not in SCENARIOS:
-        raise ValueError(f"scenario must be one of {SCENARIO_NAMES}, got {scenario!r}")
-    return {k.name: SCENARIOS[scenario].get(k.name, k.neutral) for k in KNOBS}
+# Where the model-based baseline's assumptions fail: each knob is a TransportConfig field
+# (cotransport_env.knobs: the knobs with their validators, grouped in ScenarioKnobs, and the
+# named scenarios), drawn and applied by the entries below. The compiled kernel implements
+# these entries as they are declared here (its scenario_step mirrors them; tests/test_compiled.py
+# holds the two equal); a changed entry runs the numpy reference (TransportSim chooses).
 
 
 @dataclass(frozen=True)
 class EpisodeParameter:
     """A hidden per-episode parameter of the world (not observed): the sim holds it as the
-    array ``sim.<name>`` of shape ``(B, *shape(cfg))``, filled with ``neutral(cfg)`` and,
+    array ``sim.episode_<name>`` (:attr:`array`) of shape ``(B, *shape(cfg))``, filled with ``neutral(cfg)`` and,
     where ``active(cfg)``, drawn at every reset from ``n_uniforms(cfg)`` uniforms of the
     episode's generator (after the start's and the command's) by ``draw(cfg, u)`` ->
     ``(m, *shape)``."""
@@ -605,6 +545,13 @@ class EpisodeParameter:
     active: Callable[[TransportConfig], bool]
     n_uniforms: Callable[[TransportConfig], int]
     draw: Callable[[TransportConfig, np.ndarray], np.ndarray]
+
+    @property
+    def array(self) -> str:
+        """The name of the sim's array of the drawn values, ``episode_<name>``: named apart
+        from the config field of the same quantity (``sim.episode_contact_gain`` is the
+        episode's draw, ``config.contact_gain`` the nominal value it scales)."""
+        return "episode_" + self.name
 
 
 def _log_uniform(lo: float, hi: float, u: np.ndarray) -> np.ndarray:
@@ -681,7 +628,7 @@ class ActionStage:
 def _delay_stage(sim, vel: np.ndarray) -> np.ndarray:
     # sim.action_history[:, j] is the command of j + 1 steps ago (zeros before the episode).
     hist = sim.action_history
-    delay = sim.action_delay
+    delay = sim.episode_action_delay
     rows = np.flatnonzero(delay > 0)
     out = vel.copy()
     out[rows] = hist[rows, delay[rows] - 1]
@@ -701,7 +648,7 @@ def failed_rows(failure: np.ndarray, steps_before: np.ndarray) -> tuple[np.ndarr
 
 
 def _failure_stage(sim, vel: np.ndarray) -> np.ndarray:
-    rows, robots = failed_rows(sim.failure, sim.steps)
+    rows, robots = failed_rows(sim.episode_failure, sim.steps)
     if rows.size:
         vel = vel.copy()
         vel[rows, robots] = 0.0
@@ -711,7 +658,7 @@ def _failure_stage(sim, vel: np.ndarray) -> np.ndarray:
 ACTION_STAGES: tuple[ActionStage, ...] = (
     ActionStage("speed_limits", "times the episode's per-robot speed scale",
                 lambda c: c.speed_limit_scale != (1.0, 1.0),
-                lambda s, v: v * s.speed_scale[:, :, None]),
+                lambda s, v: v * s.episode_speed_scale[:, :, None]),
     ActionStage("delay", "delayed by the episode's action_delay steps",
                 lambda c: c.action_delay != (0, 0), _delay_stage),
     ActionStage("failure", "zero for the failed robot from its failure step on",
@@ -984,10 +931,37 @@ def _gather_index(n_robots, dim, observe_others, observation, constants) -> np.n
     return idx
 
 
-@dataclass(frozen=True)
-class Declaration:
-    """The declaration as a sim reads it: taken once, when the sim is built (:func:`current`),
-    so that a sim never mixes two declarations and both backends of one sim agree."""
+_SPEC_ENTRIES = {
+    "observation": ObsField,
+    "agent_constants": ObsField,
+    "reward_terms": RewardTerm,
+    "termination_rules": TerminationRule,
+    "info_fields": InfoField,
+    "episode_parameters": EpisodeParameter,
+    "action_stages": ActionStage,
+    "sensors": SensorNoise,
+}
+
+
+@dataclass(frozen=True, repr=False)
+class TaskSpec:
+    """The task as a value: what a sim observes, rewards, reports and when an episode ends,
+    how it starts, and its scenarios. :data:`BUILTIN` is the package's; derive your own with
+    :meth:`replace` (any entry) or :meth:`extend` (entries appended), and give it to a config
+    or an env (``TransportConfig(task=spec)``, ``gymnasium.make("CoTransport-v1",
+    task=spec)``). A sim reads its config's task once, when it is built, so a sim never mixes
+    two and both backends of one sim agree; the compiled kernel implements the built-in task
+    (:meth:`is_builtin`), any other runs the numpy reference.
+
+    Each entry is a tuple in order (a layout's, a reward's sum, the reporting order of the
+    rules); ``starts`` are ``(name, StartRule)`` pairs (a dict is taken too), ``scenarios``
+    :class:`~cotransport_env.knobs.Scenario` values (or a dict of name to knob values). The
+    knobs themselves (:attr:`knobs`) are config fields, the same for every task.
+
+    >>> spec = BUILTIN.extend(reward_terms=(RewardTerm("reward_alive", "0.1", lambda c: None),))
+    >>> [t.name for t in spec.reward_terms][-2:], spec.is_builtin(), BUILTIN.is_builtin()
+    (['reward_termination', 'reward_alive'], False, True)
+    """
 
     observation: tuple[ObsField, ...]
     agent_constants: tuple[ObsField, ...]
@@ -998,20 +972,159 @@ class Declaration:
     episode_parameters: tuple[EpisodeParameter, ...]
     action_stages: tuple[ActionStage, ...]
     sensors: tuple[SensorNoise, ...]
+    scenarios: tuple[Scenario, ...] = BUILTIN_SCENARIOS
+
+    def __post_init__(self):
+        set_ = object.__setattr__.__get__(self)
+        for name, kind in _SPEC_ENTRIES.items():
+            entries = getattr(self, name)
+            if isinstance(entries, str | bytes) or not hasattr(entries, "__iter__"):
+                raise TypeError(
+                    f"TaskSpec.{name} must be a tuple of {kind.__name__}, got {entries!r}"
+                )
+            entries = tuple(entries)
+            for e in entries:
+                if not isinstance(e, kind):
+                    raise TypeError(f"TaskSpec.{name} must hold {kind.__name__} entries, got {e!r}")
+            _unique(name, [getattr(e, "name", getattr(e, "state", None)) for e in entries])
+            set_(name, entries)
+        starts = self.starts
+        starts = tuple(starts.items() if isinstance(starts, dict) else starts)
+        for pair in starts:
+            if not (isinstance(pair, tuple) and len(pair) == 2 and isinstance(pair[1], StartRule)):
+                raise TypeError(f"TaskSpec.starts must hold (name, StartRule) pairs, got {pair!r}")
+        _unique("starts", [name for name, _ in starts])
+        set_("starts", starts)
+        scenarios = self.scenarios
+        if isinstance(scenarios, dict):
+            text = dict(_SCENARIO_TEXT)
+            scenarios = tuple(
+                v if isinstance(v, Scenario) else Scenario(k, text.get(k, ""), tuple(v.items()))
+                for k, v in scenarios.items()
+            )
+        scenarios = tuple(scenarios)
+        for sc in scenarios:
+            if not isinstance(sc, Scenario):
+                raise TypeError(f"TaskSpec.scenarios must hold Scenario entries, got {sc!r}")
+        _unique("scenarios", [sc.name for sc in scenarios])
+        set_("scenarios", scenarios)
+        names = [f.name for f in self.info_fields] + [t.name for t in self.reward_terms]
+        _unique("info keys (info_fields and reward_terms)", names)
 
     @property
     def reasons(self) -> tuple[str, ...]:
+        """The termination rules' names, in reporting order."""
         return tuple(r.name for r in self.termination_rules)
 
+    @property
+    def knobs(self) -> tuple[Knob, ...]:
+        """The scenario knobs (:data:`cotransport_env.knobs.KNOBS`): config fields, which a
+        task's scenarios set."""
+        return KNOBS
+
+    @property
+    def start_names(self) -> tuple[str, ...]:
+        return tuple(name for name, _ in self.starts)
+
+    def scenario_presets(self) -> dict[str, dict[str, Any]]:
+        """The scenarios as ``{name: {knob: value}}`` (what the config resolves from)."""
+        return {sc.name: sc.knobs for sc in self.scenarios}
+
+    def replace(self, **changes) -> TaskSpec:
+        """A copy with some entries replaced (``TypeError`` for an unknown name)."""
+        unknown = sorted(set(changes) - set(_FIELDS))
+        if unknown:
+            raise TypeError(f"unknown TaskSpec entries {unknown}; the entries: {list(_FIELDS)}")
+        return dataclasses.replace(self, **changes)
+
+    def extend(self, **more) -> TaskSpec:
+        """A copy with entries appended: ``extend(observation=(field,), reward_terms=(term,))``
+        adds them at the end of each tuple; ``starts`` and ``scenarios`` take new names only
+        (:meth:`replace` changes an existing one)."""
+        unknown = sorted(set(more) - set(_FIELDS))
+        if unknown:
+            raise TypeError(f"unknown TaskSpec entries {unknown}; the entries: {list(_FIELDS)}")
+        changes = {}
+        for name, added in more.items():
+            if name == "starts" and isinstance(added, dict):
+                added = tuple(added.items())
+            elif name == "scenarios" and isinstance(added, dict):
+                added = tuple(
+                    v if isinstance(v, Scenario) else Scenario(k, "", tuple(v.items()))
+                    for k, v in added.items()
+                )
+            changes[name] = (*getattr(self, name), *added)
+        return self.replace(**changes)
+
     def is_builtin(self) -> bool:
-        """Whether this is the declaration this module defines (the one the compiled kernel
-        implements)."""
-        return self == _BUILTIN
+        """Whether the entries the compiled kernel implements are the built-in task's (every
+        entry but the named scenarios, which only resolve config values)."""
+        return self is _BUILTIN or (
+            _BUILTIN is not None and self._kernel_key() == _BUILTIN._kernel_key()
+        )
+
+    def is_default(self) -> bool:
+        """Whether this is :data:`BUILTIN`, scenarios included (a config stores it as
+        ``task=None``)."""
+        return self is _BUILTIN or self == _BUILTIN
+
+    def _kernel_key(self) -> tuple:
+        return tuple(getattr(self, f) for f in _FIELDS if f != "scenarios")
+
+    def __repr__(self) -> str:
+        if self.is_default():
+            return "TaskSpec(<built-in>)"
+        parts = []
+        for name in _FIELDS:
+            value = getattr(self, name)
+            if _BUILTIN is not None and value == getattr(_BUILTIN, name):
+                continue
+            if name == "starts":
+                names = [n for n, _ in value]
+            else:
+                names = [getattr(e, "name", getattr(e, "state", "?")) for e in value]
+            parts.append(f"{name}={names}")
+        return f"TaskSpec({', '.join(parts) or 'built-in entries'})"
+
+    # A task's entries are code: only the built-in task pickles (as a reference to it).
+    def __reduce__(self):
+        if self.is_default():
+            return (builtin, ())
+        raise TypeError(
+            "a TaskSpec other than the built-in one cannot be pickled: its entries are code "
+            "(functions); build it again in the process that needs it"
+        )
+
+    def __copy__(self) -> TaskSpec:
+        return self
+
+    def __deepcopy__(self, memo) -> TaskSpec:
+        return self  # frozen, and its entries are functions: a copy would be the same
 
 
-def current() -> Declaration:
-    """The declaration as it stands now (this module's tuples, changed or not)."""
-    return Declaration(
+def _unique(what: str, names) -> None:
+    seen, twice = set(), []
+    for n in names:
+        if n in seen:
+            twice.append(n)
+        seen.add(n)
+    if twice:
+        raise ValueError(f"TaskSpec {what}: names must be unique, got {sorted(set(twice))} twice")
+
+
+_FIELDS = tuple(f.name for f in dataclasses.fields(TaskSpec))
+
+#: The name it had before the task was a value (``task.Declaration``).
+Declaration = TaskSpec
+
+_BUILTIN = None
+
+
+def current() -> TaskSpec:
+    """The task as this module's tuples say now (:data:`BUILTIN` unless they were changed;
+    what a sim uses when its config has no ``task``: the module-global path, kept for code
+    that changes the tuples, see :func:`of`)."""
+    return TaskSpec(
         OBSERVATION,
         AGENT_CONSTANTS,
         REWARD_TERMS,
@@ -1025,14 +1138,36 @@ def current() -> Declaration:
 
 
 _BUILTIN = current()
+#: The built-in task: what every env runs unless it is given another ``task``.
+BUILTIN: TaskSpec = _BUILTIN
 
 
-def builtin() -> Declaration:
-    """The declaration this module defines."""
+def builtin() -> TaskSpec:
+    """The task this module defines (:data:`BUILTIN`)."""
     return _BUILTIN
 
 
 def is_builtin() -> bool:
-    """Whether the declaration is still the one this module defines (the compiled kernel
+    """Whether the module's tuples still declare the built-in task (the compiled kernel
     implements exactly that one; any change runs the numpy reference)."""
     return current().is_builtin()
+
+
+def of(config) -> TaskSpec:
+    """The task of ``config``: its ``task``, or with ``task=None`` the built-in task, read
+    from this module's tuples (:func:`current`). Changing those tuples (the old way to extend
+    the task, with ``monkeypatch.setattr``) still reaches every sim built afterwards from a
+    config without a task, with a ``PendingDeprecationWarning``: give a task value instead."""
+    spec = getattr(config, "task", None)
+    if spec is not None:
+        return spec
+    spec = current()
+    if not spec.is_default():
+        warnings.warn(
+            "the module-global tuples of cotransport_env.task were changed: give the task as "
+            "a value instead, TransportConfig(task=task.BUILTIN.extend(...)) or "
+            "gymnasium.make('CoTransport-v1', task=...)",
+            PendingDeprecationWarning,
+            stacklevel=3,
+        )
+    return spec

@@ -108,7 +108,7 @@ def kernel_reset(k, sim, rows, rngs):
     offset = k_start + compiled.reset_uniforms(cfg)[1]
     for p in task.EPISODE_PARAMETERS:
         if p.active(cfg):
-            getattr(sim, p.name)[idx] = p.draw(cfg, u[:, offset : offset + p.n_uniforms(cfg)])
+            getattr(sim, p.array)[idx] = p.draw(cfg, u[:, offset : offset + p.n_uniforms(cfg)])
             offset += p.n_uniforms(cfg)
     assert offset == u.shape[1]
     sim.action_history[idx] = 0.0
@@ -116,7 +116,7 @@ def kernel_reset(k, sim, rows, rngs):
     obs, err, pen = np.empty((m, sim.layout.size)), np.empty(m), np.empty((m, cfg.n_robots))
     k.reset_rows(
         u, idx, start_kind, k_start, sim.directions, start_consts, kind, consts,
-        *(getattr(sim, name) for name in STATE), obs, err, pen, sim.noise_key,
+        *(getattr(sim, name) for name in STATE), obs, err, pen, sim.episode_noise_key,
         compiled.scenario_spec(cfg),
     )  # fmt: skip
     return obs, err, pen
@@ -213,7 +213,7 @@ def rollout(k, cfg, batch, n_steps, seed, stats=None):
             fast.command_vel,
             fast.command_acc,
             fast.steps,
-            fast.noise_key,
+            fast.episode_noise_key,
             compiled.scenario_spec(cfg),
             out.obs,
         )
@@ -232,8 +232,9 @@ def rollout(k, cfg, batch, n_steps, seed, stats=None):
         if step % 17 == 0:
             push = rng.uniform(-1.5, 1.5, (batch, n * d))
         action = push + rng.normal(0.0, 0.7, (batch, n * d))
-        stats["failed"] += int(np.sum((ref.failure[:, 0] >= 0) & (ref.steps >= ref.failure[:, 1])))
-        stats["delayed"] += int(np.sum(ref.action_delay > 0))
+        failure = ref.episode_failure
+        stats["failed"] += int(np.sum((failure[:, 0] >= 0) & (ref.steps >= failure[:, 1])))
+        stats["delayed"] += int(np.sum(ref.episode_action_delay > 0))
         res, terms, obs = reference_step(ref, action)
         assert kernel_step(k, fast, action, out, spec, params) == -1
         for name in STATE + SCENARIO:
@@ -461,7 +462,8 @@ def test_scenario_step_is_bitwise_from_the_same_state(kernels, libm, case, batch
         if step % 17 == 0:  # a push held for a while (episodes end), plus noise
             push = rng.uniform(-1.5, 1.5, (batch, n * d))
         action = push + rng.normal(0.0, 0.7, (batch, n * d))
-        failed += int(np.sum((ref.failure[:, 0] >= 0) & (ref.steps >= ref.failure[:, 1])))
+        failure = ref.episode_failure
+        failed += int(np.sum((failure[:, 0] >= 0) & (ref.steps >= failure[:, 1])))
         res, terms, obs = reference_step(ref, action)
         assert kernel_step(kernels, fast, action, out) == -1
         for name in STATE + SCENARIO:
@@ -633,7 +635,7 @@ def test_scenario_spec_is_what_the_sim_evaluates(case):
         p.n_uniforms(cfg) for p in sim._episode_params
     )
     # The sim's scenario arrays are the kernel's, in its order.
-    assert set(SCENARIO) == {p.name for p in task.EPISODE_PARAMETERS} | {"action_history"}
+    assert set(SCENARIO) == {p.array for p in task.EPISODE_PARAMETERS} | {"action_history"}
     fast = TransportSim(cfg, batch_size=2)
     assert fast.backend == "numba"
     kernels = compiled.load_kernels()
@@ -766,7 +768,7 @@ def test_reset_rows_refuses_bad_arguments(kernels, scenario):
     spec = compiled.scenario_spec(cfg)
 
     def call(u=u, idx=(0, 1), start_kind=start_kind, k_start=k_start, consts=consts, out=out,
-             keys=sim.noise_key, spec=spec):  # fmt: skip
+             keys=sim.episode_noise_key, spec=spec):  # fmt: skip
         kernels.reset_rows(
             u, np.asarray(idx, dtype=np.int64), start_kind, k_start, sim.directions,
             start_consts, kind, consts, *(getattr(sim, name) for name in STATE), *out, keys,
@@ -784,7 +786,7 @@ def test_reset_rows_refuses_bad_arguments(kernels, scenario):
         with pytest.raises(ValueError, match="columns"):
             call(spec=compiled.scenario_spec(cfg.replace(scenario="noisy")))
         with pytest.raises(ValueError, match="shapes"):
-            call(keys=sim.noise_key[:3])
+            call(keys=sim.episode_noise_key[:3])
     with pytest.raises(ValueError, match="k_start"):
         call(k_start=k_start - 1)
     with pytest.raises(ValueError, match="start_kind"):
@@ -854,21 +856,21 @@ def test_scenario_step_refuses_bad_arguments(kernels):
     with pytest.raises(ValueError, match="scenario"):
         kernel_step(kernels, sim, np.zeros((2, 6)), Outputs(2, 3, 2), scenario=spec[:-1])
     for name, bad in [
-        ("contact_gain", np.ones(3)),
-        ("speed_scale", np.ones((2, 2))),
-        ("action_delay", np.ones(1, dtype=np.int64)),
+        ("episode_contact_gain", np.ones(3)),
+        ("episode_speed_scale", np.ones((2, 2))),
+        ("episode_action_delay", np.ones(1, dtype=np.int64)),
         ("action_history", np.zeros((2, 1, 3, 2))),  # spec: a delay line of 2
-        ("failure", np.zeros((2, 1), dtype=np.int64)),
-        ("force_amplitude", np.zeros((2, 3))),
-        ("force_phase", np.zeros((1, 2))),
-        ("noise_key", np.zeros(1, dtype=np.uint64)),
+        ("episode_failure", np.zeros((2, 1), dtype=np.int64)),
+        ("episode_force_amplitude", np.zeros((2, 3))),
+        ("episode_force_phase", np.zeros((1, 2))),
+        ("episode_noise_key", np.zeros(1, dtype=np.uint64)),
     ]:
         with pytest.raises(ValueError, match="shapes"):
             step(**{name: bad})
     with pytest.raises(ValueError, match="action_delay"):  # longer than the delay line
-        step(action_delay=np.array([0, 3]))
+        step(episode_action_delay=np.array([0, 3]))
     with pytest.raises(ValueError, match="robot"):
-        step(failure=np.array([[0, 0], [3, 0]]))
+        step(episode_failure=np.array([[0, 0], [3, 0]]))
     for name in STATE + SCENARIO:  # nothing moved
         np.testing.assert_array_equal(getattr(sim, name), before[name], err_msg=name)
     assert step() == -1

@@ -93,17 +93,17 @@ def test_a_scenario_draws_after_the_start_and_command(scenario):
 def test_hidden_parameters_are_drawn_from_their_ranges_and_not_observed():
     sim = _sim(0, 4000, scenario="hard")
     nominal = TransportConfig()
-    gain = sim.contact_gain / nominal.contact_gain
+    gain = sim.episode_contact_gain / nominal.contact_gain
     assert 0.5 <= gain.min() and gain.max() <= 2.0
     # Log-uniform: log(gain) uniform on [log 0.5, log 2], mean 0.
     assert abs(np.log(gain).mean()) < 0.03
     assert stats.kstest(np.log(gain), stats.uniform(np.log(0.5), np.log(4)).cdf).pvalue > 1e-3
-    assert 0.6 <= sim.speed_scale.min() and sim.speed_scale.max() <= 1.0
-    assert set(np.unique(sim.action_delay)) == {1, 2}
-    robot, step = sim.failure[:, 0], sim.failure[:, 1]
+    assert 0.6 <= sim.episode_speed_scale.min() and sim.episode_speed_scale.max() <= 1.0
+    assert set(np.unique(sim.episode_action_delay)) == {1, 2}
+    robot, step = sim.episode_failure[:, 0], sim.episode_failure[:, 1]
     assert set(np.unique(robot)) == {0, 1, 2}
     assert 100 <= step.min() and step.max() <= 300
-    assert np.all(np.abs(sim.force_amplitude) <= 0.5)
+    assert np.all(np.abs(sim.episode_force_amplitude) <= 0.5)
     assert sim.layout.size == TransportSim(nominal).layout.size
 
 
@@ -175,7 +175,7 @@ def test_speed_limits_scale_each_robot():
     a = np.full((3, 6), 0.5)
     sim.act(a)
     moved = (sim.robot_pos - before) / sim.config.control_dt
-    expect = 0.5 * sim.config.max_robot_speed * sim.speed_scale[:, :, None]
+    expect = 0.5 * sim.config.max_robot_speed * sim.episode_speed_scale[:, :, None]
     np.testing.assert_allclose(moved, np.broadcast_to(expect, moved.shape), rtol=1e-12)
 
 
@@ -198,7 +198,7 @@ def test_actions_take_effect_the_episode_delay_late():
 
 def test_the_failed_robot_holds_still_from_its_failure_step():
     sim = _sim(4, 2, scenario="failure", failure_window=(0.01, 0.01))  # step 4 of 400
-    robot = sim.failure[:, 0]
+    robot = sim.episode_failure[:, 0]
     a = np.full((2, 6), 0.2)
     for step in range(8):
         before = sim.robot_pos.copy()
@@ -347,7 +347,7 @@ def test_a_failed_robot_left_behind_does_not_end_the_episode():
     from baselines.qp_controller import QPController
 
     ctrl = QPController(env.unwrapped.config)
-    failed = int(env.unwrapped.world_state()["failure"][0])
+    failed = int(env.unwrapped.world_state()["episode_failure"][0])
     far = 0.0
     for _ in range(200):
         obs, _, te, tr, info = env.step(ctrl.predict(obs)[0])

@@ -10,10 +10,11 @@ from cotransport_env import (
     CoTransportEnv,
     ObsLayout,
     TransportConfig,
+    TransportSim,
     cotransport_v1,
     task,
 )
-from cotransport_env.pettingzoo_env import CoTransportParallelEnv
+from cotransport_env.pettingzoo_env import CoTransportParallelEnv, agent_observations
 from cotransport_env.vector_env import CoTransportVectorEnv
 
 
@@ -112,87 +113,108 @@ def test_docstring_tables_are_generated_from_the_declaration():
         assert f"``{f.name}``" in gym_doc
 
 
-def test_a_field_and_a_term_added_in_one_place_reach_every_env(monkeypatch):
-    """The README's recipe: one entry in task.OBSERVATION and one in task.REWARD_TERMS."""
-    speed = task.ObsField(
+def _speed_field():
+    return task.ObsField(
         "object_speed", False, "m/s", "|v_o| in every component", "object_speed",
         lambda s: np.repeat(np.linalg.norm(s.object_vel, axis=1, keepdims=True), s.config.dim, 1),
     )  # fmt: skip
+
+
+def test_a_field_and_a_term_added_to_a_task_value_reach_every_env():
+    """The README's recipe: a task value with one more ObsField and one more RewardTerm,
+    given to the envs as a keyword (no module global changes)."""
     bonus = task.RewardTerm("reward_bonus", "0.5 per step", lambda c: np.full(c.steps.shape, 0.5))
-    monkeypatch.setattr(task, "OBSERVATION", (*task.OBSERVATION, speed))
-    monkeypatch.setattr(task, "REWARD_TERMS", (*task.REWARD_TERMS, bonus))
-    env = CoTransportEnv()
+    spec = task.BUILTIN.extend(observation=(_speed_field(),), reward_terms=(bonus,))
+    assert task.current() == task.BUILTIN and task.is_builtin()  # nothing global changed
+    env = gym.make("CoTransport-v1", task=spec).unwrapped
+    assert env.config.task is spec and env.sim.declaration is spec
+    assert env.sim.backend == "numpy"  # another task runs the reference
     assert env.layout.names[-1] == "object_speed" and env.observation_space.shape == (16,)
-    obs, _ = env.reset(seed=1)
+    obs, info = env.reset(seed=1)
+    assert set(info) == set(task.info_keys(step=False, spec=spec))
     obs, reward, *_, info = env.step(env.action_space.sample())
+    assert set(info) == set(task.info_keys(spec=spec))
     np.testing.assert_allclose(
         obs[env.layout.object_speed], np.linalg.norm(info["object_velocity"])
     )
     assert info["reward_bonus"] == 0.5
     assert reward == pytest.approx(info["reward_tracking"] + 0.5, abs=1e-12)
     assert env.observation_space.contains(obs)
-    par = cotransport_v1.parallel_env()
-    observations, _ = par.reset(seed=1)
+    par = cotransport_v1.parallel_env(task=spec)
+    observations, infos = par.reset(seed=1)
     lay = par.agent_layout
     assert lay.names[-1] == "object_speed"
     assert all(o.shape == (lay.size,) for o in observations.values())
-    vec = CoTransportVectorEnv(num_envs=2)
+    assert all(par.observation_space(a).contains(o) for a, o in observations.items())
+    assert all(set(i) == set(task.numeric_info_keys(spec)) for i in infos.values())
+    vec = gym.make_vec("CoTransport-v1", 2, vectorization_mode="vector_entry_point", task=spec)
     obs, _ = vec.reset(seed=0)
     assert obs.shape == (2, 16)
     obs, *_, info = vec.step(np.zeros(vec.action_space.shape))
     np.testing.assert_array_equal(info["reward_bonus"], 0.5)
     np.testing.assert_allclose(
-        obs[:, vec.layout.object_speed],
+        obs[:, vec.unwrapped.layout.object_speed],
         np.repeat(np.linalg.norm(info["object_velocity"], axis=1, keepdims=True), 2, 1),
     )
+    # The same task through a config; the built-in envs next to them are untouched.
+    cfg = TransportConfig(task=spec, n_robots=4)
+    assert CoTransportVectorEnv(num_envs=2, config=cfg).observation_space.shape == (2, 18)
+    assert cfg.replace(dim=3).task is spec
+    assert CoTransportEnv().observation_space.shape == (14,)
 
 
-def test_a_termination_rule_added_in_one_place_is_reported_and_the_first_rule_wins(monkeypatch):
+def test_a_termination_rule_added_to_a_task_is_reported_and_the_first_rule_wins():
     late = task.TerminationRule("too_late", "after 3 steps", lambda c: c.steps >= 3)
     later = task.TerminationRule("later", "after 3 steps too", lambda c: c.steps >= 3)
-    monkeypatch.setattr(task, "TERMINATION_RULES", (*task.TERMINATION_RULES, late, later))
-    env = CoTransportEnv()
-    assert env.sim.backend == "numpy"  # a changed declaration runs the reference
+    spec = task.BUILTIN.extend(termination_rules=(late, later))
+    env = CoTransportEnv(task=spec)
+    assert env.sim.backend == "numpy"  # a changed task runs the reference
+    with pytest.raises(ValueError, match="declaration"):
+        CoTransportEnv(task=spec, backend="numba")
     env.reset(seed=0)
     for _ in range(3):
         *_, term, _, info = env.step(np.zeros(env.action_space.shape))
     assert term and info["termination_reason"] == "too_late"
-    vec = CoTransportVectorEnv(num_envs=3, autoreset_mode="SameStep")
+    vec = CoTransportVectorEnv(num_envs=3, autoreset_mode="SameStep", task=spec)
     vec.reset(seed=0)
     for _ in range(3):
         *_, term, _, info = vec.step(np.zeros(vec.action_space.shape))
     # the vector env codes it: k for the k-th rule
-    code = [r.name for r in task.TERMINATION_RULES].index("too_late") + 1
+    code = spec.reasons.index("too_late") + 1
     assert term.all() and list(info["final_info"]["termination_code"]) == [code] * 3
 
 
-def test_fields_read_any_world_array_at_reset_and_autoreset(monkeypatch):
+def test_fields_read_any_world_array_at_reset_and_autoreset():
     steps = task.ObsField(
         "elapsed", False, "steps", "steps taken", "object_speed",
         lambda s: np.repeat(s.steps[:, None].astype(float), s.config.dim, 1),
     )  # fmt: skip
-    monkeypatch.setattr(task, "OBSERVATION", (*task.OBSERVATION, steps))
-    env = CoTransportEnv(episode_seconds=0.15)
+    spec = task.BUILTIN.extend(observation=(steps,))
+    env = CoTransportEnv(episode_seconds=0.15, task=spec)
     obs, _ = env.reset(seed=0)
     np.testing.assert_array_equal(obs[env.layout.elapsed], 0.0)
-    vec = CoTransportVectorEnv(num_envs=2, episode_seconds=0.15)
+    vec = CoTransportVectorEnv(num_envs=2, episode_seconds=0.15, task=spec)
     obs, _ = vec.reset(seed=0)
     for t in range(1, 5):
         obs, *_ = vec.step(np.zeros(vec.action_space.shape))
         np.testing.assert_array_equal(obs[:, vec.layout.elapsed], t if t <= 3 else 0.0)
 
 
-def test_a_changed_declaration_gets_its_own_layouts_and_built_envs_keep_theirs(monkeypatch):
+def test_a_reordered_task_gets_its_own_layouts_and_other_envs_keep_theirs():
+    moved = task.BUILTIN.replace(observation=(task.OBSERVATION[-1], *task.OBSERVATION[:-1]))
     par_before = cotransport_v1.parallel_env()
     env_before = CoTransportEnv()
-    moved = (task.OBSERVATION[-1], *task.OBSERVATION[:-1])  # tracking_error first
-    monkeypatch.setattr(task, "OBSERVATION", moved)
-    par = cotransport_v1.parallel_env()
+    par = cotransport_v1.parallel_env(task=moved)
+    assert par.layout.names[0] == "tracking_error"
     observations, _ = par.reset(seed=3)
     world = par._team.world_state()
     own = par.agent_layout.unpack(observations["robot_0"])["robot_rel_pos"]
     np.testing.assert_allclose(own, world["robot_pos"][0] - world["object_pos"])
-    # Built before the change: still the old layout, on both backends alike.
+    # The same per-agent observations as agent_observations() of the task's global ones.
+    glob = par.state()[None]
+    np.testing.assert_array_equal(
+        agent_observations(glob, par.config)[0, 0], observations["robot_0"]
+    )
     assert env_before.layout.names[0] == "robot_rel_pos"
     assert par_before.agent_layout.names[0] == "robot_rel_pos"
     obs, _ = env_before.reset(seed=1)
@@ -201,6 +223,117 @@ def test_a_changed_declaration_gets_its_own_layouts_and_built_envs_keep_theirs(m
     np.testing.assert_allclose(
         env_before.layout.unpack(obs)["robot_rel_pos"], world["robot_pos"] - world["object_pos"]
     )
+
+
+def test_the_old_module_global_path_still_works_with_a_pending_deprecation(monkeypatch):
+    """Changing the module's tuples (what the README said before the task was a value) still
+    reaches sims built afterwards from configs without a task, with a
+    PendingDeprecationWarning; a config's own task wins over the globals."""
+    bonus = task.RewardTerm("reward_bonus", "1", lambda c: np.ones(c.steps.shape))
+    monkeypatch.setattr(task, "REWARD_TERMS", (*task.REWARD_TERMS, bonus))
+    assert not task.is_builtin()
+    with pytest.warns(PendingDeprecationWarning, match="task as a value"):
+        env = CoTransportEnv()
+    assert env.sim.backend == "numpy"
+    env.reset(seed=0)
+    assert env.step(np.zeros(6))[4]["reward_bonus"] == 1.0
+    explicit = CoTransportEnv(task=task.builtin())  # the built-in task, whatever the globals say
+    explicit.reset(seed=0)
+    assert "reward_bonus" not in explicit.step(np.zeros(6))[4]
+
+
+def test_a_task_value_is_checked():
+    with pytest.raises(TypeError, match="RewardTerm"):
+        task.BUILTIN.replace(reward_terms=("reward_tracking",))
+    with pytest.raises(ValueError, match="unique"):
+        task.BUILTIN.extend(reward_terms=(task.REWARD_TERMS[0],))
+    with pytest.raises(ValueError, match="unique"):  # a reward term named like an info key
+        task.BUILTIN.extend(reward_terms=(task.RewardTerm("time", "", lambda c: None),))
+    with pytest.raises(TypeError, match="unknown TaskSpec entries"):
+        task.BUILTIN.replace(observations=())
+    with pytest.raises(TypeError, match="TaskSpec"):
+        TransportConfig(task="nominal")
+    with pytest.raises(ValueError, match="unknown knob"):
+        task.BUILTIN.extend(scenarios={"windy": {"wind": 1.0}})
+    with pytest.raises(ValueError, match="position_noise"):
+        task.BUILTIN.extend(scenarios={"loud": {"position_noise": -1.0}})
+    # The built-in task given explicitly is the default config.
+    assert TransportConfig(task=task.BUILTIN) == TransportConfig()
+    assert TransportConfig(task=task.BUILTIN).to_record() == TransportConfig().to_record()
+    assert hash(TransportConfig(task=task.BUILTIN.extend(scenarios={"x": {}})))
+
+
+def _still_start(sim, idx, u):
+    sim.object_pos[idx] = 0.0
+    sim.object_vel[idx] = 0.0
+    sim.robot_pos[idx] = sim.directions * sim.config.contact_radius
+
+
+def test_a_task_adds_scenarios_and_starts_that_its_configs_accept():
+    still = task.StartRule("still", "every robot on its contact point", lambda c: 0, _still_start)
+    spec = task.BUILTIN.extend(
+        scenarios={"laggy": {"action_delay": (3, 3), "object_drag": 0.1}}, starts={"still": still}
+    )
+    cfg = TransportConfig(task=spec, scenario="laggy")
+    assert cfg.action_delay == (3, 3) and cfg.object_drag == 0.1 and cfg.knobs.object_drag == 0.1
+    assert cfg.replace(scenario="nominal").action_delay == (0, 0)
+    with pytest.raises(ValueError, match="laggy"):  # not a scenario of the built-in task
+        TransportConfig(scenario="laggy")
+    # Scenarios resolve config values only: the kernel still implements this task.
+    only_scenarios = task.BUILTIN.extend(scenarios={"laggy": {"action_delay": (3, 3)}})
+    assert only_scenarios.is_builtin() and not only_scenarios.is_default()
+    sim = TransportSim(TransportConfig(task=only_scenarios, scenario="laggy"), 2)
+    assert sim.backend == TransportSim(TransportConfig(scenario="delayed"), 2).backend
+    with pytest.raises(ValueError, match="start must be one of"):
+        TransportConfig(start="still")
+    env = CoTransportEnv(task=spec, start="still", scenario="laggy")
+    assert env.sim.backend == "numpy"
+    env.reset(seed=0)
+    world = env.world_state()
+    np.testing.assert_allclose(world["robot_pos"], env.config.direction_matrix * 0.8)
+    assert world["episode_action_delay"] == 3
+
+
+def test_a_config_with_another_task_is_not_recorded_or_pickled():
+    import pickle
+
+    spec = task.BUILTIN.extend(reward_terms=(task.RewardTerm("r", "0", lambda c: None),))
+    cfg = TransportConfig(task=spec)
+    with pytest.raises(ValueError, match=r"cannot be recorded.*code"):
+        cfg.to_record()
+    with pytest.raises(TypeError, match="cannot be pickled"):
+        pickle.dumps(cfg)
+    with pytest.raises(TypeError, match="cannot be pickled"):
+        pickle.dumps(CoTransportEnv(task=spec))
+    # A record never holds a task, and one that names a task is refused as unknown.
+    record = TransportConfig().to_record()
+    assert "task" not in record and "task" not in TransportConfig.field_names()
+    with pytest.raises(ValueError, match=r"unknown fields \['task'\]"):
+        TransportConfig.from_record({**record, "task": "custom"})
+    assert TransportConfig.from_record(record) == TransportConfig()
+    # The built-in task pickles (as a reference to itself).
+    assert pickle.loads(pickle.dumps(task.BUILTIN)) is task.BUILTIN
+    assert pickle.loads(pickle.dumps(TransportConfig(task=task.BUILTIN))) == TransportConfig()
+
+
+def test_config_and_knobs_do_not_import_the_task():
+    """The import cycle config <-> task is broken: the config (and the knobs it validates
+    with) import neither the task nor anything that imports it."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "cotransport_env"
+    for module in ("config.py", "knobs.py"):
+        tree = ast.parse((root / module).read_text())
+        imported = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                imported.add(node.module)
+                imported.update(f"{node.module}.{a.name}" for a in node.names)
+            elif isinstance(node, ast.Import):
+                imported.update(a.name for a in node.names)
+        assert not {m for m in imported if m and "task" in m}, (module, imported)
+        assert not {m for m in imported if m and m.split(".")[-1] in {"sim", "gym_env"}}
 
 
 def test_layout_names_must_be_unique_and_not_its_attributes():
