@@ -83,10 +83,12 @@ class CoTransportEnv(gym.Env):
     ## Scenarios
 
     ``scenario`` names a set of knobs where the model-based baseline's assumptions fail
-    (:data:`cotransport_env.task.SCENARIOS`); every knob is also a keyword of its own, which
+    (:data:`cotransport_env.task.SCENARIOS`, or a scenario of the ``task``; the knobs and their
+    validators: :mod:`cotransport_env.knobs`); every knob is also a keyword of its own, which
     wins over the scenario's value. Hidden parameters are drawn per episode after the start
     and the command (so a seed gives every scenario the same start and command) and are not
-    observed; ``env.unwrapped.world_state()`` lists them. Controllers built from the config
+    observed; ``env.unwrapped.world_state()`` lists them (``episode_contact_gain``, ...: the
+    episode's draws, named apart from the config's ``contact_gain``). Controllers built from the config
     (the QP baseline) are given the nominal model.
 
     {{SCENARIO_TABLE}}
@@ -104,8 +106,9 @@ class CoTransportEnv(gym.Env):
     >>> env.unwrapped.world_state()["object_pos"]  # before reset: zeros
     array([0., 0.])
 
-    Every field of :class:`~cotransport_env.config.TransportConfig` is a keyword (or pass
-    ``config=TransportConfig(...)``); an unknown keyword raises ``TypeError``.
+    Every keyword of :class:`~cotransport_env.config.TransportConfig` (its fields and
+    ``task``) is a keyword (or pass ``config=TransportConfig(...)``); an unknown keyword
+    raises ``TypeError``.
 
     | Parameter              | Type           | Default  | Description                                       |
     |------------------------|----------------|----------|---------------------------------------------------|
@@ -131,6 +134,7 @@ class CoTransportEnv(gym.Env):
     | ``penetration_penalty``| float          | 0.0      | weight of ``sum_i pen_i``                         |
     | ``termination_penalty``| float          | 1.0      | weight of the termination term                    |
     | ``scenario``           | str            | "nominal" | a name of the Scenarios table; its knobs are keywords too |
+    | ``task``               | TaskSpec or None | None   | what is observed, rewarded, reported and ends an episode (``cotransport_env.task.BUILTIN``) |
     | ``render_mode``        | str or None    | None     | "rgb_array": (600, 600, 3) uint8 frames; "human": a pygame window |
     | ``backend``            | str or None    | None     | "numba" (compiled), "numpy" (reference) or None: numba where it covers the config |
 
@@ -138,8 +142,13 @@ class CoTransportEnv(gym.Env):
     bitwise, a reset within an ulp: ``tests/test_compiled.py``, ``tests/test_compiled_envs.py``);
     numba runs the
     built-in command families, the built-in task and every built-in scenario, numpy everything
-    (user command classes, a changed ``cotransport_env.task``). ``env.unwrapped.sim.backend``
-    says which one runs.
+    (user command classes, another ``task``). ``env.unwrapped.sim.backend`` says which one
+    runs.
+
+    ``task`` is a :class:`cotransport_env.task.TaskSpec`: ``task.BUILTIN`` (the default) with
+    entries added or replaced (``task.BUILTIN.extend(observation=(field,))``); the spaces,
+    layouts, bounds, info keys and termination reasons follow it. A config with another task
+    is not recorded (a task is code; ``TransportConfig.to_record`` says so).
 
     ## Version History
 

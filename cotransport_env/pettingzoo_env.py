@@ -179,7 +179,7 @@ class CoTransportParallelEnv(ParallelEnv):
     >>> aec.agent_selection
     'robot_0'
 
-    Every field of :class:`~cotransport_env.config.TransportConfig` is a keyword, as in
+    Every keyword of :class:`~cotransport_env.config.TransportConfig` (``task`` too) is one, as in
     ``gymnasium.make("CoTransport-v1", ...)`` (or ``config=TransportConfig(...)``); an unknown
     keyword raises ``TypeError``. In addition:
 

@@ -383,3 +383,54 @@ def test_a_config_loaded_from_its_record_replaces_like_the_original():
         assert loaded == cfg
         for name in task.SCENARIO_NAMES:
             assert loaded.replace(scenario=name) == cfg.replace(scenario=name)
+
+
+# ---------------------------------------------------------------------------- knobs, arrays
+def test_knobs_are_grouped_with_their_own_validators():
+    import dataclasses
+
+    from cotransport_env import knobs
+
+    fields = TransportConfig.field_names()
+    after = fields[fields.index("scenario") + 1 :]
+    grouped = tuple(f.name for f in dataclasses.fields(knobs.ScenarioKnobs))
+    assert (
+        after == grouped == tuple(k.name for k in knobs.KNOBS) == tuple(k.name for k in task.KNOBS)
+    )
+    cfg = TransportConfig(scenario="hard", action_delay=(1, 2))
+    assert cfg.knobs == knobs.ScenarioKnobs.of_scenario("hard")
+    assert cfg.knobs.to_dict() == {name: getattr(cfg, name) for name in grouped}
+    assert TransportConfig().knobs == knobs.ScenarioKnobs() and knobs.ScenarioKnobs().is_nominal
+    for knob in knobs.KNOBS:  # each entry carries its validator; the neutral value passes it
+        assert callable(knob.check) and knob.validate(knob.neutral) == knob.neutral
+    # The rules of single knobs are the validators' (not the config's by name).
+    with pytest.raises(ValueError, match=r"speed_limit_scale .*<= 1 \(a fraction"):
+        knobs.ScenarioKnobs(speed_limit_scale=(0.5, 1.5))
+    with pytest.raises(ValueError, match=r"failure_window .*fractions of the episode"):
+        knobs.ScenarioKnobs(failure_window=(0.5, 1.5))
+    assert knobs.ScenarioKnobs(failure_window=(0.0, 0.0)).failure_window == (0.0, 0.0)
+    with pytest.raises(ValueError, match="action_delay must be <= 1000 steps"):
+        knobs.ScenarioKnobs(action_delay=(0, 1001))
+    with pytest.raises(ValueError, match="disturbance_period must be > 0"):
+        knobs.ScenarioKnobs(disturbance_period=0)
+
+
+def test_drawn_values_are_named_apart_from_the_config_values():
+    from cotransport_env.sim import SCENARIO_ARRAYS
+
+    sim = _sim(0, 2, scenario="hard")
+    state = sim.world_state(0)
+    for p in task.EPISODE_PARAMETERS:
+        assert p.array == "episode_" + p.name and p.array in state
+        assert not hasattr(sim, p.name)  # config.contact_gain is the config's, not the sim's
+    # The compiled scenario kernel takes them in this order.
+    assert SCENARIO_ARRAYS == (
+        "episode_contact_gain",
+        "episode_speed_scale",
+        "episode_action_delay",
+        "action_history",
+        "episode_failure",
+        "episode_force_amplitude",
+        "episode_force_phase",
+        "episode_noise_key",
+    )
