@@ -195,8 +195,9 @@ class Knob:
     check: Any = None
 
     def validate(self, value):
-        """``value`` normalised, or ``TypeError``/``ValueError`` naming this knob."""
-        return self.check(self.name, value)
+        """``value`` normalised, or ``TypeError``/``ValueError`` naming this knob (a knob
+        without a ``check`` takes any value as it is)."""
+        return value if self.check is None else self.check(self.name, value)
 
 
 def _knob(neutral, check, type_: str, unit: str, meaning: str):

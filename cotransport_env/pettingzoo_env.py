@@ -28,8 +28,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils import OrderEnforcingWrapper
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
-from cotransport_env import task
-from cotransport_env import task as _task  # agent_observations' keyword is named task
+from cotransport_env import task as _task  # as _task: agent_observations has a task keyword
 from cotransport_env.checks import as_action, check_render_mode, validate_action
 from cotransport_env.config import TransportConfig
 from cotransport_env.gym_env import CoTransportEnv
@@ -415,4 +414,4 @@ def env(**kwargs) -> OrderEnforcingWrapper:
     return OrderEnforcingWrapper(raw_env(**kwargs))
 
 
-CoTransportParallelEnv.__doc__ = task.fill_docstring(CoTransportParallelEnv.__doc__)
+CoTransportParallelEnv.__doc__ = _task.fill_docstring(CoTransportParallelEnv.__doc__)

@@ -532,10 +532,10 @@ STARTS: dict[str, StartRule] = {
 @dataclass(frozen=True)
 class EpisodeParameter:
     """A hidden per-episode parameter of the world (not observed): the sim holds it as the
-    array ``sim.episode_<name>`` (:attr:`array`) of shape ``(B, *shape(cfg))``, filled with ``neutral(cfg)`` and,
-    where ``active(cfg)``, drawn at every reset from ``n_uniforms(cfg)`` uniforms of the
-    episode's generator (after the start's and the command's) by ``draw(cfg, u)`` ->
-    ``(m, *shape)``."""
+    array ``sim.episode_<name>`` (:attr:`array`) of shape ``(B, *shape(cfg))``, filled with
+    ``neutral(cfg)`` and, where ``active(cfg)``, drawn at every reset from ``n_uniforms(cfg)``
+    uniforms of the episode's generator (after the start's and the command's) by
+    ``draw(cfg, u)`` -> ``(m, *shape)``."""
 
     name: str
     meaning: str
@@ -995,14 +995,7 @@ class TaskSpec:
                 raise TypeError(f"TaskSpec.starts must hold (name, StartRule) pairs, got {pair!r}")
         _unique("starts", [name for name, _ in starts])
         set_("starts", starts)
-        scenarios = self.scenarios
-        if isinstance(scenarios, dict):
-            text = dict(_SCENARIO_TEXT)
-            scenarios = tuple(
-                v if isinstance(v, Scenario) else Scenario(k, text.get(k, ""), tuple(v.items()))
-                for k, v in scenarios.items()
-            )
-        scenarios = tuple(scenarios)
+        scenarios = _as_scenarios(self.scenarios)
         for sc in scenarios:
             if not isinstance(sc, Scenario):
                 raise TypeError(f"TaskSpec.scenarios must hold Scenario entries, got {sc!r}")
@@ -1048,11 +1041,8 @@ class TaskSpec:
         for name, added in more.items():
             if name == "starts" and isinstance(added, dict):
                 added = tuple(added.items())
-            elif name == "scenarios" and isinstance(added, dict):
-                added = tuple(
-                    v if isinstance(v, Scenario) else Scenario(k, "", tuple(v.items()))
-                    for k, v in added.items()
-                )
+            elif name == "scenarios":
+                added = _as_scenarios(added)
             changes[name] = (*getattr(self, name), *added)
         return self.replace(**changes)
 
@@ -1064,8 +1054,8 @@ class TaskSpec:
         )
 
     def is_default(self) -> bool:
-        """Whether this is :data:`BUILTIN`, scenarios included (a config stores it as
-        ``task=None``)."""
+        """Whether this is :data:`BUILTIN`, scenarios included (a config given it compares
+        and records as a config without a task)."""
         return self is _BUILTIN or self == _BUILTIN
 
     def _kernel_key(self) -> tuple:
@@ -1102,6 +1092,19 @@ class TaskSpec:
         return self  # frozen, and its entries are functions: a copy would be the same
 
 
+def _as_scenarios(scenarios) -> tuple:
+    """Scenarios as a tuple of :class:`Scenario`; a dict maps a name to a Scenario or to its
+    knob values."""
+    if isinstance(scenarios, dict):
+        return tuple(
+            v
+            if isinstance(v, Scenario)
+            else Scenario(k, _SCENARIO_TEXT.get(k, ""), tuple(v.items()))
+            for k, v in scenarios.items()
+        )
+    return tuple(scenarios)
+
+
 def _unique(what: str, names) -> None:
     seen, twice = set(), []
     for n in names:
@@ -1124,6 +1127,19 @@ def current() -> TaskSpec:
     """The task as this module's tuples say now (:data:`BUILTIN` unless they were changed;
     what a sim uses when its config has no ``task``: the module-global path, kept for code
     that changes the tuples, see :func:`of`)."""
+    b = _BUILTIN
+    if b is not None and (
+        OBSERVATION is b.observation
+        and AGENT_CONSTANTS is b.agent_constants
+        and REWARD_TERMS is b.reward_terms
+        and TERMINATION_RULES is b.termination_rules
+        and INFO_FIELDS is b.info_fields
+        and EPISODE_PARAMETERS is b.episode_parameters
+        and ACTION_STAGES is b.action_stages
+        and SENSORS is b.sensors
+        and tuple(STARTS.items()) == b.starts
+    ):
+        return b  # unchanged (the common case: no TaskSpec to build and check)
     return TaskSpec(
         OBSERVATION,
         AGENT_CONSTANTS,
