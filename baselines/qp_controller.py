@@ -28,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from baselines.qp import EXACT_FASTER_UP_TO, AllocationQP
+from cotransport_env import task
 from cotransport_env.config import TransportConfig, check_positive
 from cotransport_env.pettingzoo_env import AgentObsLayout
 from cotransport_env.sim import ObsLayout
@@ -120,7 +121,8 @@ class QPController:
         if solver not in ("auto", "piqp", "exact"):
             raise ValueError(f"unknown solver {solver!r}; known solvers: ['auto', 'piqp', 'exact']")
         self.config = config
-        self.layout = ObsLayout(config.n_robots, config.dim)
+        # The config's task's layout: a task with fields of its own keeps the named ones.
+        self.layout = ObsLayout(config.n_robots, config.dim, task.of(config).observation)
         self.directions = config.direction_matrix
         self.velocity_gain = float(velocity_gain)
         self.position_gain = float(position_gain)
@@ -231,7 +233,14 @@ class DecentralizedQPController:
             config, velocity_gain, position_gain, regularization, solver, fallback
         )
         self.config = config
-        self.layout = AgentObsLayout(config.n_robots, config.dim, bool(observe_others))
+        spec = task.of(config)
+        self.layout = AgentObsLayout(
+            config.n_robots,
+            config.dim,
+            bool(observe_others),
+            spec.observation,
+            spec.agent_constants,
+        )
         self.directions = config.direction_matrix
         self.last_allocation: np.ndarray | None = None
 

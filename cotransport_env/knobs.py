@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "BUILTIN_SCENARIOS",
     "KNOBS",
     "MAX_ACTION_DELAY",
     "MAX_MAGNITUDE",

@@ -371,3 +371,20 @@ def test_the_checked_in_reference_is_what_the_docstrings_say():
     assert path.read_text() == reference.render(), (
         "docs/reference.md is stale: run python -m cotransport_env.reference"
     )
+
+
+def test_the_qp_controllers_read_the_observation_through_the_configs_task():
+    from baselines.qp_controller import DecentralizedQPController, QPController
+
+    spec = task.BUILTIN.replace(observation=(_speed_field(), *task.OBSERVATION))  # one in front
+    env, plain = CoTransportEnv(task=spec), CoTransportEnv()
+    obs, _ = env.reset(seed=5)
+    ref, _ = plain.reset(seed=5)
+    np.testing.assert_array_equal(obs[2:], ref)
+    action, _ = QPController(env.config).predict(obs)
+    np.testing.assert_array_equal(action, QPController(plain.config).predict(ref)[0])
+    par = cotransport_v1.parallel_env(task=spec)
+    observations, _ = par.reset(seed=5)
+    ctrl = DecentralizedQPController(par.config)
+    assert ctrl.layout == par.agent_layout
+    ctrl.predict(observations["robot_0"])
