@@ -28,7 +28,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils import OrderEnforcingWrapper
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
-from cotransport_env import task
+from cotransport_env import task as _task  # as _task: agent_observations has a task keyword
 from cotransport_env.checks import as_action, check_render_mode, validate_action
 from cotransport_env.config import TransportConfig
 from cotransport_env.gym_env import CoTransportEnv
@@ -50,6 +50,7 @@ def agent_observations(
     global_obs: np.ndarray,
     directions: np.ndarray | TransportConfig,
     observe_others: bool = False,
+    task: _task.TaskSpec | None = None,
 ) -> np.ndarray:
     """Every agent's observation from batched single-agent observations.
 
@@ -58,16 +59,21 @@ def agent_observations(
     directions ``l_i`` (``config.direction_matrix``) or the :class:`TransportConfig` itself.
     Returns a new ``(B, N, size)`` array whose row ``[b, i]`` is robot ``i``'s observation in
     :class:`AgentObsLayout` order: one fancy-indexing gather plus one broadcast write, no
-    Python loop over the batch or the agents.
+    Python loop over the batch or the agents. ``task``: the task whose layouts to use
+    (default the config's, or with bare directions the built-in one).
     """
+    decl = task
     if isinstance(directions, TransportConfig):
+        if decl is None:
+            decl = _task.of(directions)
         directions = directions.direction_matrix
+    if decl is None:
+        decl = _task.current()
     dirs = np.asarray(directions, dtype=np.float64)
     if dirs.ndim != 2:
         raise ValueError(f"directions must have shape (n_robots, dim), got {dirs.shape}")
     n_robots, dim = dirs.shape
     obs = np.asarray(global_obs, dtype=np.float64)
-    decl = task.current()
     size, gather, const = _agent_gather(
         n_robots, dim, bool(observe_others), decl.observation, decl.agent_constants
     )
@@ -172,7 +178,7 @@ class CoTransportParallelEnv(ParallelEnv):
     >>> aec.agent_selection
     'robot_0'
 
-    Every field of :class:`~cotransport_env.config.TransportConfig` is a keyword, as in
+    Every keyword of :class:`~cotransport_env.config.TransportConfig` (``task`` too) is one, as in
     ``gymnasium.make("CoTransport-v1", ...)`` (or ``config=TransportConfig(...)``); an unknown
     keyword raises ``TypeError``. In addition:
 
@@ -240,6 +246,7 @@ class CoTransportParallelEnv(ParallelEnv):
             self.state_space.high[None],
             np.full_like(self.directions, dir_bound),
             self.observe_others,
+            decl,
         )[0].max(axis=0)
         # One space object per agent, created once: seeding one must not reseed another.
         self.observation_spaces = {
@@ -407,4 +414,4 @@ def env(**kwargs) -> OrderEnforcingWrapper:
     return OrderEnforcingWrapper(raw_env(**kwargs))
 
 
-CoTransportParallelEnv.__doc__ = task.fill_docstring(CoTransportParallelEnv.__doc__)
+CoTransportParallelEnv.__doc__ = _task.fill_docstring(CoTransportParallelEnv.__doc__)
