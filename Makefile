@@ -70,6 +70,7 @@ bench: $(BENCH_VENV)/.ok
 	$(BENCH_VENV)/bin/python -m benchmarks.scenarios
 	$(BENCH_VENV)/bin/python -m benchmarks.rllib_training
 	$(BENCH_VENV)/bin/python -m benchmarks.benchmarl_mappo
+	$(BENCH_VENV)/bin/python -m benchmarks.study_backends
 
 clean:
 	rm -rf $(VENV) $(BENCH_VENV) build dist *.egg-info

@@ -5,6 +5,7 @@ module imports a command-line script by its old path."""
 
 import ast
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -226,3 +227,19 @@ def test_the_run_records_legacy_evaluation_seed_is_the_trainers():
     from training.runs import record
 
     assert record._LEGACY_EVAL_SEED == EVAL_ENV_SEED
+
+
+@pytest.mark.parametrize(
+    "name", ["train_ppo", "train_rllib", "train_benchmarl", "compare", "study", "gain_search"]
+)
+def test_python_dash_m_of_an_old_script_path_runs_the_script(name):
+    """``python -m training.<old name> --help`` is the new module's own command line (the
+    README's and the Makefile's commands), without a warning."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    out = subprocess.run([sys.executable, "-m", f"training.{name}", "--help"], capture_output=True,
+                         text=True, env=env, cwd=REPO, timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("usage:") and not out.stderr, out.stderr

@@ -2,11 +2,10 @@
 ``training.gain_search`` and its names keep working, and so does ``python -m training.gain_search``)."""
 
 import importlib
+import runpy
 import sys
 
-_module = importlib.import_module("training.evaluation.gain_search")
-
-if __name__ == "__main__":
-    _module.cli()
+if __name__ == "__main__":  # python -m training.gain_search: the module run as python -m would run it
+    runpy.run_module("training.evaluation.gain_search", run_name="__main__", alter_sys=True)
 else:
-    sys.modules[__name__] = _module
+    sys.modules[__name__] = importlib.import_module("training.evaluation.gain_search")

@@ -2,11 +2,10 @@
 ``training.train_ppo`` and its names keep working, and so does ``python -m training.train_ppo``)."""
 
 import importlib
+import runpy
 import sys
 
-_module = importlib.import_module("training.trainers.sb3.train")
-
-if __name__ == "__main__":
-    _module.cli()
+if __name__ == "__main__":  # python -m training.train_ppo: the module run as python -m would run it
+    runpy.run_module("training.trainers.sb3.train", run_name="__main__", alter_sys=True)
 else:
-    sys.modules[__name__] = _module
+    sys.modules[__name__] = importlib.import_module("training.trainers.sb3.train")

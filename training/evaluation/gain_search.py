@@ -78,7 +78,10 @@ def search(control_dt: float, episodes: int, scenario: str = "nominal") -> dict:
     table += [score(config, seeds, round(kv, 4), round(kp, 4)) for kv, kp in fine]
     b = best_of(table)
     paper = score(config, seeds, 0.5, 1.0)
+    from training.runs import current_env_id
+
     return {
+        "env_id": current_env_id(),  # the study redoes a search of another env version
         "control_dt": control_dt,
         "scenario": scenario,
         "episodes": episodes,
