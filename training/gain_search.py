@@ -5,9 +5,8 @@ import importlib
 import runpy
 import sys
 
-if (
-    __name__ == "__main__"
-):  # python -m training.gain_search: the module run as python -m would run it
+# python -m training.gain_search: the module run as python -m would run it
+if __name__ == "__main__":
     runpy.run_module("training.evaluation.gain_search", run_name="__main__", alter_sys=True)
 else:
     sys.modules[__name__] = importlib.import_module("training.evaluation.gain_search")

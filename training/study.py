@@ -5,7 +5,8 @@ import importlib
 import runpy
 import sys
 
-if __name__ == "__main__":  # python -m training.study: the module run as python -m would run it
+# python -m training.study: the module run as python -m would run it
+if __name__ == "__main__":
     runpy.run_module("training.evaluation.study", run_name="__main__", alter_sys=True)
 else:
     sys.modules[__name__] = importlib.import_module("training.evaluation.study")

@@ -5,7 +5,8 @@ import importlib
 import runpy
 import sys
 
-if __name__ == "__main__":  # python -m training.train_ppo: the module run as python -m would run it
+# python -m training.train_ppo: the module run as python -m would run it
+if __name__ == "__main__":
     runpy.run_module("training.trainers.sb3.train", run_name="__main__", alter_sys=True)
 else:
     sys.modules[__name__] = importlib.import_module("training.trainers.sb3.train")
