@@ -39,14 +39,44 @@ def ray_address(given: str | None) -> str | None:
             f"{address!r}"
         )
     try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S):
-            pass
+        with socket.create_connection(
+            (host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S
+        ) as s:
+            speaks_grpc = _answers_http2(s)
     except OSError as exc:
         raise ValueError(
             f"{origin} {address}: no Ray cluster answers there ({exc.strerror or exc}); start "
             "one with `ray start --head` and give the address it prints"
         ) from None
+    if not speaks_grpc:
+        # ray.init would retry "Failed to connect to GCS" for minutes, deaf to Ctrl-C
+        raise ValueError(
+            f"{origin} {address}: something answers there, but not a Ray cluster's GCS (no "
+            "gRPC; the dashboard's port, or another server?): give the address `ray start "
+            "--head` prints (port 6379 by default)"
+        )
     return address
+
+
+# The client preface of HTTP/2 and an empty SETTINGS frame: a gRPC server (Ray's GCS) answers
+# with a SETTINGS frame of its own; an HTTP/1 server with a status line, most others not at all.
+_H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
+
+
+def _answers_http2(sock: socket.socket) -> bool:
+    """Whether the server on ``sock`` answers HTTP/2's preface with a SETTINGS frame (within
+    :data:`CONNECT_TIMEOUT_S`)."""
+    try:
+        sock.sendall(_H2_PREFACE)
+        head = b""
+        while len(head) < 9:
+            chunk = sock.recv(9 - len(head))
+            if not chunk:
+                return False
+            head += chunk
+    except OSError:  # a timeout included
+        return False
+    return head[3] == 4  # the frame type: SETTINGS
 
 
 def init_ray(address: str | None, needed: int, what: str, num_cpus: int | None = None,
