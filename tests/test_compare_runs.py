@@ -517,6 +517,12 @@ def test_scenario_labels_say_what_the_scenario_does_not(model, tmp_path):
     assert _labels([own]) == [
         "PPO single, trained on scenario=noisy, trained with position_noise=0.05 (here 0)"
     ]
+    # Knobs set off the run's own scenario are named, even where the suite has the same value
+    # (a hard run without failures and delay on the nominal suite read "scenario=hard" alone).
+    odd = _run(tmp_path / "odd" / "single", model, scenario="hard", robot_failure=False,
+               action_delay=(0, 0))  # fmt: skip
+    assert _labels([odd]) == ["PPO single, trained on scenario=hard, its scenario hard trained "
+                              "with action_delay=[0, 0], robot_failure=False"]  # fmt: skip
     # A nominal run on the mismatch suite: more substeps there (its stiffest contact), fine.
     nominal = _run(tmp_path / "nominal" / "single", model)
     mismatch = evaluation_suite(n_random=1, scenario="mismatch").groups["random"][0]

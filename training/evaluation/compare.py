@@ -455,6 +455,15 @@ def _run_label(group: RunGroup, policy, differences: dict, by_path: bool) -> str
     others = [f"{k}={_fmt(a)} (here {_fmt(b)})" for k, (a, b) in shown.items()]
     if others:
         label += ", trained with " + ", ".join(others)
+    # Knobs the run set off its own scenario's values: "trained on scenario=hard" alone would
+    # hide a hard run without failures (the suite may have the same value, so no difference).
+    trained = getattr(policy, "config", None)
+    if trained is not None:
+        preset = task.knob_values(trained.scenario)
+        off = [f"{k.name}={_fmt(getattr(trained, k.name))}" for k in task.KNOBS
+               if k.name not in shown and not _same(getattr(trained, k.name), preset[k.name])]  # fmt: skip
+        if off:
+            label += f", its scenario {trained.scenario} trained with " + ", ".join(off)
     return label
 
 
