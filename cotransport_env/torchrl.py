@@ -263,7 +263,18 @@ class CoTransportTorchRLEnv(EnvBase):
         return self._output(state, info["tracking_error"], codes, None, false, false)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get((GROUP, "action"))
+        action = tensordict.get((GROUP, "action"), None)
+        if action is None:
+            raise KeyError(
+                f"the tensordict has no {(GROUP, 'action')!r} entry: set the robots' actions "
+                f"(shape {tuple(self.full_action_spec[self._action_key].shape)}, float) before step()"
+            )
+        if not isinstance(action, torch.Tensor) or not action.dtype.is_floating_point:
+            kind = action.dtype if isinstance(action, torch.Tensor) else type(action).__name__
+            raise TypeError(
+                f"{(GROUP, 'action')!r} must be a real floating-point tensor, got {kind} (a bool, "
+                "integer or complex action is not cast silently)"
+            )
         actions = action.detach().cpu().numpy().astype(np.float64).reshape(self.num_envs, -1)
         state, reward, terminated, truncated, info = self.vector_env.step(actions)
         code = info["termination_code"]

@@ -281,3 +281,20 @@ def test_pettingzoo_wrapper_gives_the_parallel_envs_numbers():
             observations, _ = par.reset()
         td = td_next
     assert n_ends >= 2 and codes - {0}  # across episode ends, some by termination
+
+
+def test_a_missing_action_or_one_that_is_not_real_floating_point_is_refused():
+    env = CoTransportTorchRLEnv(num_envs=2)
+    td = env.reset(seed=0)
+    with pytest.raises(KeyError, match=r"no \('robots', 'action'\) entry"):
+        env.step(td.clone())
+    shape = env.full_action_spec["robots", "action"].shape
+    for bad in (torch.zeros(shape, dtype=torch.bool), torch.zeros(shape, dtype=torch.int64),
+                torch.zeros(shape, dtype=torch.complex64)):  # fmt: skip
+        step = td.clone()
+        step.set(("robots", "action"), bad)
+        with pytest.raises(TypeError, match=f"real floating-point tensor, got {bad.dtype}"):
+            env.step(step)
+    ok = td.clone()
+    ok.set(("robots", "action"), torch.zeros(shape))
+    assert env.step(ok)["next", "robots", "observation"].shape[0] == 2
