@@ -230,3 +230,12 @@ def test_ippo_and_masac_run_and_export_as_multi_runs(tmp_path, algorithm):
     actions, _ = policy.predict(obs)
     assert actions.shape == (4, 6) and np.all(np.abs(actions) <= 1)
     assert outcome.summary["env_steps"] == 256
+
+
+def test_a_task_from_a_config_is_rebuilt_from_its_own_config_dict():
+    """CoTransportTask.from_config stored to_record()'s derived n_substeps, which the task's
+    constructor refused: CoTransportTask("transport", task.config) raised TypeError."""
+    config = TransportConfig(scenario="hard", control_dt=0.04)
+    task = CoTransportTask.from_config(config, observe_others=True)
+    again = CoTransportTask("transport", task.config)
+    assert again.transport_config == config and again.env_kwargs == task.env_kwargs

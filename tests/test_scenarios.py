@@ -434,3 +434,12 @@ def test_drawn_values_are_named_apart_from_the_config_values():
         "episode_force_phase",
         "episode_noise_key",
     )
+
+
+@pytest.mark.parametrize("knob", ["contact_gain_scale", "speed_limit_scale", "action_delay",
+                                  "failure_window"])  # fmt: skip
+@pytest.mark.parametrize("value", [{1, 2}, {"lo": 1, "hi": 2}, "12", frozenset({1, 2})])
+def test_a_knob_pair_must_be_ordered(knob, value):
+    """A set's order is arbitrary, a dict unpacks its keys, a string its characters."""
+    with pytest.raises(TypeError, match=f"{knob} must be a pair \\(lo, hi\\) as a tuple or list"):
+        TransportConfig(**{knob: value})

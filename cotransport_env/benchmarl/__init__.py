@@ -119,7 +119,9 @@ class CoTransportTask(TaskClass):
             task,
             "transport",
             {
-                **config.to_record(),
+                # the config's fields (to_record adds derived keys, n_substeps, that the
+                # task's own constructor refuses)
+                **{k: v for k, v in config.to_record().items() if k in config.field_names()},
                 "observe_others": observe_others,
                 "backend": backend,
                 "reward_scale": reward_scale,
