@@ -444,6 +444,9 @@ class TransportConfig:
             record[name] = value
         # Derived, recorded so that a later change of the default substep rule is caught.
         record["n_substeps"] = self.n_substeps
+        # Which knobs were given (the others follow the scenario): from_record restores it, so
+        # replace(scenario=...) of a loaded config does what it does of the original.
+        record["knobs_given"] = sorted(self._knobs_given)
         return record
 
     @classmethod
@@ -455,6 +458,17 @@ class TransportConfig:
         names = set(cls.field_names())
         record = dict(record)
         n_substeps = record.pop("n_substeps", None)  # optional: older records lack it
+        knobs_given = record.pop("knobs_given", None)  # optional: older records lack it
+        knob_names = [k.name for k in KNOBS]
+        if knobs_given is not None and (
+            not isinstance(knobs_given, list)
+            or not all(isinstance(k, str) and k in knob_names for k in knobs_given)
+            or len(set(knobs_given)) != len(knobs_given)
+        ):
+            raise ValueError(
+                f"config record knobs_given must be a list of knob names ({knob_names}), got "
+                f"{knobs_given!r}"
+            )
         # Fields added after a record could be written: their absence means the value that
         # reproduces that record's (older) task, which is the default.
         missing_ok = {"scenario", *(k.name for k in KNOBS)}
@@ -472,10 +486,15 @@ class TransportConfig:
             )
         kwargs = dict(record)
         kwargs["command"] = VelocityCommand.from_record(record["command"])
-        # A knob the record holds at its scenario's value was (as far as a record can tell)
-        # not given: leave it to the scenario, so that replace(scenario=...) derives it again.
+        # The knobs not given follow the scenario (replace(scenario=...) derives them again).
+        # An older record does not say which were given: a knob it holds at its scenario's
+        # value is taken as not given.
         scenario = kwargs.get("scenario", "nominal")
-        if isinstance(scenario, str) and scenario in SCENARIOS:
+        if knobs_given is not None:
+            for name in knob_names:
+                if name not in knobs_given:
+                    kwargs[name] = None
+        elif isinstance(scenario, str) and scenario in SCENARIOS:
             preset = knob_values(scenario)
             for knob in KNOBS:
                 if knob.name in kwargs:

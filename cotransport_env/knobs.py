@@ -120,7 +120,7 @@ def _pair(name: str, value) -> tuple:
     # An ordered pair only: a set's order is arbitrary, a dict unpacks its keys, a string its
     # characters.
     if not isinstance(value, tuple | list | np.ndarray):
-        raise TypeError(f"{name} must be a pair (lo, hi) as a tuple or list, got {value!r}")
+        raise ValueError(f"{name} must be a pair (lo, hi) as a tuple or list, got {value!r}")
     try:
         lo, hi = value
     except (TypeError, ValueError):

@@ -159,7 +159,7 @@ def test_every_recorded_field_is_classified():
     # A field in neither list must match; this keeps the lists in step with TransportConfig.
     fields = set(TransportConfig().to_record())
     known = {*compare.MUST_MATCH, *compare.SUITE_SETS, *compare.SCENARIO_SETS, "physics_dt",
-             "n_substeps"}  # fmt: skip
+             "n_substeps", *compare.BOOKKEEPING}  # fmt: skip
     assert fields <= known, sorted(fields - known)
     assert not set(compare.MUST_MATCH) & set(compare.SUITE_SETS)
     assert not set(compare.SCENARIO_SETS) & {*compare.MUST_MATCH, *compare.SUITE_SETS}

@@ -4,6 +4,8 @@ it must do to the world, the sensor noise's statistics, and the envs' agreement.
 
 from __future__ import annotations
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -441,5 +443,32 @@ def test_drawn_values_are_named_apart_from_the_config_values():
 @pytest.mark.parametrize("value", [{1, 2}, {"lo": 1, "hi": 2}, "12", frozenset({1, 2})])
 def test_a_knob_pair_must_be_ordered(knob, value):
     """A set's order is arbitrary, a dict unpacks its keys, a string its characters."""
-    with pytest.raises(TypeError, match=f"{knob} must be a pair \\(lo, hi\\) as a tuple or list"):
+    with pytest.raises(ValueError, match=f"{knob} must be a pair \\(lo, hi\\) as a tuple or list"):
         TransportConfig(**{knob: value})
+
+
+def test_a_record_keeps_which_knobs_were_given():
+    """A knob given at its scenario's value or against it stays given through to_record and
+    from_record, so replace(scenario=...) of the loaded config is the original's (it was 40
+    mismatches over 7 scenarios x 6 variants x 7 targets); an older record, which does not say,
+    still takes a knob at its scenario's value as not given."""
+    variants = [{"action_delay": (1, 2)}, {"robot_failure": False}, {"position_noise": 0.0},
+                {}, {"contact_gain_scale": (0.5, 2.0)}, {"object_drag": 0.5}]  # fmt: skip
+    mismatches = []
+    for scenario in task.SCENARIO_NAMES:
+        for kwargs in variants:
+            config = TransportConfig(scenario=scenario, **kwargs)
+            loaded = TransportConfig.from_record(json.loads(json.dumps(config.to_record())))
+            assert loaded == config
+            for target in task.SCENARIO_NAMES:
+                if loaded.replace(scenario=target) != config.replace(scenario=target):
+                    mismatches.append((scenario, kwargs, target))
+    assert not mismatches
+    record = TransportConfig(scenario="delayed", action_delay=(1, 2)).to_record()
+    assert record["knobs_given"] == ["action_delay"]
+    old = dict(record)
+    del old["knobs_given"]
+    assert TransportConfig.from_record(old).replace(scenario="nominal").action_delay == (0, 0)
+    for bad in (["warp"], "action_delay", ["action_delay", "action_delay"]):
+        with pytest.raises(ValueError, match="knobs_given must be a list of knob names"):
+            TransportConfig.from_record({**record, "knobs_given": bad})

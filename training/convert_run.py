@@ -107,6 +107,11 @@ def config_from_old_record(env_config: dict):
         if name in V0_OVERRIDES:
             kwargs[name] = V0_OVERRIDES[name]
     config = TransportConfig.from_kwargs(**kwargs)
+    # An old record does not say which knobs were given: as for any record without
+    # knobs_given, a knob at its scenario's value follows the scenario.
+    record = config.to_record()
+    del record["knobs_given"]
+    config = TransportConfig.from_record(record)
     rebuilt = {k: repr(v) for k, v in config.to_kwargs().items()}
     differ = sorted(k for k, text in env_config.items() if rebuilt[k] != text)
     if differ:

@@ -204,6 +204,8 @@ SUITE_SETS = ("control_dt", "episode_seconds", "command", "start", "start_positi
 #: scenarios give it.
 SCENARIO_SETS = ("scenario", *(knob.name for knob in task.KNOBS))
 _PHYSICS_STEP = ("physics_dt", "n_substeps")
+#: Derived keys of a config record that say how it was built, not what it simulates.
+BOOKKEEPING = ("knobs_given",)
 #: The policies of the default table, in this order, in ``training/models/``
 #: (:func:`shipped_runs`): each a run folder or a folder of seed runs ``seed*/``.
 SHIPPED_RUNS = ("nominal/single", "nominal/residual", "nominal/mappo", "hard/single",
@@ -276,7 +278,7 @@ def config_differences(trained, suite) -> dict[str, tuple]:
     a, b = trained.to_record(), suite.to_record()
     differences = {}
     for name in dict.fromkeys([*a, *b]):
-        if name in _PHYSICS_STEP:
+        if name in _PHYSICS_STEP or name in BOOKKEEPING:
             continue
         if name not in a or name not in b:
             raise ValueError(

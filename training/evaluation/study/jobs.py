@@ -261,6 +261,8 @@ def _same(a, b) -> bool:
 
 def run_staleness(job: Job) -> str | None:
     """Why a training job's run folder is not current (``None``: it is, keep it)."""
+    from cotransport_env import TransportConfig
+
     folder = job.output
     if not folder.is_dir():
         return "no run yet"
@@ -283,7 +285,14 @@ def run_staleness(job: Job) -> str | None:
         "hyperparameters": record.get("hyperparameters"),
     }
     for key, value in found.items():
-        if not _same(value, e[key]):
+        if key == "env_config":  # as configs: records of older versions lack derived keys
+            try:
+                same = TransportConfig.from_record(value) == TransportConfig.from_record(e[key])
+            except (TypeError, ValueError):
+                same = False
+        else:
+            same = _same(value, e[key])
+        if not same:
             return f"its record's {key} differs from the job's"
     if e["gains_file"] is not None:
         try:

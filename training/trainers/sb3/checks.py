@@ -387,6 +387,8 @@ def _compare_with_record(plan: Plan) -> None:
     recorded_env = old.get("env_config")
     recorded_env = recorded_env if isinstance(recorded_env, dict) else {}
     for name in sorted(set(recorded_env) | set(new["env_config"])):
+        if name == "knobs_given" and name not in recorded_env:
+            continue  # a record of an older version: the knobs' values are compared
         check(f"env config {name}", recorded_env.get(name), new["env_config"].get(name))
     old_hp = dict(old.get("hyperparameters") or {})
     new_hp = dict(plan.hp)
