@@ -127,10 +127,10 @@ def test_substeps_default_and_explicit():
 
 def test_config_is_frozen_hashable_and_replace_revalidates():
     cfg = TransportConfig()
-    with pytest.raises(AttributeError):
+    with pytest.raises(AttributeError, match="cannot assign to field 'n_robots'"):
         cfg.n_robots = 4
     assert cfg == TransportConfig() and hash(cfg) == hash(TransportConfig())
     cfg4 = cfg.replace(n_robots=5, contact_directions=None)
     assert cfg4.n_robots == 5 and len(cfg4.contact_directions) == 5
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"control_dt must be a finite number > 0, got -1\.0"):
         cfg.replace(control_dt=-1.0)

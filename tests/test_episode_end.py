@@ -260,3 +260,30 @@ def test_the_v0_pettingzoo_module_is_v1_with_v0s_rule():
     assert par.metadata["name"] == "cotransport_v0"
     assert par.config == TransportConfig(tracking_tolerance=0.0)
     assert cotransport_v1.parallel_env().config.tracking_tolerance == 0.1
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_when_two_rules_fire_in_one_step_the_first_rule_is_the_reason(backend):
+    """Separation and object speed in the same step (copy 0), each alone (copies 1 and 2),
+    neither (copy 3): the reason is the first rule in TERMINATION_REASONS order, on both
+    backends, with the same termination reward."""
+    if backend == "numba":
+        pytest.importorskip("numba")
+    config = TransportConfig(command="constant", max_separation=3.0, max_object_speed=2.0)
+    sim = TransportSim(config, batch_size=4, backend=backend)
+    assert sim.backend == backend
+    sim.reset_many(range(4), [np.random.default_rng(k) for k in range(4)])
+    dirs = config.direction_matrix[None]
+    far = sim.object_pos[:, None, :] + 5.0 * dirs  # 5 m apart > 3 m
+    apart = sim.object_pos[:, None, :] + 1.0 * dirs  # out of contact, within 3 m
+    robots, velocity = sim.robot_pos.copy(), sim.object_vel.copy()
+    robots[0], robots[1], robots[2] = far[0], far[1], apart[2]
+    velocity[0] = velocity[2] = [3.0, 0.0]  # 3 m/s > 2 m/s, nothing in contact to slow it
+    sim.robot_pos, sim.object_vel = robots, velocity
+    res = sim.act(np.zeros((4, config.n_robots * config.dim)))
+    reasons = [REASON_NAMES[c] for c in res.termination_code]
+    assert reasons == ["separation", "separation", "object_speed", ""], reasons
+    assert res.terminated.tolist() == [True, True, True, False]
+    left = config.episode_steps - 1
+    expected = [-config.termination_penalty * left] * 3 + [0.0]  # the steps it will not track
+    np.testing.assert_allclose(res.terms["reward_termination"], expected)

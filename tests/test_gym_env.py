@@ -180,7 +180,9 @@ def test_truncation_at_episode_seconds():
     env.reset(seed=0)
     flags = [env.step(np.zeros(6))[3] for _ in range(10)]
     assert flags == [False] * 9 + [True]
-    with pytest.raises(RuntimeError):
+    with pytest.raises(
+        RuntimeError, match=r"call reset\(\) before step\(\) \(and after an episode ends\)"
+    ):
         env.step(np.zeros(6))
 
 
@@ -196,6 +198,8 @@ def test_termination_when_object_is_lost_and_penalty():
         if term or trunc:
             break
     assert term and not trunc
+    assert info["termination_reason"] == "lost_contact"  # not separation: 3 m is not reached
+    assert np.linalg.norm(env.layout.unpack(obs)["robot_rel_pos"], axis=1).max() < 3.0
     remaining = env.config.episode_steps - steps
     assert info["reward_termination"] == pytest.approx(-1.0 * remaining)  # circle speed bound 1
     assert env.observation_space.contains(obs)
@@ -211,6 +215,7 @@ def test_termination_on_separation_bound():
         steps += 1
     sep = np.linalg.norm(env.layout.unpack(obs)["robot_rel_pos"], axis=1).max()
     assert term and sep > 1.5 and steps < 20
+    assert info["termination_reason"] == "separation"
     assert env.observation_space.contains(obs)
 
 

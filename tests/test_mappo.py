@@ -127,8 +127,9 @@ def test_a_mappo_run_records_exports_loads_and_resumes(tmp_path, capsys):
     ckpt = out / "checkpoints" / "rl_model_96_steps.zip"  # SB3 steps: 32 env-steps x 3 robots
     state = hp.with_name("state.json")
     state.write_text(json.dumps({**TINY_HP, "critic_input": "state"}))
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as exc:
         train_ppo.cli(_argv(state, None, "--resume", str(ckpt), "--total-timesteps", "96"))
+    assert exc.value.code == 2  # a usage error, before anything is written
     err = capsys.readouterr().err
     assert "critic_input: recorded 'agent_specific', now 'state'" in err
     copy = tmp_path / "copy"

@@ -83,7 +83,7 @@ def test_ideal_force_is_met_when_no_constraint_binds():
 def test_unknown_solver_lists_known_ones():
     with pytest.raises(UnknownSolverError, match=r"known solvers: \['piqp', 'exact'\]"):
         AllocationQP(default_contact_directions(3, 2), 30.0, 0.5, 0.01, solver="osqp")
-    with pytest.raises(ValueError):  # UnknownSolverError is a ValueError
+    with pytest.raises(ValueError, match="known solvers"):  # UnknownSolverError is a ValueError
         AllocationQP(default_contact_directions(3, 2), 30.0, 0.5, 0.01, solver="osqp")
 
 

@@ -147,9 +147,9 @@ def test_works_through_sb3_evaluate_policy():
 
     zero = ZeroPolicy(ctrl.config)
     mean_zero, _ = evaluate_policy(zero, venv(), n_eval_episodes=3)
-    # Over 20 s the paper's gains bring the error down by an order of magnitude while the
-    # zero policy leaves |v_o - v_c| near |v_c| (a few seconds are not enough: set 1's slow
-    # position loop can first make the error grow).
+    # Over 20 s the paper's gains leave less than 60% of the zero policy's (negative) return,
+    # whose |v_o - v_c| stays near |v_c| (a few seconds are not enough: set 1's slow position
+    # loop can first make the error grow).
     assert mean_qp > 0.6 * mean_zero
 
 

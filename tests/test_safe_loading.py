@@ -634,8 +634,9 @@ def test_convert_run_writes_data_files_equal_to_the_sb3_model(tmp_path, mode):
     # In place: the safe files join the old ones; a second conversion has nothing to do.
     convert([str(old)])
     assert (old / "policy_best.npz").is_file() and (old / "best_model.zip").is_file()
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as exc:
         convert([str(old)])
+    assert exc.value.code == 2
 
 
 def test_convert_run_refuses_a_config_it_cannot_rebuild_exactly(tmp_path, capsys):
@@ -655,8 +656,9 @@ def test_convert_run_refuses_a_config_it_cannot_rebuild_exactly(tmp_path, capsys
     for change, message in cases:
         record["env_config"] = {**good, **change}
         (old / "args.json").write_text(json.dumps(record))
-        with pytest.raises(SystemExit):
+        with pytest.raises(SystemExit) as exc:
             convert([str(old), "--out", str(tmp_path / "new")])
+        assert exc.value.code == 2, message
         assert re.search(message, capsys.readouterr().err), message
     assert not (tmp_path / "new").exists() and not (tmp_path / "PWNED").exists()
 
@@ -665,7 +667,7 @@ def test_convert_run_refuses_a_config_it_cannot_rebuild_exactly(tmp_path, capsys
 def test_atomic_writes_replace_whole_files_or_nothing(tmp_path):
     path = tmp_path / "a.json"
     runs.atomic_write_text(path, "old\n")
-    with pytest.raises(RuntimeError), runs.atomic_writer(path, "w") as f:
+    with pytest.raises(RuntimeError, match="interrupted"), runs.atomic_writer(path, "w") as f:
         f.write("half of the new")
         raise RuntimeError("interrupted")
     assert path.read_text() == "old\n"
@@ -677,7 +679,7 @@ def test_atomic_writes_replace_whole_files_or_nothing(tmp_path):
     assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # as open(path, "w") would give
     runs.atomic_write_json(path, {"x": [1, 2]})
     assert json.loads(path.read_text()) == {"x": [1, 2]}
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="Out of range float values are not JSON compliant"):
         runs.atomic_write_json(path, {"x": float("nan")})
     with pytest.raises(ValueError, match="object array"):
         runs.atomic_write_npz(tmp_path / "b.npz", x=np.array([object()]))

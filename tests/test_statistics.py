@@ -197,3 +197,24 @@ def test_bad_score_matrices_are_refused_naming_them():
         st.iqm_interval([[0.1, np.nan]])
     with pytest.raises(ValueError, match="matrix"):
         st.iqm(np.ones((0, 3)))
+
+
+def test_the_paired_bootstrap_is_a_95_percent_interval():
+    """The level itself, against the analytic quantile: one run each and many episodes, so the
+    paired bootstrap of the mean difference is the bootstrap of a mean, whose percentile
+    interval is ``mean +- z_0.975 sd / sqrt(m)`` up to the replicates' noise (about 1% here).
+    A 90% interval is 16% narrower (1.645 / 1.96) and fails; so does a 99% one (+31%)."""
+    from scipy.stats import norm
+
+    rng = np.random.default_rng(11)
+    m = 2000
+    y = rng.normal(1.0, 0.2, size=(1, m))
+    x = y + rng.normal(-0.05, 0.3, size=(1, m))
+    c = st.compare_with_reference(x, y, reps=10_000, seed=3)
+    d = (x - y)[0]
+    analytic = 2 * norm.ppf(0.975) * d.std(ddof=0) / np.sqrt(m)
+    ratio = (c.difference.high - c.difference.low) / analytic
+    assert 0.96 < ratio < 1.04, ratio
+    center = (c.difference.high + c.difference.low) / 2
+    assert abs(center - d.mean()) < 0.05 * analytic
+    assert st.CONFIDENCE == 0.95

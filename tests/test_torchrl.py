@@ -171,11 +171,11 @@ def test_seeding_matches_single_envs():
 def test_bad_arguments():
     with pytest.raises(TypeError, match="no_such_key"):
         CoTransportTorchRLEnv(num_envs=2, no_such_key=1)
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="observe_others must be a bool, got str"):
         CoTransportTorchRLEnv(num_envs=2, observe_others="yes")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="num_envs must be an int >= 1, got 0"):
         CoTransportTorchRLEnv(num_envs=0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"dtype must be torch\.float32 or torch\.float64"):
         CoTransportTorchRLEnv(num_envs=2, dtype=torch.int32)
     env = CoTransportTorchRLEnv(num_envs=2)
     td = env.reset()

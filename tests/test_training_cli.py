@@ -4,6 +4,7 @@ search output, comparison and rendering errors. Every training run here is tiny 
 
 import json
 import math
+import os
 import shutil
 import signal
 import subprocess
@@ -28,6 +29,13 @@ TINY_HP = {
     "eval_freq": 32, "n_eval_episodes": 1,
 }  # fmt: skip
 SHORT = json.dumps({"episode_seconds": 0.25})  # 5 steps: evaluations cost nothing
+
+
+def _checkout_env() -> dict:
+    """The environment of a subprocess run from a temporary folder: the checkout under test
+    first on the path (not whichever tree is installed)."""
+    root = str(Path(__file__).resolve().parents[1])
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
 
 
 def _write(path: Path, data) -> Path:
@@ -461,7 +469,7 @@ def test_a_stop_signal_saves_the_run_marks_it_interrupted_and_exits_128_plus_it(
     )
     budget = "20000"  # far more than the test lets it do
     argv = _argv(hp, out, "--total-timesteps", budget, "--checkpoint-freq", budget)
-    proc = subprocess.Popen([sys.executable, "-c", code, *argv], cwd=tmp_path,
+    proc = subprocess.Popen([sys.executable, "-c", code, *argv], cwd=tmp_path, env=_checkout_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     # The first evaluation's log shows that training has started.
     while proc.poll() is None and not (out / "evaluations.npz").exists():
@@ -494,7 +502,7 @@ def test_a_stop_signal_saves_the_run_marks_it_interrupted_and_exits_128_plus_it(
 def test_the_training_cli_reports_a_bad_argument_without_traceback(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "training.train_ppo", "--total-timesteps", "-5", "--out", "run"],
-        cwd=tmp_path, capture_output=True, text=True,
+        cwd=tmp_path, capture_output=True, text=True, env=_checkout_env(),
     )  # fmt: skip
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "--total-timesteps" in proc.stderr
@@ -627,7 +635,7 @@ def test_compare_cli_exits_with_an_error_on_a_corrupted_run(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "training.compare", "--runs", "bad", "--episodes", "1",
          "--no-plots", "--out", "results"],
-        cwd=tmp_path, capture_output=True, text=True,
+        cwd=tmp_path, capture_output=True, text=True, env=_checkout_env(),
     )  # fmt: skip
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "args.json" in proc.stderr
@@ -697,7 +705,7 @@ def test_render_plays_a_run_on_its_config_with_only_the_scenario_changed(base, t
         render.cli(["--policy", str(_v0_copy(base, tmp_path)), "--allow-env-id", "CoTransport-v0",
                     "--out", str(out), "--steps", "1"])  # fmt: skip
     proc = subprocess.run([sys.executable, "-m", "training.render", "--policy", "missing"],
-                          cwd=tmp_path, capture_output=True, text=True)  # fmt: skip
+                          cwd=tmp_path, capture_output=True, text=True, env=_checkout_env())  # fmt: skip
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and "--policy" in proc.stderr
 
 

@@ -168,19 +168,22 @@ def test_disabled_autoreset_refuses_to_step_ended_envs():
 @pytest.mark.parametrize(
     ("bad", "exc"),
     [
-        (np.zeros((3, 6)), ValueError),
-        (np.zeros((4, 5)), ValueError),
-        (np.zeros(24), ValueError),
-        (np.where(np.eye(4, 6) > 0, np.nan, 0.0), ValueError),
-        (np.full((4, 6), -np.inf), ValueError),
-        ("fast", TypeError),
+        (np.zeros((3, 6)), (ValueError, r"actions must have shape \(4, 6\), got \(3, 6\)")),
+        (np.zeros((4, 5)), (ValueError, r"actions must have shape \(4, 6\), got \(4, 5\)")),
+        (np.zeros(24), (ValueError, r"actions must have shape \(4, 6\)")),
+        (
+            np.where(np.eye(4, 6) > 0, np.nan, 0.0),
+            (ValueError, r"actions must be finite; sub-envs \[0, 1, 2, 3\]"),
+        ),
+        (np.full((4, 6), -np.inf), (ValueError, "actions must be finite")),
+        ("fast", (TypeError, "actions must be numeric with shape")),
     ],
 )
 def test_bad_actions_raise_before_any_sub_env_moves(bad, exc):
     vec = CoTransportVectorEnv(num_envs=4)
     vec.reset(seed=0)
     before = [vec.world_state(k) for k in range(4)]
-    with pytest.raises(exc):
+    with pytest.raises(exc[0], match=exc[1]):
         vec.step(bad)
     for k in range(4):
         after = vec.world_state(k)
