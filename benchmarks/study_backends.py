@@ -50,11 +50,11 @@ def main(argv=None) -> None:
     print("|---|---:|---:|---:|")
     for key in local:
         print(f"| {key} | {local[key]:.1f} | {ray[key]:.1f} | {ray[key] - local[key]:+.1f} |")
-    per_job = sum(ray[k] - local[k] for k in local) / len(local)
+    per_job = [ray[k] - local[k] for k in local]
     print(f"| **whole study** | {local_wall:.1f} | {ray_wall:.1f} | {ray_wall - local_wall:+.1f} |")
-    print(f"\nRay's overhead per job (mean of the differences): {per_job:+.1f} s; the rest of "
-          f"the difference ({ray_wall - local_wall - per_job * len(local) / args.jobs:+.1f} s "
-          "with the jobs side by side) is Ray's start and shutdown.")  # fmt: skip
+    print(f"\nper job, Ray - local: {min(per_job):+.1f} .. {max(per_job):+.1f} s (mean "
+          f"{sum(per_job) / len(per_job):+.1f} s); the whole study's difference holds Ray's start "
+          "and shutdown too")  # fmt: skip
 
 
 if __name__ == "__main__":
