@@ -314,7 +314,7 @@ class Study:
             self.status[key] = "failed"
             entry.update(status="failed", exit_status=code, log_tail=_tail(job.log))
         self.state[key] = entry
-        self.write_summary(final=False)
+        self.write_summary()
 
     stopping = False
 
@@ -325,7 +325,7 @@ class Study:
         walls = [expected_seconds(j, self.previous, done) for j in todo]
         return sum(walls) / max(1, lanes) if all(math.isfinite(w) for w in walls) else math.nan
 
-    def write_summary(self, final: bool, extra: dict | None = None) -> dict:
+    def write_summary(self, extra: dict | None = None) -> dict:
         import cotransport_env
 
         jobs = {}
@@ -366,9 +366,11 @@ def _backend(parser, args):
             parser.error(f"--jobs {args.jobs}: this machine has {cpus} CPUs and each job uses "
                          "one (more would oversubscribe them); pass at most that")  # fmt: skip
         return runner.LocalBackend(args.jobs)
+    import importlib.util
+
     from training.cluster import ClusterError, init_ray, ray_address
 
-    if importlib_find("ray") is False:
+    if importlib.util.find_spec("ray") is None:
         parser.error("--backend ray needs ray: pip install 'cotransport-env[rllib]'")
     try:
         address = ray_address(args.address)
@@ -376,12 +378,6 @@ def _backend(parser, args):
     except (ClusterError, ValueError) as exc:
         parser.error(str(exc))
     return runner.RayBackend(cpus)
-
-
-def importlib_find(name: str) -> bool:
-    import importlib.util
-
-    return importlib.util.find_spec(name) is not None
 
 
 def _tables(study: Study) -> list[str]:
@@ -464,14 +460,14 @@ def main(argv=None) -> dict:
                 study.state.setdefault(key, {"status": "pending", "kind": study.jobs[key].kind,
                                              "label": study.jobs[key].label,
                                              "command": study.jobs[key].command_line()})  # fmt: skip
-        study.write_summary(final=True, extra={**extra, "stopped_by": signum})
+        study.write_summary(extra={**extra, "stopped_by": signum})
         print(f"[study] stopped by signal {signum}; run the same command again to continue",
               file=sys.stderr)  # fmt: skip
         raise SystemExit(128 + signum)
     failed = [k for k, s in study.status.items() if s == "failed"]
     if not failed:
         extra["tables_written"] = _tables(study)
-    summary = study.write_summary(final=True, extra=extra)
+    summary = study.write_summary(extra=extra)
     if failed:
         report = "\n".join(
             f"- {study.jobs[k].label} (exit {study.state[k].get('exit_status')}), log "
