@@ -1,0 +1,452 @@
+"""The policy files of a run folder: ``policy_<tag>.npz`` and ``normalization_<tag>.npz``
+(data only: every trainer writes them through :func:`write_export`, every reader goes through
+:func:`read_policy` and :func:`read_normalization`; nothing here imports a training library)."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import secrets
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from training.runs.files import atomic_write_npz
+from training.runs.record import (
+    FORMAT_VERSION,
+    STAMP_KEY,
+    TAGS,
+    TANH_NORMAL_ACTIVATIONS,
+    TANH_NORMAL_POLICY,
+    is_finite_number,
+)
+
+
+# --------------------------------------------------------------------------- policy files
+def policy_path(run_dir: str | Path, tag: str) -> Path:
+    return Path(run_dir) / f"policy_{check_tag(tag)}.npz"
+
+
+def normalization_path(run_dir: str | Path, tag: str) -> Path:
+    return Path(run_dir) / f"normalization_{check_tag(tag)}.npz"
+
+
+def check_tag(tag: str) -> str:
+    if tag not in TAGS:
+        raise ValueError(f"tag must be one of {TAGS}, got {tag!r}")
+    return tag
+
+
+#: The largest observation clip a statistics file may hold (normalised entries stay in it).
+MAX_CLIP_OBS = 1e4
+#: The largest array a policy file may declare (a 1024 x 1024 float64 layer is 8 MiB), and the
+#: largest sum of a file's arrays: checked from the headers, before any data is read.
+MAX_ARRAY_BYTES = 32 * 2**20
+MAX_FILE_BYTES = 128 * 2**20
+#: The arrays each file may hold (names as ``np.savez`` writes them).
+POLICY_ARRAY_RE = re.compile(
+    r"hidden_\d{1,3}_(weight|bias)|(output|action)_(weight|bias)|log_std|action_(low|high)"
+    r"|architecture|" + STAMP_KEY
+)
+NORMALIZATION_ARRAY_RE = re.compile(
+    r"norm_(obs|reward)|clip_(obs|reward)|epsilon|gamma|(obs|ret)_(mean|var|count)|" + STAMP_KEY
+)
+
+
+def _npz_headers(path: Path, names: re.Pattern) -> None:
+    """Check an ``.npz`` from its members' ``.npy`` headers alone (names, dtypes, declared
+    sizes): ``ValueError`` for an unknown name, an object or other non-plain dtype, an array
+    above :data:`MAX_ARRAY_BYTES` or a file above :data:`MAX_FILE_BYTES` (a small compressed
+    file can declare gigabytes of zeros); nothing is decompressed beyond the headers."""
+    total = 0
+    with zipfile.ZipFile(path) as z:
+        members = z.infolist()
+        if len(members) > 256:
+            raise ValueError(f"{len(members)} members (an export has at most a few dozen)")
+        for info in members:
+            name = info.filename.removesuffix(".npy")
+            if not info.filename.endswith(".npy") or not names.fullmatch(name):
+                raise ValueError(f"unexpected member {info.filename!r}")
+            with z.open(info) as f:
+                version = np.lib.format.read_magic(f)
+                if version == (1, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+                elif version == (2, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+                else:
+                    raise ValueError(f"{name}: .npy format {version} (plain arrays use 1.0/2.0)")
+            if dtype.hasobject or dtype.kind not in "biufU" or dtype.fields is not None:
+                raise ValueError(f"{name}: dtype {dtype} is not a plain number or string")
+            size = dtype.itemsize * math.prod(shape)
+            if size > MAX_ARRAY_BYTES:
+                raise ValueError(
+                    f"{name}: declares {shape} {dtype} ({size / 2**20:.0f} MiB), above the "
+                    f"{MAX_ARRAY_BYTES // 2**20} MiB an array of a policy file may hold"
+                )
+            total += size
+    if total > MAX_FILE_BYTES:
+        raise ValueError(
+            f"declares {total / 2**20:.0f} MiB of arrays, above {MAX_FILE_BYTES // 2**20} MiB"
+        )
+
+
+def _load_npz(path: Path, what: str, names: re.Pattern) -> dict[str, np.ndarray]:
+    if not path.is_file():
+        raise ValueError(f"{path} is missing ({what})")
+    try:
+        _npz_headers(path, names)
+        with np.load(path, allow_pickle=False) as data:
+            if not hasattr(data, "files"):
+                raise ValueError("not an .npz archive")
+            return {k: data[k] for k in data.files}
+    except Exception as exc:  # zipfile, OSError, ValueError (object arrays), EOFError...
+        raise ValueError(f"{path} cannot be read as plain .npz data ({what}): {exc}") from None
+
+
+def _read_stamp(data: dict[str, np.ndarray], source) -> dict:
+    """The ``export_stamp`` of one file's arrays; ``ValueError`` naming ``source``."""
+    a = data.get(STAMP_KEY)
+    if a is None:
+        raise ValueError(
+            f"{source}: no {STAMP_KEY} (written before a policy and its statistics were "
+            "stamped as one export): export the run again (training.trainers.sb3.export.export_policy, from "
+            "its own SB3 zip and VecNormalize) or retrain it"
+        )
+    try:
+        if a.dtype.kind != "U" or a.shape != ():
+            raise ValueError("not a string")
+        stamp = json.loads(str(a))
+        steps, export_id = stamp["num_timesteps"], stamp["export_id"]
+    except (ValueError, TypeError, KeyError) as exc:
+        raise ValueError(
+            f"{source}: {STAMP_KEY} must be a JSON object with num_timesteps and export_id ({exc})"
+        ) from None
+    if set(stamp) != {"num_timesteps", "export_id"} or not (
+        isinstance(steps, int) and not isinstance(steps, bool) and steps >= 0
+        and isinstance(export_id, str) and export_id
+    ):  # fmt: skip
+        raise ValueError(f"{source}: bad {STAMP_KEY} {stamp!r}")
+    return stamp
+
+
+class MlpActor:
+    """A policy network of a run in numpy, float32 like the torch original. Two
+    architectures (the ``policy`` key of the file's ``architecture`` JSON):
+
+    - ``"MlpPolicy"`` (SB3's, and RLlib's PPO export): ``tanh`` hidden layers, a linear mean,
+      a state-independent ``log_std``; actions are the mean (or a Gaussian sample) clipped
+      to the action bounds.
+    - ``"TanhNormalMlp"`` (:data:`TANH_NORMAL_POLICY`; BenchMARL's and TorchRL's continuous
+      actors): hidden layers (``tanh`` or ``relu``), then a linear layer to ``2 * m`` outputs
+      split into ``loc`` and ``s``; ``scale = max(softplus(s + scale_shift) + scale_min,
+      scale_lb)`` (tensordict's ``NormalParamExtractor`` with ``biased_softplus``); the action
+      is ``mid + half * clip(tanh(u), -(1 - eps), 1 - eps)`` with ``u = loc`` (deterministic:
+      TorchRL's ``TanhNormal.deterministic_sample``) or ``u = loc + scale * N(0, 1)`` (a
+      sample), ``mid``/``half`` the centre and half-width of ``[action_low, action_high]``.
+      Arrays: ``hidden_<k>_weight``/``_bias``, ``output_weight`` ``(2m, h)``, ``output_bias``,
+      ``action_low``, ``action_high``.
+    """
+
+    def __init__(self, hidden, action, log_std, low, high, architecture: dict,
+                 stamp: dict | None = None, scale=None):  # fmt: skip
+        self.stamp = stamp  # the export_stamp of its file (check_same_export)
+        self.hidden = hidden  # [(W, b)], W of shape (out, in) as in torch.nn.Linear
+        self.action = action  # (W, b) of the output layer
+        self.log_std = log_std  # MlpPolicy only (None for TanhNormalMlp)
+        self.std = None if log_std is None else np.exp(log_std)
+        self.low, self.high = low, high
+        self.architecture = architecture
+        self.policy = architecture.get("policy", "MlpPolicy")
+        self.obs_size = int(architecture["obs_size"])
+        self.action_size = int(architecture["action_size"])
+        self._activation = np.tanh
+        if architecture.get("activation") == "relu":
+            self._activation = _relu
+        # TanhNormalMlp: (shift, min, lower bound) of the scale, the tanh's clamp, the bounds
+        self._scale = scale
+        if self.policy == TANH_NORMAL_POLICY:
+            self._lim = np.float32(1.0 - architecture["tanh_eps"])
+            self._mid = ((high + low) / 2).astype(np.float32)
+            self._half = ((high - low) / 2).astype(np.float32)
+
+    @classmethod
+    def from_arrays(cls, data: dict[str, np.ndarray], source) -> MlpActor:
+        """Check ``data`` (the arrays of a ``policy_<tag>.npz``) and build the actor;
+        ``ValueError`` naming ``source`` on anything inconsistent."""
+
+        def fail(msg):
+            raise ValueError(f"{source}: {msg}")
+
+        if "architecture" not in data:
+            fail("no architecture")
+        try:
+            arch = json.loads(str(data["architecture"]))
+        except json.JSONDecodeError as exc:
+            fail(f"architecture is not JSON: {exc}")
+        if not isinstance(arch, dict):
+            fail("architecture is not a JSON object")
+        tanh_normal = arch.get("policy") == TANH_NORMAL_POLICY
+        if tanh_normal:
+            checks = {
+                "format_version": FORMAT_VERSION,
+                "distribution": "tanh_normal",
+                "output": "tanh_affine",
+            }
+            if arch.get("activation") not in TANH_NORMAL_ACTIVATIONS:
+                fail(
+                    f"unsupported architecture: activation = {arch.get('activation')!r} "
+                    f"(supported: {list(TANH_NORMAL_ACTIVATIONS)})"
+                )
+        else:
+            checks = {
+                "format_version": FORMAT_VERSION,
+                "policy": "MlpPolicy",
+                "activation": "tanh",
+                "distribution": "diag_gaussian",
+                "output": "clip",
+            }
+        for key, want in checks.items():
+            if arch.get(key) != want:
+                fail(f"unsupported architecture: {key} = {arch.get(key)!r} (supported: {want!r})")
+        net = arch.get("net_arch_pi")
+        sizes = [arch.get("obs_size"), *(net if isinstance(net, list) else [None])]
+        sizes.append(arch.get("action_size"))
+        if not all(isinstance(s, int) and not isinstance(s, bool) and s >= 1 for s in sizes):
+            fail(f"bad sizes in architecture: net_arch_pi {net!r}, obs/action sizes")
+        expected = {f"hidden_{k}_{p}" for k in range(len(net)) for p in ("weight", "bias")}
+        if tanh_normal:
+            expected |= {"output_weight", "output_bias", "action_low", "action_high"}
+        else:
+            expected |= {"action_weight", "action_bias", "log_std", "action_low", "action_high"}
+        expected.add("architecture")
+        stamp = _read_stamp(data, source)
+        expected.add(STAMP_KEY)
+        if set(data) != expected:
+            fail(
+                f"arrays {sorted(set(data) - expected)} unexpected, {sorted(expected - set(data))} "
+                "missing"
+            )
+
+        def arr(key, shape):
+            a = data[key]
+            if a.dtype.kind != "f" or a.shape != shape:
+                fail(f"{key} must be a float array of shape {shape}, got {a.dtype} {a.shape}")
+            if not np.all(np.isfinite(a)):
+                fail(f"{key} holds NaN or infinity")
+            return a.astype(np.float32)
+
+        layers = []
+        for k in range(len(net)):
+            layers.append(
+                (
+                    arr(f"hidden_{k}_weight", (sizes[k + 1], sizes[k])),
+                    arr(f"hidden_{k}_bias", (sizes[k + 1],)),
+                )
+            )
+        m = sizes[-1]
+        low, high = arr("action_low", (m,)), arr("action_high", (m,))
+        if not np.all(low < high):
+            fail("action_low must be below action_high")
+        if not tanh_normal:
+            action = (arr("action_weight", (m, sizes[-2])), arr("action_bias", (m,)))
+            return cls(layers, action, arr("log_std", (m,)), low, high, arch, stamp)
+        output = (arr("output_weight", (2 * m, sizes[-2])), arr("output_bias", (2 * m,)))
+        scale = []
+        for key, lowest in (("scale_shift", -math.inf), ("scale_min", 0.0), ("scale_lb", 0.0)):
+            v = arch.get(key)
+            if not (is_finite_number(v) and v >= lowest):
+                fail(f"architecture: {key} must be a finite number >= {lowest}, got {v!r}")
+            scale.append(np.float32(v))
+        eps = arch.get("tanh_eps")
+        if not (is_finite_number(eps) and 0.0 <= eps < 1.0):
+            fail(f"architecture: tanh_eps must be a number in [0, 1), got {eps!r}")
+        return cls(layers, output, None, low, high, arch, stamp, scale=tuple(scale))
+
+    def _features(self, obs: np.ndarray) -> np.ndarray:
+        x = np.asarray(obs, dtype=np.float32)
+        for w, b in self.hidden:
+            x = self._activation(x @ w.T + b)
+        w, b = self.action
+        return x @ w.T + b
+
+    def mean(self, obs: np.ndarray) -> np.ndarray:
+        """For ``(B, obs_size)`` inputs: the Gaussian's mean (the network output, unclipped;
+        for ``TanhNormalMlp`` the location ``loc`` before the tanh)."""
+        out = self._features(obs)
+        return out[..., : self.action_size] if self._scale is not None else out
+
+    def loc_scale(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``TanhNormalMlp``: the Normal's ``loc`` and ``scale`` before the tanh."""
+        if self._scale is None:
+            raise ValueError(f"loc_scale is defined for {TANH_NORMAL_POLICY} only")
+        out = self._features(obs)
+        loc, s = out[..., : self.action_size], out[..., self.action_size :]
+        shift, smin, lb = self._scale
+        scale = np.logaddexp(np.float32(0), s + shift).astype(np.float32) + smin
+        return loc, np.maximum(scale, lb)
+
+    def act(self, obs: np.ndarray, deterministic: bool = True, rng=None) -> np.ndarray:
+        """The policy's action for ``(B, obs_size)`` inputs. ``MlpPolicy``: SB3's ``predict``
+        for a Box action space, the mean (or a sample, mean + ``exp(log_std)`` times standard
+        normals from ``rng``) clipped to the action bounds. ``TanhNormalMlp``: the tanh of the
+        location (or of a sample of the Normal) mapped onto the bounds (class docstring)."""
+        if not deterministic and rng is None:
+            raise ValueError("stochastic actions need a generator (rng)")
+        if self._scale is not None:
+            loc, scale = self.loc_scale(obs)
+            if not deterministic:
+                loc = loc + scale * rng.standard_normal(loc.shape).astype(np.float32)
+            t = np.clip(np.tanh(loc), -self._lim, self._lim)
+            return self._mid + self._half * t
+        mu = self.mean(obs)
+        if not deterministic:
+            mu = mu + self.std * rng.standard_normal(mu.shape).astype(np.float32)
+        return np.clip(mu, self.low, self.high)
+
+
+def _relu(x: np.ndarray) -> np.ndarray:
+    return np.maximum(x, np.float32(0))
+
+
+class ObsNormalization:
+    """``VecNormalize``'s observation normalisation: ``clip((obs - mean) / sqrt(var + eps),
+    -clip_obs, clip_obs)`` in float64, returned as float32 (as SB3 does)."""
+
+    def __init__(self, mean=None, var=None, clip_obs: float = 10.0, epsilon: float = 1e-8,
+                 stamp: dict | None = None):  # fmt: skip
+        self.stamp = stamp  # the export_stamp of its file (check_same_export)
+        self.mean, self.var = mean, var
+        self.clip_obs, self.epsilon = clip_obs, epsilon
+        self.scale = None if var is None else np.sqrt(var + epsilon)
+
+    @property
+    def size(self) -> int | None:
+        return None if self.mean is None else self.mean.shape[0]
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float64)
+        if self.mean is None:
+            return obs.astype(np.float32)
+        return np.clip((obs - self.mean) / self.scale, -self.clip_obs, self.clip_obs).astype(
+            np.float32
+        )
+
+    @classmethod
+    def from_arrays(cls, data: dict[str, np.ndarray], source) -> ObsNormalization:
+        def fail(msg):
+            raise ValueError(f"{source}: {msg}")
+
+        stamp = _read_stamp(data, source)
+        norm = data.get("norm_obs")
+        if norm is None or norm.shape != () or norm.dtype != bool:
+            fail("norm_obs must be a boolean")
+        if not bool(norm):
+            return cls(stamp=stamp)
+
+        def scalar(key, low, high):
+            a = data.get(key)
+            if a is None or a.shape != () or a.dtype.kind != "f":
+                fail(f"{key} must be a float scalar")
+            v = float(a)
+            if not (math.isfinite(v) and low <= v <= high):
+                fail(f"{key} must lie in [{low:g}, {high:g}], got {v}")
+            return v
+
+        mean, var = data.get("obs_mean"), data.get("obs_var")
+        for key, a in (("obs_mean", mean), ("obs_var", var)):
+            if a is None or a.ndim != 1 or a.dtype.kind != "f" or not np.all(np.isfinite(a)):
+                fail(f"{key} must be a finite 1-D float array")
+        if mean.shape != var.shape or np.any(var < 0):
+            fail("obs_mean and obs_var must have one shape, obs_var >= 0")
+        # Bounds that keep a normalised observation far inside float32 (SB3's defaults: 10 and
+        # 1e-8): a clip of 1e300 over a variance 0 with epsilon 1e-300 overflows the actor.
+        return cls(mean.astype(np.float64), var.astype(np.float64),
+                   scalar("clip_obs", 1e-3, MAX_CLIP_OBS), scalar("epsilon", 1e-12, 1.0),
+                   stamp)  # fmt: skip
+
+
+def read_policy(run_dir: str | Path, tag: str = "best") -> MlpActor:
+    """The actor of ``policy_<tag>.npz`` (plain arrays only; ``ValueError`` naming the file
+    if it is missing, unreadable or not an architecture this loader runs)."""
+    path = policy_path(run_dir, tag)
+    return MlpActor.from_arrays(_load_npz(path, f"the run's {tag} policy", POLICY_ARRAY_RE), path)
+
+
+def read_normalization(run_dir: str | Path, tag: str = "best") -> ObsNormalization:
+    """The observation normalisation of ``normalization_<tag>.npz``."""
+    path = normalization_path(run_dir, tag)
+    return ObsNormalization.from_arrays(
+        _load_npz(path, f"the {tag} policy's statistics", NORMALIZATION_ARRAY_RE), path
+    )
+
+
+def check_same_export(
+    run_dir: str | Path, tag: str, actor: MlpActor, normalize: ObsNormalization
+) -> None:
+    """``ValueError`` naming both files unless ``actor`` (read from ``policy_<tag>.npz``) and
+    ``normalize`` (from ``normalization_<tag>.npz``) carry the same ``export_stamp``, i.e.
+    were written by one :func:`write_export` call (not a new policy with the statistics of
+    an older export, as a read during training can see)."""
+    p, n = policy_path(run_dir, tag), normalization_path(run_dir, tag)
+    for path, stamp in ((p, actor.stamp), (n, normalize.stamp)):
+        if stamp is None:
+            raise ValueError(f"{path}: no {STAMP_KEY}, so it cannot be paired with {p} / {n}")
+    if actor.stamp != normalize.stamp:
+        raise ValueError(
+            f"{p} (export {actor.stamp}) and {n} (export {normalize.stamp}) are not from the same "
+            "export: the policy and its statistics do not belong together (was the run being "
+            "written, e.g. by a training still running? load it again once it is done)"
+        )
+
+
+# --------------------------------------------------------------------------- the writer side
+#: What ``normalization_<tag>.npz`` holds for a policy trained without observation
+#: normalisation (RLlib's and BenchMARL's runs), before the stamp.
+NO_NORMALIZATION = {"norm_obs": np.array(False), "norm_reward": np.array(False)}
+
+
+def new_stamp(num_timesteps) -> np.ndarray:
+    """A fresh ``export_stamp`` (a JSON string array): ``num_timesteps`` and a random
+    ``export_id``. ``ValueError`` unless ``num_timesteps`` is an int >= 0."""
+    if (
+        isinstance(num_timesteps, bool)
+        or not isinstance(num_timesteps, int | np.integer)
+        or num_timesteps < 0
+    ):
+        raise ValueError(f"num_timesteps must be an int >= 0, got {num_timesteps!r}")
+    stamp = {"num_timesteps": int(num_timesteps), "export_id": secrets.token_hex(8)}
+    return np.array(json.dumps(stamp))
+
+
+def stamped_export(
+    actor_arrays: dict, norm_arrays: dict | None, num_timesteps, source: str
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """The two files' arrays of one export, as every trainer makes them: the actor's arrays
+    (:class:`MlpActor`'s format) and the statistics (``None``: no normalisation) with one new
+    stamp in both, checked by reading them back (``ValueError`` naming ``source`` if they do not
+    describe an architecture this module runs)."""
+    stamp = new_stamp(num_timesteps)
+    arrays = {k: np.asarray(v) for k, v in actor_arrays.items()}
+    norm = dict(NO_NORMALIZATION if norm_arrays is None else norm_arrays)
+    arrays[STAMP_KEY] = norm[STAMP_KEY] = stamp
+    MlpActor.from_arrays(arrays, source)
+    ObsNormalization.from_arrays(norm, source)
+    return arrays, norm
+
+
+def write_export(out_dir: str | Path, tag: str, arrays: dict, norm: dict) -> tuple[Path, Path]:
+    """Write one export (from :func:`stamped_export`) as ``policy_<tag>.npz`` and
+    ``normalization_<tag>.npz``, atomically; returns the two paths."""
+    tag = check_tag(tag)
+    if (
+        STAMP_KEY not in arrays
+        or STAMP_KEY not in norm
+        or str(arrays[STAMP_KEY]) != str(norm[STAMP_KEY])
+    ):
+        raise ValueError("write_export: the policy and its statistics must carry one export stamp")
+    p, n = policy_path(out_dir, tag), normalization_path(out_dir, tag)
+    atomic_write_npz(p, **arrays)
+    atomic_write_npz(n, **norm)
+    return p, n
