@@ -319,7 +319,9 @@ def _check_ranges(ranges, key: str) -> list[list[int]]:
         isinstance(r, list | tuple) and len(r) == 2 and whole(r[0]) and whole(r[1]) and r[0] <= r[1]
         for r in ranges
     ):
-        raise ValueError(f"run record {key} must be a list of [start, stop) seed ranges, got {ranges!r}")
+        raise ValueError(
+            f"run record {key} must be a list of [start, stop) seed ranges, got {ranges!r}"
+        )
     return [[int(a), int(b)] for a, b in ranges]
 
 
