@@ -239,3 +239,61 @@ def test_a_task_from_a_config_is_rebuilt_from_its_own_config_dict():
     task = CoTransportTask.from_config(config, observe_others=True)
     again = CoTransportTask("transport", task.config)
     assert again.transport_config == config and again.env_kwargs == task.env_kwargs
+
+
+def _cli_options(**changes) -> list[str]:
+    options = {**TINY, **changes}
+    return [f"--{k.replace('_', '-')}={v}" for k, v in options.items()]
+
+
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])
+def test_a_signal_ends_training_after_the_iteration_and_saves_the_run(tmp_path, signame):
+    """SIGTERM killed train_benchmarl (no policy_final.npz, no train_summary.json, BenchMARL's
+    temporary folder with its config.pkl left behind) and SIGINT ended it in a traceback; now
+    the iteration ends, the final policy is exported, the run is marked interrupted, the exit
+    status is 128 + the signal, the temporary folder is gone, and compare marks the row."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    signum = getattr(signal, signame)
+    out, tmp = tmp_path / "run", tmp_path / "tmp"
+    tmp.mkdir()
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "TMPDIR": str(tmp),
+           "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "training.train_benchmarl", "--iterations", "100000",
+         "--out", str(out), *_cli_options()],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 240
+        while not (out / "eval_log.csv").is_file():  # training has begun
+            if proc.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"training did not start: {proc.communicate()[1][-2000:]}")
+            time.sleep(0.2)
+        assert any(tmp.iterdir())  # BenchMARL's folder, while it trains
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 128 + signum, err[-2000:]
+    assert "Traceback" not in err, err[-2000:]
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["interrupted"] and summary["signal"] == signame and not summary["diverged"]
+    assert 1 <= summary["iterations"] < 100_000
+    assert summary["env_steps"] == 256 * summary["iterations"]
+    assert load_run(out, best=False).record["algorithm"] == "mappo"  # the final policy
+    assert list(tmp.iterdir()) == []  # BenchMARL's temporary folder is removed
+    if signum == signal.SIGTERM:
+        argv = ["--runs", str(out), "--episodes", "1", "--no-tuned", "--no-plots"]
+        rows = compare.main([*argv, "--bootstrap-reps", "10", "--out", str(tmp_path / "cmp")])
+        (ours,) = [r for r in rows if r["policy"].startswith("BenchMARL")]
+        assert "interrupted" in ours["policy"]

@@ -465,6 +465,22 @@ def test_a_group_that_mixes_a_stopped_run_with_finished_ones_is_refused(model, t
     assert _labels([folder]) == ["PPO single"]
 
 
+def test_an_interrupted_or_diverged_run_is_marked_in_its_row_label(model, tmp_path):
+    """A run stopped by a signal or by divergence read as an ordinary row; its label says so,
+    and a group does not mix a diverged run with finished ones."""
+    folder = _seed_group(tmp_path, model, {})
+    summaries = {"interrupted": {"interrupted": True, "signal": "SIGTERM"},
+                 "diverged": {"interrupted": False, "diverged": True}}  # fmt: skip
+    for how, summary in summaries.items():
+        for k in (0, 1):
+            (folder / f"seed{k}" / "train_summary.json").write_text(json.dumps(summary))
+        assert _labels([folder]) == [f"PPO single, {how}"]
+        assert _labels([folder / "seed0"]) == [f"PPO single (seed0), {how}"]
+    (folder / "seed0" / "train_summary.json").write_text(json.dumps({"interrupted": False}))
+    with pytest.raises(ValueError, match=r"train_summary\.json\.diverged \(False vs True\)"):
+        _labels([folder])
+
+
 def test_a_run_in_two_rows_or_a_folder_that_is_both_is_refused(model, tmp_path, capsys):
     folder = _seed_group(tmp_path, model, {})
     out = tmp_path / "results"

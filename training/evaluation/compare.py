@@ -44,8 +44,9 @@ two trainings silently; a declared group is checked instead. Its runs must have 
 (:data:`GROUP_MAY_DIFFER`: the command line, which holds paths and the seed, and every option
 that shapes training is recorded again as what it gave: env config, hyperparameters, gains,
 mode, env id, package version), each must record its seed (``args.seed``), the seeds must be
-distinct, runs stopped early (``train_summary.json``: ``interrupted``) are not mixed with
-finished ones, and a run folder may be in one row only; anything else is an error naming the
+distinct, runs stopped early (``train_summary.json``: ``interrupted`` or ``diverged``) are not
+mixed with finished ones (their row's label says ``, interrupted`` or ``, diverged``), and a
+run folder may be in one row only; anything else is an error naming the
 runs and the first field that differs (to compare runs that differ, give them as separate
 rows). ``--runs`` may be given more than once: its rows add up.
 
@@ -383,26 +384,42 @@ def _first_difference(a, b, where: str = ""):
     return None if _same(a, b) else (where, a, b)
 
 
-def _interrupted(run: Path):
-    """``train_summary.json``'s ``interrupted`` of a run (``None`` without the file)."""
+def _summary(run: Path) -> dict:
+    """A run's ``train_summary.json`` (``{}`` without a readable one)."""
     try:
-        return read_json_object(run / "train_summary.json", "train_summary").get("interrupted")
+        return read_json_object(run / "train_summary.json", "train_summary")
     except ValueError:
-        return None
+        return {}
+
+
+def _stopped_early(run: Path) -> dict:
+    """How a run's training ended early, as the group check compares it: ``interrupted``
+    (a signal stopped it) and ``diverged`` (its weights went non-finite)."""
+    summary = _summary(run)
+    return {"interrupted": summary.get("interrupted"), "diverged": bool(summary.get("diverged"))}
+
+
+def _early_stop_label(run: Path) -> str:
+    """``", interrupted"`` or ``", diverged"`` for a run that did not finish its training
+    (``train_summary.json``), ``""`` otherwise: its row is not a finished training's result."""
+    summary = _summary(run)
+    if summary.get("diverged"):
+        return ", diverged"
+    return ", interrupted" if summary.get("interrupted") else ""
 
 
 def check_seed_group(group: RunGroup, records: list[dict]) -> list[int | None]:
     """The training seeds of ``group``'s runs (``records``: their ``args.json``); ``None`` for a
     single run without one. ``ValueError`` naming the runs and the field for a group whose
     records differ in more than :data:`GROUP_MAY_DIFFER` or that mixes runs stopped early
-    (``train_summary.json`` says ``interrupted``) with finished ones, a run without a seed and
-    a seed given twice."""
+    (``train_summary.json`` says ``interrupted`` or ``diverged``) with finished ones, a run
+    without a seed and a seed given twice."""
     seeds = [(r.get("args") or {}).get("seed") for r in records]
     if len(records) == 1:
         return seeds
     what = f"run group {group.given}"
     first = {k: v for k, v in records[0].items() if k not in GROUP_MAY_DIFFER}
-    first["train_summary.json"] = {"interrupted": _interrupted(group.runs[0])}
+    first["train_summary.json"] = _stopped_early(group.runs[0])
     for run, record, seed in zip(group.runs, records, seeds, strict=True):
         if isinstance(seed, bool) or not isinstance(seed, int):
             raise ValueError(
@@ -410,7 +427,7 @@ def check_seed_group(group: RunGroup, records: list[dict]) -> list[int | None]:
                 f"{seed!r}); the runs of one row are seeds of one training"
             )
         other = {k: v for k, v in record.items() if k not in GROUP_MAY_DIFFER}
-        other["train_summary.json"] = {"interrupted": _interrupted(run)}
+        other["train_summary.json"] = _stopped_early(run)
         found = _first_difference(first, other)
         if found:
             field, x, y = found
@@ -439,6 +456,8 @@ def _run_label(group: RunGroup, policy, differences: dict, by_path: bool) -> str
         label = f"{mode} ({group.path})"
     else:
         label = mode + ("" if group.name == group_name(record) else f" ({group.name})")
+    # the group check keeps a row's runs alike in this: its first run speaks for the row
+    label += _early_stop_label(group.runs[0])
     if "control_dt" in differences:
         label += f", trained at dt={_fmt(differences['control_dt'][0])}"
     if policy.env_id != current_env_id():

@@ -18,6 +18,13 @@ run use the env's own reward. Weights that go non-finite stop training with
 :class:`TrainingDiverged` (exit status 1); ``train_summary.json`` then says
 ``"diverged": true`` and the run keeps its best evaluated policy, no final one.
 
+Ctrl-C (SIGINT) and SIGTERM end training after the current iteration (and its evaluation, if
+one is due): the final policy is exported, ``train_summary.json`` says ``"interrupted": true``
+and ``"signal"``, BenchMARL's temporary folder is removed, and the exit status is 128 + the
+signal number (130, 143). A signal before the run folder is written ends the command with that
+status and writes nothing. ``training.compare`` marks interrupted and diverged runs in their
+row's label.
+
 Run folder (``--out``): the rules of ``training.train_ppo``. It belongs to one run: a
 non-empty folder is refused unless ``--overwrite``, which empties it only when it is a run
 folder holding nothing a run does not write (``training.train_checks``); every argument is
@@ -52,6 +59,7 @@ import json
 import math
 import secrets
 import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -64,7 +72,8 @@ from cotransport_env.task import SCENARIO_NAMES
 from training import runs
 from training.cli import add_dataclass_options, positive_int
 from training.evaluation.episodes import EVAL_ENV_SEED
-from training.trainers.common import MAX_SEED, env_config
+from training.runs.stop_signals import Stopped, StopSignals
+from training.trainers.common import EXIT_DIVERGED, MAX_SEED, TrainingDiverged, env_config
 
 __all__ = [
     "ALGORITHMS",
@@ -571,19 +580,34 @@ class _NonFinite(Exception):
     """The actor's weights hold NaN or infinity (found before an evaluation)."""
 
 
-class TrainingDiverged(RuntimeError):
-    """Training produced non-finite actions (train_summary.json says ``"diverged": true``)."""
-
-
 @dataclass
 class Outcome:
     out: Path
     summary: dict  # train_summary.json
     experiment: object  # the BenchMARL Experiment (in memory; its policy in torch)
+    signal: int | None = None  # the signal that stopped training (SIGINT, SIGTERM)
+
+    @property
+    def interrupted(self) -> bool:
+        return bool(self.summary.get("interrupted"))
 
 
 def train(plan: Plan) -> Outcome:
-    """Run a prepared plan: build the experiment, then write the run folder, train, export."""
+    """Run a prepared plan: build the experiment, then write the run folder, train, export.
+    SIGINT and SIGTERM end training after the current iteration (its evaluation included):
+    the final policy is exported, ``train_summary.json`` says ``"interrupted": true``; before
+    the run folder is written they raise :class:`~training.runs.stop_signals.Stopped` and
+    nothing is written. Non-finite weights raise :class:`TrainingDiverged`. BenchMARL's own
+    temporary folder is removed in every case."""
+    with StopSignals() as stops:
+        return _train(plan, stops)
+
+
+def _train(plan: Plan, stops: StopSignals) -> Outcome:
+    # Until the run folder is written a signal ends the command at once (nothing to save).
+    stops.raising = True
+    if stops.caught:
+        raise Stopped(stops.caught[0])
     import torch
 
     from training.evaluation import evaluate_policy_on
@@ -594,7 +618,7 @@ def train(plan: Plan) -> Outcome:
     n = config.n_robots
     eval_seeds = [EVAL_ENV_SEED + args.seed + k for k in range(hp["eval_episodes"])]
     mode = plan.record["mode"]
-    state = {"best": -math.inf, "best_arrays": None, "next_eval": 0, "frames": 0}
+    state = {"best": -math.inf, "best_arrays": None, "next_eval": 0, "frames": 0, "iterations": 0}
     start = [time.perf_counter()]
     history = runs.History(out, n)
 
@@ -620,68 +644,95 @@ def train(plan: Plan) -> Outcome:
             state["best"], state["best_arrays"] = mean, arrays
             _write_export(out, "best", arrays)
 
-    def on_train_end(exp) -> None:
+    def on_train_end(exp) -> None:  # once per iteration (one group)
         state["frames"] = frames = int(exp.total_frames)
+        state["iterations"] += 1  # n_iters_performed counts it after this callback
         if frames >= state["next_eval"]:
             state["next_eval"] = frames + hp["eval_every"]
             evaluate(exp, frames)
+        if stops.caught:  # the iteration is complete: end BenchMARL's loop here
+            raise Stopped(stops.caught[0])
 
     own_folder = args.benchmarl_dir is None
     folder = Path(tempfile.mkdtemp(prefix="benchmarl-")) if own_folder else Path(args.benchmarl_dir)
-    folder.mkdir(parents=True, exist_ok=True)
     try:
+        folder.mkdir(parents=True, exist_ok=True)
         experiment = _experiment(plan, folder, [_SeededEvaluation(on_train_end)])
-        # Built: now the run folder is written.
+        # Built: now the run folder is written. From here a signal is recorded, never
+        # raised in the middle of a write: training stops at the end of an iteration.
+        stops.raising = False
         if plan.empty_out:
             runs.empty_folder(out)
         out.mkdir(parents=True, exist_ok=True)
         runs.write_record(out, plan.record)
         start[0] = time.perf_counter()
+        interrupted = bool(stops.caught)  # caught while the folder was set up: no training
         try:
-            experiment.run()
+            if interrupted:
+                experiment.close()  # what run() does at its end
+            else:
+                experiment.run()  # closes the experiment, however it ends
+        except KeyboardInterrupt as exc:  # Stopped, or a Ctrl-C through a handler left in place
+            interrupted = True
+            if not isinstance(exc, Stopped) and not stops.caught:
+                stops.caught.append(int(signal.SIGINT))
         except (ValueError, _NonFinite) as exc:
             if weights_finite(experiment):
                 raise
-            # The actor's weights went NaN/inf: the env refuses its actions, or an evaluation
-            # found them. The run keeps what its evaluations exported (best); no final policy.
-            frames = int(experiment.total_frames)
-            summary = {
-                "trainer": "benchmarl",
-                "algorithm": args.algorithm,
-                "env_steps": frames,
-                "wall_seconds": time.perf_counter() - start[0],
-                "diverged": True,
-                "error": str(exc) or "non-finite actor weights",
-                "best_mean_return": state["best"] if math.isfinite(state["best"]) else None,
-            }
-            runs.atomic_write_json(out / "train_summary.json", summary)
-            raise TrainingDiverged(
-                f"BenchMARL {args.algorithm} diverged after {frames} env-steps (non-finite "
-                f"actions); {out} keeps the best policy of its evaluations, no final one "
-                "(try a smaller --lr)"
-            ) from None
+            _diverged(plan, experiment, state, time.perf_counter() - start[0], exc)
+        if not weights_finite(experiment):  # stopped by a signal with weights gone NaN
+            _diverged(plan, experiment, state, time.perf_counter() - start[0], None)
         wall = time.perf_counter() - start[0]
         frames = int(experiment.total_frames)
         final = export_actor(experiment.group_policies[GROUP], frames * n)
         _write_export(out, "final", final)
         if state["best_arrays"] is None:  # no evaluation ran: the final one is the best
             _write_export(out, "best", final)
+        interrupted = interrupted or bool(stops.caught)
+        signum = stops.first() if interrupted else None
         summary = {
             "trainer": "benchmarl",
             "algorithm": args.algorithm,
             "env_steps": frames,
             "agent_steps": frames * n,
-            "iterations": int(experiment.n_iters_performed),
+            "iterations": state["iterations"],
             "wall_seconds": wall,
             "env_steps_per_second": frames / wall if wall > 0 else None,
             "best_mean_return": state["best"] if math.isfinite(state["best"]) else None,
-            "interrupted": False,
+            "interrupted": interrupted,
+            "signal": None if signum is None else signal.Signals(signum).name,
+            "diverged": False,
         }
         runs.atomic_write_json(out / "train_summary.json", summary)
-        return Outcome(out, summary, experiment)
+        return Outcome(out, summary, experiment, signum)
     finally:
         if own_folder:
             shutil.rmtree(folder, ignore_errors=True)
+
+
+def _diverged(plan: Plan, experiment, state: dict, wall: float, exc) -> None:
+    """Write the summary of a run whose actor's weights went NaN/inf (the env refuses its
+    actions, or an evaluation found them) and raise :class:`TrainingDiverged`. The run keeps
+    what its evaluations exported (best); no final policy."""
+    args, out = plan.args, plan.out
+    frames = int(experiment.total_frames)
+    summary = {
+        "trainer": "benchmarl",
+        "algorithm": args.algorithm,
+        "env_steps": frames,
+        "wall_seconds": wall,
+        "interrupted": False,
+        "signal": None,
+        "diverged": True,
+        "error": (str(exc) if exc is not None else "") or "non-finite actor weights",
+        "best_mean_return": state["best"] if math.isfinite(state["best"]) else None,
+    }
+    runs.atomic_write_json(out / "train_summary.json", summary)
+    kept = "the best policy of its evaluations" if state["best_arrays"] is not None else "no policy"
+    raise TrainingDiverged(
+        f"BenchMARL {args.algorithm} diverged after {frames} env-steps (non-finite "
+        f"weights); {out} keeps {kept}, no final one (try a smaller --lr)"
+    ) from None
 
 
 def main(args: Args) -> Path:
@@ -692,7 +743,8 @@ def main(args: Args) -> Path:
 
 def cli(argv=None) -> None:
     """Console-script entry point (``cotransport-train-benchmarl``): exit status 2 on a bad
-    argument (nothing written)."""
+    argument (nothing written), 128 + the signal number after SIGINT (130) or SIGTERM (143),
+    the run saved and marked interrupted, 1 (``EXIT_DIVERGED``) when training diverged."""
     parser = build_parser()
     args = Args(**vars(parser.parse_args(argv)))
     try:
@@ -700,11 +752,22 @@ def cli(argv=None) -> None:
     except (ValueError, TypeError) as exc:
         parser.error(str(exc))
     try:
-        summary = train(plan).summary
+        outcome = train(plan)
+    except Stopped as exc:  # before the run folder was written
+        print(f"{exc} before training started; nothing was written", file=sys.stderr)
+        sys.exit(128 + exc.signum)
     except TrainingDiverged as exc:
         print(exc, file=sys.stderr)
-        sys.exit(1)
+        sys.exit(EXIT_DIVERGED)
+    summary = outcome.summary
     print(plan.out)
+    if outcome.interrupted:
+        print(
+            f"interrupted ({summary['signal']}) after {summary['env_steps']} env-steps; the "
+            f"final policy is saved in {plan.out} (train_summary.json: interrupted)",
+            file=sys.stderr,
+        )
+        sys.exit(128 + (outcome.signal or signal.SIGINT))
     print(
         f"{summary['env_steps']} env-steps in {summary['wall_seconds']:.1f} s "
         f"({summary['env_steps_per_second']:.0f} env-steps/s)",

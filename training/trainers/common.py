@@ -1,5 +1,6 @@
 """What every trainer adapter shares: the seed range, the env config from the command line,
-the check that an optional library is installed. Trainer-specific code stays in its adapter."""
+the check that an optional library is installed, what a diverged training raises.
+Trainer-specific code stays in its adapter."""
 
 from __future__ import annotations
 
@@ -8,6 +9,15 @@ import json
 
 #: The largest training seed (every library takes a 31-bit seed).
 MAX_SEED = 2**31 - 1
+#: The exit status of a training that diverged (:class:`TrainingDiverged`); a stop by a
+#: signal exits 128 + the signal number (``training.runs.stop_signals``).
+EXIT_DIVERGED = 1
+
+
+class TrainingDiverged(RuntimeError):
+    """Training produced non-finite weights or actions: the run folder keeps what its
+    evaluations exported (``policy_best.npz``, if one ran), no final policy, and
+    ``train_summary.json`` says ``"diverged": true`` (``compare`` marks the row)."""
 
 
 def have_module(name: str) -> bool:
