@@ -203,6 +203,12 @@ def test_the_old_policy_format_still_loads_unchanged(trained):
         ({"env_kwargs": '{"no_such_field": 1}'}, "no_such_field"),
         ({"gamma": 1.5}, "--gamma"),
         ({"init_scale": 0.005}, "--init-scale must exceed 0.01"),
+        # nonsense that BenchMARL accepted: a learning rate above 1, fewer frames than one
+        # iteration (256 frames trained, 1 recorded), a replay memory smaller than a batch
+        ({"lr": 2.0}, r"--lr must be in \(0, 1\]"),
+        ({"frames": 1, "iterations": None}, "--frames 1 is below one iteration"),
+        ({"algorithm": "masac", "memory_size": 32}, "--memory-size 32 is smaller than --train-b"),
+        ({"algorithm": "masac", "memory_size": 128}, "smaller than --frames-per-batch 256"),
     ],
 )
 def test_bad_arguments_are_refused_before_anything_is_written(tmp_path, change, match):
@@ -210,6 +216,24 @@ def test_bad_arguments_are_refused_before_anything_is_written(tmp_path, change, 
     args = dataclasses.replace(train_benchmarl.Args(out=out, iterations=1, **TINY), **change)
     with pytest.raises(ValueError, match=match):
         train_benchmarl.prepare(args)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        ["--iterations", "1", "--lr", "10000"],
+        ["--frames", "1"],
+        ["--iterations", "1", "--algorithm", "masac", "--memory-size", "32"],
+    ],
+)
+def test_nonsense_hyperparameters_are_a_one_line_usage_error(tmp_path, capsys, bad):
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exc:
+        train_benchmarl.cli(["--out", str(out), *_cli_options(), *bad])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and err[0].startswith("usage:"), err
+    assert [line for line in err if ": error: " in line] == [err[-1]], err  # one line
     assert not out.exists()
 
 

@@ -236,12 +236,20 @@ def test_bad_arguments_write_nothing(tmp_path):
             train_rllib.prepare(args)
     for changes, match in (({"lr": -1}, "lr"), ({"net_arch": []}, "net_arch"),
                            ({"minibatch_size": 10_000}, "minibatch_size"),
+                           # nonsense that was accepted (lr 1e4 ended in NaN weights)
+                           ({"lr": 1e4}, r"lr must be in \(0, 1\]"),
+                           ({"clip_param": 1.5}, r"clip_param must be in \(0, 1\)"),
+                           ({"log_std_init": 50.0}, "RLlib clips the log_std"),
                            ({"bogus": 1}, "unknown keys")):  # fmt: skip
         args = _args(tmp_path, "single", "x")
         args.config = _config_file(tmp_path, **changes)
         with pytest.raises(ValueError, match=match):
             train_rllib.prepare(args)
     assert not (tmp_path / "x").exists()
+    with pytest.raises(SystemExit) as exc:  # a one-line usage error, before Ray starts
+        train_rllib.cli(["--config", str(_config_file(tmp_path, lr=1e4)),
+                         "--out", str(tmp_path / "x")])  # fmt: skip
+    assert exc.value.code == 2 and not (tmp_path / "x").exists()
 
 
 def test_run_folders_are_never_mixed(trained, tmp_path):
@@ -377,3 +385,49 @@ def test_env_runners_do_not_replay_each_others_streams():
     # copy 1 of runner 1 and copy 0 of runner 2 both get seed 7 + 2 from RLlib
     assert not np.array_equal(agents(1, 7 + 2), agents(2, 7 + 2))
     np.testing.assert_array_equal(agents(2, 9), agents(2, 9))
+
+
+def test_a_diverged_training_stops_cleanly_and_compare_marks_it(tmp_path, monkeypatch, capsys):
+    """Weights gone NaN (what lr 1e4 gives) ended in the exporter's misleading 'does not
+    compute what the RLlib module computes', exit 1 after a traceback, and a half-written
+    folder that compare took for a run. Now: TrainingDiverged, exit status 1, the summary says
+    diverged, the best evaluated policy stays, no final policy, no checkpoint, and compare
+    marks the row. The divergence is made by turning the weights NaN after iteration 2."""
+    import torch
+    from ray.rllib.algorithms.ppo import PPO
+
+    train = PPO.train
+    done = []
+
+    def poison(learner):
+        with torch.no_grad():
+            for module in learner.module.values():
+                for p in module.parameters():
+                    p.fill_(float("nan"))
+
+    def diverging_train(algo):
+        result = train(algo)
+        done.append(1)
+        if len(done) == 2:
+            algo.learner_group.foreach_learner(poison)
+            algo.env_runner_group.sync_weights(
+                from_worker_or_learner_group=algo.learner_group, inference_only=True
+            )
+        return result
+
+    monkeypatch.setattr(PPO, "train", diverging_train)
+    out = tmp_path / "run"
+    argv = ["--config", str(_config_file(tmp_path, iterations=5)), "--out", str(out),
+            "--env-kwargs", json.dumps(ENV), "--num-env-runners", "0"]  # fmt: skip
+    with pytest.raises(SystemExit) as exc:
+        train_rllib.cli(argv)
+    assert exc.value.code == 1 and "diverged" in capsys.readouterr().err
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["diverged"] and not summary["interrupted"] and summary["iterations"] == 1
+    names = {p.name for p in out.iterdir()}
+    assert "policy_best.npz" in names and "args.json" in names
+    assert not names & {"policy_final.npz", "normalization_final.npz", "rllib_checkpoint"}
+    config = TransportConfig(**ENV)
+    policies = compare.build_policies(config, [out], 0.05, False, gains=None)
+    (label,) = [name for name in policies if name.startswith("RLlib")]
+    assert label.endswith(", diverged"), label

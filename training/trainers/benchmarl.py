@@ -288,6 +288,8 @@ def prepare(args: Args) -> Plan:
             _positive("--" + name.replace("_", "-"), value)
     for name in ("lr", "max_grad_norm", "init_scale", "reward_scale"):
         _positive("--" + name.replace("_", "-"), getattr(args, name), float)
+    if args.lr > 1:
+        raise ValueError(f"--lr must be in (0, 1], got {args.lr!r} (a learning rate, not a step)")
     if args.init_scale <= 0.01:
         # biased_softplus_X adds a minimum scale of 0.01: a smaller X would start at 0.01
         raise ValueError(
@@ -303,6 +305,21 @@ def prepare(args: Args) -> Plan:
             f"--minibatch-size {args.minibatch_size} exceeds --frames-per-batch "
             f"{args.frames_per_batch}"
         )
+    if args.frames is not None and args.frames < args.frames_per_batch:
+        raise ValueError(
+            f"--frames {args.frames} is below one iteration (--frames-per-batch "
+            f"{args.frames_per_batch}): BenchMARL would train {args.frames_per_batch} frames"
+        )
+    if ALGORITHMS[args.algorithm][0] == "MasacConfig":  # off-policy: a replay memory
+        needs = {"train_batch_size": "a gradient step's batch",
+                 "frames_per_batch": "one iteration's frames"}  # fmt: skip
+        for name, what in needs.items():
+            if args.memory_size < getattr(args, name):
+                raise ValueError(
+                    f"--memory-size {args.memory_size} is smaller than "
+                    f"--{name.replace('_', '-')} {getattr(args, name)}: the replay memory "
+                    f"must hold {what}"
+                )
     if args.frames_per_batch % args.num_envs:
         raise ValueError(
             f"--frames-per-batch {args.frames_per_batch} must be a multiple of --num-envs "

@@ -50,6 +50,11 @@ pass. There is no observation normalisation (``normalization_*.npz`` say so).
 
 Ctrl-C or SIGTERM ends training after the current iteration: the final policy is exported,
 ``train_summary.json`` says ``"interrupted": true``, exit status 128 + the signal number.
+Weights that go non-finite (NaN or infinity after an update, or an iteration failing with
+them) stop training with :class:`~training.trainers.common.TrainingDiverged`, exit status 1:
+``train_summary.json`` says ``"diverged": true``, the run keeps its best evaluated policy, no
+final one and no checkpoint. ``training.compare`` marks interrupted and diverged runs in their
+row's label.
 """
 
 from __future__ import annotations
@@ -74,7 +79,13 @@ from training.cluster import ClusterError, init_ray, ray_address
 from training.evaluation.episodes import EVAL_ENV_SEED
 from training.runs.record import is_finite_number as finite
 from training.runs.stop_signals import StopSignals
-from training.trainers.common import MAX_SEED, env_config, have_module
+from training.trainers.common import (
+    EXIT_DIVERGED,
+    MAX_SEED,
+    TrainingDiverged,
+    env_config,
+    have_module,
+)
 
 __all__ = [
     "ENV_NAMES",
@@ -83,6 +94,7 @@ __all__ = [
     "RUN_FILES",
     "Args",
     "Plan",
+    "TrainingDiverged",
     "build_parser",
     "cli",
     "export_module",
@@ -113,6 +125,8 @@ RUN_FILES = frozenset({
     "policy_final.npz", "normalization_best.npz", "normalization_final.npz",
 })  # fmt: skip
 CHECKPOINT_DIR = "rllib_checkpoint"
+#: RLlib's clip of the free log_std (``DefaultModelConfig.log_std_clip_param``).
+LOG_STD_CLIP = 20.0
 
 
 @dataclass
@@ -340,6 +354,15 @@ def _load_hp(args: Args) -> dict:
         )
     if not (hp["gamma"] <= 1 and hp["lambda"] <= 1):
         raise ValueError(f"{path}: gamma and lambda must be in (0, 1]")
+    if hp["lr"] > 1:
+        raise ValueError(f"{path}: lr must be in (0, 1], got {hp['lr']!r}")
+    if hp["clip_param"] >= 1:  # the ratio is clipped to [1 - clip_param, 1 + clip_param]
+        raise ValueError(f"{path}: clip_param must be in (0, 1), got {hp['clip_param']!r}")
+    if abs(hp["log_std_init"]) > LOG_STD_CLIP:
+        raise ValueError(
+            f"{path}: log_std_init must be in [-{LOG_STD_CLIP:g}, {LOG_STD_CLIP:g}] (RLlib clips "
+            f"the log_std there, and a value beyond never moves), got {hp['log_std_init']!r}"
+        )
     net = hp["net_arch"]
     if not (
         isinstance(net, list)
@@ -717,8 +740,18 @@ def train(plan: Plan) -> dict:
             best = -np.inf
             steps, t0 = 0, time.perf_counter()
             iterations_done = 0
+            diverged = None  # the error of the iteration whose weights went non-finite
             for it in range(hp["iterations"]):
-                result = algo.train()
+                try:
+                    result = algo.train()
+                except Exception as exc:  # an env refusing NaN actions, a NaN loss, ...
+                    if _weights_finite(algo, args.mode):
+                        raise
+                    diverged = exc
+                    break
+                if not _weights_finite(algo, args.mode):
+                    diverged = "non-finite weights after an update"
+                    break
                 iterations_done = it + 1
                 steps = int(result[ENV_RUNNER_RESULTS][NUM_ENV_STEPS_SAMPLED_LIFETIME])
                 last = it + 1 == hp["iterations"] or bool(stops.caught)
@@ -746,6 +779,8 @@ def train(plan: Plan) -> dict:
                 if stops.caught:
                     break
             wall = time.perf_counter() - t0
+            if diverged is not None:
+                _diverged(plan, algo, diverged, iterations_done, steps * rows, best, wall)
             with stops.held():
                 module = _module(algo, args.mode)
                 export_module(module, obs_space, act_space, out, "final", steps * rows)
@@ -764,6 +799,7 @@ def train(plan: Plan) -> dict:
                     "best_eval_mean_return": best,
                     "interrupted": signum is not None,
                     "signal": None if signum is None else signal.Signals(signum).name,
+                    "diverged": False,
                 }
                 runs.atomic_write_text(out / "train_summary.json",
                                        json.dumps(summary, indent=2) + "\n")  # fmt: skip
@@ -771,6 +807,45 @@ def train(plan: Plan) -> dict:
             return summary
     finally:
         ray.shutdown()
+
+
+def _weights_finite(algo, mode: str) -> bool:
+    """Whether the learner's module and the one the export reads hold finite weights only."""
+    import torch
+
+    module_id = _module_id(mode)
+
+    def finite(module) -> bool:
+        return all(bool(torch.isfinite(p).all()) for p in module.parameters())
+
+    learners = algo.learner_group.foreach_learner(lambda learner: finite(learner.module[module_id]))
+    return all(r.get() for r in learners) and finite(_module(algo, mode))
+
+
+def _diverged(plan: Plan, algo, error, iterations: int, timesteps: int, best: float, wall):
+    """Write the summary of a run whose weights went non-finite, stop RLlib and raise
+    :class:`TrainingDiverged`: the run keeps what its evaluations exported (best), no final
+    policy and no checkpoint (both would hold the NaN weights)."""
+    args, out = plan.args, plan.out
+    summary = {
+        "trainer": "rllib",
+        "mode": args.mode,
+        "iterations": iterations,  # the iterations completed with finite weights
+        "timesteps": timesteps,
+        "wall_seconds": wall,
+        "best_eval_mean_return": best if math.isfinite(best) else None,
+        "interrupted": False,
+        "signal": None,
+        "diverged": True,
+        "error": str(error) or type(error).__name__,
+    }
+    runs.atomic_write_json(out / "train_summary.json", summary)
+    algo.stop()
+    kept = "the best policy of its evaluations" if math.isfinite(best) else "no policy"
+    raise TrainingDiverged(
+        f"RLlib PPO {args.mode} diverged after {iterations} iterations (non-finite weights); "
+        f"{out} keeps {kept}, no final one (try a smaller lr)"
+    ) from None
 
 
 def main(args: Args) -> Path:
@@ -783,7 +858,8 @@ def main(args: Args) -> Path:
 
 def cli(argv=None) -> None:
     """Console-script entry point (``cotransport-train-rllib``): exit status 2 on a bad
-    argument (nothing written), 128 + the signal number after SIGINT or SIGTERM."""
+    argument (nothing written), 128 + the signal number after SIGINT or SIGTERM, 1
+    (``EXIT_DIVERGED``) when training diverged."""
     parser = build_parser()
     args = Args(**vars(parser.parse_args(argv)))
     try:
@@ -794,6 +870,9 @@ def cli(argv=None) -> None:
         summary = train(plan)
     except ClusterError as exc:  # the cluster refused the run (CPUs, address): nothing written
         parser.error(str(exc))
+    except TrainingDiverged as exc:
+        print(exc, file=sys.stderr)
+        sys.exit(EXIT_DIVERGED)
     except KeyboardInterrupt:
         print("interrupted before training started; nothing was written", file=sys.stderr)
         sys.exit(130)
