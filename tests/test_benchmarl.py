@@ -10,6 +10,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("benchmarl")
 
+from benchmarl.experiment import Callback  # noqa: E402
 from benchmarl.utils import _read_yaml_config  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type  # noqa: E402
@@ -321,3 +322,36 @@ def test_a_signal_ends_training_after_the_iteration_and_saves_the_run(tmp_path, 
         rows = compare.main([*argv, "--bootstrap-reps", "10", "--out", str(tmp_path / "cmp")])
         (ours,) = [r for r in rows if r["policy"].startswith("BenchMARL")]
         assert "interrupted" in ours["policy"]
+
+
+class _Poison(Callback):
+    """Turns the actor's weights NaN after each iteration's training (BenchMARL pickles its
+    callbacks: a module-level class)."""
+
+    def on_train_end(self, training_td, group):
+        with torch.no_grad():
+            for p in self.experiment.group_policies[group].parameters():
+                p.fill_(float("nan"))
+
+
+def test_a_diverged_training_keeps_its_best_policy_and_says_so(tmp_path, monkeypatch):
+    """Weights gone NaN after the first iteration (what a huge learning rate gives): the
+    env refuses the actions, TrainingDiverged, the summary says diverged, the best evaluated
+    policy stays, there is no final policy, BenchMARL's temporary folder is removed."""
+    import json
+    import tempfile
+
+    build = train_benchmarl._experiment
+    monkeypatch.setattr(train_benchmarl, "_experiment",
+                        lambda plan, folder, callbacks: build(plan, folder, [*callbacks, _Poison()]))  # fmt: skip
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    out = tmp_path / "run"
+    args = train_benchmarl.Args(iterations=3, out=out, **TINY)
+    with pytest.raises(train_benchmarl.TrainingDiverged, match="diverged after 256 env-steps"):
+        train_benchmarl.train(train_benchmarl.prepare(args))
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["diverged"] and not summary["interrupted"] and summary["env_steps"] == 256
+    names = {p.name for p in out.iterdir()}
+    assert "policy_best.npz" in names and "policy_final.npz" not in names
+    assert list((tmp_path / "tmp").iterdir()) == []
