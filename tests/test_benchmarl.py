@@ -355,3 +355,35 @@ def test_a_diverged_training_keeps_its_best_policy_and_says_so(tmp_path, monkeyp
     names = {p.name for p in out.iterdir()}
     assert "policy_best.npz" in names and "policy_final.npz" not in names
     assert list((tmp_path / "tmp").iterdir()) == []
+
+
+def test_a_signal_before_the_run_folder_is_written_writes_nothing(tmp_path):
+    """SIGTERM while the experiment is being built: exit status 143, no run folder, no
+    BenchMARL folder left behind."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out, tmp = tmp_path / "run", tmp_path / "tmp"
+    tmp.mkdir()
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "TMPDIR": str(tmp),
+           "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}  # fmt: skip
+    script = (
+        "import signal, sys\n"
+        "from training.trainers import benchmarl as t\n"
+        "build = t._experiment\n"
+        "def signalled(*a):\n"
+        "    signal.raise_signal(signal.SIGTERM)\n"
+        "    return build(*a)\n"
+        "t._experiment = signalled\n"
+        "t.cli(sys.argv[1:])\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script, "--iterations", "1", "--out", str(out), *_cli_options()],
+        capture_output=True, text=True, env=env, cwd=tmp_path, timeout=240,
+    )  # fmt: skip
+    assert proc.returncode == 143, proc.stderr[-2000:]
+    assert "nothing was written" in proc.stderr
+    assert not out.exists() and list(tmp.iterdir()) == []

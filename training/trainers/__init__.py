@@ -9,7 +9,7 @@
   (``python -m training.train_benchmarl``).
 
 What they share is in :mod:`training.trainers.common` (the seed range, the env config from
-the command line) and :mod:`training.runs` (the record with its row label, the data-only
+the command line, ``TrainingDiverged``) and :mod:`training.runs` (the record with its row label, the data-only
 export, ``--overwrite``, the evaluation history, stop signals). A new trainer is its adapter
 here, its config in ``training/configs`` and its tests: evaluation and comparison read its runs
 through the record and the exported arrays, and never name it.

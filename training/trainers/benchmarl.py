@@ -670,9 +670,11 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
         if stops.caught:  # the iteration is complete: end BenchMARL's loop here
             raise Stopped(stops.caught[0])
 
-    own_folder = args.benchmarl_dir is None
-    folder = Path(tempfile.mkdtemp(prefix="benchmarl-")) if own_folder else Path(args.benchmarl_dir)
+    own_folder, folder = args.benchmarl_dir is None, None
     try:
+        # made inside the try: a signal right after mkdtemp must not leave the folder behind
+        folder = Path(tempfile.mkdtemp(prefix="benchmarl-")) if own_folder else None
+        folder = folder or Path(args.benchmarl_dir)
         folder.mkdir(parents=True, exist_ok=True)
         experiment = _experiment(plan, folder, [_SeededEvaluation(on_train_end)])
         # Built: now the run folder is written. From here a signal is recorded, never
@@ -723,7 +725,7 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
         runs.atomic_write_json(out / "train_summary.json", summary)
         return Outcome(out, summary, experiment, signum)
     finally:
-        if own_folder:
+        if own_folder and folder is not None:
             shutil.rmtree(folder, ignore_errors=True)
 
 
