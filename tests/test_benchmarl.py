@@ -10,6 +10,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("benchmarl")
 
+from benchmarl.experiment import Callback  # noqa: E402
 from benchmarl.utils import _read_yaml_config  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type  # noqa: E402
@@ -203,6 +204,12 @@ def test_the_old_policy_format_still_loads_unchanged(trained):
         ({"env_kwargs": '{"no_such_field": 1}'}, "no_such_field"),
         ({"gamma": 1.5}, "--gamma"),
         ({"init_scale": 0.005}, "--init-scale must exceed 0.01"),
+        # nonsense that BenchMARL accepted: a learning rate above 1, fewer frames than one
+        # iteration (256 frames trained, 1 recorded), a replay memory smaller than a batch
+        ({"lr": 2.0}, r"--lr must be in \(0, 1\]"),
+        ({"frames": 1, "iterations": None}, "--frames 1 is below one iteration"),
+        ({"algorithm": "masac", "memory_size": 32}, "--memory-size 32 is smaller than --train-b"),
+        ({"algorithm": "masac", "memory_size": 128}, "smaller than --frames-per-batch 256"),
     ],
 )
 def test_bad_arguments_are_refused_before_anything_is_written(tmp_path, change, match):
@@ -210,6 +217,24 @@ def test_bad_arguments_are_refused_before_anything_is_written(tmp_path, change, 
     args = dataclasses.replace(train_benchmarl.Args(out=out, iterations=1, **TINY), **change)
     with pytest.raises(ValueError, match=match):
         train_benchmarl.prepare(args)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        ["--iterations", "1", "--lr", "10000"],
+        ["--frames", "1"],
+        ["--iterations", "1", "--algorithm", "masac", "--memory-size", "32"],
+    ],
+)
+def test_nonsense_hyperparameters_are_a_one_line_usage_error(tmp_path, capsys, bad):
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exc:
+        train_benchmarl.cli(["--out", str(out), *_cli_options(), *bad])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and err[0].startswith("usage:"), err
+    assert [line for line in err if ": error: " in line] == [err[-1]], err  # one line
     assert not out.exists()
 
 
@@ -239,3 +264,126 @@ def test_a_task_from_a_config_is_rebuilt_from_its_own_config_dict():
     task = CoTransportTask.from_config(config, observe_others=True)
     again = CoTransportTask("transport", task.config)
     assert again.transport_config == config and again.env_kwargs == task.env_kwargs
+
+
+def _cli_options(**changes) -> list[str]:
+    options = {**TINY, **changes}
+    return [f"--{k.replace('_', '-')}={v}" for k, v in options.items()]
+
+
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])
+def test_a_signal_ends_training_after_the_iteration_and_saves_the_run(tmp_path, signame):
+    """SIGTERM killed train_benchmarl (no policy_final.npz, no train_summary.json, BenchMARL's
+    temporary folder with its config.pkl left behind) and SIGINT ended it in a traceback; now
+    the iteration ends, the final policy is exported, the run is marked interrupted, the exit
+    status is 128 + the signal, the temporary folder is gone, and compare marks the row."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    signum = getattr(signal, signame)
+    out, tmp = tmp_path / "run", tmp_path / "tmp"
+    tmp.mkdir()
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "TMPDIR": str(tmp),
+           "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "training.train_benchmarl", "--iterations", "100000",
+         "--out", str(out), *_cli_options()],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 240
+        while not (out / "eval_log.csv").is_file():  # training has begun
+            if proc.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"training did not start: {proc.communicate()[1][-2000:]}")
+            time.sleep(0.2)
+        assert any(tmp.iterdir())  # BenchMARL's folder, while it trains
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 128 + signum, err[-2000:]
+    assert "Traceback" not in err, err[-2000:]
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["interrupted"] and summary["signal"] == signame and not summary["diverged"]
+    assert 1 <= summary["iterations"] < 100_000
+    assert summary["env_steps"] == 256 * summary["iterations"]
+    assert load_run(out, best=False).record["algorithm"] == "mappo"  # the final policy
+    assert list(tmp.iterdir()) == []  # BenchMARL's temporary folder is removed
+    if signum == signal.SIGTERM:
+        argv = ["--runs", str(out), "--episodes", "1", "--no-tuned", "--no-plots"]
+        rows = compare.main([*argv, "--bootstrap-reps", "10", "--out", str(tmp_path / "cmp")])
+        (ours,) = [r for r in rows if r["policy"].startswith("BenchMARL")]
+        assert "interrupted" in ours["policy"]
+
+
+class _Poison(Callback):
+    """Turns the actor's weights NaN after each iteration's training (BenchMARL pickles its
+    callbacks: a module-level class)."""
+
+    def on_train_end(self, training_td, group):
+        with torch.no_grad():
+            for p in self.experiment.group_policies[group].parameters():
+                p.fill_(float("nan"))
+
+
+def test_a_diverged_training_keeps_its_best_policy_and_says_so(tmp_path, monkeypatch):
+    """Weights gone NaN after the first iteration (what a huge learning rate gives): the
+    env refuses the actions, TrainingDiverged, the summary says diverged, the best evaluated
+    policy stays, there is no final policy, BenchMARL's temporary folder is removed."""
+    import json
+    import tempfile
+
+    build = train_benchmarl._experiment
+    monkeypatch.setattr(train_benchmarl, "_experiment",
+                        lambda plan, folder, callbacks: build(plan, folder, [*callbacks, _Poison()]))  # fmt: skip
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    out = tmp_path / "run"
+    args = train_benchmarl.Args(iterations=3, out=out, **TINY)
+    with pytest.raises(train_benchmarl.TrainingDiverged, match="diverged after 256 env-steps"):
+        train_benchmarl.train(train_benchmarl.prepare(args))
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["diverged"] and not summary["interrupted"] and summary["env_steps"] == 256
+    names = {p.name for p in out.iterdir()}
+    assert "policy_best.npz" in names and "policy_final.npz" not in names
+    assert list((tmp_path / "tmp").iterdir()) == []
+
+
+def test_a_signal_before_the_run_folder_is_written_writes_nothing(tmp_path):
+    """SIGTERM while the experiment is being built: exit status 143, no run folder, no
+    BenchMARL folder left behind."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out, tmp = tmp_path / "run", tmp_path / "tmp"
+    tmp.mkdir()
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "TMPDIR": str(tmp),
+           "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}  # fmt: skip
+    script = (
+        "import signal, sys\n"
+        "from training.trainers import benchmarl as t\n"
+        "build = t._experiment\n"
+        "def signalled(*a):\n"
+        "    signal.raise_signal(signal.SIGTERM)\n"
+        "    return build(*a)\n"
+        "t._experiment = signalled\n"
+        "t.cli(sys.argv[1:])\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script, "--iterations", "1", "--out", str(out), *_cli_options()],
+        capture_output=True, text=True, env=env, cwd=tmp_path, timeout=240,
+    )  # fmt: skip
+    assert proc.returncode == 143, proc.stderr[-2000:]
+    assert "nothing was written" in proc.stderr
+    assert not out.exists() and list(tmp.iterdir()) == []
