@@ -17,6 +17,7 @@ from cotransport_env.commands import (
     RandomSmoothCommand,
     VelocityCommand,
 )
+from cotransport_env.compiled import BackendFallbackWarning
 from cotransport_env.config import ENV_ID, V0_OVERRIDES, TransportConfig
 from cotransport_env.gym_env import CoTransportEnv
 from cotransport_env.pettingzoo_env import (
@@ -36,6 +37,7 @@ __all__ = [
     "ENV_ID",
     "TERMINATION_REASONS",
     "AgentObsLayout",
+    "BackendFallbackWarning",
     "CircleCommand",
     "CoTransportEnv",
     "CoTransportParallelEnv",

@@ -15,12 +15,14 @@ the two equal.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import operator
+import os
+from dataclasses import dataclass, field
 from typing import Any, NoReturn
 
 import numpy as np
 
-from cotransport_env import compiled, task
+from cotransport_env import _kernels, compiled, task
 from cotransport_env.checks import is_int
 from cotransport_env.commands import COMMANDS
 from cotransport_env.config import TransportConfig
@@ -75,8 +77,9 @@ class StepResult:
 @dataclass
 class StepBuffers:
     """The compiled kernel's outputs for a batch (see :meth:`TransportSim.act_into`):
-    ``terms`` holds the four built-in reward terms in :data:`~cotransport_env.task.REWARD_TERMS`
-    order, ``code`` the termination codes (0 none, k: ``TERMINATION_REASONS[k - 1]``)."""
+    ``terms`` holds the built-in reward terms in :data:`~cotransport_env.task.REWARD_TERMS`
+    order, ``code`` the termination codes (0 none, k: ``TERMINATION_REASONS[k - 1]``);
+    ``arrays`` all of them in the kernel's order (``compiled.OUTPUT_ARRAYS``)."""
 
     obs: np.ndarray
     reward: np.ndarray
@@ -86,6 +89,10 @@ class StepBuffers:
     code: np.ndarray
     terminated: np.ndarray
     truncated: np.ndarray
+    arrays: tuple = field(init=False, repr=False)
+
+    def __post_init__(self):
+        self.arrays = _OUTPUTS(self)
 
 
 class TransportSim:
@@ -400,11 +407,21 @@ class TransportSim:
             why = f"the command {type(self.command).__name__} is not a built-in family"
         elif not self.declaration.is_builtin():
             why = "the task declaration (cotransport_env.task) is not the built-in one"
+        elif os.environ.get(compiled.DISABLE_ENV_VAR, "").strip() == "1":
+            if backend == "numba":
+                raise ValueError(
+                    f"backend='numba' cannot run this config: the compiled kernels are "
+                    f"disabled ({compiled.DISABLE_ENV_VAR}=1)"
+                )
+            return "numpy"  # asked for: no warning
         elif not compiled.AVAILABLE:
-            why = "numba is not installed (or disabled by COTRANSPORT_DISABLE_NUMBA=1)"
+            why = "numba is not installed (or cannot be imported)"
+        else:
+            why = compiled.kernel_mismatch()
         if why is not None:
             if backend == "numba":
                 raise ValueError(f"backend='numba' cannot run this config: {why}")
+            compiled.fallback_warning(why)
             return "numpy"
         kernels = compiled.load_kernels()
         cfg = self.config
@@ -442,7 +459,7 @@ class TransportSim:
         return StepBuffers(
             obs=np.empty((b, self._obs_size)),
             reward=np.empty(b),
-            terms=np.empty((b, 4)),
+            terms=np.empty((b, len(self._term_names))),
             err=np.empty(b),
             pen=np.empty((b, n)),
             code=np.empty(b, dtype=np.int8),
@@ -455,61 +472,29 @@ class TransportSim:
         :meth:`step_buffers`) instead of new arrays: what the single env uses, where a step's
         allocations would be a third of its time. The arrays in ``out`` are overwritten by
         the next call; whoever hands them on copies them."""
-        params, kind, consts = self._kernel_consts
         if self._scenario is None:
-            bad = self._kernel(
-                self.robot_pos, self.object_pos, self.object_vel, self.time, self.steps,
-                self.lost_steps, self.command_params, self.command_vel, self.command_acc,
-                actions, params, kind, consts,
-                out.obs, out.reward, out.terms, out.err, out.pen, out.code, out.terminated,
-                out.truncated,
-            )  # fmt: skip
+            bad = self._kernel(*_STATE(self), actions, *self._kernel_consts, *out.arrays)
         else:  # the scenario's stages, hidden parameters and sensors in the same call
             bad = self._kernel(
-                self.robot_pos, self.object_pos, self.object_vel, self.time, self.steps,
-                self.lost_steps, self.command_params, self.command_vel, self.command_acc,
-                actions, params, kind, consts,
-                out.obs, out.reward, out.terms, out.err, out.pen, out.code, out.terminated,
-                out.truncated,
-                self.contact_gain, self.speed_scale, self.action_delay, self.action_history,
-                self.failure, self.force_amplitude, self.force_phase, self.noise_key,
-                self._scenario,
-            )  # fmt: skip
+                *_STATE(self), actions, *self._kernel_consts, *out.arrays, *_SCENARIO_STATE(self)
+            )
         if bad >= 0:
             raise NonFiniteActionError(np.flatnonzero(~np.isfinite(actions).all(axis=1)))
 
-    def info_row_from(self, index: int, out: StepBuffers) -> dict[str, Any]:
-        """:meth:`info_row` after :meth:`act_into`, read from ``out`` (the same keys, in the
-        same order, with the same values: ``tests/test_compiled_envs.py``)."""
-        tracking, action, penetration, termination = out.terms[index].tolist()
-        names = self._term_names
-        code = int(out.code[index])
-        return {
-            "tracking_error": float(out.err[index]),
-            "object_position": self.object_pos[index].copy(),
-            "object_velocity": self.object_vel[index].copy(),
-            "command_velocity": self.command_vel[index].copy(),
-            "command_acceleration": self.command_acc[index].copy(),
-            "penetration": out.pen[index].copy(),
-            "time": float(self.time[index]),
-            "termination_reason": TERMINATION_REASONS[code - 1] if code else "",
-            "termination_code": code,
-            names[0]: tracking,
-            names[1]: action,
-            names[2]: penetration,
-            names[3]: termination,
-        }
+    #: :meth:`info_row` after :meth:`act_into`, read from ``out`` (the same keys, in the same
+    #: order, with the same values: ``tests/test_compiled_envs.py``); generated from the
+    #: declaration's info fields with the kernels (``cotransport_env/_kernels.py``).
+    info_row_from = _kernels.info_row_from
 
     def _act_compiled(self, actions: np.ndarray) -> StepResult:
         out = self.step_buffers()  # new arrays: the result is handed on as it is
         self.act_into(actions, out)
         t = out.terms
-        names = self._term_names
         return StepResult(
             reward=out.reward,
             terminated=out.terminated,
             truncated=out.truncated,
-            terms={names[0]: t[:, 0], names[1]: t[:, 1], names[2]: t[:, 2], names[3]: t[:, 3]},
+            terms={name: t[:, k] for k, name in enumerate(self._term_names)},
             tracking_error=out.err,
             penetration=out.pen,
             termination_code=out.code if out.terminated.any() else self._no_codes,
@@ -757,32 +742,18 @@ class _Sensed:
 
 
 #: The arrays of a sim's world (batch first), all copied by :class:`WorldRows`; in the order
-#: the compiled kernels take them.
-STATE_ARRAYS = (
-    "robot_pos",
-    "object_pos",
-    "object_vel",
-    "time",
-    "steps",
-    "lost_steps",
-    "command_params",
-    "command_vel",
-    "command_acc",
-)
+#: the compiled kernels take them (``compiled.STATE_ARRAYS``).
+STATE_ARRAYS = compiled.STATE_ARRAYS
 
-#: The scenario's arrays (:data:`~cotransport_env.task.EPISODE_PARAMETERS`, then the delay
+#: The scenario's arrays (:data:`~cotransport_env.task.EPISODE_PARAMETERS`, with the delay
 #: line ``action_history``), in the order the compiled ``scenario_step`` takes them after
-#: the state, the step's inputs and its outputs.
-SCENARIO_ARRAYS = (
-    "contact_gain",
-    "speed_scale",
-    "action_delay",
-    "action_history",
-    "failure",
-    "force_amplitude",
-    "force_phase",
-    "noise_key",
-)
+#: the state, the step's inputs and its outputs (``compiled.SCENARIO_ARRAYS``).
+SCENARIO_ARRAYS = compiled.SCENARIO_ARRAYS
+
+# The kernel call's arguments, read in one go (the order of the generated kernels).
+_STATE = operator.attrgetter(*STATE_ARRAYS)
+_SCENARIO_STATE = operator.attrgetter(*SCENARIO_ARRAYS, "_scenario")
+_OUTPUTS = operator.attrgetter(*compiled.OUTPUT_ARRAYS)
 
 
 class WorldRows:

@@ -616,12 +616,12 @@ def test_scenario_spec_is_what_the_sim_evaluates(case):
     stages = {st.name for st in sim._stages}
     params = {p.name for p in sim._episode_params}
     sensors = {sensor.knob for _, sensor in sim._sensors}
-    assert spec[compiled.S_SPEED_LIMITS] == ("speed_limits" in stages)
+    assert spec[compiled.S_HAS_SPEED_LIMITS] == ("speed_limits" in stages)
     assert spec[compiled.S_DELAY_LINE] == sim.action_history.shape[1] * ("delay" in stages)
-    assert spec[compiled.S_FAILURE] == ("failure" in stages)
-    assert spec[compiled.S_CONTACT_GAIN] == sim._gain_varies == ("contact_gain" in params)
+    assert spec[compiled.S_HAS_FAILURE] == ("failure" in stages)
+    assert spec[compiled.S_HAS_CONTACT_GAIN] == sim._gain_varies == ("contact_gain" in params)
     assert spec[compiled.S_OBJECT_DRAG] == cfg.object_drag
-    assert spec[compiled.S_FORCE] == sim._force
+    assert spec[compiled.S_HAS_FORCE] == sim._force
     if sim._force:
         assert spec[compiled.S_OMEGA] == sim._force_spec()[2]
     for knob, entry in (
@@ -967,19 +967,24 @@ def test_import_without_numba(tmp_path):
 
 
 def test_read_only_install_caches_in_user_dir(tmp_path):
-    # The module in a directory where numba cannot write __pycache__: here a *file* of that
-    # name (which stops root too) in a read-only directory. numba falls back to its user-wide
-    # cache ($XDG_CACHE_HOME/numba); with no writable place at all the kernels still load,
-    # uncached. Only the small observe kernel is compiled (cheap).
+    # The package in a directory where numba cannot write __pycache__: here a *file* of that
+    # name (which stops root too) in a read-only package directory. numba falls back to its
+    # user-wide cache ($XDG_CACHE_HOME/numba); with no writable place at all the kernels still
+    # load, uncached. Only the small observe kernel is compiled (cheap).
     ro = tmp_path / "ro"
-    ro.mkdir()
-    shutil.copy(compiled.__file__, ro / "ro_compiled_copy.py")
-    (ro / "__pycache__").write_text("not a directory")
+    package = ro / "cotransport_env"
+    shutil.copytree(
+        os.path.dirname(os.path.abspath(compiled.__file__)),
+        package,
+        ignore=shutil.ignore_patterns("__pycache__", "*.pyc"),
+    )
+    (package / "__pycache__").write_text("not a directory")
     cache = tmp_path / "cache"
     code = """
         import warnings
         import numpy as np
-        import ro_compiled_copy as c
+        import cotransport_env.compiled as c
+        assert c.__file__.startswith(ROOT), c.__file__
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             k = c.load_kernels()
@@ -990,21 +995,19 @@ def test_read_only_install_caches_in_user_dir(tmp_path):
         assert obs[0, :6].tolist() == [1.0] * 6 and obs[0, 6:].tolist() == [
             1.0, 1.0, 2.0, 2.0, 0.0, 0.0, -1.0, -1.0]
         print("cached", k.cached, [str(w.message)[:60] for w in caught])
-        """
-    ro.chmod(0o555)
+        """.replace("ROOT", repr(str(ro)))
+    package.chmod(0o555)
     try:
-        root = os.path.dirname(os.path.dirname(os.path.abspath(compiled.__file__)))
-        path = os.pathsep.join([str(ro), root])
         out = _run(
-            code, {"PYTHONPATH": path, "XDG_CACHE_HOME": str(cache), "HOME": str(tmp_path)}, ro
+            code, {"PYTHONPATH": str(ro), "XDG_CACHE_HOME": str(cache), "HOME": str(tmp_path)}, ro
         )
         assert "cached True" in out, out
-        assert list(cache.glob("numba/*/ro_compiled_copy._observe-*.nbi")), out
-        blocked = str(ro / "__pycache__" / "x")  # under a file: cannot be created
-        out = _run(code, {"PYTHONPATH": path, "XDG_CACHE_HOME": blocked, "HOME": blocked}, ro)
+        assert list(cache.glob("numba/*/_kernels._observe-*.nbi")), out
+        blocked = str(package / "__pycache__" / "x")  # under a file: cannot be created
+        out = _run(code, {"PYTHONPATH": str(ro), "XDG_CACHE_HOME": blocked, "HOME": blocked}, ro)
         assert "cached False" in out and "cannot cache" in out, out
     finally:
-        ro.chmod(0o755)
+        package.chmod(0o755)
 
 
 def test_default_backend_setting():
