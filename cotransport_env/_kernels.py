@@ -2003,7 +2003,72 @@ def _reset_rows(
             obs[j, nd + 3 * d + k] = sensed[nd + k] - command_vel[b, k]  # tracking_error
 
 
-# ---------------------------------------------------------------------------- info
+# ---------------------------------------------------------------------------- host side
+def step_call(sim, actions, out):
+    """The step kernel of ``sim`` (``TransportSim.act_into``) on its arrays (``STATE_ARRAYS``,
+    then ``SCENARIO_ARRAYS`` and its scenario spec for ``scenario_step``), the actions, its
+    constants and the outputs ``out`` (``OUTPUT_ARRAYS`` of ``sim.StepBuffers``): -1, or the
+    first copy with a non-finite action. Written out (not unpacked from tuples): a call with
+    ``*args`` cost the single env 0.45 us a step."""
+    params, kind, consts = sim._kernel_consts
+    if sim._scenario is None:
+        return sim._kernel(
+            sim.robot_pos,
+            sim.object_pos,
+            sim.object_vel,
+            sim.time,
+            sim.steps,
+            sim.lost_steps,
+            sim.command_params,
+            sim.command_vel,
+            sim.command_acc,
+            actions,
+            params,
+            kind,
+            consts,
+            out.obs,
+            out.reward,
+            out.terms,
+            out.err,
+            out.pen,
+            out.code,
+            out.terminated,
+            out.truncated,
+        )
+    return sim._kernel(
+        sim.robot_pos,
+        sim.object_pos,
+        sim.object_vel,
+        sim.time,
+        sim.steps,
+        sim.lost_steps,
+        sim.command_params,
+        sim.command_vel,
+        sim.command_acc,
+        actions,
+        params,
+        kind,
+        consts,
+        out.obs,
+        out.reward,
+        out.terms,
+        out.err,
+        out.pen,
+        out.code,
+        out.terminated,
+        out.truncated,
+        sim.contact_gain,
+        sim.speed_scale,
+        sim.action_delay,
+        sim.action_history,
+        sim.failure,
+        sim.force_amplitude,
+        sim.force_phase,
+        sim.noise_key,
+        sim._scenario,
+    )
+
+
 def info_row_from(sim, index, out):
     """``TransportSim.info_row`` after ``TransportSim.act_into``, read from the kernel's
     outputs ``out`` (``sim.StepBuffers``): the same keys, in the same order, with the same

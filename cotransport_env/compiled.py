@@ -96,6 +96,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import sys
 import threading
 import types
 import warnings
@@ -569,9 +570,12 @@ def fallback_warning(reason: str) -> None:
     if reason in _warned:
         return
     _warned.add(reason)
+    level, frame = 2, sys._getframe(1)
+    while frame is not None and frame.f_globals.get("__name__", "").startswith("cotransport_env"):
+        level, frame = level + 1, frame.f_back  # point at the code that built the env
     warnings.warn(
         f"cotransport_env: running the numpy reference (about 10x slower for one env), not "
         f"the compiled kernel: {reason}",
         BackendFallbackWarning,
-        stacklevel=4,
+        stacklevel=level,
     )

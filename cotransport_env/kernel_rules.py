@@ -605,6 +605,14 @@ def _pairwise_lines(stack: str, vals: str, x: str) -> list[str]:
     return text.splitlines()
 
 
+def _call_lines(scenario: bool) -> list[str]:
+    names = [f"sim.{a}," for a in STATE_ARRAYS]
+    names += ["actions,", "params,", "kind,", "consts,", *(f"out.{a}," for a in OUTPUT_ARRAYS)]
+    if scenario:
+        names += [*(f"sim.{a}," for a in SCENARIO_ARRAYS), "sim._scenario,"]
+    return names
+
+
 def _tuple_literal(items) -> str:
     if not items:
         return "()"
@@ -678,6 +686,8 @@ def _blocks(decl, rules: KernelRules) -> dict:
         "INFO_TERMS": (", ".join(terms) + ("," if len(terms) == 1 else "")) or "_",
         "INFO_ENTRIES": [f"{e.name!r}: {r.code}," for e, r in found["info_fields"]]
         + [f"{e.name!r}: {v}," for (e, _), v in zip(found["reward_terms"], terms, strict=True)],
+        "CALL_NOMINAL": _call_lines(False),
+        "CALL_SCENARIO": _call_lines(True),
         "_STEP_OBSERVATION": {
             False: _observation_lines(obs, sensors, _Context("b")),
             True: _observation_lines(obs, sensors, step_ctx),

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import operator
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, NoReturn
 
 import numpy as np
@@ -78,8 +78,8 @@ class StepResult:
 class StepBuffers:
     """The compiled kernel's outputs for a batch (see :meth:`TransportSim.act_into`):
     ``terms`` holds the built-in reward terms in :data:`~cotransport_env.task.REWARD_TERMS`
-    order, ``code`` the termination codes (0 none, k: ``TERMINATION_REASONS[k - 1]``);
-    ``arrays`` all of them in the kernel's order (``compiled.OUTPUT_ARRAYS``)."""
+    order, ``code`` the termination codes (0 none, k: ``TERMINATION_REASONS[k - 1]``); the
+    fields are ``compiled.OUTPUT_ARRAYS``, in the kernel's order."""
 
     obs: np.ndarray
     reward: np.ndarray
@@ -89,10 +89,6 @@ class StepBuffers:
     code: np.ndarray
     terminated: np.ndarray
     truncated: np.ndarray
-    arrays: tuple = field(init=False, repr=False)
-
-    def __post_init__(self):
-        self.arrays = _OUTPUTS(self)
 
 
 class TransportSim:
@@ -105,8 +101,11 @@ class TransportSim:
 
     ``backend``: ``"numba"`` (the compiled kernel of :mod:`cotransport_env.compiled`; a
     ``ValueError`` says why when it cannot run this config), ``"numpy"`` (the reference) or
-    ``None``: numba where it covers the config, else numpy (the default, also set per process
-    with :func:`cotransport_env.compiled.set_default_backend`). ``sim.backend`` says which runs.
+    ``None``: numba where it covers the config, else numpy with a
+    :class:`~cotransport_env.compiled.BackendFallbackWarning` saying why, once per reason (the
+    default, also set per process with :func:`cotransport_env.compiled.set_default_backend`;
+    ``COTRANSPORT_DISABLE_NUMBA=1`` runs numpy without a word). ``sim.backend`` says which
+    runs.
 
     A command family that is not one of the built-in ones is user code: its parameters and
     outputs are checked (shapes, finiteness, its own ``bounds()``) at every reset and step,
@@ -312,10 +311,7 @@ class TransportSim:
         _, kind, consts = self._kernel_consts
         self._reset_kernel(
             u, idx.astype(np.int64), start_kind, k_start, self.directions, start_consts,
-            kind, consts,
-            self.robot_pos, self.object_pos, self.object_vel, self.time, self.steps,
-            self.lost_steps, self.command_params, self.command_vel, self.command_acc,
-            obs, err, pen, self.noise_key, self._reset_scenario,
+            kind, consts, *_STATE(self), obs, err, pen, self.noise_key, self._reset_scenario,
         )  # fmt: skip
         return ResetRows(self, idx, obs, err, pen)
 
@@ -472,12 +468,7 @@ class TransportSim:
         :meth:`step_buffers`) instead of new arrays: what the single env uses, where a step's
         allocations would be a third of its time. The arrays in ``out`` are overwritten by
         the next call; whoever hands them on copies them."""
-        if self._scenario is None:
-            bad = self._kernel(*_STATE(self), actions, *self._kernel_consts, *out.arrays)
-        else:  # the scenario's stages, hidden parameters and sensors in the same call
-            bad = self._kernel(
-                *_STATE(self), actions, *self._kernel_consts, *out.arrays, *_SCENARIO_STATE(self)
-            )
+        bad = _kernels.step_call(self, actions, out)  # the one call, generated
         if bad >= 0:
             raise NonFiniteActionError(np.flatnonzero(~np.isfinite(actions).all(axis=1)))
 
@@ -750,10 +741,8 @@ STATE_ARRAYS = compiled.STATE_ARRAYS
 #: the state, the step's inputs and its outputs (``compiled.SCENARIO_ARRAYS``).
 SCENARIO_ARRAYS = compiled.SCENARIO_ARRAYS
 
-# The kernel call's arguments, read in one go (the order of the generated kernels).
+# The state arrays in the kernels' order, read in one go (the reset kernel's call).
 _STATE = operator.attrgetter(*STATE_ARRAYS)
-_SCENARIO_STATE = operator.attrgetter(*SCENARIO_ARRAYS, "_scenario")
-_OUTPUTS = operator.attrgetter(*compiled.OUTPUT_ARRAYS)
 
 
 class WorldRows:

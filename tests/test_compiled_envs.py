@@ -153,11 +153,16 @@ def test_parallel_env_backends_agree(observe_others, kwargs):
             same(list(envs[0].reset()), list(envs[1].reset()), "reset")
 
 
-def test_backend_choice_and_errors():
+def test_backend_choice_and_errors(monkeypatch):
+    from cotransport_env import compiled
+
     class Mine(CircleCommand):  # user code: the compiled path does not cover it
         pass
 
-    assert CoTransportEnv(command=Mine()).sim.backend == "numpy"
+    monkeypatch.setattr(compiled, "_warned", set())  # warned once per reason and process
+    with pytest.warns(compiled.BackendFallbackWarning, match="Mine is not a built-in") as caught:
+        assert CoTransportEnv(command=Mine()).sim.backend == "numpy"
+    assert caught[0].filename == __file__  # points at the caller
     assert CoTransportEnv().sim.backend == "numba"
     for scenario in ("noisy", "hard"):  # the built-in scenarios are compiled
         assert CoTransportEnv(scenario=scenario).sim.backend == "numba"
@@ -197,8 +202,9 @@ def test_a_changed_scenario_declaration_runs_numpy(monkeypatch, entry):
     # a stage that is another function, a sensor fewer) runs the numpy reference.
     import dataclasses
 
-    from cotransport_env import task
+    from cotransport_env import compiled, task
 
+    monkeypatch.setattr(compiled, "_warned", set())  # warned once per reason and process
     entries = getattr(task, entry)
     first = entries[0]
     if entry == "EPISODE_PARAMETERS":
@@ -209,7 +215,8 @@ def test_a_changed_scenario_declaration_runs_numpy(monkeypatch, entry):
         changed = entries[:1]
     monkeypatch.setattr(task, entry, changed)
     assert not task.is_builtin()
-    assert CoTransportEnv(scenario="hard").sim.backend == "numpy"
+    with pytest.warns(compiled.BackendFallbackWarning, match="not the built-in"):
+        assert CoTransportEnv(scenario="hard").sim.backend == "numpy"
     with pytest.raises(ValueError, match="declaration"):
         CoTransportEnv(scenario="hard", backend="numba")
 
