@@ -781,9 +781,20 @@ def render(decl=None, rules: KernelRules = RULES, template: str | None = None) -
 
 
 def main(argv=None) -> int:
-    """``python -m cotransport_env.kernel_rules [--check]``: write ``_kernels.py`` (or with
-    ``--check`` exit 1 if it is not current)."""
+    """``python -m cotransport_env.kernel_rules [--check | --fingerprints]``: write
+    ``_kernels.py``; with ``--check`` exit 1 if it is not current; with ``--fingerprints``
+    print each built-in entry's fingerprint beside the one its kernel rule records (what to
+    record once the rule's code is in line)."""
     argv = sys.argv[1:] if argv is None else argv
+    if "--fingerprints" in argv:
+        from cotransport_env import task
+
+        for kind, found in pairs(task.builtin()).items():
+            for entry, rule in found:
+                now = fingerprint(entry)
+                mark = "" if now == rule.numpy else "  <- changed"
+                print(f"{kind:18} {rule.name:22} recorded {rule.numpy} now {now}{mark}")
+        return 0
     text = render()
     if "--check" in argv:
         current = GENERATED.read_text() if GENERATED.exists() else ""

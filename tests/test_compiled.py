@@ -642,7 +642,8 @@ def test_scenario_spec_is_what_the_sim_evaluates(case):
 
 @pytest.mark.parametrize("batch", [1, 20])
 def test_scenario_step_with_everything_off_is_control_step(kernels, batch):
-    # Two bodies (see compiled._scenario_step): with the nominal spec, scenario_step is
+    # Two kernels from one template (cotransport_env/kernel_template.py.in): with the
+    # nominal spec, scenario_step is
     # control_step, bitwise.
     cfg = _config(2, 3, CircleCommand(), dict(action_penalty=0.1, penetration_penalty=1.0))
     sims = [TransportSim(cfg, batch_size=batch) for _ in range(2)]

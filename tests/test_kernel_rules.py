@@ -115,6 +115,39 @@ def test_an_edited_builtin_rule_without_its_kernel_rule_runs_numpy_and_says_so(t
     assert "reward_terms 'reward_tracking'" in out and "kernel_rules" in out, out
 
 
+def test_without_numba_the_sim_says_why_it_runs_numpy(tmp_path):
+    out = _run(
+        """
+        import sys, warnings
+        sys.modules["numba"] = None  # numba not installed
+        from cotransport_env import BackendFallbackWarning, CoTransportEnv
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            assert CoTransportEnv().sim.backend == "numpy"
+            assert CoTransportEnv(scenario="hard").sim.backend == "numpy"
+        assert [w.category for w in caught] == [BackendFallbackWarning], caught
+        print(caught[0].message)
+        """,
+        tmp_path,
+        {"PYTHONPATH": str(Path(task.__file__).parents[1])},
+    )
+    assert "numba is not installed" in out, out
+
+
+def test_the_kernels_layout_is_checked_against_the_declaration(monkeypatch):
+    assert compiled._layout_mismatch() is None
+    builtin = task.builtin()
+    swapped = dataclasses.replace(builtin, reward_terms=builtin.reward_terms[::-1])
+    monkeypatch.setattr(task, "_BUILTIN", swapped)
+    assert "reward terms" in compiled._layout_mismatch()
+    monkeypatch.setattr(task, "_BUILTIN", dataclasses.replace(builtin, sensors=builtin.sensors[:1]))
+    assert "sensors" in compiled._layout_mismatch()
+    monkeypatch.setattr(task, "_BUILTIN", builtin)
+    monkeypatch.setattr(compiled, "_LAYOUT_MISMATCH", "the layout differs")
+    with pytest.raises(ValueError, match="the layout differs"):
+        TransportSim(TransportConfig(), backend="numba")
+
+
 @pytest.fixture
 def fresh_warnings(monkeypatch):
     monkeypatch.setattr(compiled, "_warned", set())
