@@ -2004,15 +2004,19 @@ def _reset_rows(
 
 
 # ---------------------------------------------------------------------------- host side
-def step_call(sim, actions, out):
-    """The step kernel of ``sim`` (``TransportSim.act_into``) on its arrays (``STATE_ARRAYS``,
-    then ``SCENARIO_ARRAYS`` and its scenario spec for ``scenario_step``), the actions, its
-    constants and the outputs ``out`` (``OUTPUT_ARRAYS`` of ``sim.StepBuffers``): -1, or the
-    first copy with a non-finite action. Written out (not unpacked from tuples): a call with
-    ``*args`` cost the single env 0.45 us a step."""
+def act_into(sim, actions, out):
+    """``TransportSim.act`` with the compiled kernel, writing into ``out`` (from
+    ``TransportSim.step_buffers``) instead of new arrays: what the single env uses, where a
+    step's allocations would be a third of its time. The arrays in ``out`` are overwritten by
+    the next call; whoever hands them on copies them. A NaN or inf action raises
+    ``NonFiniteActionError`` before anything moves.
+
+    The kernel's call, generated from ``STATE_ARRAYS``, ``OUTPUT_ARRAYS`` and (for
+    ``scenario_step``) ``SCENARIO_ARRAYS`` with the sim's scenario spec: written out, not
+    unpacked from tuples (a call with ``*args`` cost the single env 0.45 us a step)."""
     params, kind, consts = sim._kernel_consts
     if sim._scenario is None:
-        return sim._kernel(
+        bad = sim._kernel(
             sim.robot_pos,
             sim.object_pos,
             sim.object_vel,
@@ -2035,38 +2039,43 @@ def step_call(sim, actions, out):
             out.terminated,
             out.truncated,
         )
-    return sim._kernel(
-        sim.robot_pos,
-        sim.object_pos,
-        sim.object_vel,
-        sim.time,
-        sim.steps,
-        sim.lost_steps,
-        sim.command_params,
-        sim.command_vel,
-        sim.command_acc,
-        actions,
-        params,
-        kind,
-        consts,
-        out.obs,
-        out.reward,
-        out.terms,
-        out.err,
-        out.pen,
-        out.code,
-        out.terminated,
-        out.truncated,
-        sim.contact_gain,
-        sim.speed_scale,
-        sim.action_delay,
-        sim.action_history,
-        sim.failure,
-        sim.force_amplitude,
-        sim.force_phase,
-        sim.noise_key,
-        sim._scenario,
-    )
+    else:
+        bad = sim._kernel(
+            sim.robot_pos,
+            sim.object_pos,
+            sim.object_vel,
+            sim.time,
+            sim.steps,
+            sim.lost_steps,
+            sim.command_params,
+            sim.command_vel,
+            sim.command_acc,
+            actions,
+            params,
+            kind,
+            consts,
+            out.obs,
+            out.reward,
+            out.terms,
+            out.err,
+            out.pen,
+            out.code,
+            out.terminated,
+            out.truncated,
+            sim.contact_gain,
+            sim.speed_scale,
+            sim.action_delay,
+            sim.action_history,
+            sim.failure,
+            sim.force_amplitude,
+            sim.force_phase,
+            sim.noise_key,
+            sim._scenario,
+        )
+    if bad >= 0:
+        from cotransport_env.sim import NonFiniteActionError
+
+        raise NonFiniteActionError(np.flatnonzero(~np.isfinite(actions).all(axis=1)))
 
 
 def info_row_from(sim, index, out):

@@ -463,14 +463,10 @@ class TransportSim:
             truncated=np.empty(b, dtype=bool),
         )
 
-    def act_into(self, actions: np.ndarray, out: StepBuffers) -> None:
-        """:meth:`act` with the compiled kernel, writing into ``out`` (from
-        :meth:`step_buffers`) instead of new arrays: what the single env uses, where a step's
-        allocations would be a third of its time. The arrays in ``out`` are overwritten by
-        the next call; whoever hands them on copies them."""
-        bad = _kernels.step_call(self, actions, out)  # the one call, generated
-        if bad >= 0:
-            raise NonFiniteActionError(np.flatnonzero(~np.isfinite(actions).all(axis=1)))
+    #: :meth:`act` with the compiled kernel, writing into ``out`` (from :meth:`step_buffers`)
+    #: instead of new arrays (the single env's step); the kernel's call is generated with
+    #: the kernels from their argument tables (``cotransport_env/_kernels.py``).
+    act_into = _kernels.act_into
 
     #: :meth:`info_row` after :meth:`act_into`, read from ``out`` (the same keys, in the same
     #: order, with the same values: ``tests/test_compiled_envs.py``); generated from the
