@@ -8,7 +8,9 @@ kernel's text of that rule, and the :func:`fingerprint` of the numpy rule it imp
 kernels from ``kernel_template.py.in`` with the rules in the declaration's order, and the
 layout they write (observation offsets and size, the columns of ``terms``, the termination
 codes, the info keys) follows from that order. ``python -m cotransport_env.kernel_rules``
-regenerates the file; ``tests/test_kernel_rules.py`` checks that it is current.
+regenerates the file; ``tests/test_kernel_rules.py`` checks that it is current. (The package
+imports the generated file, ``sim`` binds its ``act_into`` and ``info_row_from``: where a
+broken render stops the import, restore the file from git and render again.)
 
 Changing a built-in rule of ``task.py`` changes its fingerprint: :func:`kernel_mismatch`
 (asked by ``TransportSim`` before it runs a kernel) then reports the rule, and the sim runs
