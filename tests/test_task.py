@@ -7,14 +7,20 @@ import pytest
 from cotransport_env import (
     TERMINATION_REASONS,
     AgentObsLayout,
+    BackendFallbackWarning,
     CoTransportEnv,
     ObsLayout,
     TransportConfig,
+    compiled,
     cotransport_v1,
     task,
 )
 from cotransport_env.pettingzoo_env import CoTransportParallelEnv
 from cotransport_env.vector_env import CoTransportVectorEnv
+
+# Changed declarations run numpy on purpose here (the test that adds a field expects the
+# warning that says so).
+pytestmark = pytest.mark.filterwarnings("ignore::cotransport_env.BackendFallbackWarning")
 
 
 @pytest.mark.parametrize(("n", "d"), [(2, 1), (3, 2), (5, 3)])
@@ -121,7 +127,11 @@ def test_a_field_and_a_term_added_in_one_place_reach_every_env(monkeypatch):
     bonus = task.RewardTerm("reward_bonus", "0.5 per step", lambda c: np.full(c.steps.shape, 0.5))
     monkeypatch.setattr(task, "OBSERVATION", (*task.OBSERVATION, speed))
     monkeypatch.setattr(task, "REWARD_TERMS", (*task.REWARD_TERMS, bonus))
-    env = CoTransportEnv()
+    # Without their kernel rules (tests/test_kernel_rules.py adds those) the numpy reference
+    # runs, and says so (once per reason and process).
+    monkeypatch.setattr(compiled, "_warned", set())
+    with pytest.warns(BackendFallbackWarning, match="not the built-in one"):
+        env = CoTransportEnv()
     assert env.layout.names[-1] == "object_speed" and env.observation_space.shape == (16,)
     obs, _ = env.reset(seed=1)
     obs, reward, *_, info = env.step(env.action_space.sample())
