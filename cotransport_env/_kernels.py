@@ -698,13 +698,16 @@ def _control_step(
             dmax = 0.0
             for i in range(n):
                 x0 = robot_pos[b, i, 0] - object_pos[b, 0]
+                obs[b, i * d] = robot_pos[b, i, 0] - object_pos[b, 0]  # robot_rel_pos
                 t1 = 0.0
                 t2 = 0.0
                 if d > 1:
                     x1 = robot_pos[b, i, 1] - object_pos[b, 1]
+                    obs[b, i * d + 1] = robot_pos[b, i, 1] - object_pos[b, 1]  # robot_rel_pos
                     t1 = x1 * x1
                     if d > 2:
                         x2 = robot_pos[b, i, 2] - object_pos[b, 2]
+                        obs[b, i * d + 2] = robot_pos[b, i, 2] - object_pos[b, 2]  # robot_rel_pos
                         t2 = x2 * x2
                 d2 = _dot_short(x0 * x0, t1, t2, d)
                 watched = d2
@@ -811,15 +814,10 @@ def _control_step(
                 else:
                     t2 = vo * vo
                     u2 = e * e
-            # The observation row, task.OBSERVATION's fields in layout order.
-            for i in range(n):
-                for k in range(d):
-                    obs[b, i * d + k] = robot_pos[b, i, k] - object_pos[b, k]
-            for k in range(d):
-                obs[b, nd + k] = object_vel[b, k]  # object_vel
-                obs[b, nd + d + k] = command_vel[b, k]  # command_vel
-                obs[b, nd + 2 * d + k] = command_acc[b, k]  # command_acc
-                obs[b, nd + 3 * d + k] = object_vel[b, k] - command_vel[b, k]  # tracking_error
+                obs[b, nd + k] = vo  # object_vel
+                obs[b, nd + d + k] = vc  # command_vel
+                obs[b, nd + 2 * d + k] = buf[odv + k]  # command_acc
+                obs[b, nd + 3 * d + k] = vo - vc  # tracking_error
             speed2 = _dot_short(sq_v, t1, t2, d)
             e_norm = math.sqrt(_dot_short(sq_e, u1, u2, d))
 

@@ -432,10 +432,21 @@ class _Context:
         self.row, self.step, self.sensed, self.z = row, step, sensed, z
 
 
-def _accessor_sub(expr: str, ctx: _Context, sensor_offsets: dict[str, str]) -> str:
+def _accessor_sub(
+    expr: str, ctx: _Context, sensor_offsets: dict[str, str], names=None, k=None
+) -> str:
+    """``expr`` with its accessors replaced by the kernel's reads: the sensed buffer for a
+    sensor's state where ``ctx`` has one, else the state arrays; ``names`` maps an accessor
+    of axis ``k`` to a local of the kernel that holds it, ``k`` (an int) fixes the axis."""
+    names = names or {}
+
     def sub(match):
         name, args = match.group(1), _split_args(match.group(2))
         state, per_robot = _ACCESSORS[name]
+        if args[-1] == "k" and name in names:
+            return names[name]
+        if k is not None:
+            args = [str(k) if a == "k" else a for a in args]
         if ctx.sensed is not None and state in sensor_offsets:
             return ctx.sensed.format(_plus(sensor_offsets[state], _index(args, per_robot)))
         return f"{state}[b, {', '.join(args)}]"
@@ -508,6 +519,34 @@ def _observation_lines(found, sensors, ctx: _Context) -> list[str]:
             n_d += 1
     if pending:
         lines += _loop(False, pending)
+    return lines
+
+
+# The nominal step's locals of axis k in its loop over axes (what the old hand-written kernel
+# read): the object velocity, the command and its derivative.
+_STEP_LOCALS = {"OBJECT_VEL": "vo", "COMMAND_VEL": "vc", "COMMAND_ACC": "buf[odv + k]"}
+
+
+def _fused_observation(found, part) -> list[str]:
+    """The observation of the nominal step (no sensors), written inside its own loops
+    (``_observation_lines``' separate loops made it 5% slower: the fields then read back the
+    arrays the step had just written): ``part`` an int ``c``: the per-robot fields' axis ``c``
+    beside the step's ``x<c> = robot_pos[b, i, c] - object_pos[b, c]``; ``"vector"``: the other
+    fields in its loop over axes ``k``, reading its locals."""
+    ctx, lines, n_nd, n_d = _Context("b"), [], 0, 0
+    for entry, rule in found:
+        offset = _terms(n_nd, n_d)
+        if entry.per_robot:
+            if part != "vector":
+                index = "i * d" + (f" + {part}" if part else "")
+                expr = _accessor_sub(rule.code, ctx, {}, k=part)
+                lines.append(f"obs[b, {_plus(offset, index)}] = {expr}  # {entry.name}")
+            n_nd += 1
+        else:
+            if part == "vector":
+                expr = _accessor_sub(rule.code, ctx, {}, names=_STEP_LOCALS)
+                lines.append(f"obs[b, {_plus(offset, 'k')}] = {expr}  # {entry.name}")
+            n_d += 1
     return lines
 
 
@@ -690,9 +729,14 @@ def _blocks(decl, rules: KernelRules) -> dict:
         + [f"{e.name!r}: {v}," for (e, _), v in zip(found["reward_terms"], terms, strict=True)],
         "CALL_NOMINAL": _call_lines(False),
         "CALL_SCENARIO": _call_lines(True),
-        "_STEP_OBSERVATION": {
-            False: _observation_lines(obs, sensors, _Context("b")),
+        "_STEP_OBSERVATION": {  # the nominal kernel writes the fields in its own loops
+            False: [],
             True: _observation_lines(obs, sensors, step_ctx),
+        },
+        "_STEP_OBS_VECTOR": {False: _fused_observation(obs, "vector"), True: []},
+        **{
+            f"_STEP_OBS_ROBOT_{c}": {False: _fused_observation(obs, c), True: []}
+            for c in range(3)
         },
         "_PAIRWISE_SUM": {
             "STEP": _pairwise_lines("buf[o_stack + {}]", "buf[o_vals + {}]", "buf[{}]"),
@@ -772,6 +816,8 @@ def render(decl=None, rules: KernelRules = RULES, template: str | None = None) -
             "NAME": name,
             "LABEL": name.removeprefix("_"),
             "STEP_OBSERVATION": blocks["_STEP_OBSERVATION"][scenario],
+            "STEP_OBS_VECTOR": blocks["_STEP_OBS_VECTOR"][scenario],
+            **{f"STEP_OBS_ROBOT_{c}": blocks[f"_STEP_OBS_ROBOT_{c}"][scenario] for c in range(3)},
             "PAIRWISE_SUM": blocks["_PAIRWISE_SUM"]["STEP"],
         }
         out += _expand(sections["STEP"], {"SCENARIO": scenario}, step)
