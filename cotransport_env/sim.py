@@ -15,12 +15,14 @@ the two equal.
 
 from __future__ import annotations
 
+import operator
+import os
 from dataclasses import dataclass
 from typing import Any, NoReturn
 
 import numpy as np
 
-from cotransport_env import compiled, task
+from cotransport_env import _kernels, compiled, task
 from cotransport_env.checks import is_int
 from cotransport_env.commands import COMMANDS
 from cotransport_env.config import TransportConfig
@@ -75,8 +77,9 @@ class StepResult:
 @dataclass
 class StepBuffers:
     """The compiled kernel's outputs for a batch (see :meth:`TransportSim.act_into`):
-    ``terms`` holds the four built-in reward terms in :data:`~cotransport_env.task.REWARD_TERMS`
-    order, ``code`` the termination codes (0 none, k: ``TERMINATION_REASONS[k - 1]``)."""
+    ``terms`` holds the built-in reward terms in :data:`~cotransport_env.task.REWARD_TERMS`
+    order, ``code`` the termination codes (0 none, k: ``TERMINATION_REASONS[k - 1]``); the
+    fields are ``compiled.OUTPUT_ARRAYS``, in the kernel's order."""
 
     obs: np.ndarray
     reward: np.ndarray
@@ -98,8 +101,11 @@ class TransportSim:
 
     ``backend``: ``"numba"`` (the compiled kernel of :mod:`cotransport_env.compiled`; a
     ``ValueError`` says why when it cannot run this config), ``"numpy"`` (the reference) or
-    ``None``: numba where it covers the config, else numpy (the default, also set per process
-    with :func:`cotransport_env.compiled.set_default_backend`). ``sim.backend`` says which runs.
+    ``None``: numba where it covers the config, else numpy with a
+    :class:`~cotransport_env.compiled.BackendFallbackWarning` saying why, once per reason (the
+    default, also set per process with :func:`cotransport_env.compiled.set_default_backend`;
+    ``COTRANSPORT_DISABLE_NUMBA=1`` runs numpy without a word). ``sim.backend`` says which
+    runs.
 
     A command family that is not one of the built-in ones is user code: its parameters and
     outputs are checked (shapes, finiteness, its own ``bounds()``) at every reset and step,
@@ -307,10 +313,7 @@ class TransportSim:
         _, kind, consts = self._kernel_consts
         self._reset_kernel(
             u, idx.astype(np.int64), start_kind, k_start, self.directions, start_consts,
-            kind, consts,
-            self.robot_pos, self.object_pos, self.object_vel, self.time, self.steps,
-            self.lost_steps, self.command_params, self.command_vel, self.command_acc,
-            obs, err, pen, self.episode_noise_key, self._reset_scenario,
+            kind, consts, *_STATE(self), obs, err, pen, self.episode_noise_key, self._reset_scenario,
         )  # fmt: skip
         return ResetRows(self, idx, obs, err, pen)
 
@@ -402,11 +405,21 @@ class TransportSim:
             why = f"the command {type(self.command).__name__} is not a built-in family"
         elif not self.declaration.is_builtin():
             why = "the task declaration (cotransport_env.task) is not the built-in one"
+        elif os.environ.get(compiled.DISABLE_ENV_VAR, "").strip() == "1":
+            if backend == "numba":
+                raise ValueError(
+                    f"backend='numba' cannot run this config: the compiled kernels are "
+                    f"disabled ({compiled.DISABLE_ENV_VAR}=1)"
+                )
+            return "numpy"  # asked for: no warning
         elif not compiled.AVAILABLE:
-            why = "numba is not installed (or disabled by COTRANSPORT_DISABLE_NUMBA=1)"
+            why = "numba is not installed (or cannot be imported)"
+        else:
+            why = compiled.kernel_mismatch()
         if why is not None:
             if backend == "numba":
                 raise ValueError(f"backend='numba' cannot run this config: {why}")
+            compiled.fallback_warning(why)
             return "numpy"
         kernels = compiled.load_kernels()
         cfg = self.config
@@ -444,7 +457,7 @@ class TransportSim:
         return StepBuffers(
             obs=np.empty((b, self._obs_size)),
             reward=np.empty(b),
-            terms=np.empty((b, 4)),
+            terms=np.empty((b, len(self._term_names))),
             err=np.empty(b),
             pen=np.empty((b, n)),
             code=np.empty(b, dtype=np.int8),
@@ -452,67 +465,25 @@ class TransportSim:
             truncated=np.empty(b, dtype=bool),
         )
 
-    def act_into(self, actions: np.ndarray, out: StepBuffers) -> None:
-        """:meth:`act` with the compiled kernel, writing into ``out`` (from
-        :meth:`step_buffers`) instead of new arrays: what the single env uses, where a step's
-        allocations would be a third of its time. The arrays in ``out`` are overwritten by
-        the next call; whoever hands them on copies them."""
-        params, kind, consts = self._kernel_consts
-        if self._scenario is None:
-            bad = self._kernel(
-                self.robot_pos, self.object_pos, self.object_vel, self.time, self.steps,
-                self.lost_steps, self.command_params, self.command_vel, self.command_acc,
-                actions, params, kind, consts,
-                out.obs, out.reward, out.terms, out.err, out.pen, out.code, out.terminated,
-                out.truncated,
-            )  # fmt: skip
-        else:  # the scenario's stages, hidden parameters and sensors in the same call
-            bad = self._kernel(
-                self.robot_pos, self.object_pos, self.object_vel, self.time, self.steps,
-                self.lost_steps, self.command_params, self.command_vel, self.command_acc,
-                actions, params, kind, consts,
-                out.obs, out.reward, out.terms, out.err, out.pen, out.code, out.terminated,
-                out.truncated,
-                self.episode_contact_gain, self.episode_speed_scale, self.episode_action_delay,
-                self.action_history, self.episode_failure, self.episode_force_amplitude,
-                self.episode_force_phase, self.episode_noise_key,
-                self._scenario,
-            )  # fmt: skip
-        if bad >= 0:
-            raise NonFiniteActionError(np.flatnonzero(~np.isfinite(actions).all(axis=1)))
+    #: :meth:`act` with the compiled kernel, writing into ``out`` (from :meth:`step_buffers`)
+    #: instead of new arrays (the single env's step); the kernel's call is generated with
+    #: the kernels from their argument tables (``cotransport_env/_kernels.py``).
+    act_into = _kernels.act_into
 
-    def info_row_from(self, index: int, out: StepBuffers) -> dict[str, Any]:
-        """:meth:`info_row` after :meth:`act_into`, read from ``out`` (the same keys, in the
-        same order, with the same values: ``tests/test_compiled_envs.py``)."""
-        tracking, action, penetration, termination = out.terms[index].tolist()
-        names = self._term_names
-        code = int(out.code[index])
-        return {
-            "tracking_error": float(out.err[index]),
-            "object_position": self.object_pos[index].copy(),
-            "object_velocity": self.object_vel[index].copy(),
-            "command_velocity": self.command_vel[index].copy(),
-            "command_acceleration": self.command_acc[index].copy(),
-            "penetration": out.pen[index].copy(),
-            "time": float(self.time[index]),
-            "termination_reason": TERMINATION_REASONS[code - 1] if code else "",
-            "termination_code": code,
-            names[0]: tracking,
-            names[1]: action,
-            names[2]: penetration,
-            names[3]: termination,
-        }
+    #: :meth:`info_row` after :meth:`act_into`, read from ``out`` (the same keys, in the same
+    #: order, with the same values: ``tests/test_compiled_envs.py``); generated from the
+    #: declaration's info fields with the kernels (``cotransport_env/_kernels.py``).
+    info_row_from = _kernels.info_row_from
 
     def _act_compiled(self, actions: np.ndarray) -> StepResult:
         out = self.step_buffers()  # new arrays: the result is handed on as it is
         self.act_into(actions, out)
         t = out.terms
-        names = self._term_names
         return StepResult(
             reward=out.reward,
             terminated=out.terminated,
             truncated=out.truncated,
-            terms={names[0]: t[:, 0], names[1]: t[:, 1], names[2]: t[:, 2], names[3]: t[:, 3]},
+            terms={name: t[:, k] for k, name in enumerate(self._term_names)},
             tracking_error=out.err,
             penetration=out.pen,
             termination_code=out.code if out.terminated.any() else self._no_codes,
@@ -760,32 +731,16 @@ class _Sensed:
 
 
 #: The arrays of a sim's world (batch first), all copied by :class:`WorldRows`; in the order
-#: the compiled kernels take them.
-STATE_ARRAYS = (
-    "robot_pos",
-    "object_pos",
-    "object_vel",
-    "time",
-    "steps",
-    "lost_steps",
-    "command_params",
-    "command_vel",
-    "command_acc",
-)
+#: the compiled kernels take them (``compiled.STATE_ARRAYS``).
+STATE_ARRAYS = compiled.STATE_ARRAYS
 
-#: The scenario's arrays (:data:`~cotransport_env.task.EPISODE_PARAMETERS`, then the delay
+#: The scenario's arrays (:data:`~cotransport_env.task.EPISODE_PARAMETERS`, with the delay
 #: line ``action_history``), in the order the compiled ``scenario_step`` takes them after
-#: the state, the step's inputs and its outputs.
-SCENARIO_ARRAYS = (
-    "episode_contact_gain",
-    "episode_speed_scale",
-    "episode_action_delay",
-    "action_history",
-    "episode_failure",
-    "episode_force_amplitude",
-    "episode_force_phase",
-    "episode_noise_key",
-)
+#: the state, the step's inputs and its outputs (``compiled.SCENARIO_ARRAYS``).
+SCENARIO_ARRAYS = compiled.SCENARIO_ARRAYS
+
+# The state arrays in the kernels' order, read in one go (the reset kernel's call).
+_STATE = operator.attrgetter(*STATE_ARRAYS)
 
 
 class WorldRows:

@@ -17,6 +17,10 @@ from cotransport_env import (
 from cotransport_env.pettingzoo_env import CoTransportParallelEnv, agent_observations
 from cotransport_env.vector_env import CoTransportVectorEnv
 
+# Changed declarations run numpy on purpose here (the test that adds a field expects the
+# warning that says so).
+pytestmark = pytest.mark.filterwarnings("ignore::cotransport_env.BackendFallbackWarning")
+
 
 @pytest.mark.parametrize(("n", "d"), [(2, 1), (3, 2), (5, 3)])
 def test_layouts_follow_the_declared_fields(n, d):
