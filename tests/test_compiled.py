@@ -427,7 +427,9 @@ SCENARIO_CASES = [
     ),
     # 9 robots: at B = 1 the force's sum over robots runs in blocks of 8 (see compiled).
     ("hard", 2, 9, CircleCommand(), dict(failure_window=(0.0, 0.1), max_separation=3.0)),
-    ("nominal", 2, 3, CircleCommand(), dict(disturbance_period=3.0)),  # nothing on
+    # Every knob neutral but disturbance_period (no force to time): the scenario kernel with
+    # nothing on. The nominal kernel's own bitwise test is test_nominal_step_is_bitwise_...
+    ("nominal", 2, 3, CircleCommand(), dict(disturbance_period=3.0)),
 ]
 
 
@@ -487,6 +489,61 @@ def test_scenario_step_is_bitwise_from_the_same_state(kernels, libm, case, batch
     assert ends > 0
     if cfg.robot_failure and cfg.failure_window[1] <= 0.3:
         assert failed > 0
+
+
+NOMINAL_STEP_CASES = [
+    (1, 2, ConstantCommand(), {}),
+    (2, 3, CircleCommand(), dict(action_penalty=0.1, penetration_penalty=1.0)),
+    (2, 3, PaperCommand(), dict(start="paper", max_separation=3.0)),
+    (3, 4, LissajousCommand(), {}),
+    (2, 9, RandomSmoothCommand(n_components=5), {}),  # the force's sum in blocks of 8 at B = 1
+]
+
+
+@pytest.mark.parametrize("batch", [1, 7])
+@pytest.mark.parametrize(
+    "dim,n,command,overrides", NOMINAL_STEP_CASES,
+    ids=[f"{c[0]}d-{c[1]}-{c[2].name}" for c in NOMINAL_STEP_CASES],
+)  # fmt: skip
+def test_nominal_step_is_bitwise_from_the_same_state(kernels, libm, dim, n, command, overrides,
+                                                     batch):  # fmt: skip
+    """The nominal kernel (control_step, what the envs run without a scenario) from the numpy
+    world copied into it before every step: every state array and output entry equal, zero
+    unequal entries (the rollouts' 1e-12 covers the resets' ulps, not the step)."""
+    cfg = _config(dim, n, command, overrides)
+    assert cfg.is_nominal
+    ref = TransportSim(cfg, batch_size=batch, backend="numpy")
+    fast = TransportSim(cfg, batch_size=batch)
+    assert fast.backend == "numba" and fast._kernel is kernels.control_step
+    ref.reset_many(range(batch), [np.random.default_rng(s) for s in range(batch)])
+    out = Outputs(batch, n, dim)
+    rng = np.random.default_rng(batch + n)
+    seed, ends, compared = 100, 0, 0
+    for step in range(150):
+        for name in STATE:
+            getattr(fast, name)[...] = getattr(ref, name)
+        if step % 17 == 0:
+            push = rng.uniform(-1.5, 1.5, (batch, n * dim))
+        action = push + rng.normal(0.0, 0.7, (batch, n * dim))
+        res, terms, obs = reference_step(ref, action)
+        assert kernel_step(kernels, fast, action, out) == -1
+        pairs = [*((name, getattr(fast, name), getattr(ref, name)) for name in STATE),
+                 ("obs", out.obs, obs), ("reward", out.reward, res.reward),
+                 ("terms", out.terms, terms), ("err", out.err, res.tracking_error),
+                 ("pen", out.pen, res.penetration), ("code", out.code, res.termination_code),
+                 ("terminated", out.terminated, res.terminated),
+                 ("truncated", out.truncated, res.truncated)]  # fmt: skip
+        for name, got, want in pairs:
+            unequal = np.count_nonzero(~((got == want) | (np.isnan(got) & np.isnan(want)))
+                                       if got.dtype.kind == "f" else got != want)  # fmt: skip
+            assert unequal == 0, f"{name}: {unequal} entries not bitwise equal at step {step}"
+            compared += got.size
+        ended = np.flatnonzero(res.terminated | res.truncated)
+        if ended.size:
+            ends += ended.size
+            ref.reset_many(ended, [np.random.default_rng(seed + j) for j in range(ended.size)])
+            seed += ended.size
+    assert ends > 0 and compared > 0
 
 
 @pytest.mark.parametrize("case", SCENARIO_CASES, ids=map(_scenario_id, SCENARIO_CASES))
