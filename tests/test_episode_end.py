@@ -11,19 +11,8 @@ from baselines.qp_controller import QPController
 from cotransport_env import TERMINATION_REASONS, TransportConfig, TransportSim, cotransport_v1
 from cotransport_env.vector_env import CoTransportVectorEnv
 
-
-@pytest.fixture(autouse=True, params=["numba", "numpy"])
-def default_backend(request):
-    """Every test here on both backends: the env-level numbers hold the numpy rules to
-    independent values too, not only through the kernel comparison (where a wrong rule in
-    both would agree)."""
-    from cotransport_env import compiled
-
-    if request.param == "numba" and not compiled.AVAILABLE:
-        pytest.skip("numba is not installed")
-    previous = compiled.set_default_backend(request.param)
-    yield request.param
-    compiled.set_default_backend(previous)
+# Every test here on both backends (tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("both_backends")
 
 
 # The gains training/configs/tuned_gains.json holds for control_dt 0.05 (a fixed copy, so this

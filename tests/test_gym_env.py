@@ -13,19 +13,8 @@ from hypothesis import strategies as st
 
 from cotransport_env import CoTransportEnv, TransportConfig
 
-
-@pytest.fixture(autouse=True, params=["numba", "numpy"])
-def default_backend(request):
-    """Every test here on both backends: the env-level numbers hold the numpy rules to
-    independent values too, not only through the kernel comparison (where a wrong rule in
-    both would agree)."""
-    from cotransport_env import compiled
-
-    if request.param == "numba" and not compiled.AVAILABLE:
-        pytest.skip("numba is not installed")
-    previous = compiled.set_default_backend(request.param)
-    yield request.param
-    compiled.set_default_backend(previous)
+# Every test here on both backends (tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("both_backends")
 
 
 ENV_ID = "cotransport_env:CoTransport-v1"
