@@ -35,7 +35,8 @@ test: $(VENV)/.test
 # wheel ships none, tests/test_packaging.py checks it): gain searches on every scenario, every
 # seed of every (mode, training preset), the comparison on every scenario, the wall-time table;
 # then the 0.01 s gains and table (the same policies at a finer control period).
-# The checked-in files are replaced explicitly: --write-configs (tuned gains), --overwrite (runs).
+# The checked-in files are replaced only by the study itself: gains written with --write-configs,
+# runs trained in staging folders and moved into place when complete (see the README).
 study: $(VENV)/.demo
 	$(PY) -m training.study --jobs 2 --seeds 5
 	$(PY) -m training.gain_search --control-dt 0.01 --write-configs

@@ -178,7 +178,8 @@ def _toy_run(folder: Path, label: str, group: str, seed: int) -> None:
     arrays, norm = runs.stamped_export(actor, None, 123, "toy export")
     runs.write_export(folder, "best", arrays, norm)
     record = runs.make_record(mode="single", config=config, args={"seed": seed}, label=label,
-                              group_name=group, trainer="toy", algorithm="hill climbing")  # fmt: skip
+                              group_name=group, seeds_used=[[seed, seed + 1]], trainer="toy",
+                              algorithm="hill climbing")  # fmt: skip
     runs.write_record(folder, record)
 
 

@@ -23,7 +23,7 @@ from training.policies import load_run
 from training.trainers.sb3.checks import LABELS
 from training.trainers.sb3.export import export_policy
 
-SINGLE = {"label": "PPO single", "group_name": "single"}
+SINGLE = {"label": "PPO single", "group_name": "single", "seeds_used": []}
 
 REPO = Path(__file__).resolve().parents[1]
 GAINS = {"velocity_gain": 4.0, "position_gain": 10.0}
@@ -57,7 +57,7 @@ def _run(folder: Path, model, mode="single", seed=None, hyperparameters=None,
         kw["args"] = {"mode": mode, "seed": seed, "out": str(folder)}
     config = TransportConfig(**config_kwargs)
     record = runs.make_record(mode=mode, config=config, hyperparameters=hyperparameters,
-                              label=LABELS[mode], group_name=mode, **kw)  # fmt: skip
+                              label=LABELS[mode], group_name=mode, seeds_used=[], **kw)  # fmt: skip
     record["run_id"] = f"{seed}-{folder.name}"  # train_ppo stamps a random one per run
     runs.write_record(folder, record)
     return folder
@@ -585,11 +585,18 @@ def test_a_suite_on_the_episodes_a_run_was_evaluated_or_selected_on_is_refused(t
     argv = ["--runs", str(shipped), "--no-tuned", "--no-plots", "--out", str(out)]
     err = _refused(capsys, [*argv, "--seed-base", str(EVAL_ENV_SEED - 1), "--episodes", "8"])
     assert f"reach into seeds {EVAL_ENV_SEED}..{EVAL_ENV_SEED + n_eval - 1}" in err, err
+    # the edge: the paper's seed is seed_base, the random ones seed_base + 1 .. + episodes
+    err = _refused(capsys, [*argv, "--seed-base", str(EVAL_ENV_SEED - 8), "--episodes", "8"])
+    assert f"the suite's seeds {EVAL_ENV_SEED - 8}..{EVAL_ENV_SEED} reach into" in err, err
     assert "'PPO single'" in err and "seed 0" in err
     err = _refused(capsys, [*argv, "--seed-base", "2", "--episodes", "1"])
     assert "reach into seeds" in err and "seed 0" in err  # seed 0's copies start at seeds 0..
     assert not out.exists()
-    new = runs.make_record(mode="single", config=TransportConfig(), seeds_used=[[5, 9]], **SINGLE)
+    new = runs.make_record(
+        mode="single", config=TransportConfig(), **{**SINGLE, "seeds_used": [[5, 9]]}
+    )
     assert runs.seeds_used(new) == [[5, 9]]
     with pytest.raises(ValueError, match="seed ranges"):
-        runs.make_record(mode="single", config=TransportConfig(), seeds_used=[[9, 5]], **SINGLE)
+        runs.make_record(
+            mode="single", config=TransportConfig(), **{**SINGLE, "seeds_used": [[9, 5]]}
+        )

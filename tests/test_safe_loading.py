@@ -25,7 +25,7 @@ from training.trainers.sb3.export import export_policy
 
 def _labels(mode: str) -> dict:
     """The row label and group name train_ppo records for ``mode``."""
-    return {"label": LABELS[mode], "group_name": mode}
+    return {"label": LABELS[mode], "group_name": mode, "seeds_used": []}
 
 
 REPO = Path(__file__).resolve().parents[1]

@@ -210,6 +210,9 @@ def convert_run(run_dir: str | Path, out: str | Path | None = None) -> Path:
             env_id=runs.OLD_FORMAT_ENV_ID,
             label=LABELS[mode],
             group_name=mode,
+            # what the old run used, from its seed and hyperparameters (the rule of records
+            # written before seeds_used)
+            seeds_used=runs.seeds_used({"args": args, "hyperparameters": hp}),
             package_version=None,  # the old record did not say
             conversion={
                 "tool": "python -m training.convert_run",

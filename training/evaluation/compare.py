@@ -131,6 +131,7 @@ from training.evaluation import (
 from training.evaluation.gains import read_gains, tuned_gains_path
 from training.policies import RandomPolicy, ZeroPolicy, load_run
 from training.runs import check_output_folder, current_env_id, group_name, row_label
+from training.runs.stop_signals import Stopped, StopSignals
 
 #: ``results.csv``: the scenario and the policy, the normal-approximation metrics of earlier
 #: versions, then the statistics (:mod:`training.statistics`; ``*_tuned_qp``: against the
@@ -164,6 +165,9 @@ COLUMNS = [
 ]
 #: How the tuned baseline's row label starts (the reference of the statistics).
 TUNED_LABEL = "QP, tuned gains"
+#: The row labels SB3's modes record (kept for code of earlier versions; compare reads the
+#: record's ``label``).
+MODE_LABELS = dict(runs_module.record.LEGACY_SB3_LABELS)
 #: How the baselines' row labels start (every other row is a trained policy's).
 BASELINE_LABELS = ("QP, ", "zero", "random")
 #: The seed of every bootstrap (the same inputs give the same table).
@@ -893,10 +897,11 @@ def main(argv=None) -> list[dict]:
             for policy in members:
                 record = getattr(policy, "record", None)
                 for lo, hi in runs_module.seeds_used(record) if record else ():
-                    if args.seed_base < hi and lo < last:
+                    # the suite's seeds: seed_base (the paper's) .. seed_base + episodes
+                    if args.seed_base < hi and lo <= last:
                         parser.error(
                             f"--seed-base {args.seed_base}: the suite's seeds {args.seed_base}.."
-                            f"{last - 1} reach into seeds {lo}..{hi - 1}, which the run of row "
+                            f"{last} reach into seeds {lo}..{hi - 1}, which the run of row "
                             f"{label!r} (seed {record['args'].get('seed')}) trained, evaluated or "
                             "selected its policy on"
                         )
@@ -916,8 +921,12 @@ def main(argv=None) -> list[dict]:
     rows, titles = [], {}
     # Everything goes to a staging folder beside --out and into --out at the end: an
     # interrupted comparison leaves the previous tables and plots as they were, not a mix.
-    stage = Path(tempfile.mkdtemp(prefix=f".{args.out.name}.compare-", dir=args.out.parent))
+    stops = StopSignals()
+    stops.__enter__()  # SIGTERM (the study's stop, a kill) as Ctrl-C: the staging folder goes
+    stops.raising = True
+    stage = None
     try:
+        stage = Path(tempfile.mkdtemp(prefix=f".{args.out.name}.compare-", dir=args.out.parent))
         for scenario, suite in suites.items():
             found, paper_runs, scores = run_comparison(suite, policies[scenario],
                                                        args.bootstrap_reps)  # fmt: skip
@@ -931,10 +940,17 @@ def main(argv=None) -> list[dict]:
                 write_plots(paper_runs, stage, scenario)
                 write_profile(scores, stage, scenario, args.bootstrap_reps)
         write_tables(rows, stage, titles)
-        for path in sorted(stage.iterdir()):
-            os.replace(path, args.out / path.name)
+        with stops.held():  # the new files all go in, or none
+            for path in sorted(stage.iterdir()):
+                os.replace(path, args.out / path.name)
+    except Stopped as exc:
+        print(f"compare stopped by {exc}; {args.out} keeps its previous tables and plots",
+              file=sys.stderr)  # fmt: skip
+        raise SystemExit(128 + exc.signum) from None
     finally:
-        shutil.rmtree(stage, ignore_errors=True)
+        stops.__exit__(None, None, None)
+        if stage is not None:
+            shutil.rmtree(stage, ignore_errors=True)
     print((args.out / "results.md").read_text())
     return rows
 

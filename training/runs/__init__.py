@@ -109,7 +109,9 @@ from training.runs.record import (
     OLD_FORMAT_ENV_ID,
     PER_AGENT_MODES,
     RECORD_NAME,
+    REQUIRED_RECORD_KEYS,
     STAMP_KEY,
+    SUPPORTED_ACTIVATIONS,
     TAGS,
     TANH_NORMAL_ACTIVATIONS,
     TANH_NORMAL_POLICY,
@@ -135,7 +137,9 @@ __all__ = [
     "OLD_FORMAT_ENV_ID",
     "PER_AGENT_MODES",
     "RECORD_NAME",
+    "REQUIRED_RECORD_KEYS",
     "STAMP_KEY",
+    "SUPPORTED_ACTIVATIONS",
     "TAGS",
     "TANH_NORMAL_ACTIVATIONS",
     "TANH_NORMAL_POLICY",
@@ -171,3 +175,16 @@ __all__ = [
     "write_export",
     "write_record",
 ]
+
+#: Names of earlier versions that moved to a trainer's adapter (SB3's model export needs torch and
+#: SB3, which this package does not import): found there on first use.
+_MOVED = {name: "training.trainers.sb3.export" for name in ("export_policy", "exported_policy",
+                                                           "export_arrays")}  # fmt: skip
+
+
+def __getattr__(name: str):
+    if name in _MOVED:
+        import importlib
+
+        return getattr(importlib.import_module(_MOVED[name]), name)
+    raise AttributeError(f"module 'training.runs' has no attribute {name!r}")

@@ -80,7 +80,7 @@ def make_record(
     env_id: str | None = None,
     label: str,
     group_name: str,
-    seeds_used: list | None = None,
+    seeds_used: list,
     **extra,
 ) -> dict:
     """The run record (module docstring) of a run trained in ``mode`` on ``config`` (a
@@ -121,7 +121,7 @@ def make_record(
         "package_version": cotransport_env.__version__,
         "label": _check_text(label, "label"),
         "group_name": _check_text(group_name, "group_name"),
-        "seeds_used": _check_ranges(seeds_used or [], "seeds_used"),
+        "seeds_used": _check_ranges(seeds_used, "seeds_used"),
         **extra,
     }
     json.dumps(record, allow_nan=False)  # JSON data only, or TypeError/ValueError here
@@ -266,7 +266,7 @@ def record_config(record: dict, run_dir: str | Path, allow_env_id: str | Iterabl
 #: The row label and group folder name of records written before they carried them
 #: (``label``, ``group_name``): what the trainers of package 0.5 wrote, by ``trainer`` and
 #: ``mode``. A record that carries its own is read as it is; new trainers write theirs.
-_LEGACY_SB3_LABELS = {"single": "PPO single", "multi": "PPO multi", "residual": "PPO residual",
+LEGACY_SB3_LABELS = {"single": "PPO single", "multi": "PPO multi", "residual": "PPO residual",
                       "mappo": "MAPPO"}  # fmt: skip
 _LEGACY_TRAINERS = ("sb3", "rllib", "benchmarl")
 
@@ -275,7 +275,7 @@ def _legacy_label(record: dict) -> tuple[str, str]:
     trainer = record.get("trainer") or "sb3"
     mode = record.get("mode")
     if trainer == "sb3":
-        return _LEGACY_SB3_LABELS.get(mode, f"PPO {mode}"), str(mode)
+        return LEGACY_SB3_LABELS.get(mode, f"PPO {mode}"), str(mode)
     if trainer not in _LEGACY_TRAINERS:
         raise ValueError(
             f"run record trainer {trainer!r} carries no row label (label) and is not one whose "

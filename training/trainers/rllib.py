@@ -75,7 +75,7 @@ import numpy as np
 from cotransport_env.task import SCENARIO_NAMES
 from training import CONFIG_DIR, runs
 from training.cli import positive_int
-from training.cluster import ClusterError, init_ray, ray_address
+from training.cluster import CONNECT_TIMEOUT_S, ClusterError, init_ray, ray_address  # noqa: F401
 from training.evaluation.episodes import EVAL_ENV_SEED
 from training.runs.record import is_finite_number as finite
 from training.runs.stop_signals import StopSignals

@@ -82,7 +82,7 @@ from training.evaluation.study.tables import (
     time_to_quality,
     write_quality,
 )
-from training.runs import atomic_write_json
+from training.runs import atomic_write_json, check_output_folder
 
 __all__ = [
     "GOAL_MARGIN",
@@ -302,7 +302,7 @@ class Study:
         if code == 0:
             self.status[key] = "done"
             entry["status"] = "done"
-        elif code in (130, 143, -2, -15) and self.stopping:
+        elif self.stopping:  # the stop's signal ended it (130, 143, or however it ended)
             self.status[key] = "interrupted"
             entry["status"] = "interrupted"
         elif self.attempts[key] < runner.ATTEMPTS and not self.stopping:
@@ -380,6 +380,20 @@ def _backend(parser, args):
     return runner.RayBackend(cpus)
 
 
+def _lock(parser, results: Path):
+    """Hold ``results/.study.lock`` while the study runs: a second study on the same root would
+    empty the first one's staging folders."""
+    import fcntl
+
+    handle = open(results / ".study.lock", "w")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        parser.error(f"another study is running on {results.parent if results.name == 'results' else results} "
+                     f"(it holds {results / '.study.lock'}); wait for it or stop it first")  # fmt: skip
+    return handle
+
+
 def _tables(study: Study) -> list[str]:
     """The driver's own step: the tables from what the jobs wrote (rebuilt when a comparison
     ran in this invocation or a table is missing). Returns what it wrote."""
@@ -410,6 +424,15 @@ def _tables(study: Study) -> list[str]:
 def main(argv=None) -> dict:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.out is not None:
+        try:
+            check_output_folder(args.out, "--out")
+        except ValueError as exc:
+            parser.error(str(exc))
+    if args.backend == "local" and (args.address is not None or args.num_cpus is not None):
+        parser.error("--address and --num-cpus apply to --backend ray")
+    if args.address is not None and args.num_cpus is not None:
+        parser.error("--num-cpus sets a local Ray's CPUs; a cluster (--address) has its own")
     layout = Layout.of(args.out)
     study = Study(args, layout)
     reasons = study.decide()
@@ -421,6 +444,8 @@ def main(argv=None) -> dict:
             )
         return {"reasons": reasons}
     backend = _backend(parser, args)
+    layout.results.mkdir(parents=True, exist_ok=True)
+    lock = _lock(parser, layout.results)
     for key in study.jobs:
         study.status[key] = "pending"
     started = time.perf_counter()
@@ -447,6 +472,7 @@ def main(argv=None) -> dict:
         signum = runner.run(backend, ready, study.start, finish, show, on_stop)
     finally:
         progress.close()
+        lock.close()  # the tables are the driver's own step: no job runs past here
         if args.backend == "ray":
             import ray
 

@@ -316,7 +316,7 @@ def gains_staleness(job: Job) -> str | None:
 
 
 def _hash_file(h, path: Path) -> None:
-    h.update(str(path).encode())
+    h.update(str(Path(path).resolve()).encode())
     try:
         h.update(path.read_bytes())
     except OSError:
@@ -367,7 +367,12 @@ def install_run(job: Job) -> None:
     shutil.rmtree(old, ignore_errors=True)
     if out.exists():
         out.rename(old)
-    staging.rename(out)
+    try:
+        staging.rename(out)
+    except OSError:
+        if old.exists():
+            old.rename(out)  # the finished run back in place
+        raise
     shutil.rmtree(old, ignore_errors=True)
 
 

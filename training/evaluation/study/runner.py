@@ -39,6 +39,20 @@ def _command(argv: list[str]) -> list[str]:
     return [sys.executable, "-m", *argv]
 
 
+def _end_with_parent() -> None:
+    """In the child before it runs (Linux): SIGTERM when the study's process dies, however it
+    dies (a SIGKILL included), so no job outlives the study."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+_PREEXEC = _end_with_parent if sys.platform.startswith("linux") else None
+
+
 # ----------------------------------------------------------------------------- backends
 class LocalBackend:
     """At most ``lanes`` jobs side by side on this machine."""
@@ -56,7 +70,8 @@ class LocalBackend:
         log.parent.mkdir(parents=True, exist_ok=True)
         handle = log.open("w")
         proc = subprocess.Popen(_command(argv), stdout=handle, stderr=subprocess.STDOUT,
-                                env=job_env(), start_new_session=True)  # fmt: skip
+                                env=job_env(), start_new_session=True,
+                                preexec_fn=_PREEXEC)  # fmt: skip
         self.running[key] = (proc, handle, time.perf_counter())
 
     def poll(self, timeout: float) -> list[tuple[str, int, float, str]]:
@@ -92,22 +107,52 @@ class LocalBackend:
         self.running.clear()
 
 
-def _ray_task(argv: list[str], log: str, env: dict) -> tuple[int, float, str, str]:
-    """One job on a Ray worker: the subprocess, its exit status, wall time, the node and the
-    package version there. A cancel (the study stopped) becomes SIGINT to the subprocess."""
+def _ray_task(argv: list[str], log: str, env: dict, cwd: str, flag) -> tuple[int, float, str, str]:
+    """One job on a Ray worker: the subprocess in the driver's working folder (which a
+    cluster's nodes must have at the same path), its exit status, wall time, the node and the
+    package version there. The study's stop reaches it through ``flag`` (an actor it polls):
+    the signal is forwarded to the subprocess, which ends as it would on its own."""
+    import ray
+
     import cotransport_env
 
     start = time.perf_counter()
+    node = socket.gethostname()
     Path(log).parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as handle:
+        if not os.path.isdir(cwd):
+            print(f"node {node} has no folder {cwd} (the study's working folder): a cluster "
+                  "needs the study's folders on storage every node mounts at the same path",
+                  file=handle)  # fmt: skip
+            return 2, time.perf_counter() - start, node, cotransport_env.__version__
         proc = subprocess.Popen(_command(argv), stdout=handle, stderr=subprocess.STDOUT, env=env,
-                                start_new_session=True)  # fmt: skip
+                                cwd=cwd, start_new_session=True, preexec_fn=_PREEXEC)  # fmt: skip
+        sent = False
         try:
-            code = proc.wait()
-        except KeyboardInterrupt:  # ray.cancel
+            while proc.poll() is None:
+                time.sleep(0.5)
+                if not sent:
+                    signum = ray.get(flag.get.remote())
+                    if signum:
+                        proc.send_signal(signum)
+                        sent = True
+        except KeyboardInterrupt:  # a forced cancel
             proc.send_signal(signal.SIGINT)
-            code = proc.wait()
-    return code, time.perf_counter() - start, socket.gethostname(), cotransport_env.__version__
+            proc.wait()
+    return proc.returncode, time.perf_counter() - start, node, cotransport_env.__version__
+
+
+class _StopFlag:
+    """The study's stop signal, for its Ray tasks to poll (0: none)."""
+
+    def __init__(self):
+        self.signum = 0
+
+    def set(self, signum: int) -> None:
+        self.signum = int(signum)
+
+    def get(self) -> int:
+        return self.signum
 
 
 class RayBackend:
@@ -123,13 +168,15 @@ class RayBackend:
         self.cpus = int(cpus)
         self.lanes = max(1, self.cpus)
         self.task = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
+        self.flag = ray.remote(num_cpus=0)(_StopFlag).remote()
+        self.cwd = os.getcwd()
         self.running: dict = {}  # ObjectRef -> (key, start)
 
     def capacity(self) -> int:
         return self.lanes - len(self.running)
 
     def submit(self, key: str, argv: list[str], log: Path) -> None:
-        ref = self.task.remote(argv, str(Path(log).resolve()), job_env())
+        ref = self.task.remote(argv, str(Path(log).resolve()), job_env(), self.cwd, self.flag)
         self.running[ref] = (key, time.perf_counter())
 
     def _collect(self, refs) -> list[tuple[str, int, float, str]]:
@@ -160,9 +207,10 @@ class RayBackend:
         return self._collect(ready)
 
     def stop(self, signum: int) -> list[tuple[str, int, float, str]]:
+        """The signal to every running job (through the flag the tasks poll), then their ends."""
+        self.ray.get(self.flag.set.remote(signum))
         refs = list(self.running)
-        for ref in refs:
-            self.ray.cancel(ref)  # KeyboardInterrupt in the task: SIGINT to its subprocess
+        self.ray.wait(refs, num_returns=len(refs))
         return self._collect(refs)
 
     def close(self) -> None:
@@ -223,6 +271,8 @@ def run(
     the signal forwarded to them and their ends passed to ``finish``) and returns its number;
     ``None`` when everything ran."""
     with StopSignals(replace_any=True) as stops:
+        # A hang-up (the terminal or ssh session closed) stops the study as SIGTERM does.
+        hangup = signal.signal(signal.SIGHUP, lambda *_: stops.caught.append(signal.SIGTERM))
         try:
             while True:
                 if stops.first() is not None:
@@ -241,4 +291,5 @@ def run(
                     finish(*result)
                 progress()
         finally:
+            signal.signal(signal.SIGHUP, hangup)
             backend.close()

@@ -20,7 +20,7 @@ from training import CONFIG_DIR, runs
 from training.cli import finite_number, read_json_object
 from training.evaluation.episodes import EVAL_ENV_SEED
 from training.evaluation.gains import read_gains, tuned_gains_path
-from training.runs import check_output_folder
+from training.runs import check_output_folder, overwrite
 from training.trainers.common import MAX_SEED, env_config, have_module
 
 if TYPE_CHECKING:
@@ -29,6 +29,14 @@ if TYPE_CHECKING:
 
 MODES = runs.MODES  # single, multi, residual, mappo
 MAX_ROLLOUT_ROWS = 2**22
+# Names of earlier versions of this module (the run-folder rules now live in training.runs).
+CHECKPOINT_FILE_RE = overwrite.CHECKPOINT_FILE_RE
+RUN_FILES = overwrite.RUN_FILES
+TEMP_FILE_RE = overwrite.TEMP_FILE_RE
+TENSORBOARD_DIR_RE = overwrite.TENSORBOARD_DIR_RE
+TENSORBOARD_FILE_RE = overwrite.TENSORBOARD_FILE_RE
+OLD_RECORD_KEYS = overwrite.OLD_RECORD_KEYS
+OLD_RECORD_OPTIONAL_KEYS = overwrite.OLD_RECORD_OPTIONAL_KEYS
 #: The row label of each mode's runs in a comparison (the record's ``label``).
 LABELS = {"single": "PPO single", "multi": "PPO multi", "residual": "PPO residual",
           "mappo": "MAPPO"}  # fmt: skip
