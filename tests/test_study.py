@@ -280,27 +280,36 @@ def test_a_failed_job_is_retried_once_then_reported_and_what_needs_it_does_not_r
     assert not (root / "results" / "results.csv").exists()  # never a smaller table
 
 
-def test_ctrl_c_stops_the_study_and_its_jobs_cleanly_and_the_next_run_continues(tmp_path):
+@pytest.mark.parametrize(
+    ("backend", "signame", "status"),
+    [("local", "SIGINT", 130), ("local", "SIGHUP", 143), ("ray", "SIGINT", 130)],
+)
+def test_ctrl_c_stops_the_study_and_its_jobs_cleanly_and_the_next_run_continues(
+    tmp_path, backend, signame, status
+):
     import json
     import os
     import signal
     import subprocess
     import time
 
+    if backend == "ray":
+        pytest.importorskip("ray")
     root = tmp_path / "s"
     argv = [*TINY, "--budget-scale", "0.05", "--out", str(root)]
+    run_argv = [*argv, "--backend", "ray", "--num-cpus", "2"] if backend == "ray" else argv
     env = {**os.environ, "PYTHONPATH": str(study.Path(study.__file__).resolve().parents[3])}
-    proc = subprocess.Popen([sys.executable, "-m", "training.study", *argv], env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "training.study", *run_argv], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
     staging = root / "models" / "nominal" / "single" / ".seed0.incomplete"
     deadline = time.monotonic() + 120
     while not (staging / "args.json").is_file():  # training has started
         assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
         time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)  # the study alone, not its process group
+    proc.send_signal(getattr(signal, signame))  # the study alone, not its process group
     out = proc.communicate(timeout=120)[0].decode()
-    assert proc.returncode == 130, out
-    assert "stopped by signal 2; run the same command again to continue" in out
+    assert proc.returncode == status, out
+    assert f"stopped by signal {status - 128}; run the same command again to continue" in out
     summary = json.loads((root / "results" / "study_summary.json").read_text())
     statuses = {k: v["status"] for k, v in summary["jobs"].items()}
     assert statuses["train/nominal/single/seed0"] == "interrupted"
@@ -314,3 +323,21 @@ def test_ctrl_c_stops_the_study_and_its_jobs_cleanly_and_the_next_run_continues(
                            capture_output=True, text=True, check=True).stdout.splitlines()  # fmt: skip
     assert [line.split()[0] for line in lines] == ["run", "run", "run"]
     assert "no run yet" in lines[0]  # started again from scratch
+
+
+def test_a_second_study_on_the_same_root_and_an_out_that_is_a_file_are_refused(tmp_path, capsys):
+    import fcntl
+
+    results = tmp_path / "s" / "results"
+    results.mkdir(parents=True)
+    with open(results / ".study.lock", "a") as held:  # a study running on the root
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(SystemExit) as exc:
+            study.main([*TINY, "--out", str(tmp_path / "s")])
+        assert exc.value.code == 2
+    assert "another study is running on" in capsys.readouterr().err
+    assert not (tmp_path / "s" / "models").exists()
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(SystemExit) as exc:
+        study.main([*TINY, "--out", str(tmp_path / "afile")])
+    assert exc.value.code == 2 and "exists and is not a folder" in capsys.readouterr().err

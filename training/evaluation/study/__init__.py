@@ -385,7 +385,7 @@ def _lock(parser, results: Path):
     empty the first one's staging folders."""
     import fcntl
 
-    handle = open(results / ".study.lock", "w")
+    handle = open(results / ".study.lock", "a")  # "a": an existing lock file is not rewritten
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:

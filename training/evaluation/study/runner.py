@@ -39,18 +39,25 @@ def _command(argv: list[str]) -> list[str]:
     return [sys.executable, "-m", *argv]
 
 
-def _end_with_parent() -> None:
-    """In the child before it runs (Linux): SIGTERM when the study's process dies, however it
-    dies (a SIGKILL included), so no job outlives the study."""
-    try:
-        import ctypes
+def _child_setup() -> None:
+    """In a job's process before it runs: the stop signals at their defaults and unblocked (a
+    Ray worker's thread blocks and ignores them, and a child inherits both across exec, so a
+    forwarded SIGINT would never arrive), and on Linux SIGTERM when the study's process dies,
+    however it dies (a SIGKILL included), so that no job outlives the study."""
+    stops = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, stops)
+    for signum in stops:
+        signal.signal(signum, signal.SIG_DFL)
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
 
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
 
 
-_PREEXEC = _end_with_parent if sys.platform.startswith("linux") else None
+_PREEXEC = _child_setup if os.name == "posix" else None
 
 
 # ----------------------------------------------------------------------------- backends
