@@ -600,3 +600,34 @@ def test_a_suite_on_the_episodes_a_run_was_evaluated_or_selected_on_is_refused(t
         runs.make_record(
             mode="single", config=TransportConfig(), **{**SINGLE, "seeds_used": [[9, 5]]}
         )
+
+
+def test_a_sigterm_during_a_comparison_leaves_the_previous_results_and_no_staging(tmp_path):
+    """The study forwards SIGTERM to a running comparison: it ends with 143, its staging folder
+    removed, --out as it was."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "res"
+    out.mkdir()
+    (out / "results.md").write_text("previous\n")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "training.compare", "--runs", "--no-tuned", "--no-plots",
+         "--episodes", "5000", "--scenario", "all", "--out", str(out)],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob(".res.compare-*")):  # the suite has started
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    assert "keeps its previous tables and plots" in err and "Traceback" not in err
+    assert not list(tmp_path.glob(".res.compare-*"))
+    assert [p.name for p in out.iterdir()] == ["results.md"]
+    assert (out / "results.md").read_text() == "previous\n"

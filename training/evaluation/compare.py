@@ -885,7 +885,13 @@ def main(argv=None) -> list[dict]:
                 path = args.gains
                 if args.gains_dir is not None:
                     path = args.gains_dir / tuned_gains_path(args.control_dt, scenario).name
-                gains = _tuned_gains(args.control_dt, path, scenario=scenario)
+                try:
+                    gains = _tuned_gains(args.control_dt, path, scenario=scenario)
+                except ValueError as exc:
+                    if args.gains_dir is None:
+                        raise
+                    raise ValueError(f"--gains-dir {args.gains_dir}, scenario {scenario}: "
+                                     + str(exc).removeprefix("--gains: ")) from None  # fmt: skip
             policies[scenario] = build_policies(config, runs, args.control_dt, args.random,
                                                 gains=gains, allow_env_id=args.allow_env_id,
                                                 groups=args.group)  # fmt: skip
