@@ -271,6 +271,8 @@ class Study:
                 if reason is None:
                     self.status[key] = "kept"
                     self.state[key] = self._kept_entry(job)
+                    if job.staging is not None:  # what an earlier, killed study left there
+                        shutil.rmtree(job.staging, ignore_errors=True)
                     continue
                 out.append(job)
         return out
@@ -319,11 +321,16 @@ class Study:
     stopping = False
 
     # ----------------------------------------------------------------------- bookkeeping
-    def remaining_seconds(self, lanes: int) -> float:
+    def remaining_seconds(self, lanes: int) -> tuple[float, bool]:
+        """The estimated wall time left, and whether it is a lower bound (some job of a kind
+        not timed yet: it counts as zero)."""
         done = {k: v for k, v in self.state.items() if v.get("status") in ("done", "kept")}
         todo = [j for k, j in self.jobs.items() if self.status[k] in ("pending", "running")]
         walls = [expected_seconds(j, self.previous, done) for j in todo]
-        return sum(walls) / max(1, lanes) if all(math.isfinite(w) for w in walls) else math.nan
+        known = [w for w in walls if math.isfinite(w)]
+        if todo and not known:
+            return math.nan, True
+        return sum(known) / max(1, lanes), len(known) < len(walls)
 
     def write_summary(self, extra: dict | None = None) -> dict:
         import cotransport_env
@@ -454,7 +461,7 @@ def main(argv=None) -> dict:
     def show():
         done = sum(s in ("done", "kept", "failed", "blocked") for s in study.status.values())
         running = [study.jobs[k].label for k, s in study.status.items() if s == "running"]
-        progress.update(done, running, study.remaining_seconds(backend.lanes))
+        progress.update(done, running, *study.remaining_seconds(backend.lanes))
 
     def finish(*result):
         study.finish(*result)

@@ -247,9 +247,13 @@ class Progress:
             pass
         self.done = done
 
-    def update(self, done: int, running: list[str], remaining_seconds: float) -> None:
+    def update(self, done: int, running: list[str], remaining_seconds: float,
+               at_least: bool = False) -> None:  # fmt: skip
         elapsed = time.perf_counter() - self.start
-        eta = "?" if not math.isfinite(remaining_seconds) else f"~{remaining_seconds / 60:.0f} min"
+        if not math.isfinite(remaining_seconds):
+            eta = "?"
+        else:  # ">=": jobs of a kind not timed yet count as nothing
+            eta = f"{'>=' if at_least else '~'}{remaining_seconds / 60:.0f} min"
         text = f"elapsed {elapsed / 60:.1f} min, left {eta}; running: {', '.join(running) or '-'}"
         if self.bar is not None:
             self.bar.update(done - self.done)
