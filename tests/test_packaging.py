@@ -36,6 +36,7 @@ def _data_files() -> list[str]:
     files = [f"training/configs/{p.name}" for p in (REPO / "training/configs").glob("*.json")]
     files.append("training/models/README.md")
     files.append("cotransport_env/benchmarl/conf/transport.yaml")
+    files.append("cotransport_env/kernel_template.py.in")  # kernel_rules renders from it
     groups = [*compare.shipped_runs(), *(REPO / "training/models/nominal").glob("rllib_*")]
     groups += (REPO / "training/models/nominal").glob("benchmarl_*")
     runs = [r for g in groups for r in (compare.seed_folders(g) or [g])]

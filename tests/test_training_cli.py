@@ -20,7 +20,8 @@ import cotransport_env
 from training import compare, gain_search, render, train_checks, train_ppo
 from training.evaluation.gains import read_gains
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+# The manual page that documents train_ppo (moved from the README with the rest of the manual).
+README = Path(__file__).resolve().parents[1] / "docs" / "guide" / "training.md"
 
 TINY_HP = {
     "n_envs": 2, "n_steps": 16, "batch_size": 32, "n_epochs": 1, "learning_rate": 3e-4,
