@@ -122,7 +122,7 @@ class QPController:
             raise ValueError(f"unknown solver {solver!r}; known solvers: ['auto', 'piqp', 'exact']")
         self.config = config
         # The config's task's layout: a task with fields of its own keeps the named ones.
-        self.layout = ObsLayout(config.n_robots, config.dim, task.of(config).observation)
+        self.layout = ObsLayout(config.n_robots, config.dim, task.of(config).observed(config))
         self.directions = config.direction_matrix
         self.velocity_gain = float(velocity_gain)
         self.position_gain = float(position_gain)
@@ -238,7 +238,7 @@ class DecentralizedQPController:
             config.n_robots,
             config.dim,
             bool(observe_others),
-            spec.observation,
+            spec.observed(config),
             spec.agent_constants,
         )
         self.directions = config.direction_matrix

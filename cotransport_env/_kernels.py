@@ -21,11 +21,13 @@ from cotransport_env.task import _GOLDEN, _KEY_BITS, _M1, _M2
 #: termination rules (code ``k`` is ``TERMINATION_REASONS[k - 1]``), the action stages, the
 #: sensors ``(state, knob)`` (stream ``s`` is ``SENSORS[s]``) and the info fields.
 OBSERVATION = (
-    ('robot_rel_pos', True),
-    ('object_vel', False),
-    ('command_vel', False),
-    ('command_acc', False),
-    ('tracking_error', False),
+    ('robot_rel_pos', True, None),
+    ('object_vel', False, None),
+    ('command_vel', False, None),
+    ('command_acc', False, None),
+    ('tracking_error', False, None),
+    ('last_action', True, 'observe_last_actions'),
+    ('robot_vel', True, 'observe_robot_velocity'),
 )
 REWARD_TERMS = (
     'reward_tracking',
@@ -44,8 +46,9 @@ ACTION_STAGES = (
     'failure',
 )
 SENSORS = (
-    ('robot_pos', 'position_noise'),
-    ('object_vel', 'velocity_noise'),
+    ('robot_pos', 'position_noise', None),
+    ('object_vel', 'velocity_noise', None),
+    ('robot_vel', 'velocity_noise', 'observe_robot_velocity'),
 )
 INFO_FIELDS = (
     'tracking_error',
@@ -66,6 +69,8 @@ FINGERPRINTS = (
     ('observation', 'command_vel', '8460f2aab8fc148e'),
     ('observation', 'command_acc', '1fd3476085b13e4a'),
     ('observation', 'tracking_error', '8501c1f7beb7b6bb'),
+    ('observation', 'last_action', '17b81307d0e28f8d'),
+    ('observation', 'robot_vel', '7dbc18f07213a88c'),
     ('reward_terms', 'reward_tracking', '49df73a00468dbf5'),
     ('reward_terms', 'reward_action', '31757170d924a2b8'),
     ('reward_terms', 'reward_penetration', 'f6a060ac777376fa'),
@@ -78,6 +83,7 @@ FINGERPRINTS = (
     ('action_stages', 'failure', 'bd16d898bcd86f09'),
     ('sensors', 'robot_pos', '8ba1377a6eb1a338'),
     ('sensors', 'object_vel', '76ba2e1f45c12f57'),
+    ('sensors', 'robot_vel', '81a8ea91f697db38'),
     ('info_fields', 'tracking_error', '2584175d1c047876'),
     ('info_fields', 'object_position', '5796ed2f6ff1873f'),
     ('info_fields', 'object_velocity', 'eeeda95edbce789a'),
@@ -121,6 +127,8 @@ SCENARIO_ARRAYS = (
     'episode_force_amplitude',
     'episode_force_phase',
     'episode_noise_key',
+    'last_actions',
+    'robot_vel',
 )
 
 #: The entries of ``compiled.step_params``, in order (index ``P_<NAME>``).
@@ -171,6 +179,8 @@ SCENARIO_NAMES = (
     'velocity_noise',
     'omega',  # 2 pi / disturbance_period
     'parameter_uniforms',  # the hidden parameters' uniforms per reset (after the world's)
+    'observe_last_actions',  # the observation options (config fields): the blocks of each
+    'observe_robot_velocity',
 )
 (
     S_HAS_SPEED_LIMITS,
@@ -183,6 +193,8 @@ SCENARIO_NAMES = (
     S_VELOCITY_NOISE,
     S_OMEGA,
     S_PARAMETER_UNIFORMS,
+    S_OBSERVE_LAST_ACTIONS,
+    S_OBSERVE_ROBOT_VELOCITY,
 ) = range(len(SCENARIO_NAMES))
 N_SCENARIO = len(SCENARIO_NAMES)
 
@@ -314,26 +326,40 @@ def _check_scenario(scenario):
 
 
 def _observe(
-    robot_pos, object_pos, object_vel, command_vel, command_acc, steps, noise_key, scenario, obs
+    robot_pos,
+    object_pos,
+    object_vel,
+    command_vel,
+    command_acc,
+    steps,
+    noise_key,
+    last_actions,
+    robot_vel,
+    scenario,
+    obs,
 ):
     nb, n, d = robot_pos.shape
     nd = n * d
+    _check_scenario(scenario)
+    c_last_action = int(scenario[S_OBSERVE_LAST_ACTIONS])
+    c_robot_vel = int(scenario[S_OBSERVE_ROBOT_VELOCITY])
     if (
         object_pos.shape != (nb, d)
         or object_vel.shape != (nb, d)
         or command_vel.shape != (nb, d)
         or command_acc.shape != (nb, d)
         or steps.shape[0] != nb
-        or obs.shape != (nb, nd + 4 * d)
+        or obs.shape != (nb, nd + 4 * d + c_last_action * nd + c_robot_vel * nd)
+        or last_actions.shape != (nb, c_last_action, n, d) or robot_vel.shape != (nb, n, d)
     ):
         raise ValueError("observe: inconsistent array shapes")
-    _check_scenario(scenario)
     sigma_robot_pos = scenario[S_POSITION_NOISE]
     sigma_object_vel = scenario[S_VELOCITY_NOISE]
-    if (sigma_robot_pos > 0.0 or sigma_object_vel > 0.0) and noise_key.shape[0] != nb:
+    sigma_robot_vel = scenario[S_VELOCITY_NOISE] if scenario[S_OBSERVE_ROBOT_VELOCITY] != 0.0 else 0.0
+    if (sigma_robot_pos > 0.0 or sigma_object_vel > 0.0 or sigma_robot_vel > 0.0) and noise_key.shape[0] != nb:
         raise ValueError("observe: inconsistent array shapes")
     z = np.empty(nd + 1)
-    sensed = np.empty(nd + d)
+    sensed = np.empty(2 * nd + d)
     for b in range(nb):
         # The sensed state (sim._Sensed): each sensor's array plus its sigma times
         # task.sensor_normals of the copy's key, the step and the sensor's stream.
@@ -363,6 +389,20 @@ def _observe(
         else:
             for k in range(d):
                 sensed[nd + k] = object_vel[b, k]
+        if sigma_robot_vel > 0.0:  # stream 2: robot_vel + velocity_noise * z
+            base = _noise_base(noise_key[b], steps[b], 2)
+            pairs = (nd + 1) // 2
+            for p in range(pairs):
+                zc, zs = _normal_pair(base, p, pairs)
+                z[p] = zc
+                z[pairs + p] = zs
+            for i in range(n):
+                for k in range(d):
+                    sensed[nd + d + i * d + k] = robot_vel[b, i, k] + sigma_robot_vel * z[i * d + k]
+        else:
+            for i in range(n):
+                for k in range(d):
+                    sensed[nd + d + i * d + k] = robot_vel[b, i, k]
         # The observation row, task.OBSERVATION's fields in layout order.
         for i in range(n):
             for k in range(d):
@@ -372,6 +412,18 @@ def _observe(
             obs[b, nd + d + k] = command_vel[b, k]  # command_vel
             obs[b, nd + 2 * d + k] = command_acc[b, k]  # command_acc
             obs[b, nd + 3 * d + k] = sensed[nd + k] - command_vel[b, k]  # tracking_error
+        # The observation options' fields (task.active_fields), after the fixed ones.
+        ot = nd + 4 * d
+        for r in range(c_last_action):  # last_action
+            for i in range(n):
+                for k in range(d):
+                    obs[b, ot + i * d + k] = last_actions[b, r, i, k]
+            ot += nd
+        if c_robot_vel > 0:  # robot_vel
+            for i in range(n):
+                for k in range(d):
+                    obs[b, ot + i * d + k] = sensed[nd + d + i * d + k]
+            ot += nd
 
 
 def _control_step(
@@ -399,6 +451,7 @@ def _control_step(
 ):
     nb, n, d = robot_pos.shape
     nd = n * d
+    n_opt = 0
     if (
         object_pos.shape != (nb, d)
         or object_vel.shape != (nb, d)
@@ -409,7 +462,7 @@ def _control_step(
         or command_vel.shape != (nb, d)
         or command_acc.shape != (nb, d)
         or action.shape != (nb, nd)
-        or obs.shape != (nb, nd + 4 * d)
+        or obs.shape != (nb, nd + 4 * d + n_opt)
         or reward.shape[0] != nb
         or terms.shape != (nb, 4)
         or err.shape[0] != nb
@@ -896,14 +949,24 @@ def _scenario_step(
     force_amplitude,
     force_phase,
     noise_key,
+    last_actions,
+    robot_vel,
     scenario,
 ):
     nb, n, d = robot_pos.shape
+    nd = n * d
     nh = action_history.shape[1]
     if action_history.shape != (nb, nh, n, d):
         raise ValueError("scenario_step: inconsistent array shapes")
     history = action_history.reshape((nb, nh * n * d))  # the delay line, robot by robot
-    nd = n * d
+    _check_scenario(scenario)
+    # The observation options (task.active_fields): the blocks of each, written after the
+    # fixed fields; their memory (the last actions, the robots' velocities) kept here.
+    c_last_action = int(scenario[S_OBSERVE_LAST_ACTIONS])
+    c_robot_vel = int(scenario[S_OBSERVE_ROBOT_VELOCITY])
+    n_opt = c_last_action * nd + c_robot_vel * nd
+    if last_actions.shape != (nb, c_last_action, n, d) or robot_vel.shape != (nb, n, d):
+        raise ValueError("scenario_step: inconsistent array shapes")
     if (
         object_pos.shape != (nb, d)
         or object_vel.shape != (nb, d)
@@ -914,7 +977,7 @@ def _scenario_step(
         or command_vel.shape != (nb, d)
         or command_acc.shape != (nb, d)
         or action.shape != (nb, nd)
-        or obs.shape != (nb, nd + 4 * d)
+        or obs.shape != (nb, nd + 4 * d + n_opt)
         or reward.shape[0] != nb
         or terms.shape != (nb, 4)
         or err.shape[0] != nb
@@ -928,7 +991,6 @@ def _scenario_step(
         raise ValueError("scenario_step: params must have the entries of step_params")
     _check_kind(kind, consts, d, command_params.shape[1])
     # The scenario (scenario_spec): which stages, parameters and sensors are on.
-    _check_scenario(scenario)
     speed_limits = scenario[S_HAS_SPEED_LIMITS] != 0.0
     n_delay = int(scenario[S_DELAY_LINE])
     fails = scenario[S_HAS_FAILURE] != 0.0
@@ -937,6 +999,7 @@ def _scenario_step(
     forced = scenario[S_HAS_FORCE] != 0.0
     sigma_robot_pos = scenario[S_POSITION_NOISE]
     sigma_object_vel = scenario[S_VELOCITY_NOISE]
+    sigma_robot_vel = scenario[S_VELOCITY_NOISE] if scenario[S_OBSERVE_ROBOT_VELOCITY] != 0.0 else 0.0
     omega = scenario[S_OMEGA]
     classic = drag != 0.0 or forced  # dynamics._step_rk4 instead of the Nystrom form
     if (
@@ -945,7 +1008,7 @@ def _scenario_step(
         or (n_delay > 0 and (action_delay.shape[0] != nb or history.shape != (nb, n_delay * nd)))
         or (fails and failure.shape != (nb, 2))
         or (forced and (force_amplitude.shape != (nb, d) or force_phase.shape != (nb, d)))
-        or ((sigma_robot_pos > 0.0 or sigma_object_vel > 0.0) and noise_key.shape[0] != nb)
+        or ((sigma_robot_pos > 0.0 or sigma_object_vel > 0.0 or sigma_robot_vel > 0.0) and noise_key.shape[0] != nb)
     ):
         raise ValueError("scenario_step: inconsistent array shapes")
 
@@ -1008,7 +1071,7 @@ def _scenario_step(
     o_pen = o_cmd + 2 * d * nc * gs  # the copy's penetrations (n)
     o_z = o_pen + n  # the copy's sensor noise
     o_sensed = o_z + nd + 1  # the copy's sensed state (each sensor's array)
-    o_jobs = o_sensed + nd + d  # (start, length, stride per copy of the group) of each sum
+    o_jobs = o_sensed + 2 * nd + d  # (start, length, stride per copy of the group) of each sum
     o_sums = o_jobs + 3 * (2 + 2 * d)
     o_stack = o_sums + 2 + 2 * d
     o_vals = o_stack + 3 * _STACK_ENTRIES
@@ -1064,6 +1127,10 @@ def _scenario_step(
                         a = -1.0
                     v = a * vmax
                     buf[o_asq + g * nd + j] = a * a
+                    for r in range(c_last_action - 1, 0, -1):  # newest first
+                        last_actions[b, r, i, k] = last_actions[b, r - 1, i, k]
+                    if c_last_action > 0:
+                        last_actions[b, 0, i, k] = a
                     if staged:
                         if speed_limits:
                             v = v * speed_scale[b, i]
@@ -1077,6 +1144,8 @@ def _scenario_step(
                             history[b, j] = now
                         if i == failed:
                             v = 0.0
+                    if c_robot_vel > 0:  # what the robot holds
+                        robot_vel[b, i, k] = v
                     vel[i, k, g] = v
             coef[n, g] = neg_gain
             if gain_varies:
@@ -1473,6 +1542,20 @@ def _scenario_step(
             else:
                 for k in range(d):
                     buf[o_sensed + nd + k] = object_vel[b, k]
+            if sigma_robot_vel > 0.0:  # stream 2: robot_vel + velocity_noise * z
+                base = _noise_base(noise_key[b], st, 2)
+                pairs = (nd + 1) // 2
+                for p in range(pairs):
+                    zc, zs = _normal_pair(base, p, pairs)
+                    buf[o_z + p] = zc
+                    buf[o_z + pairs + p] = zs
+                for i in range(n):
+                    for k in range(d):
+                        buf[o_sensed + nd + d + i * d + k] = robot_vel[b, i, k] + sigma_robot_vel * buf[o_z + i * d + k]
+            else:
+                for i in range(n):
+                    for k in range(d):
+                        buf[o_sensed + nd + d + i * d + k] = robot_vel[b, i, k]
             # The observation row, task.OBSERVATION's fields in layout order.
             for i in range(n):
                 for k in range(d):
@@ -1482,6 +1565,18 @@ def _scenario_step(
                 obs[b, nd + d + k] = command_vel[b, k]  # command_vel
                 obs[b, nd + 2 * d + k] = command_acc[b, k]  # command_acc
                 obs[b, nd + 3 * d + k] = buf[o_sensed + nd + k] - command_vel[b, k]  # tracking_error
+            # The observation options' fields (task.active_fields), after the fixed ones.
+            ot = nd + 4 * d
+            for r in range(c_last_action):  # last_action
+                for i in range(n):
+                    for k in range(d):
+                        obs[b, ot + i * d + k] = last_actions[b, r, i, k]
+                ot += nd
+            if c_robot_vel > 0:  # robot_vel
+                for i in range(n):
+                    for k in range(d):
+                        obs[b, ot + i * d + k] = buf[o_sensed + nd + d + i * d + k]
+                ot += nd
             speed2 = _dot_short(sq_v, t1, t2, d)
             e_norm = math.sqrt(_dot_short(sq_e, u1, u2, d))
 
@@ -1665,11 +1760,16 @@ def _reset_rows(
     err,
     pen,
     noise_key,
+    last_actions,
+    robot_vel,
     scenario,
 ):
     nb, n, d = robot_pos.shape
     nd = n * d
     m = idx.shape[0]
+    _check_scenario(scenario)
+    c_last_action = int(scenario[S_OBSERVE_LAST_ACTIONS])
+    c_robot_vel = int(scenario[S_OBSERVE_ROBOT_VELOCITY])
     if (
         object_pos.shape != (nb, d)
         or object_vel.shape != (nb, d)
@@ -1681,7 +1781,8 @@ def _reset_rows(
         or command_acc.shape != (nb, d)
         or directions.shape != (n, d)
         or u.shape[0] != m
-        or obs.shape != (m, nd + 4 * d)
+        or obs.shape != (m, nd + 4 * d + c_last_action * nd + c_robot_vel * nd)
+        or last_actions.shape != (nb, c_last_action, n, d) or robot_vel.shape != (nb, n, d)
         or err.shape[0] != m
         or pen.shape != (m, n)
     ):
@@ -1694,13 +1795,13 @@ def _reset_rows(
     _check_sampling(kind, consts, d)
     if k_start != _start_uniforms(start_kind, n, d):
         raise ValueError("k_start is not the start's number of uniforms (see reset_uniforms)")
-    _check_scenario(scenario)
     k_params = int(scenario[S_PARAMETER_UNIFORMS])
     if u.shape[1] != k_start + _command_uniforms(kind, consts, d) + k_params:
         raise ValueError("u has the wrong number of columns (see reset_uniforms)")
     sigma_robot_pos = scenario[S_POSITION_NOISE]
     sigma_object_vel = scenario[S_VELOCITY_NOISE]
-    if (sigma_robot_pos > 0.0 or sigma_object_vel > 0.0) and noise_key.shape[0] != nb:
+    sigma_robot_vel = scenario[S_VELOCITY_NOISE] if scenario[S_OBSERVE_ROBOT_VELOCITY] != 0.0 else 0.0
+    if (sigma_robot_pos > 0.0 or sigma_object_vel > 0.0 or sigma_robot_vel > 0.0) and noise_key.shape[0] != nb:
         raise ValueError("reset_rows: inconsistent array shapes")
     rows = np.empty(m, dtype=np.int64)
     for j in range(m):  # numpy's indexing: negative indices count from the end
@@ -1724,7 +1825,7 @@ def _reset_rows(
     stack = np.empty(3 * _STACK_ENTRIES)
     vals = np.empty(_STACK_VALUES)
     z = np.empty(nd + 1)
-    sensed = np.empty(nd + d)
+    sensed = np.empty(2 * nd + d)
 
     for j in range(m):
         b = rows[j]
@@ -1990,6 +2091,20 @@ def _reset_rows(
         else:
             for k in range(d):
                 sensed[nd + k] = object_vel[b, k]
+        if sigma_robot_vel > 0.0:  # stream 2: robot_vel + velocity_noise * z
+            base = _noise_base(noise_key[b], steps[b], 2)
+            pairs = (nd + 1) // 2
+            for p in range(pairs):
+                zc, zs = _normal_pair(base, p, pairs)
+                z[p] = zc
+                z[pairs + p] = zs
+            for i in range(n):
+                for k in range(d):
+                    sensed[nd + d + i * d + k] = robot_vel[b, i, k] + sigma_robot_vel * z[i * d + k]
+        else:
+            for i in range(n):
+                for k in range(d):
+                    sensed[nd + d + i * d + k] = robot_vel[b, i, k]
         # The observation row, task.OBSERVATION's fields in layout order.
         for i in range(n):
             for k in range(d):
@@ -1999,6 +2114,18 @@ def _reset_rows(
             obs[j, nd + d + k] = command_vel[b, k]  # command_vel
             obs[j, nd + 2 * d + k] = command_acc[b, k]  # command_acc
             obs[j, nd + 3 * d + k] = sensed[nd + k] - command_vel[b, k]  # tracking_error
+        # The observation options' fields (task.active_fields), after the fixed ones.
+        ot = nd + 4 * d
+        for r in range(c_last_action):  # last_action
+            for i in range(n):
+                for k in range(d):
+                    obs[j, ot + i * d + k] = last_actions[b, r, i, k]
+            ot += nd
+        if c_robot_vel > 0:  # robot_vel
+            for i in range(n):
+                for k in range(d):
+                    obs[j, ot + i * d + k] = sensed[nd + d + i * d + k]
+            ot += nd
 
 
 # ---------------------------------------------------------------------------- host side
@@ -2068,6 +2195,8 @@ def act_into(sim, actions, out):
             sim.episode_force_amplitude,
             sim.episode_force_phase,
             sim.episode_noise_key,
+            sim.last_actions,
+            sim.robot_vel,
             sim._scenario,
         )
     if bad >= 0:

@@ -385,6 +385,10 @@ def scenario_spec(config) -> np.ndarray:
         out[SCENARIO_NAMES.index(sensor.knob)] = getattr(config, sensor.knob)
     out[S_OMEGA] = 2.0 * np.pi / config.disturbance_period
     out[S_PARAMETER_UNIFORMS] = sum(p.n_uniforms(config) for p in active)
+    # The observation options: the blocks of each option field (task.ObsField.option).
+    for f in decl.observation:
+        if f.option is not None:
+            out[SCENARIO_NAMES.index(f.option)] = f.count(config)
     return out
 
 
@@ -510,11 +514,11 @@ def _layout_mismatch() -> str | None:
 
     decl = task.builtin()
     for what, kernel, declared in (
-        ("observation fields", _kernels.OBSERVATION, tuple((f.name, f.per_robot) for f in decl.observation)),
+        ("observation fields", _kernels.OBSERVATION, tuple((f.name, f.per_robot, f.option) for f in decl.observation)),
         ("reward terms", _kernels.REWARD_TERMS, tuple(t.name for t in decl.reward_terms)),
         ("termination rules", _kernels.TERMINATION_REASONS, decl.reasons),
         ("action stages", _kernels.ACTION_STAGES, tuple(s.name for s in decl.action_stages)),
-        ("sensors", _kernels.SENSORS, tuple((s.state, s.knob) for s in decl.sensors)),
+        ("sensors", _kernels.SENSORS, tuple((s.state, s.knob, s.option) for s in decl.sensors)),
         ("info fields", _kernels.INFO_FIELDS, tuple(f.name for f in decl.info_fields)),
     ):  # fmt: skip
         if kernel != declared:

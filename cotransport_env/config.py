@@ -59,6 +59,8 @@ MAX_STEP_PHASE = 1.0
 MAX_ROBOTS = 64
 # MAX_MAGNITUDE (lengths, speeds, gains and times) and MAX_ACTION_DELAY: see cotransport_env.knobs.
 MAX_EPISODE_STEPS = 10**9
+# observe_last_actions: each past action adds N * dim entries; the presets delay at most 2 steps.
+MAX_OBSERVED_ACTIONS = 16
 # RK4 substeps per control step: more means a control_dt or contact_gain far outside the
 # model's range (one step would take seconds).
 MAX_SUBSTEPS = 10_000
@@ -81,7 +83,10 @@ class TransportConfig:
     ``h sqrt(k_f N) <= 0.3``; 0.025 s at the defaults), ``episode_seconds``.
     Task: ``command`` (a name in :data:`cotransport_env.commands.COMMANDS` or a
     :class:`~cotransport_env.commands.VelocityCommand`), ``start`` (``"random"`` or
-    ``"paper"``, or a start of the task). Scenario: ``scenario`` (a name in
+    ``"paper"``, or a start of the task). Observation options (off by default):
+    ``observe_last_actions`` (the last k actions as commanded, normalised, newest first) and
+    ``observe_robot_velocity`` (each robot's velocity in the last step, as sensed), fields
+    after the built-in ones (:data:`cotransport_env.task.OBSERVATION`). Scenario: ``scenario`` (a name in
     :data:`cotransport_env.task.SCENARIOS`, or a scenario of the task) and its knobs
     (:data:`cotransport_env.knobs.KNOBS`), each ``None`` for the scenario's value; ``knobs``
     holds them resolved, grouped (:class:`~cotransport_env.knobs.ScenarioKnobs`).
@@ -111,6 +116,10 @@ class TransportConfig:
     action_penalty: float = 0.0
     penetration_penalty: float = 0.0
     termination_penalty: float = 1.0
+    # Observation options (task.ObsField.option): off by default, so the observation of
+    # CoTransport-v1 is unchanged; each adds fields after the built-in ones.
+    observe_last_actions: int = 0
+    observe_robot_velocity: bool = False
     # Scenario (cotransport_env.knobs.SCENARIOS) and its knobs: None takes the scenario's
     # value. The same fields as cotransport_env.knobs.ScenarioKnobs, in its order.
     scenario: str = "nominal"
@@ -145,6 +154,7 @@ class TransportConfig:
         set_ = object.__setattr__.__get__(self)  # frozen: normalise fields in place
         self._resolve_task(set_, task)
         self._check_numbers(set_)
+        self._check_observation_options(set_)
         self._resolve_scenario(set_)
         self._resolve_directions(set_)
         self._resolve_timing(set_)
@@ -204,6 +214,21 @@ class TransportConfig:
         if self.lost_contact_seconds is not None:
             value = _positive("lost_contact_seconds", self.lost_contact_seconds)
             set_("lost_contact_seconds", _bounded("lost_contact_seconds", value))
+
+    def _check_observation_options(self, set_) -> None:
+        k = self.observe_last_actions
+        if isinstance(k, bool) or not isinstance(k, int | np.integer):
+            raise TypeError(f"observe_last_actions must be an int, got {type(k).__name__}")
+        if not 0 <= k <= MAX_OBSERVED_ACTIONS:
+            raise ValueError(
+                f"observe_last_actions must be in [0, {MAX_OBSERVED_ACTIONS}] (the number of "
+                f"past actions observed), got {k}"
+            )
+        set_("observe_last_actions", int(k))
+        flag = self.observe_robot_velocity
+        if not isinstance(flag, bool | np.bool_):
+            raise TypeError(f"observe_robot_velocity must be a bool, got {type(flag).__name__}")
+        set_("observe_robot_velocity", bool(flag))
 
     def _scenarios(self) -> dict:
         return SCENARIOS if self._task is None else self._task.scenario_presets()
@@ -471,7 +496,12 @@ class TransportConfig:
             )
         # Fields added after a record could be written: their absence means the value that
         # reproduces that record's (older) task, which is the default.
-        missing_ok = {"scenario", *(k.name for k in KNOBS)}
+        missing_ok = {
+            "scenario",
+            "observe_last_actions",
+            "observe_robot_velocity",
+            *(k.name for k in KNOBS),
+        }
         unknown = sorted(set(record) - names)
         missing = sorted(names - set(record) - missing_ok)
         if unknown or missing:

@@ -98,6 +98,9 @@ RULES = KernelRules(
         KernelRule("command_vel", "8460f2aab8fc148e", "COMMAND_VEL(k)"),
         KernelRule("command_acc", "1fd3476085b13e4a", "COMMAND_ACC(k)"),
         KernelRule("tracking_error", "8501c1f7beb7b6bb", "OBJECT_VEL(k) - COMMAND_VEL(k)"),
+        # The observation options: ``r`` the block (an int option's), after the fixed fields.
+        KernelRule("last_action", "17b81307d0e28f8d", "LAST_ACTION(r, i, k)"),
+        KernelRule("robot_vel", "7dbc18f07213a88c", "ROBOT_VEL(i, k)"),
     ),
     reward_terms=(
         KernelRule("reward_tracking", "49df73a00468dbf5", "{r} = -e_norm"),
@@ -154,6 +157,7 @@ RULES = KernelRules(
     sensors=(
         KernelRule("robot_pos", "8ba1377a6eb1a338"),
         KernelRule("object_vel", "76ba2e1f45c12f57"),
+        KernelRule("robot_vel", "81a8ea91f697db38"),
     ),
     info_fields=(
         KernelRule("tracking_error", "2584175d1c047876", "float(out.err[index])"),
@@ -200,6 +204,8 @@ SCENARIO_NAMES = (
     ("velocity_noise", ""),
     ("omega", "2 pi / disturbance_period"),
     ("parameter_uniforms", "the hidden parameters' uniforms per reset (after the world's)"),
+    ("observe_last_actions", "the observation options (config fields): the blocks of each"),
+    ("observe_robot_velocity", ""),
 )
 STATE_ARRAYS = (
     "robot_pos",
@@ -224,6 +230,8 @@ SCENARIO_ARRAYS = (
     "episode_force_amplitude",
     "episode_force_phase",
     "episode_noise_key",
+    "last_actions",
+    "robot_vel",
 )
 
 # The world as the observation rules read it: accessor -> (state array, per robot).
@@ -233,6 +241,8 @@ _ACCESSORS = {
     "OBJECT_VEL": ("object_vel", False),
     "COMMAND_VEL": ("command_vel", False),
     "COMMAND_ACC": ("command_acc", False),
+    "ROBOT_VEL": ("robot_vel", True),
+    "LAST_ACTION": ("last_actions", True),
 }
 
 
@@ -260,6 +270,8 @@ def fingerprint(entry) -> str | None:
         if field.name in _DOC_FIELDS:
             continue
         value = getattr(entry, field.name)
+        if value is None and field.default is None:
+            continue  # unset, as before the field existed: the fingerprint stays
         if callable(value):
             source = _source(value, set())
             if source is None:
@@ -505,9 +517,10 @@ def _observation_lines(found, sensors, ctx: _Context) -> list[str]:
                 *("    " + s for s in _loop(per_robot, [f"{slot} = {true}"])),
             ]  # fmt: skip
     lines.append("# The observation row, task.OBSERVATION's fields in layout order.")
+    fixed, options = _split_options(found)
     n_nd = n_d = 0
     pending: list[str] = []
-    for entry, rule in found:
+    for entry, rule in fixed:
         offset = _terms(n_nd, n_d)
         expr = _accessor_sub(rule.code, ctx, offsets)
         if entry.per_robot:
@@ -521,7 +534,51 @@ def _observation_lines(found, sensors, ctx: _Context) -> list[str]:
             n_d += 1
     if pending:
         lines += _loop(False, pending)
+    if options and ctx.step is not None:
+        lines += _option_lines(options, ctx, offsets, _terms(n_nd, n_d))
     return lines
+
+
+def _split_options(found) -> tuple[list, list]:
+    """The fields without an option and those with one (the observation options), which
+    the layout puts after the others (``task.active_fields``; the kernels write them at
+    offsets known at run time)."""
+    fixed = [(e, r) for e, r in found if e.option is None]
+    options = [(e, r) for e, r in found if e.option is not None]
+    return fixed, options
+
+
+def _count_var(entry) -> str:
+    return _var("c_", entry.name)
+
+
+def _option_lines(options, ctx: _Context, offsets: dict[str, str], base: str) -> list[str]:
+    """The observation options' fields after the fixed ones: each ``c_<name>`` blocks
+    (:func:`_option_counts`), block ``r`` of an int option reading its accessors' ``r``."""
+    lines = [
+        "# The observation options' fields (task.active_fields), after the fixed ones.",
+        f"ot = {base}",
+    ]
+    for entry, rule in options:
+        size = "nd" if entry.per_robot else "d"
+        index = "i * d + k" if entry.per_robot else "k"
+        expr = _accessor_sub(rule.code, ctx, offsets)
+        body = _loop(entry.per_robot, [f"obs[{ctx.row}, ot + {index}] = {expr}"])
+        # A field whose rule reads no block ``r`` (a bool option) is one block or none.
+        blocks = re.search(r"\br\b", rule.code)
+        head = f"for r in range({_count_var(entry)}):" if blocks else f"if {_count_var(entry)} > 0:"
+        lines += [f"{head}  # {entry.name}", *("    " + s for s in body), f"    ot += {size}"]
+    return lines
+
+
+def _option_counts(options) -> list[str]:
+    """``c_<name> = `` the blocks of each option field, from the scenario spec."""
+    return [f"{_count_var(e)} = int(scenario[S_{e.option.upper()}])" for e, _ in options]
+
+
+def _option_size(options) -> str:
+    parts = [f"{_count_var(e)} * {'nd' if e.per_robot else 'd'}" for e, _ in options]
+    return " + ".join(parts) or "0"
 
 
 # The nominal step's locals of axis k in its loop over axes (what the old hand-written kernel
@@ -536,7 +593,7 @@ def _fused_observation(found, part) -> list[str]:
     beside the step's ``x<c> = robot_pos[b, i, c] - object_pos[b, c]``; ``"vector"``: the other
     fields in its loop over axes ``k``, reading its locals."""
     ctx, lines, n_nd, n_d = _Context("b"), [], 0, 0
-    for entry, rule in found:
+    for entry, rule in _split_options(found)[0]:  # the nominal kernel observes no option
         offset = _terms(n_nd, n_d)
         if entry.per_robot:
             if part != "vector":
@@ -673,6 +730,16 @@ def _names_table(var: str, prefix: str, names) -> str:
     return "\n".join(lines)
 
 
+# The state array each option field reads, and its shape in the kernels (checked there).
+_ACCESSOR_OF_OPTION = {"last_action": "last_actions.shape", "robot_vel": "robot_vel.shape"}
+
+
+def _option_shape(entry) -> str:
+    if entry.name == "last_action":
+        return f"(nb, {_count_var(entry)}, n, d)"
+    return "(nb, n, d)"
+
+
 def _blocks(decl, rules: KernelRules) -> dict:
     found = pairs(decl, rules)
     stale = stale_rules(decl, rules)
@@ -688,7 +755,13 @@ def _blocks(decl, rules: KernelRules) -> dict:
         if entry.knob not in knobs:
             raise ValueError(f"the sensor knob {entry.knob!r} is not an entry of SCENARIO_NAMES")
     obs = found["observation"]
-    n_nd = sum(e.per_robot for e, _ in obs)
+    fixed, options = _split_options(obs)
+    for e, _ in options:
+        if e.option not in knobs:
+            raise ValueError(
+                f"the observation option {e.option!r} is not an entry of SCENARIO_NAMES"
+            )
+    n_nd = sum(e.per_robot for e, _ in fixed)
     stage_setup = [line for _, r in found["action_stages"] for line in _indent(r.setup)]
     stages = [line for _, r in found["action_stages"] for line in _indent(r.code)]
     terms = [_var("r_", r.name) for _, r in found["reward_terms"]]
@@ -697,11 +770,11 @@ def _blocks(decl, rules: KernelRules) -> dict:
     ]
     step_ctx = _Context("b", "st", "buf[o_sensed + {}]", "buf[o_z + {}]")
     return {
-        "OBSERVATION_TABLE": _tuple_literal([(e.name, e.per_robot) for e, _ in obs]),
+        "OBSERVATION_TABLE": _tuple_literal([(e.name, e.per_robot, e.option) for e, _ in obs]),
         "REWARD_TABLE": _tuple_literal([e.name for e, _ in found["reward_terms"]]),
         "TERMINATION_TABLE": _tuple_literal([e.name for e, _ in found["termination_rules"]]),
         "STAGE_TABLE": _tuple_literal([e.name for e, _ in found["action_stages"]]),
-        "SENSOR_TABLE": _tuple_literal([(e.state, e.knob) for e, _ in sensors]),
+        "SENSOR_TABLE": _tuple_literal([(e.state, e.knob, e.option) for e, _ in sensors]),
         "INFO_TABLE": _tuple_literal([e.name for e, _ in found["info_fields"]]),
         "FINGERPRINT_TABLE": _tuple_literal(fingerprints),
         "STATE_ARRAYS": _tuple_literal(STATE_ARRAYS),
@@ -714,9 +787,18 @@ def _blocks(decl, rules: KernelRules) -> dict:
         + "#: scenario kernel evaluates of the task's scenarios; ``has_*`` entries are flags.\n"
         + _names_table("SCENARIO_NAMES", "S_", SCENARIO_NAMES)
         + "\nN_SCENARIO = len(SCENARIO_NAMES)",
-        "OBS_SIZE": _terms(n_nd, len(obs) - n_nd),
+        "OBS_SIZE": _terms(n_nd, len(fixed) - n_nd),
+        "OPTION_COUNTS": _option_counts(options) or ["pass"],
+        "OPTION_SIZE": _option_size(options),
+        "OPTION_SHAPES": " or ".join(
+            f"{_ACCESSOR_OF_OPTION[e.name]} != {_option_shape(e)}" for e, _ in options
+        ) or "False",
         "N_TERMS": str(len(terms)),
-        "SENSOR_SIGMAS": [f"{s} = scenario[S_{e.knob.upper()}]" for _, e, _, s in info],
+        "SENSOR_SIGMAS": [
+            f"{s} = scenario[S_{e.knob.upper()}]"
+            + (f" if scenario[S_{e.option.upper()}] != 0.0 else 0.0" if e.option else "")
+            for _, e, _, s in info
+        ],
         "NOISY": " or ".join(f"{s} > 0.0" for *_, s in info) or "False",
         "Z_SIZE": z_size,
         "SENSED_SIZE": sensed_size,

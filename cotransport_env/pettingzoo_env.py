@@ -62,20 +62,23 @@ def agent_observations(
     Python loop over the batch or the agents. ``task``: the task whose layouts to use
     (default the config's, or with bare directions the built-in one).
     """
-    decl = task
+    decl, cfg = task, None
     if isinstance(directions, TransportConfig):
+        cfg = directions
         if decl is None:
             decl = _task.of(directions)
         directions = directions.direction_matrix
     if decl is None:
         decl = _task.current()
+    # The fields the config observes (its observation options); bare directions: none on.
+    fields = decl.observed(cfg)
     dirs = np.asarray(directions, dtype=np.float64)
     if dirs.ndim != 2:
         raise ValueError(f"directions must have shape (n_robots, dim), got {dirs.shape}")
     n_robots, dim = dirs.shape
     obs = np.asarray(global_obs, dtype=np.float64)
     size, gather, const = _agent_gather(
-        n_robots, dim, bool(observe_others), decl.observation, decl.agent_constants
+        n_robots, dim, bool(observe_others), fields, decl.agent_constants
     )
     if obs.ndim != 2 or obs.shape[1] != size:
         raise ValueError(
@@ -229,7 +232,7 @@ class CoTransportParallelEnv(ParallelEnv):
         self.layout: ObsLayout = self._team.layout
         decl = self._team.sim.declaration
         self.agent_layout = AgentObsLayout(
-            cfg.n_robots, cfg.dim, self.observe_others, decl.observation, decl.agent_constants
+            cfg.n_robots, cfg.dim, self.observe_others, decl.observed(cfg), decl.agent_constants
         )
         self.directions = cfg.direction_matrix
         self.directions.flags.writeable = False
@@ -246,7 +249,7 @@ class CoTransportParallelEnv(ParallelEnv):
             self.state_space.high[None],
             np.full_like(self.directions, dir_bound),
             self.observe_others,
-            decl,
+            decl.replace(observation=decl.observed(cfg)),
         )[0].max(axis=0)
         # One space object per agent, created once: seeding one must not reseed another.
         self.observation_spaces = {
@@ -261,7 +264,7 @@ class CoTransportParallelEnv(ParallelEnv):
         self._string_keys = frozenset(f.name for f in decl.info_fields if f.kind == "str")
         self._reward_names = tuple(t.name for t in decl.reward_terms)
         _, self._gather, self._dir_slice = _agent_gather(
-            cfg.n_robots, cfg.dim, self.observe_others, decl.observation, decl.agent_constants
+            cfg.n_robots, cfg.dim, self.observe_others, decl.observed(cfg), decl.agent_constants
         )
 
     def observation_space(self, agent: str) -> spaces.Box:

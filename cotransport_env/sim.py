@@ -124,7 +124,10 @@ class TransportSim:
         # The config's task, read by this sim for its whole life (task.TaskSpec).
         self.declaration = decl = task.of(cfg)
         self._reason_names = np.array(["", *decl.reasons], dtype=object)
-        self.layout = ObsLayout(cfg.n_robots, cfg.dim, decl.observation)
+        # The fields this config observes (task.active_fields: the observation options'
+        # fields where the config turns them on).
+        self._observed = decl.observed(cfg)
+        self.layout = ObsLayout(cfg.n_robots, cfg.dim, self._observed)
         self.directions = cfg.direction_matrix
         self.command = cfg.command
         n, d = cfg.n_robots, cfg.dim
@@ -157,9 +160,15 @@ class TransportSim:
         self._param_uniforms = tuple(p.n_uniforms(cfg) for p in self._episode_params)
         self._stages = tuple(st for st in decl.action_stages if st.active(cfg))
         self._sensors = tuple(
-            (k, sensor) for k, sensor in enumerate(decl.sensors) if getattr(cfg, sensor.knob) > 0
+            (k, sensor) for k, sensor in enumerate(decl.sensors) if sensor.observed(cfg)
         )
         self.action_history = np.zeros((b, cfg.action_delay[1], n, d))
+        # What the observation options read (task.OBSERVATION), kept only where observed:
+        # the last actions as commanded (clipped), newest first, and the velocities the
+        # robots held in the last step (zeros at a reset).
+        self.last_actions = np.zeros((b, cfg.observe_last_actions, n, d))
+        self.robot_vel = np.zeros((b, n, d))
+        self._keep_robot_vel = cfg.observe_robot_velocity
         self._gain_varies = any(p.name == "contact_gain" for p in self._episode_params)
         self._force = cfg.disturbance_force > 0.0
         self._no_codes = np.zeros(b, dtype=np.int8)
@@ -179,7 +188,7 @@ class TransportSim:
         self._robot_shape = (b, n, d)
         # Indices, not the fields: a sim must pickle, and the fields hold lambdas.
         self._obs_slices = tuple(
-            (k, getattr(self.layout, f.name)) for k, f in enumerate(decl.observation)
+            (k, getattr(self.layout, f.name)) for k, f in enumerate(self._observed)
         )
 
     # ------------------------------------------------------------------ pickling
@@ -192,7 +201,7 @@ class TransportSim:
                 "a TransportSim built with a changed task declaration cannot be pickled (its "
                 "fields are code); only the built-in declaration is restored on loading"
             )
-        state["declaration"] = None
+        state["declaration"] = state["_observed"] = None
         state["_kernel"] = state["_reset_kernel"] = None
         # The scenario's active entries of the declaration (code too), by their positions.
         decl = self.declaration
@@ -206,6 +215,7 @@ class TransportSim:
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self.declaration = decl = task.builtin()
+        self._observed = decl.observed(self.config)
         self._episode_params = tuple(decl.episode_parameters[k] for k in self._episode_params)
         self._stages = tuple(decl.action_stages[k] for k in self._stages)
         self._sensors = tuple((k, decl.sensors[k]) for k in self._sensors)
@@ -223,7 +233,7 @@ class TransportSim:
         returned at termination is still inside)."""
         limits = task.observation_limits(self.config, self.declaration)
         bound = np.empty(self.layout.size)
-        for f in self.declaration.observation:
+        for f in self._observed:
             bound[getattr(self.layout, f.name)] = limits[f.bound]
         # Round up, with a margin against floating-point round-off at the boundary.
         return np.ceil(bound * 1.01 + 1e-6)
@@ -254,6 +264,9 @@ class TransportSim:
             raise ValueError(
                 f"reset_many needs one generator per index: {m} indices, {len(rngs)} generators"
             )
+        # The observation options' memory (both backends; the reset kernel reads it).
+        self.last_actions[idx] = 0.0
+        self.robot_vel[idx] = 0.0
         if self._reset_kernel is not None:
             return self._reset_compiled(idx, rngs)
         if m == 0:
@@ -313,7 +326,8 @@ class TransportSim:
         _, kind, consts = self._kernel_consts
         self._reset_kernel(
             u, idx.astype(np.int64), start_kind, k_start, self.directions, start_consts,
-            kind, consts, *_STATE(self), obs, err, pen, self.episode_noise_key, self._reset_scenario,
+            kind, consts, *_STATE(self), obs, err, pen, self.episode_noise_key, self.last_actions,
+            self.robot_vel, self._reset_scenario,
         )  # fmt: skip
         return ResetRows(self, idx, obs, err, pen)
 
@@ -427,8 +441,12 @@ class TransportSim:
         # scenario's (the built-in declaration's stages, parameters and sensors) passes the
         # sim's hidden parameters and delay line too.
         self._reset_scenario = compiled.scenario_spec(cfg)
-        self._scenario = None if cfg.is_nominal else self._reset_scenario
-        self._kernel = kernels.control_step if cfg.is_nominal else kernels.scenario_step
+        # The observation options run the scenario kernel (the nominal one observes none).
+        nominal = cfg.is_nominal and len(self._observed) == len(
+            task.active_fields(self.declaration.observation)
+        )
+        self._scenario = None if nominal else self._reset_scenario
+        self._kernel = kernels.control_step if nominal else kernels.scenario_step
         self._kernel_consts = (compiled.step_params(cfg), spec[0], spec[1])
         self._term_names = tuple(t.name for t in self.declaration.reward_terms)
         self._obs_size = self.layout.size
@@ -504,6 +522,9 @@ class TransportSim:
         a = np.clip(actions, -1.0, 1.0)
         cfg = self.config
         sq = (a * a).mean(axis=1) if cfg.action_penalty else None
+        if self.last_actions.shape[1]:  # observe_last_actions: newest first
+            self.last_actions[:, 1:] = self.last_actions[:, :-1]
+            self.last_actions[:, 0] = a.reshape(self._robot_shape)
         vel = a.reshape(self._robot_shape) * cfg.max_robot_speed
         for stage in self._stages:  # the scenario's speed limits, delay, failure
             vel = stage.apply(self, vel)
@@ -536,6 +557,8 @@ class TransportSim:
         )
         self.steps, self.time = steps, time
         self.command_vel, self.command_acc = v, dv
+        if self._keep_robot_vel:  # observe_robot_velocity: what the robots held
+            self.robot_vel[...] = robot_vel
 
         rel = self.robot_pos - self.object_pos[:, None, :]
         # einsum: numpy's sum over a short last axis is several times slower at large batch.
@@ -620,7 +643,7 @@ class TransportSim:
         world = _Sensed(self) if self._sensors else self
         out = np.empty((b, self.layout.size))
         for k, sl in self._obs_slices:
-            f = self.declaration.observation[k]
+            f = self._observed[k]
             out[:, sl] = f.value(world).reshape(b, -1) if f.per_robot else f.value(world)
         return out
 
@@ -750,10 +773,10 @@ class WorldRows:
     def __init__(self, sim: TransportSim, idx: np.ndarray):
         self.config, self.directions, self.layout = sim.config, sim.directions, sim.layout
         self.declaration, self.command = sim.declaration, sim.command
-        self._obs_slices = sim._obs_slices
+        self._obs_slices, self._observed = sim._obs_slices, sim._observed
         self._sensors, self._episode_params = sim._sensors, sim._episode_params
         self.batch_size = idx.size
-        for name in STATE_ARRAYS:
+        for name in (*STATE_ARRAYS, "last_actions", "robot_vel"):
             setattr(self, name, getattr(sim, name)[idx])
         for p in sim._episode_params:
             setattr(self, p.array, getattr(sim, p.array)[idx])

@@ -92,6 +92,7 @@ __all__ = [
     "StepContext",
     "TaskSpec",
     "TerminationRule",
+    "active_fields",
     "agent_fields",
     "builtin",
     "current",
@@ -116,6 +117,11 @@ class ObsField:
     :class:`~cotransport_env.sim.TransportSim`, batched: ``(B, N, dim)`` or ``(B, dim)``.
     ``others_name``: for a per-robot field, the name of the block of the *other* robots in
     the per-agent observation (``observe_others=True``).
+    ``option``: a config field that turns the field on (an observation option, off by
+    default): a bool field observes the block when it is true; an int field ``k`` observes
+    ``k`` blocks, named ``<name>_1`` ... ``<name>_k``, the ``j``-th reading ``value(sim)[:, j-1]``
+    (``(B, k, N, dim)`` or ``(B, k, dim)``). :func:`active_fields` gives the fields a config
+    observes, in order.
     """
 
     name: str
@@ -125,9 +131,20 @@ class ObsField:
     bound: str
     value: Callable[[Any], np.ndarray] | None = None
     others_name: str | None = None
+    option: str | None = None
 
     def size(self, n_robots: int, dim: int) -> int:
         return n_robots * dim if self.per_robot else dim
+
+    def count(self, cfg) -> int:
+        """How many blocks of this field ``cfg`` observes (1 without an option; ``None`` for
+        ``cfg``: the options' defaults, off)."""
+        if self.option is None:
+            return 1
+        if cfg is None:
+            return 0
+        value = getattr(cfg, self.option)
+        return int(value) if not isinstance(value, bool | np.bool_) else int(bool(value))
 
 
 OBSERVATION: tuple[ObsField, ...] = (
@@ -151,7 +168,74 @@ OBSERVATION: tuple[ObsField, ...] = (
         "tracking_error",
         lambda s: s.object_vel - s.command_vel,
     ),
+    # The observation options (off by default), after the fields every config observes.
+    ObsField(
+        "last_action",
+        True,
+        "-",
+        "the action of ``j`` steps ago as commanded (clipped), robot by robot; ``j = 1..k``, "
+        "newest first (``observe_last_actions=k``)",
+        "action",
+        lambda s: s.last_actions,
+        others_name="others_last_action",
+        option="observe_last_actions",
+    ),
+    ObsField(
+        "robot_vel",
+        True,
+        "m/s",
+        "each robot's velocity in the last step as it moved (after speed limits, delay and "
+        "failure; sensed), robot by robot (``observe_robot_velocity``)",
+        "robot_speed",
+        lambda s: s.robot_vel,
+        others_name="others_robot_vel",
+        option="observe_robot_velocity",
+    ),
 )  # fmt: skip
+
+
+class _Block:
+    """The ``j``-th block of a field with an int option (a picklable ``value``)."""
+
+    def __init__(self, value, j: int):
+        self.value, self.j = value, j
+
+    def __call__(self, sim) -> np.ndarray:
+        return self.value(sim)[:, self.j]
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, _Block) and (self.value, self.j) == (other.value, other.j)
+
+    def __hash__(self) -> int:
+        return hash((_Block, self.j))
+
+
+def active_fields(fields: tuple[ObsField, ...], cfg=None) -> tuple[ObsField, ...]:
+    """The fields ``cfg`` observes, in layout order: every field without an option, in
+    order, then each option's blocks (:attr:`ObsField.option`; after all the others, wherever
+    they are declared, so that a field added to a task keeps its place before them);
+    ``cfg=None``: the options off."""
+    out = [f for f in fields if f.option is None]
+    for f in fields:
+        if f.option is None:
+            continue
+        count = f.count(cfg)
+        if isinstance(getattr(cfg, f.option, False), bool | np.bool_):
+            if count:
+                out.append(dataclasses.replace(f, option=None))
+        else:
+            for j in range(count):
+                out.append(
+                    dataclasses.replace(
+                        f,
+                        name=f"{f.name}_{j + 1}",
+                        others_name=f.others_name and f"{f.others_name}_{j + 1}",
+                        value=_Block(f.value, j),
+                        option=None,
+                    )
+                )
+    return tuple(out)
+
 
 #: Per-agent constants of the PettingZoo observation, placed after the agent's own blocks.
 AGENT_CONSTANTS: tuple[ObsField, ...] = (
@@ -168,7 +252,7 @@ def agent_fields(
     ``"own"`` (row ``i`` of a per-robot field), ``"constant"`` (:data:`AGENT_CONSTANTS`),
     ``"shared"`` (a team-wide field) or ``"others"`` (rows ``i+1, ..., i+N-1 mod N`` of a
     per-robot field, only with ``observe_others``)."""
-    observation = OBSERVATION if observation is None else observation
+    observation = active_fields(OBSERVATION if observation is None else observation)
     constants = AGENT_CONSTANTS if constants is None else constants
     out = [(f.name, f, "own") for f in observation if f.per_robot]
     out += [(f.name, f, "constant") for f in constants]
@@ -204,9 +288,14 @@ def observation_limits(cfg: TransportConfig, spec: TaskSpec | None = None) -> di
         "command_accel": cb.accel,
         "tracking_error": vel + cb.speed,
         "direction": 1.0,
+        "action": 1.0,
+        # The speed limits scale the commanded speed (at most by their upper bound).
+        "robot_speed": cfg.max_robot_speed * max(1.0, cfg.speed_limit_scale[1]),
     }
     # Sensor noise is truncated at 3 sigma (sensor_normals).
     for sensor in (of(cfg) if spec is None else spec).sensors:
+        if not sensor.observed(cfg):
+            continue
         for key in sensor.bounds:
             limits[key] += 3.0 * getattr(cfg, sensor.knob)
     return limits
@@ -671,16 +760,24 @@ class SensorNoise:
     """Gaussian noise on a world array as the observation sees it: every observation field
     reads ``state`` with the noise added (so fields derived from it agree); ``knob`` is the
     config field of its standard deviation, ``bounds`` the :func:`observation_limits` entries
-    it widens by 3 sigma (the noise is truncated there)."""
+    it widens by 3 sigma (the noise is truncated there). ``option``: a config field (an
+    observation option) without which nothing reads ``state`` (then no noise is drawn)."""
 
     state: str
     knob: str
     bounds: tuple[str, ...]
+    option: str | None = None
+
+    def observed(self, cfg) -> bool:
+        """Whether ``cfg`` draws this sensor's noise: its knob above 0 (and its option on)."""
+        on = self.option is None or bool(getattr(cfg, self.option))
+        return on and getattr(cfg, self.knob) > 0
 
 
 SENSORS: tuple[SensorNoise, ...] = (
     SensorNoise("robot_pos", "position_noise", ("separation",)),
     SensorNoise("object_vel", "velocity_noise", ("object_speed", "tracking_error")),
+    SensorNoise("robot_vel", "velocity_noise", ("robot_speed",), "observe_robot_velocity"),
 )
 
 _M1, _M2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
@@ -707,7 +804,9 @@ def sensor_normals(keys: np.ndarray, steps: np.ndarray, stream: int, size: int) 
     keys = np.asarray(keys, dtype=np.uint64)[:, None]
     steps = np.asarray(steps).astype(np.uint64)[:, None]
     j = np.arange(2 * pairs, dtype=np.uint64)[None, :]
-    counter = _mix(_mix(keys ^ np.uint64(stream) * _GOLDEN) + steps) + j * _M1
+    # An array, not a scalar: numpy warns of a scalar's (intended) wrap-around, not an array's.
+    salt = np.array([stream], dtype=np.uint64) * _GOLDEN
+    counter = _mix(_mix(keys ^ salt) + steps) + j * _M1
     bits = _mix(counter) >> np.uint64(11)
     u = (bits.astype(np.float64) + 0.5) * (1.0 / _KEY_BITS)  # (0, 1), 53 bits
     r = np.sqrt(-2.0 * np.log(u[:, :pairs]))
@@ -750,18 +849,44 @@ def docstring_table(header: tuple[str, ...], rows: list[tuple[str, ...]], indent
 
 def _size_text(f: ObsField, role: str = "team") -> str:
     if role == "others":
-        return "``(N-1)*dim``"
-    return "``N*dim``" if f.per_robot and role == "team" else "``dim``"
+        size = "``(N-1)*dim``"
+    else:
+        size = "``N*dim``" if f.per_robot and role == "team" else "``dim``"
+    return size + (" each" if f.option and _int_option(f) else "")
+
+
+def _int_option(f: ObsField) -> bool:
+    from cotransport_env.config import TransportConfig
+
+    default = {x.name: x.default for x in dataclasses.fields(TransportConfig)}[f.option]
+    return not isinstance(default, bool)
+
+
+def _layout_name(f: ObsField, name: str | None = None) -> str:
+    name = f.name if name is None else name
+    return f"``{name}_<j>``" if f.option and _int_option(f) else f"``{name}``"
+
+
+def _with_options(observe_others: bool):
+    """:func:`agent_fields` of :data:`OBSERVATION` with every option on (one block each)."""
+    fields = tuple(dataclasses.replace(f, option=None) for f in OBSERVATION)
+    return agent_fields(observe_others, fields)
 
 
 def observation_table(indent: str = "") -> str:
-    rows = [(f"``{f.name}``", _size_text(f), f.meaning, f.unit) for f in OBSERVATION]
+    rows = [(_layout_name(f), _size_text(f), f.meaning, f.unit) for f in OBSERVATION]
     return docstring_table(("Slice (layout name)", "Size", "Observation", "Unit"), rows, indent)
 
 
 def agent_observation_table(indent: str = "") -> str:
     rows = []
-    for name, f, role in agent_fields(observe_others=True):
+    options = {f.name: f for f in OBSERVATION if f.option}
+    for name, f, role in _with_options(observe_others=True):
+        if f.name in options:  # its name and size as declared (an int option: blocks)
+            f = options[f.name]
+            name = _layout_name(f, name)
+        else:
+            name = f"``{name}``"
         meaning = f.meaning
         if role == "own":
             meaning = meaning.replace(", robot by robot", "") + ", its own"
@@ -770,7 +895,7 @@ def agent_observation_table(indent: str = "") -> str:
                 meaning.replace("p_i", "p_j").replace(", robot by robot", "")
                 + ", ``j = i+1, ..., i+N-1 mod N`` (only with ``observe_others=True``)"
             )
-        rows.append((f"``{name}``", _size_text(f, role), meaning, f.unit))
+        rows.append((name, _size_text(f, role), meaning, f.unit))
     return docstring_table(("Slice (layout name)", "Size", "Observation", "Unit"), rows, indent)
 
 
@@ -831,8 +956,9 @@ def _size_formula(agent: bool | None) -> str:
     """The observation's length as a formula in ``N`` and ``dim``: the single-agent one
     (``agent=None``) or an agent's, without or with the other robots."""
     if agent is None:
-        robots = sum(f.per_robot for f in OBSERVATION)
-        vectors = sum(not f.per_robot for f in OBSERVATION)
+        fields = active_fields(OBSERVATION)  # the options off
+        robots = sum(f.per_robot for f in fields)
+        vectors = sum(not f.per_robot for f in fields)
     else:
         fields = agent_fields(agent)
         robots = sum(role == "others" for _, _, role in fields)
@@ -859,7 +985,8 @@ class ObsLayout(Layout):
     """
 
     def __init__(self, n_robots: int, dim: int, fields: tuple[ObsField, ...] | None = None):
-        fields = OBSERVATION if fields is None else fields
+        # The fields observed with the options off; a config's own: active_fields(.., cfg).
+        fields = active_fields(OBSERVATION if fields is None else fields)
         super().__init__(
             n_robots,
             dim,
@@ -886,7 +1013,7 @@ class AgentObsLayout(Layout):
         constants: tuple[ObsField, ...] | None = None,
     ):
         self.observe_others = bool(observe_others)
-        self._observation = OBSERVATION if observation is None else observation
+        self._observation = active_fields(OBSERVATION if observation is None else observation)
         self._constants = AGENT_CONSTANTS if constants is None else constants
         blocks = []
         for name, _, role in agent_fields(self.observe_others, self._observation, self._constants):
@@ -1003,6 +1130,11 @@ class TaskSpec:
         set_("scenarios", scenarios)
         names = [f.name for f in self.info_fields] + [t.name for t in self.reward_terms]
         _unique("info keys (info_fields and reward_terms)", names)
+
+    def observed(self, cfg) -> tuple[ObsField, ...]:
+        """The observation fields ``cfg`` observes, in layout order (:func:`active_fields`:
+        the observation options' fields, expanded, where the config turns them on)."""
+        return active_fields(self.observation, cfg)
 
     @property
     def reasons(self) -> tuple[str, ...]:

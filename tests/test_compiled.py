@@ -48,8 +48,8 @@ def kernels():
 class Outputs:
     """The kernel's output arrays for a batch."""
 
-    def __init__(self, b, n, d):
-        self.obs = np.zeros((b, n * d + 4 * d))
+    def __init__(self, b, n, d, size=None):
+        self.obs = np.zeros((b, n * d + 4 * d if size is None else size))
         self.reward = np.zeros(b)
         self.terms = np.zeros((b, 4))
         self.err = np.zeros(b)
@@ -71,6 +71,11 @@ class Outputs:
         )
 
 
+def runs_nominal_kernel(cfg) -> bool:
+    """Whether the sim runs control_step: the nominal task without an observation option."""
+    return cfg.is_nominal and not (cfg.observe_last_actions or cfg.observe_robot_velocity)
+
+
 def kernel_step(k, sim, action, out, spec=None, params=None, scenario=None):
     """One step of the kernel on ``sim``'s arrays: control_step for the nominal task,
     scenario_step (with the sim's hidden parameters and delay line) otherwise, or with
@@ -79,7 +84,7 @@ def kernel_step(k, sim, action, out, spec=None, params=None, scenario=None):
     kind, consts = spec or compiled.command_spec(cfg.command, cfg.dim)
     params = compiled.step_params(cfg) if params is None else params
     args = (*(getattr(sim, name) for name in STATE), action, params, kind, consts, *out.args())
-    if scenario is None and cfg.is_nominal:
+    if scenario is None and runs_nominal_kernel(cfg):
         return k.control_step(*args)
     scenario = compiled.scenario_spec(cfg) if scenario is None else scenario
     return k.scenario_step(*args, *(getattr(sim, name) for name in SCENARIO), scenario)
@@ -112,12 +117,14 @@ def kernel_reset(k, sim, rows, rngs):
             offset += p.n_uniforms(cfg)
     assert offset == u.shape[1]
     sim.action_history[idx] = 0.0
+    sim.last_actions[idx] = 0.0  # the observation options' memory (reset_many empties it)
+    sim.robot_vel[idx] = 0.0
     m = idx.size
     obs, err, pen = np.empty((m, sim.layout.size)), np.empty(m), np.empty((m, cfg.n_robots))
     k.reset_rows(
         u, idx, start_kind, k_start, sim.directions, start_consts, kind, consts,
         *(getattr(sim, name) for name in STATE), obs, err, pen, sim.episode_noise_key,
-        compiled.scenario_spec(cfg),
+        sim.last_actions, sim.robot_vel, compiled.scenario_spec(cfg),
     )  # fmt: skip
     return obs, err, pen
 
@@ -145,7 +152,7 @@ def reference_step(sim, action):
     """What the envs do with a normalised action (TransportSim.act), via the numpy step;
     a scenario through TransportSim.act itself (its action stages)."""
     cfg = sim.config
-    if cfg.is_nominal:
+    if runs_nominal_kernel(cfg):
         a = np.clip(action, -1.0, 1.0)
         sq = (a * a).mean(axis=1) if cfg.action_penalty else None
         res = sim.step(a.reshape(sim.robot_pos.shape) * cfg.max_robot_speed, sq)
@@ -214,13 +221,15 @@ def rollout(k, cfg, batch, n_steps, seed, stats=None):
             fast.command_acc,
             fast.steps,
             fast.episode_noise_key,
+            fast.last_actions,
+            fast.robot_vel,
             compiled.scenario_spec(cfg),
             out.obs,
         )
         diff.check("observe", out.obs, ref.observation(), "reset")
         stats["resets"] += len(rows)
 
-    out = Outputs(batch, n, d)
+    out = Outputs(batch, n, d, ref.layout.size)
     diff, codes, truncations = Diff(), set(), 0
     reset(list(range(batch)))
     spec = compiled.command_spec(cfg.command, d)
@@ -430,6 +439,17 @@ SCENARIO_CASES = [
     # Every knob neutral but disturbance_period (no force to time): the scenario kernel with
     # nothing on. The nominal kernel's own bitwise test is test_nominal_step_is_bitwise_...
     ("nominal", 2, 3, CircleCommand(), dict(disturbance_period=3.0)),
+    # The observation options (the scenario kernel writes them after the fixed fields).
+    ("nominal", 2, 3, CircleCommand(), dict(observe_last_actions=2, observe_robot_velocity=True)),
+    ("noisy", 3, 4, LissajousCommand(), dict(observe_robot_velocity=True)),
+    ("delayed", 1, 3, ConstantCommand(), dict(observe_last_actions=3)),
+    (
+        "hard",
+        2,
+        3,
+        CircleCommand(),
+        dict(failure_window=(0.0, 0.2), observe_last_actions=1, observe_robot_velocity=True),
+    ),
 ]
 
 
@@ -455,7 +475,7 @@ def test_scenario_step_is_bitwise_from_the_same_state(kernels, libm, case, batch
     fast = TransportSim(cfg, batch_size=batch)
     assert fast.backend == "numba"
     ref.reset_many(range(batch), [np.random.default_rng(s) for s in range(batch)])
-    out = Outputs(batch, n, d)
+    out = Outputs(batch, n, d, ref.layout.size)
     rng = np.random.default_rng(batch)
     seed, ends, failed = 100, 0, 0
     for step in range(120):
@@ -557,7 +577,7 @@ def test_scenario_step_with_numpys_own_functions(kernels, case):
     ref = TransportSim(cfg, batch_size=batch, backend="numpy")
     fast = TransportSim(cfg, batch_size=batch)
     ref.reset_many(range(batch), [np.random.default_rng(s) for s in range(batch)])
-    out = Outputs(batch, n, d)
+    out = Outputs(batch, n, d, ref.layout.size)
     rng = np.random.default_rng(0)
     unequal = 0
     for step in range(60):
@@ -645,7 +665,10 @@ def test_sensor_noise_is_task_sensor_normals(kernels, monkeypatch):
     for n, d in [(2, 1), (3, 1), (2, 2), (3, 2), (4, 3), (5, 3)]:
         obs = np.empty((m, (n + 4) * d))
         zeros = np.zeros((m, d))
-        kernels.observe(np.zeros((m, n, d)), zeros, zeros, zeros, zeros, steps, keys, spec, obs)
+        none = np.zeros((m, 0, n, d)), np.zeros((m, n, d))  # no observation option
+        kernels.observe(
+            np.zeros((m, n, d)), zeros, zeros, zeros, zeros, steps, keys, *none, spec, obs
+        )
         got = (obs[:, : n * d], obs[:, n * d : (n + 1) * d], obs[:, (n + 3) * d :])
         for mode in ("numpy", "libm"):
             with monkeypatch.context() as patch:
@@ -692,11 +715,20 @@ def test_scenario_spec_is_what_the_sim_evaluates(case):
         p.n_uniforms(cfg) for p in sim._episode_params
     )
     # The sim's scenario arrays are the kernel's, in its order.
-    assert set(SCENARIO) == {p.array for p in task.EPISODE_PARAMETERS} | {"action_history"}
+    assert set(SCENARIO) == {p.array for p in task.EPISODE_PARAMETERS} | {
+        "action_history",
+        "last_actions",
+        "robot_vel",
+    }
+    for f in task.OBSERVATION:
+        if f.option is not None:
+            assert spec[compiled.SCENARIO_NAMES.index(f.option)] == f.count(cfg)
     fast = TransportSim(cfg, batch_size=2)
     assert fast.backend == "numba"
     kernels = compiled.load_kernels()
-    assert fast._kernel is (kernels.control_step if cfg.is_nominal else kernels.scenario_step)
+    assert fast._kernel is (
+        kernels.control_step if runs_nominal_kernel(cfg) else kernels.scenario_step
+    )
 
 
 @pytest.mark.parametrize("batch", [1, 20])
@@ -830,7 +862,7 @@ def test_reset_rows_refuses_bad_arguments(kernels, scenario):
         kernels.reset_rows(
             u, np.asarray(idx, dtype=np.int64), start_kind, k_start, sim.directions,
             start_consts, kind, consts, *(getattr(sim, name) for name in STATE), *out, keys,
-            spec,
+            sim.last_actions, sim.robot_vel, spec,
         )  # fmt: skip
 
     before = {name: getattr(sim, name).copy() for name in STATE}
@@ -1051,7 +1083,8 @@ def test_read_only_install_caches_in_user_dir(tmp_path):
         obs = np.zeros((2, 14))
         z = np.zeros((2, 2))
         k.observe(np.ones((2, 3, 2)), z, z + 1.0, z + 2.0, z, np.zeros(2, dtype=np.int64),
-                  np.zeros(2, dtype=np.uint64), np.zeros(c.N_SCENARIO), obs)  # fmt: skip
+                  np.zeros(2, dtype=np.uint64), np.zeros((2, 0, 3, 2)), np.zeros((2, 3, 2)),
+                  np.zeros(c.N_SCENARIO), obs)  # fmt: skip
         assert obs[0, :6].tolist() == [1.0] * 6 and obs[0, 6:].tolist() == [
             1.0, 1.0, 2.0, 2.0, 0.0, 0.0, -1.0, -1.0]
         print("cached", k.cached, [str(w.message)[:60] for w in caught])

@@ -38,7 +38,7 @@ def test_every_builtin_rule_has_a_kernel_rule_with_the_numpy_rules_fingerprint()
     recorded = {(kind, name) for kind, name, _ in _kernels.FINGERPRINTS}
     assert len(recorded) == sum(len(v) for v in found.values())
     # The layout the kernels write is the declaration's.
-    assert _kernels.OBSERVATION == tuple((f.name, f.per_robot) for f in task.OBSERVATION)
+    assert _kernels.OBSERVATION == tuple((f.name, f.per_robot, f.option) for f in task.OBSERVATION)
     assert compiled.REWARD_TERMS == tuple(t.name for t in task.REWARD_TERMS)
     assert compiled.TERMINATION_REASONS == task.TERMINATION_REASONS
     assert _kernels.INFO_FIELDS == tuple(f.name for f in task.INFO_FIELDS)
@@ -214,7 +214,7 @@ def test_a_field_and_a_term_added_to_the_builtin_task_run_compiled(
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     assert module.REWARD_TERMS[-1] == "reward_speed"
-    assert module.OBSERVATION[-1] == ("velocity_sum", False)
+    assert module.OBSERVATION[-1] == ("velocity_sum", False, None)
     kernels = compiled.compile_kernels(module)
 
     cfg = TransportConfig(command=CircleCommand(), action_penalty=0.1)

@@ -435,6 +435,8 @@ def test_drawn_values_are_named_apart_from_the_config_values():
         "episode_force_amplitude",
         "episode_force_phase",
         "episode_noise_key",
+        "last_actions",
+        "robot_vel",
     )
 
 

@@ -22,18 +22,22 @@ from cotransport_env.vector_env import CoTransportVectorEnv
 pytestmark = pytest.mark.filterwarnings("ignore::cotransport_env.BackendFallbackWarning")
 
 
+#: The fields every config observes (the observation options off: task.active_fields).
+OBSERVED = task.active_fields(task.OBSERVATION)
+
+
 @pytest.mark.parametrize(("n", "d"), [(2, 1), (3, 2), (5, 3)])
 def test_layouts_follow_the_declared_fields(n, d):
     lay = ObsLayout(n, d)
-    assert lay.names == tuple(f.name for f in task.OBSERVATION)
-    stops = [getattr(lay, f.name).stop - getattr(lay, f.name).start for f in task.OBSERVATION]
-    assert stops == [f.size(n, d) for f in task.OBSERVATION]
+    assert lay.names == tuple(f.name for f in OBSERVED)
+    stops = [getattr(lay, f.name).stop - getattr(lay, f.name).start for f in OBSERVED]
+    assert stops == [f.size(n, d) for f in OBSERVED]
     assert lay.size == sum(stops)
     agent = AgentObsLayout(n, d, observe_others=True)
-    own = [f.name for f in task.OBSERVATION if f.per_robot]
+    own = [f.name for f in OBSERVED if f.per_robot]
     const = [f.name for f in task.AGENT_CONSTANTS]
-    shared = [f.name for f in task.OBSERVATION if not f.per_robot]
-    others = [f.others_name for f in task.OBSERVATION if f.per_robot]
+    shared = [f.name for f in OBSERVED if not f.per_robot]
+    others = [f.others_name for f in OBSERVED if f.per_robot]
     assert agent.names == (*own, *const, *shared, *others)
     assert AgentObsLayout(n, d).names == (*own, *const, *shared)
     with pytest.raises(AttributeError, match="no field 'nope'"):
@@ -56,7 +60,7 @@ def test_each_block_of_the_observation_is_its_field_read_from_the_world(kwargs):
     np.testing.assert_array_equal(parts["tracking_error"], world["object_vel"] - sim.command_vel[0])
     limits = task.observation_limits(env.config)
     high = env.observation_space.high
-    for f in task.OBSERVATION:
+    for f in OBSERVED:
         expected = np.ceil(limits[f.bound] * 1.01 + 1e-6)
         np.testing.assert_array_equal(high[getattr(lay, f.name)], expected)
 
@@ -109,8 +113,8 @@ def test_docstring_tables_are_generated_from_the_declaration():
     assert task.termination_table("    ") in gym_doc
     assert task.reward_list("    ") in gym_doc
     assert task.agent_observation_table("    ") in par_doc
-    for f in task.OBSERVATION:
-        assert f"``{f.name}``" in gym_doc
+    for f in task.OBSERVATION:  # an int option's blocks as <name>_<j>
+        assert f"``{f.name}``" in gym_doc or f"``{f.name}_<j>``" in gym_doc
     for t in task.REWARD_TERMS:
         assert f"``{t.name}``" in gym_doc
     for f in task.INFO_FIELDS:
@@ -205,7 +209,7 @@ def test_fields_read_any_world_array_at_reset_and_autoreset():
 
 
 def test_a_reordered_task_gets_its_own_layouts_and_other_envs_keep_theirs():
-    moved = task.BUILTIN.replace(observation=(task.OBSERVATION[-1], *task.OBSERVATION[:-1]))
+    moved = task.BUILTIN.replace(observation=(OBSERVED[-1], *OBSERVED[:-1]))
     par_before = cotransport_v1.parallel_env()
     env_before = CoTransportEnv()
     par = cotransport_v1.parallel_env(task=moved)
