@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 
-.PHONY: demo test train study lint format bench clean
+.PHONY: demo test docs docs-assets train study lint format bench clean
 
 # torch is pinned first: this machine's pip serves a local CPU build of 2.13.0; any other request
 # for torch would pull a multi-GB CUDA build.
@@ -19,7 +19,7 @@ $(VENV)/.demo: $(VENV)/.torch pyproject.toml
 	touch $@
 
 $(VENV)/.test: $(VENV)/.torch pyproject.toml
-	$(PIP) install --quiet -e ".[test,plot,torchrl,benchmarl,rllib]" torch==2.13.0
+	$(PIP) install --quiet -e ".[test,plot,torchrl,benchmarl,rllib,docs]" torch==2.13.0
 	touch $@
 
 demo: $(VENV)/.demo
@@ -36,11 +36,22 @@ test: $(VENV)/.test
 # seed of every (mode, training preset), the comparison on every scenario, the wall-time table;
 # then the 0.01 s gains and table (the same policies at a finer control period).
 # The checked-in files are replaced only by the study itself: gains written with --write-configs,
-# runs trained in staging folders and moved into place when complete (see the README).
+# runs trained in staging folders and moved into place when complete (docs/guide/benchmark.md).
 study: $(VENV)/.demo
 	$(PY) -m training.study --jobs 2 --seeds 5
 	$(PY) -m training.gain_search --control-dt 0.01 --write-configs
 	$(PY) -m training.compare --control-dt 0.01 --no-plots --out docs/results/dt0.01
+
+# The documentation site into site/ (open site/index.html; it works offline). Strict: a broken
+# link, a missing page or a docstring that fails to render fails it. tests/test_docs.py runs the
+# same build, so `make test` does too.
+docs: $(VENV)/.test
+	NO_MKDOCS_2_WARNING=1 $(PY) -m mkdocs build --strict --site-dir site
+
+# The site's animated rollouts (docs/assets/rollout_*.gif, checked in; the build never renders).
+docs-assets: $(VENV)/.test
+	$(PIP) install --quiet -e ".[render]" torch==2.13.0
+	SDL_VIDEODRIVER=dummy $(PY) docs/_gen/render_assets.py
 
 train: study
 
@@ -74,4 +85,4 @@ bench: $(BENCH_VENV)/.ok
 	$(BENCH_VENV)/bin/python -m benchmarks.study_backends
 
 clean:
-	rm -rf $(VENV) $(BENCH_VENV) build dist *.egg-info
+	rm -rf $(VENV) $(BENCH_VENV) build dist site *.egg-info
