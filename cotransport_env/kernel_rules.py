@@ -834,9 +834,22 @@ def main(argv=None) -> int:
     """``python -m cotransport_env.kernel_rules [--check | --fingerprints]``: write
     ``_kernels.py``; with ``--check`` exit 1 if it is not current; with ``--fingerprints``
     print each built-in entry's fingerprint beside the one its kernel rule records (what to
-    record once the rule's code is in line)."""
-    argv = sys.argv[1:] if argv is None else argv
-    if "--fingerprints" in argv:
+    record once the rule's code is in line). An unknown argument is a usage error (exit
+    status 2) that writes nothing."""
+    import argparse
+
+    parser = argparse.ArgumentParser(
+        prog="python -m cotransport_env.kernel_rules",
+        description="Write the compiled kernels (cotransport_env/_kernels.py) from their "
+        "template and the kernel rules.",
+    )
+    what = parser.add_mutually_exclusive_group()
+    what.add_argument("--check", action="store_true", help="exit 1 if _kernels.py is stale")
+    what.add_argument(
+        "--fingerprints", action="store_true", help="print the rules' recorded fingerprints"
+    )
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.fingerprints:
         from cotransport_env import task
 
         for kind, found in pairs(task.builtin()).items():
@@ -846,7 +859,7 @@ def main(argv=None) -> int:
                 print(f"{kind:18} {rule.name:22} recorded {rule.numpy} now {now}{mark}")
         return 0
     text = render()
-    if "--check" in argv:
+    if args.check:
         current = GENERATED.read_text() if GENERATED.exists() else ""
         print("current" if current == text else f"{GENERATED} is stale")
         return 0 if current == text else 1
