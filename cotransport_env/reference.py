@@ -3,7 +3,8 @@ task declaration, to ``docs/reference.md``.
 
     python -m cotransport_env.reference [--out docs/reference.md]
 
-The README links that file instead of copying the tables (copies drift);
+It is the docstrings' copy for reading on a repository host; the site's env pages show the
+same docstrings as the build imports them (docs/_gen/hooks.py). Nothing copies the tables by hand;
 ``tests/test_task.py`` fails when the checked-in file is not what this writes.
 """
 

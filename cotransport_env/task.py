@@ -22,8 +22,8 @@ instance :data:`BUILTIN` is made of these tuples:
 :class:`Layout` (``ObsLayout``, ``AgentObsLayout``), the observation bounds, the info keys and
 the reference tables in the env docstrings are all derived from a task, so adding an
 observation field or a reward term is one entry in a task value:
-``TransportConfig(task=BUILTIN.extend(observation=(field,)))`` (the README's "Adding a term"
-says how, and ``tests/test_task.py`` checks that the derived pieces agree). A config without a
+``TransportConfig(task=BUILTIN.extend(observation=(field,)))`` (the site's page "The task,
+declared once", ``docs/guide/task.md``, says how, and ``tests/test_task.py`` checks that the derived pieces agree). A config without a
 ``task`` runs the built-in one (:func:`of`).
 
 The compiled fast path (:mod:`cotransport_env.compiled`) implements the built-in task;

@@ -17,7 +17,7 @@ Modes (RLlib's new API stack, PPO, one learner in the driver):
 - ``multi``: one policy shared by every robot (``policy_mapping_fn`` maps each agent to it),
   on the PettingZoo parallel env through RLlib's ``ParallelPettingZooEnv``
   (:func:`make_multi_agent_env`). RLlib vectorises multi-agent envs only as Python copies, so
-  this mode rides on the single env's speed (README, "Scaling out").
+  this mode rides on the single env's speed (docs/guide/training.md, "Scaling out").
 
 Hyperparameters come from ``training/configs/rllib_<mode>.json`` (``--config`` another file;
 ``--iterations`` and ``--num-envs-per-env-runner`` override it). ``--num-env-runners 0``

@@ -42,7 +42,7 @@ MODES = ("single", "residual", "mappo")
 TRAIN_SCENARIOS = ("nominal", "hard")
 #: The mode of the per-preset experiment.
 PER_PRESET_MODE = "single"
-#: What a run keeps (the rest is code or scratch: see the README).
+#: What a run keeps (the rest is code or scratch: docs/guide/training.md, "Files you can trust").
 KEEP_SUFFIXES = (".json", ".csv", ".npz")
 #: The gain search's episodes per gain pair (``training.gain_search --episodes``' default).
 GAIN_EPISODES = 64
