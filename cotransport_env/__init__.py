@@ -30,7 +30,7 @@ from cotransport_env.pettingzoo_env import (
 from cotransport_env.sim import TransportSim
 from cotransport_env.task import TERMINATION_REASONS, AgentObsLayout, ObsLayout
 
-__version__ = "0.6.0"
+__version__ = "0.7.0"
 
 __all__ = [
     "COMMANDS",

@@ -31,6 +31,7 @@ __all__ = [
     "ENV_ID",
     "MAX_ACTION_DELAY",
     "MAX_MAGNITUDE",
+    "OBSERVATION_OPTIONS",
     "START_MODES",
     "V0_OVERRIDES",
     "TransportConfig",
@@ -61,6 +62,8 @@ MAX_ROBOTS = 64
 MAX_EPISODE_STEPS = 10**9
 # observe_last_actions: each past action adds N * dim entries; the presets delay at most 2 steps.
 MAX_OBSERVED_ACTIONS = 16
+#: The observation options: config fields that change what is observed, never an episode.
+OBSERVATION_OPTIONS = ("observe_last_actions", "observe_robot_velocity")
 # RK4 substeps per control step: more means a control_dt or contact_gain far outside the
 # model's range (one step would take seconds).
 MAX_SUBSTEPS = 10_000
@@ -553,6 +556,12 @@ class TransportConfig:
         if self.task is not None:
             kwargs["task"] = self.task
         return kwargs
+
+    def observation_options(self) -> dict:
+        """The observation options (:data:`OBSERVATION_OPTIONS`) as ``{field: value}``: what a
+        policy trained on this config needs observed; they change no episode, so an
+        evaluation gives a policy its own (``training.evaluation.episodes``)."""
+        return {name: getattr(self, name) for name in OBSERVATION_OPTIONS}
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:

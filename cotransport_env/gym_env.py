@@ -133,6 +133,8 @@ class CoTransportEnv(gym.Env):
     | ``action_penalty``     | float          | 0.0      | weight of ``mean(a^2)``                           |
     | ``penetration_penalty``| float          | 0.0      | weight of ``sum_i pen_i``                         |
     | ``termination_penalty``| float          | 1.0      | weight of the termination term                    |
+    | ``observe_last_actions`` | int          | 0        | observe the last k actions as commanded (``last_action_<j>``) |
+    | ``observe_robot_velocity`` | bool       | False    | observe the robots' velocities as they moved (``robot_vel``) |
     | ``scenario``           | str            | "nominal" | a name of the Scenarios table; its knobs are keywords too |
     | ``task``               | TaskSpec or None | None   | what is observed, rewarded, reported and ends an episode (``cotransport_env.task.BUILTIN``) |
     | ``render_mode``        | str or None    | None     | "rgb_array": (600, 600, 3) uint8 frames; "human": a pygame window |
@@ -162,7 +164,9 @@ class CoTransportEnv(gym.Env):
       ``scenario`` keyword and its knobs; the default ``"nominal"`` returns the same episodes
       as before, so the version stays v1. Package 0.5.0 added ``info["termination_code"]``
       (the reason as an int) beside ``termination_reason``; the batched envs report the code
-      only (episodes unchanged, still v1).
+      only (episodes unchanged, still v1). Package 0.7.0 added the observation options
+      ``observe_last_actions`` and ``observe_robot_velocity`` (off by default: the
+      observation and the episodes are unchanged, still v1).
     - v0: initial release.
     """
 

@@ -96,7 +96,9 @@ class EpisodeResults:
 
 
 def evaluate_policy_on(policy, config: TransportConfig, seeds: list[int]) -> EpisodeResults:
-    """Play one episode per seed, all in one batched env; return the per-step records.
+    """Play one episode per seed, all in one batched env; return the per-step records. A
+    policy with a ``config`` (a run, the QP baseline) observes with that config's
+    observation options (``TransportConfig.observation_options``).
 
     >>> from training.policies import ZeroPolicy
     >>> config, seeds = evaluation_suite(n_random=2, episode_seconds=1.0).groups["random"]
@@ -110,6 +112,11 @@ def evaluate_policy_on(policy, config: TransportConfig, seeds: list[int]) -> Epi
     (2, 0, True)
     """
     k = len(seeds)
+    # A policy observes what it was trained on: its config's observation options (they change
+    # what is observed, never an episode, so every policy still plays the same episodes).
+    own = getattr(policy, "config", None)
+    if isinstance(own, TransportConfig):
+        config = config.replace(**own.observation_options())
     # Sub-envs that ended are reset by the next step; their later results are masked out.
     env = CoTransportVectorEnv(num_envs=k, config=config, autoreset_mode=AutoresetMode.NEXT_STEP)
     obs, info = env.reset(seed=list(seeds))

@@ -60,12 +60,15 @@ def expected_sizes(config, mode: str, observe_others: bool = False) -> tuple[int
     >>> expected_sizes(TransportConfig(), "single"), expected_sizes(TransportConfig(), "multi")
     ((14, 6), (12, 2))
     """
+    from cotransport_env import task
     from cotransport_env.pettingzoo_env import AgentObsLayout
     from cotransport_env.sim import ObsLayout
 
+    fields = task.of(config).observed(config)  # with the config's observation options
     if mode in PER_AGENT_MODES:
-        return AgentObsLayout(config.n_robots, config.dim, bool(observe_others)).size, config.dim
-    return ObsLayout(config.n_robots, config.dim).size, config.n_robots * config.dim
+        lay = AgentObsLayout(config.n_robots, config.dim, bool(observe_others), fields)
+        return lay.size, config.dim
+    return ObsLayout(config.n_robots, config.dim, fields).size, config.n_robots * config.dim
 
 
 def make_record(
