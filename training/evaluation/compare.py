@@ -114,6 +114,7 @@ import numpy as np
 from baselines.qp_controller import PAPER_GAINS, QPController
 from baselines.tables import markdown_table, write_csv
 from cotransport_env import task
+from cotransport_env.config import OBSERVATION_OPTIONS
 from training import MODELS_DIR
 from training import runs as runs_module
 from training.cli import positive_int, read_json_object
@@ -165,21 +166,25 @@ COLUMNS = [
 ]
 #: How the tuned baseline's row label starts (the reference of the statistics).
 TUNED_LABEL = "QP, tuned gains"
+#: The delay-compensating baseline's row (baselines.predictor), on scenarios with a delay.
+PREDICTOR_LABEL = "QP + predictor, tuned"
 #: The row labels SB3's modes record (kept for code of earlier versions; compare reads the
 #: record's ``label``).
 MODE_LABELS = dict(runs_module.record.LEGACY_SB3_LABELS)
 #: How the baselines' row labels start (every other row is a trained policy's).
-BASELINE_LABELS = ("QP, ", "zero", "random")
+BASELINE_LABELS = ("QP, ", "QP + predictor", "zero", "random")
 #: The seed of every bootstrap (the same inputs give the same table).
 BOOTSTRAP_SEED = 0
 
 
-def _tuned_gains(control_dt: float, path: Path | None = None, scenario: str = "nominal") -> dict:
+def _tuned_gains(
+    control_dt: float, path: Path | None = None, scenario: str = "nominal", predictor: bool = False
+) -> dict:
     """:func:`training.gains.read_gains` of ``path`` (or of the checked-in gains for
     ``control_dt`` and ``scenario``, then its error also says how to leave the tuned baseline
-    out)."""
+    out); ``predictor``: the predictor QP's gains and delay."""
     try:
-        return read_gains(path, control_dt, scenario=scenario)
+        return read_gains(path, control_dt, scenario=scenario, predictor=predictor)
     except ValueError as exc:
         if path is not None:
             raise
@@ -187,6 +192,24 @@ def _tuned_gains(control_dt: float, path: Path | None = None, scenario: str = "n
 
 
 _UNSET = object()
+
+
+def _predictor_label(gains: dict) -> str:
+    return (
+        f"{PREDICTOR_LABEL} (delay={gains['delay']}, k_v={gains['velocity_gain']:g}, "
+        f"k_p={gains['position_gain']:g})"
+    )
+
+
+def predictor_policy(config, gains: dict):
+    """The predictor QP on ``config`` (observing the pending actions of its longest delay;
+    an evaluation gives it that option: the episodes are the same)."""
+    from baselines.predictor import PredictorQPController
+
+    own = config.replace(observe_last_actions=max(config.action_delay[1], gains["delay"]))
+    kw = {k: gains[k] for k in ("velocity_gain", "position_gain")}
+    return PredictorQPController(own, gains["delay"], **kw)
+
 
 #: ``TransportConfig.to_record()`` fields that give an action (``max_robot_speed`` scales it),
 #: an observation (its layout) or the physics (contact geometry and stiffness, the directions
@@ -211,6 +234,10 @@ SCENARIO_SETS = ("scenario", *(knob.name for knob in task.KNOBS))
 _PHYSICS_STEP = ("physics_dt", "n_substeps")
 #: Derived keys of a config record that say how it was built, not what it simulates.
 BOOKKEEPING = ("knobs_given",)
+#: What a policy observes beyond the built-in fields (the config's observation options): a run
+#: keeps its own in every suite (they change no episode: ``evaluate_policy_on``), and its row
+#: label names them (``, observing last 2 actions``).
+OWN_OBSERVATION = OBSERVATION_OPTIONS
 #: The policies of the default table, in this order, in ``training/models/``
 #: (:func:`shipped_runs`): each a run folder or a folder of seed runs ``seed*/``.
 SHIPPED_RUNS = ("nominal/single", "nominal/residual", "nominal/mappo", "hard/single",
@@ -283,7 +310,7 @@ def config_differences(trained, suite) -> dict[str, tuple]:
     a, b = trained.to_record(), suite.to_record()
     differences = {}
     for name in dict.fromkeys([*a, *b]):
-        if name in _PHYSICS_STEP or name in BOOKKEEPING:
+        if name in _PHYSICS_STEP or name in BOOKKEEPING or name in OWN_OBSERVATION:
             continue
         if name not in a or name not in b:
             raise ValueError(
@@ -454,6 +481,17 @@ def is_learned(label: str) -> bool:
     return not label.startswith(BASELINE_LABELS)
 
 
+def observing_label(config) -> str:
+    """What a run observes beyond the built-in fields, for its row label."""
+    parts = []
+    if config.observe_last_actions:
+        k = config.observe_last_actions
+        parts.append(f"last {k} action{'s' if k > 1 else ''}")
+    if config.observe_robot_velocity:
+        parts.append("robot velocities")
+    return f", observing {' and '.join(parts)}" if parts else ""
+
+
 def _run_label(group: RunGroup, policy, differences: dict, by_path: bool) -> str:
     # The record carries the label (training.runs.row_label): compare names no trainer.
     record = getattr(policy, "record", None) or {}
@@ -464,6 +502,7 @@ def _run_label(group: RunGroup, policy, differences: dict, by_path: bool) -> str
         label = mode + ("" if group.name == group_name(record) else f" ({group.name})")
     # the group check keeps a row's runs alike in this: its first run speaks for the row
     label += _early_stop_label(group.runs[0])
+    label += observing_label(policy.config)
     if "control_dt" in differences:
         label += f", trained at dt={_fmt(differences['control_dt'][0])}"
     if policy.env_id != current_env_id():
@@ -493,7 +532,7 @@ def _run_label(group: RunGroup, policy, differences: dict, by_path: bool) -> str
 
 
 def build_policies(config, runs, control_dt: float, include_random: bool, gains=_UNSET,
-                   allow_env_id=(), groups=()) -> dict[str, list]:  # fmt: skip
+                   allow_env_id=(), groups=(), predictor_gains=_UNSET) -> dict[str, list]:  # fmt: skip
     """The rows of the table, in order, ``{label: [policy, ...]}`` (one policy per training
     seed; one for the baselines), all to be played on ``config`` (the suite's) and scored with
     its reward. ``runs``: paths, each one row (:func:`run_group`: a run or a folder of seed
@@ -501,7 +540,11 @@ def build_policies(config, runs, control_dt: float, include_random: bool, gains=
     ``gains``: the tuned QP gains, ``None`` to leave the tuned baseline out (default: the
     checked-in tuned gains for ``control_dt`` and ``config.scenario``,
     :func:`training.gains.read_gains`). ``allow_env_id`` as in
-    :func:`training.policies.load_run`.
+    :func:`training.policies.load_run`. ``predictor_gains``: on a scenario with an action
+    delay, the gains and delay of the predictor QP's row (:data:`PREDICTOR_LABEL`,
+    :class:`baselines.predictor.PredictorQPController`; default the checked-in
+    ``tuned_gains_predictor_<scenario>``; ``None`` leaves it out); it is left out with the
+    tuned baseline.
 
     A row's runs are checked by :func:`check_seed_group` and compared with ``config`` by
     :func:`config_differences`; its label says how it was trained where that differs (``,
@@ -517,6 +560,13 @@ def build_policies(config, runs, control_dt: float, include_random: bool, gains=
     if gains is not None:
         label = f"{TUNED_LABEL} (k_v={gains['velocity_gain']:g}, k_p={gains['position_gain']:g})"
         policies[label] = [QPController(config, **gains)]
+        if config.action_delay[1] > 0:
+            if predictor_gains is _UNSET:
+                predictor_gains = _tuned_gains(control_dt, scenario=config.scenario, predictor=True)
+            if predictor_gains is not None:
+                policies[_predictor_label(predictor_gains)] = [
+                    predictor_policy(config, predictor_gains)
+                ]
     rows = [run_group(Path(run)) for run in runs] + [explicit_group(g) for g in groups]
     loaded, seen = [], {}
     for group in rows:
@@ -892,9 +942,24 @@ def main(argv=None) -> list[dict]:
                         raise
                     raise ValueError(f"--gains-dir {args.gains_dir}, scenario {scenario}: "
                                      + str(exc).removeprefix("--gains: ")) from None  # fmt: skip
+            predictor = None
+            if gains is not None and config.action_delay[1] > 0:
+                # The predictor QP's own tuned gains: beside the plain ones in --gains-dir,
+                # else the checked-in file (a --gains file holds the plain QP's only).
+                path = None
+                if args.gains_dir is not None:
+                    path = args.gains_dir / tuned_gains_path(args.control_dt, scenario, True).name
+                try:
+                    predictor = _tuned_gains(args.control_dt, path, scenario, predictor=True)
+                except ValueError as exc:
+                    if args.gains_dir is None:
+                        raise
+                    raise ValueError(f"--gains-dir {args.gains_dir}, scenario {scenario}: "
+                                     + str(exc).removeprefix("--gains: ")) from None  # fmt: skip
             policies[scenario] = build_policies(config, runs, args.control_dt, args.random,
                                                 gains=gains, allow_env_id=args.allow_env_id,
-                                                groups=args.group)  # fmt: skip
+                                                groups=args.group,
+                                                predictor_gains=predictor)  # fmt: skip
         except ValueError as exc:
             parser.error(str(exc))
     # A suite on the episodes a run was trained, evaluated or selected on scores it on them.

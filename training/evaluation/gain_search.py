@@ -1,7 +1,7 @@
 """Tune the QP baseline's gains (k_v, k_p) for a control period, on the training distribution.
 
     python -m training.gain_search [--scenario nominal] [--control-dt 0.05] [--episodes 64]
-                                   [--out PATH | --write-configs]
+                                   [--predictor] [--out PATH | --write-configs]
 
 The paper's gains (k_v = 0.5, k_p = 1) are conservative for a sampled-data loop. This grid
 search evaluates the controller on ``--episodes`` episodes of the default task under
@@ -18,6 +18,11 @@ with the control period and the scenario) is written as JSON, atomically, to ``-
 ``training/configs/tuned_gains*.json`` (:func:`training.gains.tuned_gains_path`), are written
 only when asked: ``--write-configs`` (or that path given as ``--out``). Every argument is
 checked before the search starts.
+
+``--predictor`` tunes the delay-compensating controller instead
+(:class:`baselines.predictor.PredictorQPController`, a scenario with an action delay): the
+same grids for each delay it may assume (the scenario's ``action_delay`` range), the winner's
+delay with its gains, into ``tuned_gains_predictor_<scenario>*.json``.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from baselines.predictor import PredictorQPController
 from baselines.qp_controller import QPController
 from cotransport_env import TransportConfig
 from cotransport_env.task import SCENARIO_NAMES
@@ -48,17 +54,42 @@ def coarse_kp(control_dt: float) -> list[float]:
     return [float(x) for x in np.unique(np.round(np.geomspace(1.0, top, 9), 3))]
 
 
-def score(config: TransportConfig, seeds, kv: float, kp: float) -> dict:
-    ctrl = QPController(config, velocity_gain=kv, position_gain=kp)
+def score(config: TransportConfig, seeds, kv: float, kp: float, delay: int | None = None) -> dict:
+    """The controller's summary on ``seeds``: the plain QP, or with ``delay`` the predictor."""
+    gains = {"velocity_gain": kv, "position_gain": kp}
+    if delay is None:
+        ctrl = QPController(config, **gains)
+    else:
+        ctrl = PredictorQPController(config, delay, **gains)
+        gains["delay"] = delay
     m = summarize_episodes(evaluate_policy_on(ctrl, config, seeds))
-    return {"velocity_gain": kv, "position_gain": kp, **m}
+    return {**gains, **m}
 
 
-def search(control_dt: float, episodes: int, scenario: str = "nominal") -> dict:
+def predictor_config(control_dt: float, scenario: str) -> TransportConfig:
+    """The predictor's config: the scenario's, observing the pending actions of its longest
+    delay. ``ValueError`` for a scenario without a delay."""
     config = TransportConfig(control_dt=control_dt, scenario=scenario)
+    if config.action_delay[1] == 0:
+        raise ValueError(
+            f"the predictor compensates an action delay; scenario {scenario!r} has none "
+            "(action_delay=(0, 0))"
+        )
+    return config.replace(observe_last_actions=config.action_delay[1])
+
+
+def search(
+    control_dt: float, episodes: int, scenario: str = "nominal", predictor: bool = False
+) -> dict:
+    config = TransportConfig(control_dt=control_dt, scenario=scenario)
+    delays = [None]
+    if predictor:
+        config = predictor_config(control_dt, scenario)
+        delays = list(range(config.action_delay[0], config.action_delay[1] + 1))
     seeds = [GAIN_SEARCH_SEED + k for k in range(episodes)]
     table = [
-        score(config, seeds, kv, kp)
+        score(config, seeds, kv, kp, delay)
+        for delay in delays
         for kv, kp in itertools.product(COARSE_KV, coarse_kp(control_dt))
     ]
 
@@ -75,12 +106,13 @@ def search(control_dt: float, episodes: int, scenario: str = "nominal") -> dict:
         for a, c in itertools.product([0.7, 0.85, 1.0, 1.2, 1.4], [0.8, 0.9, 1.0, 1.1, 1.2])
     ]
     fine = [(kv, kp) for kv, kp in fine if kp * control_dt < 1.95]
-    table += [score(config, seeds, round(kv, 4), round(kp, 4)) for kv, kp in fine]
+    delay = b.get("delay")
+    table += [score(config, seeds, round(kv, 4), round(kp, 4), delay) for kv, kp in fine]
     b = best_of(table)
     paper = score(config, seeds, 0.5, 1.0)
     from training.runs import current_env_id
 
-    return {
+    out = {
         "env_id": current_env_id(),  # the study redoes a search of another env version
         "control_dt": control_dt,
         "scenario": scenario,
@@ -92,12 +124,15 @@ def search(control_dt: float, episodes: int, scenario: str = "nominal") -> dict:
         "paper_gains_mean_tracking_error": paper["mean_tracking_error"],
         "table": table,
     }
+    if predictor:
+        out.update(predictor=True, delay=b["delay"])
+    return out
 
 
 def _output_path(parser, args) -> Path:
     """Where the result goes; ``parser.error`` for a place it cannot go (checked before the
     search, so that a long search never ends in a failed write)."""
-    checked_in = tuned_gains_path(args.control_dt, args.scenario)
+    checked_in = tuned_gains_path(args.control_dt, args.scenario, args.predictor)
     if args.write_configs:
         out = checked_in
     elif args.out is not None:
@@ -137,6 +172,9 @@ def main(argv=None) -> dict:
                         help="the task's scenario (cotransport_env.task.SCENARIOS)")  # fmt: skip
     parser.add_argument("--episodes", type=positive_int, default=64,
                         help="episodes per gain pair, from the training distribution")  # fmt: skip
+    parser.add_argument("--predictor", action="store_true",
+                        help="tune the delay-compensating QP (baselines.predictor; a scenario "
+                        "with an action delay) and its assumed delay")  # fmt: skip
     where = parser.add_mutually_exclusive_group()
     where.add_argument("--out", type=Path, default=None,
                        help=f"result JSON (default {DEFAULT_OUT_DIR}/tuned_gains*.json)")  # fmt: skip
@@ -148,19 +186,25 @@ def main(argv=None) -> dict:
         TransportConfig(control_dt=args.control_dt, scenario=args.scenario)
     except (TypeError, ValueError) as exc:
         parser.error(f"--control-dt: {exc}")
+    if args.predictor:
+        try:
+            predictor_config(args.control_dt, args.scenario)
+        except ValueError as exc:
+            parser.error(f"--predictor: {exc}")
     out = _output_path(parser, args)
 
-    result = search(args.control_dt, args.episodes, args.scenario)
+    result = search(args.control_dt, args.episodes, args.scenario, args.predictor)
     from training.runs import atomic_write_json
 
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out, _strict_json(result))
+    delay = f" delay={result['delay']}" if args.predictor else ""
     print(
-        f"scenario {args.scenario}, control_dt={args.control_dt}: k_v={result['velocity_gain']}, "
+        f"scenario {args.scenario}, control_dt={args.control_dt}{delay}: k_v={result['velocity_gain']}, "
         f"k_p={result['position_gain']} mean |v_o - v_c| {result['mean_tracking_error']:.4f} "
         f"(paper gains {result['paper_gains_mean_tracking_error']:.4f}) -> {out}"
     )
-    checked_in = tuned_gains_path(args.control_dt, args.scenario)
+    checked_in = tuned_gains_path(args.control_dt, args.scenario, args.predictor)
     if out.resolve() != checked_in.resolve():
         print(
             f"(compare and residual training read the checked-in {checked_in}; use these gains "

@@ -33,18 +33,23 @@ def _check_scenario(scenario: str) -> str:
     return scenario
 
 
-def tuned_gains_path(control_dt: float, scenario: str = DEFAULT_SCENARIO) -> Path:
+def tuned_gains_path(
+    control_dt: float, scenario: str = DEFAULT_SCENARIO, predictor: bool = False
+) -> Path:
     """Where the checked-in tuned gains for ``control_dt`` and ``scenario`` live
     (``training/configs/``): ``tuned_gains[_<scenario>][_dt<dt>].json``, the scenario part
-    left out for the nominal task and the period part for :data:`DEFAULT_CONTROL_DT`.
-    ``ValueError`` for an unknown scenario.
+    left out for the nominal task and the period part for :data:`DEFAULT_CONTROL_DT`;
+    ``predictor=True``: the predictor QP's (``tuned_gains_predictor_<scenario>...``, a
+    scenario with an action delay). ``ValueError`` for an unknown scenario.
 
     >>> tuned_gains_path(0.05).name, tuned_gains_path(0.01).name
     ('tuned_gains.json', 'tuned_gains_dt0.01.json')
     >>> tuned_gains_path(0.05, "noisy").name, tuned_gains_path(0.01, "noisy").name
     ('tuned_gains_noisy.json', 'tuned_gains_noisy_dt0.01.json')
+    >>> tuned_gains_path(0.05, "delayed", predictor=True).name
+    'tuned_gains_predictor_delayed.json'
     """
-    name = "tuned_gains"
+    name = "tuned_gains_predictor" if predictor else "tuned_gains"
     if _check_scenario(scenario) != DEFAULT_SCENARIO:
         name += f"_{scenario}"
     if control_dt != DEFAULT_CONTROL_DT:
@@ -53,7 +58,10 @@ def tuned_gains_path(control_dt: float, scenario: str = DEFAULT_SCENARIO) -> Pat
 
 
 def read_gains(
-    path: Path | None, control_dt: float | None = None, scenario: str = DEFAULT_SCENARIO
+    path: Path | None,
+    control_dt: float | None = None,
+    scenario: str = DEFAULT_SCENARIO,
+    predictor: bool = False,
 ) -> dict[str, float]:
     """``velocity_gain``/``position_gain`` from a gains JSON ``path`` (``None``: the checked-in
     tuned gains for ``control_dt``, default :data:`DEFAULT_CONTROL_DT`, and ``scenario``), as
@@ -65,7 +73,10 @@ def read_gains(
     a file tuned for another ``scenario`` than the one given: the ``scenario`` it records,
     or, without one, ``"nominal"`` if it is a result of ``gain_search`` (it records a
     ``control_dt``: written before there were scenarios). A file of bare gains (neither key)
-    is taken as it is, for any period and scenario.
+    is taken as it is, for any period and scenario. ``predictor=True``: the gains of the
+    predictor QP (:class:`baselines.predictor.PredictorQPController`, written by
+    ``gain_search --predictor``), with its assumed ``delay`` (an int); a file of one kind
+    read as the other is refused.
 
     >>> sorted(read_gains(None, 0.05))  # the checked-in training/configs/tuned_gains.json
     ['position_gain', 'velocity_gain']
@@ -75,13 +86,15 @@ def read_gains(
     """
     dt = DEFAULT_CONTROL_DT if control_dt is None else control_dt
     _check_scenario(scenario)
+    flag = " --predictor" if predictor else ""
     if path is None:
-        path = tuned_gains_path(dt, scenario)
+        path = tuned_gains_path(dt, scenario, predictor)
         if not path.is_file():
             raise ValueError(
-                f"no tuned gains for control_dt={dt:g}, scenario {scenario} ({path} is "
-                f"missing); make them with `python -m training.gain_search --scenario "
-                f"{scenario} --control-dt {dt:g} --write-configs` or pass --gains FILE"
+                f"no tuned{' predictor' if predictor else ''} gains for control_dt={dt:g}, "
+                f"scenario {scenario} ({path} is missing); make them with `python -m "
+                f"training.gain_search --scenario {scenario} --control-dt {dt:g}{flag} "
+                "--write-configs` or pass --gains FILE"
             )
         what = "tuned gains"
     else:
@@ -99,6 +112,16 @@ def read_gains(
                 f"{what}: {path} holds gains tuned for control_dt={tuned:g}, this run uses "
                 f"control_dt={control_dt:g}"
             )
+    if bool(data.get("predictor", False)) != predictor:
+        kinds = ("the plain QP's", "the predictor QP's")
+        raise ValueError(
+            f"{what}: {path} holds {kinds[not predictor]} gains, {kinds[predictor]} were asked for"
+        )
+    if predictor:
+        delay = data.get("delay")
+        if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
+            raise ValueError(f"{what}: {path} has no 'delay' (an int >= 0, control steps)")
+        gains["delay"] = delay
     tuned_for = data.get("scenario", DEFAULT_SCENARIO if "control_dt" in data else None)
     if tuned_for is not None and tuned_for != scenario:
         raise ValueError(
