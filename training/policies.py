@@ -73,6 +73,20 @@ def compose(base: np.ndarray, residual: np.ndarray, scale: float) -> np.ndarray:
     )
 
 
+def residual_base(config: TransportConfig, gains: dict):
+    """The base controller of a residual run: the QP with ``gains``, or with a ``delay`` among
+    them (``--predictor``) the QP + predictor (:class:`baselines.predictor.
+    PredictorQPController`, which needs ``observe_last_actions >= delay``)."""
+    gains = dict(gains)
+    if "delay" in gains:
+        from baselines.predictor import PredictorQPController
+
+        return PredictorQPController(config, gains.pop("delay"), **gains)
+    from baselines.qp_controller import QPController
+
+    return QPController(config, **gains)
+
+
 class RunPolicy:
     """A trained run (SB3's PPO, RLlib's PPO or a BenchMARL algorithm) as a policy on the
     single-agent observations of its env config (one observation or a batch), with SB3's
@@ -103,9 +117,7 @@ class RunPolicy:
         self.base = None
         self.residual_scale = residual_scale
         if mode == "residual":
-            from baselines.qp_controller import QPController
-
-            self.base = QPController(config, **gains)
+            self.base = residual_base(config, gains)
         self.rng = np.random.default_rng(seed)
 
     def seed(self, seed: int | None = None) -> None:

@@ -103,7 +103,10 @@ def make_record(
     if mode == "residual":
         if gains is None or residual_scale is None:
             raise ValueError("a residual run's record needs its gains and residual_scale")
+        delay = gains.get("delay")  # the QP + predictor's base (training.policies.residual_base)
         gains = {k: float(gains[k]) for k in ("velocity_gain", "position_gain")}
+        if delay is not None:
+            gains["delay"] = int(delay)
         residual_scale = float(residual_scale)
     else:
         gains, residual_scale = None, None
@@ -196,13 +199,24 @@ def _check_record(record, path: Path) -> None:
         raise ValueError(f"{path}: observe_others must be true or false")
     if record["mode"] == "residual":
         gains = record["gains"]
+        plain = {"velocity_gain", "position_gain"}
         if not (
             isinstance(gains, dict)
-            and set(gains) == {"velocity_gain", "position_gain"}
-            and all(is_finite_number(v) for v in gains.values())
+            and set(gains) in (plain, plain | {"delay"})
+            and all(is_finite_number(gains[k]) for k in plain)
+            and (
+                "delay" not in gains
+                or (
+                    isinstance(gains["delay"], int)
+                    and not isinstance(gains["delay"], bool)
+                    and 0 <= gains["delay"] <= record["env_config"].get("observe_last_actions", 0)
+                )
+            )
         ):
             raise ValueError(
-                f"{path}: a residual run needs gains {{velocity_gain, position_gain}}, got {gains!r}"
+                f"{path}: a residual run needs gains {{velocity_gain, position_gain}} (and for "
+                "the QP + predictor base a delay, an int up to the env's observe_last_actions), "
+                f"got {gains!r}"
             )
         if not (is_finite_number(record["residual_scale"]) and record["residual_scale"] > 0):
             raise ValueError(

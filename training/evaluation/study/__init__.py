@@ -18,8 +18,15 @@ package's own command line that a user can run by hand (printed with ``--dry-run
    seeds ``0..--seeds-1``;
 4. the tables (:mod:`~training.evaluation.study.tables`): time to quality, the goals, the
    overview;
-5. the per-preset experiment: ``--per-preset-seeds`` seeds of ``single`` trained on each other
-   scenario (into the scratch folder, not shipped), each compared on its own scenario.
+5. the ablation: ``--ablation-seeds`` seeds of PPO single and residual trained without the
+   observation options on each preset that has them (into the scratch folder, not shipped),
+   each compared on its preset with the study's runs of the same seeds.
+
+Which learner is trained on which preset, what it observes and which baseline a residual
+runs on are :data:`~training.evaluation.study.jobs.MODE_PRESETS`,
+:data:`~training.evaluation.study.jobs.PRESET_OBSERVATION` and
+:data:`~training.evaluation.study.jobs.PREDICTOR_PRESETS` (with the QP + predictor's gain
+searches in step 1).
 
 Running the same command again does only what is missing or stale: a finished run whose
 record matches its job is kept (its wall time too), a gains file that records the job's
@@ -53,19 +60,23 @@ from cotransport_env.task import SCENARIO_NAMES
 from training.cli import positive_int
 from training.evaluation.study import runner
 from training.evaluation.study.jobs import (
+    ABLATION_MODES,
+    MODE_PRESETS,
     MODES,
-    PER_PRESET_MODE,
+    PREDICTOR_PRESETS,
+    PRESET_OBSERVATION,
     TRAIN_SCENARIOS,
     Job,
     Layout,
+    ablation_jobs,
+    ablation_presets,
     compare_job,
     expected_seconds,
     fingerprint,
     gain_jobs,
     gains_staleness,
     install_run,
-    per_preset_jobs,
-    per_preset_scenarios,
+    mode_presets,
     run_staleness,
     strip_run,
     train_jobs,
@@ -74,9 +85,9 @@ from training.evaluation.study.tables import (
     GOAL_MARGIN,
     GOAL_SCENARIOS,
     QUALITY_FACTOR,
+    ablation_table,
     goal_rows,
     overview_rows,
-    per_preset_table,
     quality_table,
     run_folder,
     time_to_quality,
@@ -85,21 +96,25 @@ from training.evaluation.study.tables import (
 from training.runs import atomic_write_json, check_output_folder
 
 __all__ = [
+    "ABLATION_MODES",
     "GOAL_MARGIN",
     "GOAL_SCENARIOS",
     "MODES",
-    "PER_PRESET_MODE",
+    "MODE_PRESETS",
+    "PREDICTOR_PRESETS",
+    "PRESET_OBSERVATION",
     "QUALITY_FACTOR",
     "TRAIN_SCENARIOS",
     "Job",
     "Layout",
+    "ablation_presets",
+    "ablation_table",
     "build_parser",
     "cli",
     "goal_rows",
     "main",
+    "mode_presets",
     "overview_rows",
-    "per_preset_scenarios",
-    "per_preset_table",
     "quality_table",
     "run_folder",
     "strip_run",
@@ -177,8 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the comparisons write tables only (no figures)")  # fmt: skip
     p.add_argument("--skip-gains", action="store_true",
                    help="use the checked-in tuned gains instead of searching them")  # fmt: skip
-    p.add_argument("--per-preset-seeds", type=_non_negative_int, default=2,
-                   help="seeds of the per-preset experiment (0: leave it out)")  # fmt: skip
+    p.add_argument("--ablation-seeds", type=_non_negative_int, default=2,
+                   help="seeds of the ablation without the observation options (0: leave it "
+                   "out)")  # fmt: skip
     p.add_argument("--redo", action="store_true",
                    help="run every job again, current or not")  # fmt: skip
     p.add_argument("--dry-run", action="store_true",
@@ -198,10 +214,9 @@ class Study:
                               args.skip_gains, trains)  # fmt: skip
         if args.no_plots:
             compare.argv.append("--no-plots")
-        pp_seeds = args.per_preset_seeds if PER_PRESET_MODE in args.modes else 0
-        pp_trains, pp_compares = per_preset_jobs(layout, pp_seeds, args.scenarios, args.seeds,
-                                                 args.budget_scale, args.skip_gains,
-                                                 args.episodes)  # fmt: skip
+        pp_trains, pp_compares = ablation_jobs(layout, args.ablation_seeds, args.modes,
+                                               args.scenarios, args.seeds, args.budget_scale,
+                                               args.skip_gains, args.episodes)  # fmt: skip
         self.jobs = {j.key: j for j in [*gains, *trains, compare, *pp_trains, *pp_compares]}
         path = layout.results / SUMMARY
         old = _read_json(path)
@@ -415,16 +430,17 @@ def _tables(study: Study) -> list[str]:
     written = []
     names = ("time_to_quality", "goals", "overview")
     if ran or not all((out / f"{n}.md").is_file() for n in names):
-        rows = quality_table(layout.models, args.seeds, args.modes, args.scenarios)
+        pairs = [(s, m) for s in args.scenarios for m in args.modes if s in MODE_PRESETS[m]]
+        rows = quality_table(layout.models, args.seeds, pairs)
         write_quality(rows, out)
         write_table(goal_rows(out), out / "goals", "written by python -m training.study")
         write_table(overview_rows(out), out / "overview", "written by python -m training.study")
         written += list(names)
-    presets = [k.split("/")[-1] for k in compares if k.startswith("per-preset/")]
-    if presets and (ran or not (out / "per_preset.md").is_file()):
-        write_table(per_preset_table(out, presets), out / "per_preset",
+    presets = [k.split("/")[-1] for k in compares if k.startswith("ablation/")]
+    if presets and (ran or not (out / "ablation.md").is_file()):
+        write_table(ablation_table(out, presets), out / "ablation",
                     "written by python -m training.study")  # fmt: skip
-        written.append("per_preset")
+        written.append("ablation")
     return written
 
 

@@ -38,10 +38,26 @@ from training.runs import current_env_id, read_record
 
 #: The learners of the study, in the order of the tables.
 MODES = ("single", "residual", "mappo")
-#: The training presets: the nominal task, and every failure at once (one policy for all).
-TRAIN_SCENARIOS = ("nominal", "hard")
-#: The mode of the per-preset experiment.
-PER_PRESET_MODE = "single"
+#: The presets each learner is trained on (one row per pair): PPO single and residual on
+#: every preset (the residual on that preset's tuned baseline), MAPPO on the nominal task and
+#: on every failure at once.
+MODE_PRESETS = {"single": SCENARIO_NAMES, "residual": SCENARIO_NAMES, "mappo": ("nominal", "hard")}
+#: Every preset some learner is trained on (``--scenarios``' default).
+TRAIN_SCENARIOS = SCENARIO_NAMES
+#: What the learners of a preset observe beyond the built-in fields (the config's observation
+#: options): under a delay the pending actions (without them the observation is not Markov),
+#: under a failure the robots' velocities (what tells which robot stopped). The ablation
+#: (:func:`ablation_jobs`) trains the same runs without them.
+PRESET_OBSERVATION = {
+    "delayed": {"observe_last_actions": 2},
+    "failure": {"observe_robot_velocity": True},
+    "hard": {"observe_last_actions": 2, "observe_robot_velocity": True},
+}
+#: The presets whose residual runs on the QP + predictor (``train_ppo --predictor``; its own
+#: gain search): the baseline that uses the pending actions, as the learner does.
+PREDICTOR_PRESETS = ("delayed", "hard")
+#: The modes of the ablation (the presets of :data:`PRESET_OBSERVATION`).
+ABLATION_MODES = ("single", "residual")
 #: What a run keeps (the rest is code or scratch: docs/guide/training.md, "Files you can trust").
 KEEP_SUFFIXES = (".json", ".csv", ".npz")
 #: The gain search's episodes per gain pair (``training.gain_search --episodes``' default).
@@ -76,10 +92,10 @@ class Layout:
     def logs(self) -> Path:
         return self.results / "logs"
 
-    def gains_file(self, scenario: str, skip_gains: bool) -> Path:
-        """The tuned gains of ``scenario`` the study's jobs read: its own search's, or with
-        ``skip_gains`` the checked-in ones."""
-        name = tuned_gains_path(DEFAULT_CONTROL_DT, scenario).name
+    def gains_file(self, scenario: str, skip_gains: bool, predictor: bool = False) -> Path:
+        """The tuned gains of ``scenario`` the study's jobs read (``predictor``: the QP +
+        predictor's): its own search's, or with ``skip_gains`` the checked-in ones."""
+        name = tuned_gains_path(DEFAULT_CONTROL_DT, scenario, predictor).name
         return (CONFIG_DIR if skip_gains else self.configs) / name
 
 
@@ -119,17 +135,36 @@ def staging_folder(folder: Path) -> Path:
 
 # ------------------------------------------------------------------------------ the jobs
 def gain_jobs(layout: Layout) -> list[Job]:
+    """A gain search per scenario, and the QP + predictor's on each of
+    :data:`PREDICTOR_PRESETS`."""
     jobs = []
-    for s in SCENARIO_NAMES:
-        out = layout.gains_file(s, skip_gains=False)
+    searches = [(s, False) for s in SCENARIO_NAMES] + [(s, True) for s in PREDICTOR_PRESETS]
+    for s, predictor in searches:
+        out = layout.gains_file(s, skip_gains=False, predictor=predictor)
         where = ["--write-configs"] if layout.shipped else ["--out", shown(out)]
         expect = {"control_dt": DEFAULT_CONTROL_DT, "scenario": s, "episodes": GAIN_EPISODES,
                   "seed_base": GAIN_SEARCH_SEED, "env_id": current_env_id()}  # fmt: skip
-        jobs.append(Job(f"gains/{s}", f"gains {s}", "gains",
-                        ["training.gain_search", "--scenario", s, "--episodes",
+        kind = "gains-predictor" if predictor else "gains"
+        flag = ["--predictor"] if predictor else []
+        if predictor:
+            expect["predictor"] = True
+        jobs.append(Job(f"{kind}/{s}", f"{kind} {s}", "gains",
+                        ["training.gain_search", "--scenario", s, *flag, "--episodes",
                          str(GAIN_EPISODES), *where],
-                        layout.logs / f"gain_search_{s}.log", out, expect=expect))  # fmt: skip
+                        layout.logs / f"gain_search_{s}{'_predictor' if predictor else ''}.log",
+                        out, expect=expect))  # fmt: skip
     return jobs
+
+
+def preset_observation(scenario: str, ablation: bool = False) -> dict:
+    """The observation options the study's learners of ``scenario`` train with (none in the
+    ablation)."""
+    return {} if ablation else dict(PRESET_OBSERVATION.get(scenario, {}))
+
+
+def mode_presets(mode: str, scenarios) -> list[str]:
+    """The presets of ``scenarios`` that ``mode`` is trained on, in ``scenarios``' order."""
+    return [s for s in scenarios if s in MODE_PRESETS[mode]]
 
 
 def _hyperparameters(mode: str, budget_scale: float) -> tuple[dict, list[str]]:
@@ -148,7 +183,8 @@ def _hyperparameters(mode: str, budget_scale: float) -> tuple[dict, list[str]]:
 
 
 def train_job(models: Path, layout: Layout, scenario: str, mode: str, seed: int,
-              budget_scale: float, skip_gains: bool, key_prefix: str = "train") -> Job:  # fmt: skip
+              budget_scale: float, skip_gains: bool, key_prefix: str = "train",
+              ablation: bool = False) -> Job:  # fmt: skip
     from cotransport_env import TransportConfig
 
     out = run_folder(models, scenario, mode, seed)
@@ -156,21 +192,29 @@ def train_job(models: Path, layout: Layout, scenario: str, mode: str, seed: int,
     hp, budget = _hyperparameters(mode, budget_scale)
     argv = ["training.train_ppo", "--mode", mode, "--scenario", scenario, "--seed", str(seed),
             "--out", shown(staging), "--no-progress-bar", *budget]  # fmt: skip
+    observe = preset_observation(scenario, ablation)
+    if observe:
+        argv += ["--env-kwargs", json.dumps(observe, sort_keys=True)]
     deps: tuple[str, ...] = ()
-    gains_file = None
+    gains_file, predictor = None, False
     if mode == "residual":
-        gains_file = layout.gains_file(scenario, skip_gains)
+        predictor = scenario in PREDICTOR_PRESETS and not ablation
+        if predictor:
+            argv.append("--predictor")
+        gains_file = layout.gains_file(scenario, skip_gains, predictor)
         if not layout.shipped and not skip_gains:  # else the checked-in file, train_ppo's default
             argv += ["--gains", shown(gains_file)]
         if not skip_gains:
-            deps = (f"gains/{scenario}",)
+            deps = (f"{'gains-predictor' if predictor else 'gains'}/{scenario}",)
+    config = TransportConfig(control_dt=DEFAULT_CONTROL_DT, scenario=scenario, **observe)
     expect = {
         "mode": mode,
         "seed": seed,
-        "env_config": TransportConfig(control_dt=DEFAULT_CONTROL_DT, scenario=scenario).to_record(),
+        "env_config": config.to_record(),
         "env_id": current_env_id(),
         "hyperparameters": hp,
         "gains_file": None if gains_file is None else str(gains_file),
+        "predictor": predictor,
     }
     name = f"{key_prefix}/{scenario}/{mode}/seed{seed}"
     return Job(name, f"{key_prefix} {mode} {scenario} seed {seed}", "train", argv,
@@ -183,7 +227,8 @@ def train_jobs(layout: Layout, seeds: int, modes, scenarios, budget_scale: float
     # Seed-major order: with fewer lanes than runs, every (mode, preset) gets its first
     # seeds early.
     return [train_job(layout.models, layout, s, m, k, budget_scale, skip_gains)
-            for k in range(seeds) for s in scenarios for m in modes]  # fmt: skip
+            for k in range(seeds) for s in scenarios for m in modes
+            if s in MODE_PRESETS[m]]  # fmt: skip
 
 
 def _gains_options(layout: Layout, skip_gains: bool) -> list[str]:
@@ -202,48 +247,59 @@ def compare_job(layout: Layout, seeds: int, modes, scenarios, episodes: int | No
     # folders lie there), so a missing seed is an error naming it, not a smaller row.
     for s in scenarios:
         for m in modes:
-            argv += ["--group", *(shown(run_folder(layout.models, s, m, k)) for k in range(seeds))]
+            if s in MODE_PRESETS[m]:
+                argv += ["--group", *(shown(run_folder(layout.models, s, m, k)) for k in range(seeds))]  # fmt: skip
     gains = tuple(layout.gains_file(s, skip_gains) for s in SCENARIO_NAMES)
-    deps = tuple(j.key for j in trains) + (() if skip_gains else tuple(f"gains/{s}" for s in SCENARIO_NAMES))  # fmt: skip
+    gains += tuple(layout.gains_file(s, skip_gains, True) for s in PREDICTOR_PRESETS)
+    searches = [f"gains/{s}" for s in SCENARIO_NAMES] + [f"gains-predictor/{s}" for s in PREDICTOR_PRESETS]  # fmt: skip
+    deps = tuple(j.key for j in trains) + (() if skip_gains else tuple(searches))
     return Job("compare", "compare", "compare", argv, layout.logs / "compare.log",
                layout.results / "results.csv", deps, reads=gains)  # fmt: skip
 
 
-def per_preset_scenarios(train_scenarios) -> list[str]:
-    return [s for s in SCENARIO_NAMES if s not in train_scenarios]
+def ablation_presets(scenarios) -> list[str]:
+    """The presets of ``scenarios`` whose learners observe more (:data:`PRESET_OBSERVATION`)."""
+    return [s for s in scenarios if s in PRESET_OBSERVATION]
 
 
-def per_preset_jobs(layout: Layout, seeds: int, train_scenarios, base_seeds: int,
-                    budget_scale: float, skip_gains: bool,
-                    episodes: int | None) -> tuple[list[Job], list[Job]]:  # fmt: skip
-    """One mode (:data:`PER_PRESET_MODE`) trained on each other preset (into ``scratch``),
-    compared on its own preset with the same mode trained on the training presets."""
-    runs = layout.scratch / "per_preset"
-    presets = per_preset_scenarios(train_scenarios)
-    trains = [train_job(runs, layout, p, PER_PRESET_MODE, k, budget_scale, skip_gains,
-                        key_prefix="per-preset")
-              for k in range(seeds) for p in presets]  # fmt: skip
+def ablation_jobs(layout: Layout, seeds: int, modes, scenarios, base_seeds: int,
+                  budget_scale: float, skip_gains: bool,
+                  episodes: int | None) -> tuple[list[Job], list[Job]]:  # fmt: skip
+    """What the observation options do: each mode of :data:`ABLATION_MODES` on each preset of
+    :data:`PRESET_OBSERVATION`, trained without them (``seeds`` seeds into ``scratch``; the
+    residual on the plain QP, as the predictor needs the pending actions), compared on that
+    preset with the study's runs of the same seeds."""
+    runs = layout.scratch / "ablation"
+    modes = [m for m in ABLATION_MODES if m in modes]
+    presets = ablation_presets(scenarios)
+    trains = [train_job(runs, layout, p, m, k, budget_scale, skip_gains,
+                        key_prefix="ablation", ablation=True)
+              for k in range(seeds) for p in presets for m in modes]  # fmt: skip
     compares = []
-    if seeds == 0:
+    if seeds == 0 or not modes:
         return trains, compares
+    used = min(seeds, base_seeds)
     for preset in presets:
-        out = layout.results / "per_preset" / preset
+        out = layout.results / "ablation" / preset
         argv = ["training.compare", "--scenario", preset, "--no-plots", "--out", shown(out),
                 *_gains_options(layout, skip_gains)]  # fmt: skip
         if episodes is not None:
             argv += ["--episodes", str(episodes)]
-        argv += ["--group", *(shown(run_folder(runs, preset, PER_PRESET_MODE, k)) for k in range(seeds))]  # fmt: skip
-        for t in train_scenarios:
-            argv += ["--group", *(shown(run_folder(layout.models, t, PER_PRESET_MODE, k))
-                                  for k in range(base_seeds))]  # fmt: skip
+        for m in modes:
+            argv += ["--group", *(shown(run_folder(runs, preset, m, k)) for k in range(seeds))]
+            argv += ["--group", *(shown(run_folder(layout.models, preset, m, k)) for k in range(used))]  # fmt: skip
         deps = tuple(j.key for j in trains if f"/{preset}/" in j.key)
-        deps += tuple(f"train/{t}/{PER_PRESET_MODE}/seed{k}" for t in train_scenarios for k in range(base_seeds))  # fmt: skip
+        deps += tuple(f"train/{preset}/{m}/seed{k}" for m in modes for k in range(used))
+        reads = (layout.gains_file(preset, skip_gains),)
         if not skip_gains:
             deps += (f"gains/{preset}",)
-        compares.append(Job(f"per-preset/compare/{preset}", f"compare {preset} (per preset)",
-                            "compare", argv, layout.logs / f"per_preset_compare_{preset}.log",
-                            out / "results.csv", deps,
-                            reads=(layout.gains_file(preset, skip_gains),)))  # fmt: skip
+        if preset in PREDICTOR_PRESETS:
+            reads += (layout.gains_file(preset, skip_gains, True),)
+            if not skip_gains:
+                deps += (f"gains-predictor/{preset}",)
+        compares.append(Job(f"ablation/compare/{preset}", f"compare {preset} (ablation)",
+                            "compare", argv, layout.logs / f"ablation_compare_{preset}.log",
+                            out / "results.csv", deps, reads=reads))  # fmt: skip
     return trains, compares
 
 
@@ -297,7 +353,8 @@ def run_staleness(job: Job) -> str | None:
     if e["gains_file"] is not None:
         try:
             gains = read_gains(Path(e["gains_file"]), DEFAULT_CONTROL_DT,
-                               scenario=e["env_config"]["scenario"])  # fmt: skip
+                               scenario=e["env_config"]["scenario"],
+                               predictor=e.get("predictor", False))  # fmt: skip
         except ValueError:
             return "its gains file cannot be read"
         if not _same(record.get("gains"), gains):

@@ -1,6 +1,7 @@
 """The study's tables read off its runs and comparisons: time to quality (per mode and
 training preset, the wall time until the training-time evaluation reaches the tuned QP's error
-times :data:`QUALITY_FACTOR`), the goals, the overview and the per-preset table."""
+times :data:`QUALITY_FACTOR`, and whether the budget reached the plateau), the goals, the
+overview and the ablation table."""
 
 from __future__ import annotations
 
@@ -14,6 +15,10 @@ from training.evaluation.compare import is_learned
 
 #: "Quality" for the wall-time criterion: this many times the tuned QP's error.
 QUALITY_FACTOR = 1.5
+#: A run's budget reached the plateau when the best training-time evaluation of its last
+#: :data:`PLATEAU_TAIL` of the budget improves on the best before by less than this.
+PLATEAU_GAIN = 0.05
+PLATEAU_TAIL = 0.25
 
 
 def run_folder(models: Path, scenario: str, mode: str, seed: int) -> Path:
@@ -46,6 +51,21 @@ def time_to_quality(folder: Path, target: float) -> tuple[float, float]:
     return float(log["wall_seconds"][k]), float(log["env_steps"][k])
 
 
+def last_quarter_gain(folder: Path) -> float:
+    """How much the best training-time evaluation error of the last :data:`PLATEAU_TAIL` of
+    the run's budget improves on the best before it (relative; <= 0: no improvement); NaN
+    with fewer than two evaluations on either side."""
+    log = _eval_log(folder)
+    steps, err = log["env_steps"], log["mean_tracking_error"]
+    if steps.size == 0:
+        return math.nan
+    tail = steps > (1.0 - PLATEAU_TAIL) * steps.max()
+    if tail.sum() < 2 or (~tail).sum() < 2:
+        return math.nan
+    before, last = float(err[~tail].min()), float(err[tail].min())
+    return (before - last) / before
+
+
 def qp_reference_error(folder: Path) -> float:
     """The tuned QP's mean tracking error on the episodes the run's training-time evaluation
     plays (its recorded config, its evaluation seeds), with that scenario's tuned gains."""
@@ -64,31 +84,40 @@ def qp_reference_error(folder: Path) -> float:
     return float(np.nanmean(res.tracking_error, axis=1).mean())
 
 
-def quality_table(models: Path, seeds: int, modes, scenarios) -> list[dict]:
+def quality_table(models: Path, seeds: int, pairs) -> list[dict]:
+    """One row per ``(training preset, mode)`` of ``pairs``: the target (the tuned QP's error
+    on each seed's evaluation episodes times :data:`QUALITY_FACTOR`), the seeds that reached
+    it, the median wall time and env-steps to it, the speed, and the plateau: the seeds whose
+    last quarter of the budget improved the best evaluation by less than
+    :data:`PLATEAU_GAIN`, and the median of that improvement."""
     rows = []
-    for scenario in scenarios:
-        for mode in modes:
-            folders = [run_folder(models, scenario, mode, k) for k in range(seeds)]
-            # Each seed's evaluation plays its own episodes (EVAL_ENV_SEED + seed + k): each
-            # is held to the tuned QP on those.
-            targets = [QUALITY_FACTOR * qp_reference_error(f) for f in folders]
-            target = float(np.mean(targets))
-            times = [time_to_quality(f, t) for f, t in zip(folders, targets, strict=True)]
-            walls = np.array([t[0] for t in times])
-            reached = np.isfinite(walls)
-            summaries = [json.loads((f / "train_summary.json").read_text()) for f in folders]
-            rate = np.mean([s["env_steps"] / s["wall_seconds"] for s in summaries])
-            rows.append({
-                "train_scenario": scenario,
-                "mode": mode,
-                "mean_target_error": target,
-                "seeds_reached": f"{int(reached.sum())}/{seeds}",
-                "median_seconds_to_target": float(np.median(walls)) if reached.all() else math.inf,
-                "median_env_steps_to_target": float(np.median([t[1] for t in times]))
-                if reached.all() else math.inf,
-                "env_steps_per_second": float(rate),
-                "train_seconds_per_run": float(np.mean([s["wall_seconds"] for s in summaries])),
-            })  # fmt: skip
+    for scenario, mode in pairs:
+        folders = [run_folder(models, scenario, mode, k) for k in range(seeds)]
+        # Each seed's evaluation plays its own episodes (EVAL_ENV_SEED + seed + k): each
+        # is held to the tuned QP on those.
+        targets = [QUALITY_FACTOR * qp_reference_error(f) for f in folders]
+        target = float(np.mean(targets))
+        times = [time_to_quality(f, t) for f, t in zip(folders, targets, strict=True)]
+        walls = np.array([t[0] for t in times])
+        reached = np.isfinite(walls)
+        summaries = [json.loads((f / "train_summary.json").read_text()) for f in folders]
+        rate = np.mean([s["env_steps"] / s["wall_seconds"] for s in summaries])
+        gains = np.array([last_quarter_gain(f) for f in folders])
+        rows.append({
+            "train_scenario": scenario,
+            "mode": mode,
+            "mean_target_error": target,
+            "seeds_reached": f"{int(reached.sum())}/{seeds}",
+            "median_seconds_to_target": float(np.median(walls)) if reached.all() else math.inf,
+            "median_env_steps_to_target": float(np.median([t[1] for t in times]))
+            if reached.all() else math.inf,
+            "env_steps_per_second": float(rate),
+            "train_seconds_per_run": float(np.mean([s["wall_seconds"] for s in summaries])),
+            "env_steps_per_run": float(np.mean([s["env_steps"] for s in summaries])),
+            "seeds_at_plateau": f"{int(np.sum(gains < PLATEAU_GAIN))}/{seeds}",
+            "median_last_quarter_gain": float(np.nanmedian(gains))
+            if np.isfinite(gains).any() else math.nan,
+        })  # fmt: skip
     return rows
 
 
@@ -99,8 +128,10 @@ def write_quality(rows: list[dict], out: Path) -> None:
     write_table(rows, out / "time_to_quality", "written by python -m training.study")
 
 
-GOAL_SCENARIOS = ("mismatch", "delayed", "disturbed", "hard")
+GOAL_SCENARIOS = ("mismatch", "noisy", "delayed", "disturbed", "failure", "hard")
 GOAL_MARGIN = 0.30
+#: Episodes the best learned row may lose beyond the tuned QP's: this share of the episodes.
+GOAL_LOST_SHARE = 0.02
 
 
 def _results(out: Path) -> list[dict]:
@@ -118,26 +149,43 @@ def goal_rows(out: Path) -> list[dict]:
 
     - On each of :data:`GOAL_SCENARIOS`: the learned row with the lowest mean tracking error
       (any mode, any training preset; picking the best of several rows favours it a little)
-      at least :data:`GOAL_MARGIN` below the tuned QP's mean, and the 95% CI of the paired
-      difference below zero.
-    - On ``nominal``: PPO single (trained on nominal) within 1.5x the tuned QP's mean error,
-      and MAPPO (trained on nominal) within 1.5x PPO single's.
+      at least :data:`GOAL_MARGIN` below the tuned QP's mean, the 95% CI of the paired
+      difference below zero, below the QP + predictor's mean where the scenario has that
+      row, and no more episodes lost than the tuned QP plus :data:`GOAL_LOST_SHARE` of the
+      episodes.
+    - On ``nominal``: PPO single (trained on nominal) within 1.5x the tuned QP's mean error
+      with no episode lost, and MAPPO (trained on nominal) within 1.5x PPO single's.
     """
     rows = _results(out)
     goals = []
     for scenario in GOAL_SCENARIOS:
         mine = [r for r in rows if r["scenario"] == scenario]
+        if not mine:
+            continue
         qp = next(r for r in mine if r["policy"].startswith("QP, tuned"))
-        best = min((r for r in mine if is_learned(r["policy"])),
-                   key=lambda r: float(r["mean_tracking_error"]))  # fmt: skip
+        predictor = next((r for r in mine if r["policy"].startswith("QP + predictor")), None)
+        learned = [r for r in mine if is_learned(r["policy"])]
+        if not learned:
+            continue
+        best = min(learned, key=lambda r: float(r["mean_tracking_error"]))
         rel = float(best["rel_diff_to_tuned_qp"])
+        error = float(best["mean_tracking_error"])
+        lost, qp_lost = int(best["episodes_lost"]), int(qp["episodes_lost"])
+        allowed = qp_lost + math.floor(GOAL_LOST_SHARE * int(best["episodes"]))
         met = rel <= -GOAL_MARGIN and float(best["diff_to_tuned_qp_ci_high"]) < 0
+        met = met and lost <= allowed
+        value = (f"{error:.4g} vs {float(qp['mean_tracking_error']):.4g} m/s: {rel:+.1%} "
+                 f"[{float(best['rel_diff_to_tuned_qp_ci_low']):+.1%}, "
+                 f"{float(best['rel_diff_to_tuned_qp_ci_high']):+.1%}]; lost {lost} (QP {qp_lost})")  # fmt: skip
+        goal = f"{scenario}: best learned >= {GOAL_MARGIN:.0%} below the tuned QP, CI < 0"
+        if predictor is not None:
+            met = met and error < float(predictor["mean_tracking_error"])
+            value += f"; QP + predictor {float(predictor['mean_tracking_error']):.4g}"
+            goal += ", below the QP + predictor"
         goals.append({
-            "goal": f"{scenario}: best learned >= {GOAL_MARGIN:.0%} below the tuned QP, CI < 0",
+            "goal": goal + ", lost <= QP's + 2%",
             "policy": best["policy"],
-            "value": f"{float(best['mean_tracking_error']):.4g} vs {float(qp['mean_tracking_error']):.4g} m/s: "
-                     f"{rel:+.1%} [{float(best['rel_diff_to_tuned_qp_ci_low']):+.1%}, "
-                     f"{float(best['rel_diff_to_tuned_qp_ci_high']):+.1%}]",
+            "value": value,
             "met": "yes" if met else "no",
         })  # fmt: skip
     nominal = {r["policy"]: r for r in rows if r["scenario"] == "nominal"}
@@ -148,12 +196,15 @@ def goal_rows(out: Path) -> list[dict]:
             continue
         ref = qp if ref_label is None else nominal[ref_label]
         ratio = float(nominal[label]["mean_tracking_error"]) / float(ref["mean_tracking_error"])
+        lost = int(nominal[label]["episodes_lost"])
+        met = ratio <= 1.5 and (ref_label is not None or lost == 0)
         goals.append({
-            "goal": f"nominal: {label} within 1.5x {what}",
+            "goal": f"nominal: {label} within 1.5x {what}"
+                    + (", no episode lost" if ref_label is None else ""),
             "policy": label,
             "value": f"{ratio:.2f}x ({float(nominal[label]['mean_tracking_error']):.4g} vs "
-                     f"{float(ref['mean_tracking_error']):.4g} m/s)",
-            "met": "yes" if ratio <= 1.5 else "no",
+                     f"{float(ref['mean_tracking_error']):.4g} m/s); lost {lost}",
+            "met": "yes" if met else "no",
         })  # fmt: skip
     return goals
 
@@ -169,6 +220,8 @@ def overview_rows(out: Path) -> list[dict]:
         label = r["policy"]
         if label.startswith("QP, tuned"):
             label = "QP, tuned gains (per scenario)"
+        elif label.startswith("QP + predictor"):
+            label = "QP + predictor, tuned (per scenario with a delay)"
         elif is_learned(label):
             # "PPO single" on its own training preset, "PPO single, trained on scenario=X"
             # elsewhere: one row per (mode, training preset).
@@ -190,25 +243,22 @@ def _with_ci(row: dict, key: str, pct: bool = False) -> str:
     return f"{v[0]:.4f} [{v[1]:.4f}, {v[2]:.4f}]"
 
 
-def per_preset_table(out: Path, presets) -> list[dict]:
-    """The tuned QP's and the learned rows of each per-preset comparison (its results.csv),
-    formatted: mean, IQM with its 95% CI, the paired difference to the tuned QP with its CI."""
+def ablation_table(out: Path, presets) -> list[dict]:
+    """The tuned QPs' and the learned rows of each ablation comparison (its results.csv: the
+    learners with and without the observation options, the same seeds), formatted: mean,
+    IQM with its 95% CI, the paired difference to the tuned QP with its CI."""
     import csv
 
     rows = []
     for preset in presets:
-        path = out / "per_preset" / preset / "results.csv"
+        path = out / "ablation" / preset / "results.csv"
         if not path.is_file():
-            raise ValueError(f"{path} is missing: the per-preset comparison did not run")
+            raise ValueError(f"{path} is missing: the ablation's comparison did not run")
         with open(path, newline="") as f:
             for r in csv.DictReader(f):
                 label = r["policy"]
-                if not (label.startswith("QP, tuned") or is_learned(label)):
+                if not (label.startswith(("QP, tuned", "QP + predictor")) or is_learned(label)):
                     continue
-                if is_learned(label):
-                    base, _, trained = label.partition(", trained on scenario=")
-                    label = f"{base}, trained on {trained or preset}"
-
                 qp = label.startswith("QP, tuned")
                 rows.append({
                     "scenario": preset,

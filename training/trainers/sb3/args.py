@@ -63,6 +63,15 @@ class Args:
             "and --scenario, training/configs/tuned_gains*.json)"
         },
     )
+    predictor: bool = field(
+        default=False,
+        metadata={
+            "help": "residual mode: the base controller is the QP + predictor "
+            "(baselines.predictor) with its tuned gains and delay (default file "
+            "training/configs/tuned_gains_predictor_<scenario>.json); needs --env-kwargs "
+            "observe_last_actions >= its delay"
+        },
+    )
     resume: Path | None = field(
         default=None,
         metadata={

@@ -40,6 +40,8 @@ OLD_RECORD_OPTIONAL_KEYS = overwrite.OLD_RECORD_OPTIONAL_KEYS
 #: The row label of each mode's runs in a comparison (the record's ``label``).
 LABELS = {"single": "PPO single", "multi": "PPO multi", "residual": "PPO residual",
           "mappo": "MAPPO"}  # fmt: skip
+#: A residual run on the QP + predictor (``--predictor``): its label's end.
+PREDICTOR_SUFFIX = " on QP + predictor"
 
 # Hyperparameters a config file may set (keys starting with "_" are comments).
 REQUIRED_HP = (
@@ -434,20 +436,24 @@ def prepare(args: Args) -> Plan:
         raise ValueError("--observe-others applies to --mode multi and mappo only")
     if args.gains is not None and args.mode != "residual":
         raise ValueError("--gains applies to --mode residual only")
+    if args.predictor and args.mode != "residual":
+        raise ValueError("--predictor applies to --mode residual only")
     _check_imports(args)
     hp = load_hyperparameters(args)
     config = env_config(args)
     gains, gains_source = None, None
     if args.mode == "residual":
         try:
-            gains = read_gains(args.gains, config.control_dt, scenario=config.scenario)
+            gains = read_gains(
+                args.gains, config.control_dt, scenario=config.scenario, predictor=args.predictor
+            )
         except ValueError as exc:
             raise ValueError(f"residual mode: {exc}") from None
         gains_source = str(args.gains) if args.gains is not None else "tuned"
-        from baselines.qp_controller import QPController
+        from training.policies import residual_base
 
         try:
-            QPController(config, **gains)
+            residual_base(config, gains)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"gains: {exc}") from None
     try:
@@ -459,7 +465,7 @@ def prepare(args: Args) -> Plan:
             gains=gains,
             observe_others=args.observe_others,
             residual_scale=hp.get("residual_scale"),
-            label=LABELS[args.mode],
+            label=LABELS[args.mode] + (PREDICTOR_SUFFIX if args.predictor else ""),
             group_name=args.mode,
             seeds_used=[
                 [args.seed, args.seed + hp["n_envs"]],
@@ -502,7 +508,8 @@ def prepare(args: Args) -> Plan:
         if args.mode == "residual":
             inputs.append(("--gains", Path(args.gains)) if args.gains is not None
                           else ("the tuned gains",
-                                tuned_gains_path(config.control_dt, config.scenario)))  # fmt: skip
+                                tuned_gains_path(config.control_dt, config.scenario,
+                                                 args.predictor)))  # fmt: skip
         runs.check_overwritable(out, inputs)
         empty_out = True
     plan = Plan(args, hp, config, record, gains, out, rows, resume, empty_out)

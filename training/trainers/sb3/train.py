@@ -166,8 +166,8 @@ def parse_args(argv=None) -> Args:
 
 def make_venv(args: Args, hp: dict, config, n_envs: int, gains: dict | None):
     """The raw (un-normalised) SB3 VecEnv for ``args.mode``."""
-    from baselines.qp_controller import QPController
     from cotransport_env.sb3 import CoTransportMultiAgentSB3VecEnv, CoTransportSB3VecEnv
+    from training.policies import residual_base
     from training.trainers.sb3.residual import ResidualVecEnv
 
     if args.mode in runs.PER_AGENT_MODES:
@@ -179,7 +179,7 @@ def make_venv(args: Args, hp: dict, config, n_envs: int, gains: dict | None):
         )
     venv = CoTransportSB3VecEnv(num_envs=n_envs, config=config)
     if args.mode == "residual":
-        venv = ResidualVecEnv(venv, QPController(config, **gains), scale=hp["residual_scale"])
+        venv = ResidualVecEnv(venv, residual_base(config, gains), scale=hp["residual_scale"])
     return venv
 
 
