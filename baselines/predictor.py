@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from baselines.qp_controller import QPController, _observation_batch
+from baselines.qp_controller import QPController, observation_batch
 from cotransport_env import task
 from cotransport_env.config import TransportConfig
 from cotransport_env.dynamics import step_zoh
@@ -83,7 +83,7 @@ class PredictorQPController:
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         """``(actions, None)``: the law's actions on :meth:`predicted_observation`."""
-        obs, single = _observation_batch(
+        obs, single = observation_batch(
             observation,
             self.layout.size,
             f"observation must have shape ({{size}},) or (n_envs, {{size}}) for n_robots="

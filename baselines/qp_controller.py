@@ -37,6 +37,7 @@ __all__ = [
     "PAPER_GAINS",
     "DecentralizedQPController",
     "QPController",
+    "observation_batch",
     "to_action",
     "tracking_velocity",
 ]
@@ -65,7 +66,7 @@ def tracking_velocity(
     return -position_gain * (rel_pos - offsets) + object_vel, offsets
 
 
-def _observation_batch(observation, size: int, expected: str) -> tuple[np.ndarray, bool]:
+def observation_batch(observation, size: int, expected: str) -> tuple[np.ndarray, bool]:
     """``(B, size)`` float64 observations and whether a single one was given; ``ValueError``
     (``expected`` with ``{size}`` filled in) for a wrong shape, and for NaN/inf."""
     obs = np.asarray(observation, dtype=np.float64)
@@ -183,7 +184,7 @@ class QPController:
         ``observation`` is ``(obs_dim,)`` or ``(n_envs, obs_dim)``; the actions have shape
         ``(N*dim,)`` or ``(n_envs, N*dim)`` and lie in ``[-1, 1]``.
         """
-        obs, single = _observation_batch(
+        obs, single = observation_batch(
             observation,
             self.layout.size,
             f"observation must have shape ({{size}},) or (n_envs, {{size}}) for n_robots="
@@ -293,7 +294,7 @@ class DecentralizedQPController:
         ``observation`` is one agent's ``(agent_obs_dim,)`` or a batch ``(B, agent_obs_dim)``
         whose rows may come from different agents.
         """
-        obs, single = _observation_batch(
+        obs, single = observation_batch(
             observation,
             self.layout.size,
             f"agent observation must have shape ({{size}},) or (batch, {{size}}) for n_robots="

@@ -17,33 +17,48 @@ def _dry(capsys, argv) -> list[str]:
 
 
 def test_dry_run_lists_every_gain_search_run_and_the_comparison(capsys, tmp_path):
-    lines = _dry(capsys, ["--seeds", "2", "--out", str(tmp_path), "--per-preset-seeds", "0"])
+    import json
+
+    lines = _dry(capsys, ["--seeds", "2", "--out", str(tmp_path), "--ablation-seeds", "0"])
     gains = [line for line in lines if "training.gain_search" in line]
     trains = [line for line in lines if "training.train_ppo" in line]
-    assert len(gains) == len(SCENARIO_NAMES)
+    assert len(gains) == len(SCENARIO_NAMES) + len(study.PREDICTOR_PRESETS)
+    assert sum("--predictor" in line for line in gains) == len(study.PREDICTOR_PRESETS)
     assert all(f"--out {tmp_path / 'configs'}/tuned_gains" in line for line in gains)
-    assert len(trains) == 2 * len(study.MODES) * len(study.TRAIN_SCENARIOS)
-    for mode in study.MODES:
-        for scenario in study.TRAIN_SCENARIOS:
-            for seed in (0, 1):  # trained in a staging folder beside its place
-                folder = tmp_path / "models" / scenario / mode / f".seed{seed}.incomplete"
-                assert sum(f"--out {folder} " in line for line in trains) == 1
+    pairs = [(s, m) for s in study.TRAIN_SCENARIOS for m in study.MODES
+             if s in study.MODE_PRESETS[m]]  # fmt: skip
+    assert len(pairs) == 2 * len(SCENARIO_NAMES) + 2  # single, residual everywhere; MAPPO twice
+    assert len(trains) == 2 * len(pairs)
+    for scenario, mode in pairs:
+        for seed in (0, 1):  # trained in a staging folder beside its place
+            folder = tmp_path / "models" / scenario / mode / f".seed{seed}.incomplete"
+            (line,) = [t for t in trains if f"--out {folder} " in t]
+            # What the preset's learners observe, and the residual's base.
+            observe = study.PRESET_OBSERVATION.get(scenario)
+            if observe:
+                assert f"--env-kwargs {json.dumps(observe, sort_keys=True)}" in line
+            else:
+                assert "--env-kwargs" not in line
+            predictor = mode == "residual" and scenario in study.PREDICTOR_PRESETS
+            assert ("--predictor" in line) == predictor
+            if mode == "residual":
+                assert f"tuned_gains{'_predictor' if predictor else ''}" in line
     # Seed-major: every (mode, preset) has seed 0 before any has seed 1.
     first_seed1 = next(k for k, line in enumerate(trains) if "--seed 1 " in line)
-    assert first_seed1 == len(study.MODES) * len(study.TRAIN_SCENARIOS)
+    assert first_seed1 == len(pairs)
     compare = lines[-1]
     assert "training.compare" in compare and "--scenario all" in compare
     assert f"--gains-dir {tmp_path / 'configs'}" in compare
     groups = [g.split() for g in compare.split(" # ")[0].split("--group ")[1:]]
     assert groups == [[str(tmp_path / "models" / s / m / f"seed{k}") for k in (0, 1)]
-                      for s in study.TRAIN_SCENARIOS for m in study.MODES]  # fmt: skip
+                      for s, m in pairs]  # fmt: skip
     assert all(line.startswith("run ") for line in lines)  # nothing there yet
 
 
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--per-preset-seeds", "-1"], "--per-preset-seeds: must be an integer >= 0, got -1"),
+        (["--ablation-seeds", "-1"], "--ablation-seeds: must be an integer >= 0, got -1"),
         (["--jobs", "1000"], "--jobs 1000: this machine has"),
         (["--modes", "single,ppo"], "--modes: 'single,ppo': give a comma-separated list of"),
         (["--scenarios", "nominal,nominal"], "names one twice"),
@@ -66,7 +81,8 @@ def test_the_budget_scale_multiplies_the_budget_and_the_evaluation_period(capsys
 
     hp = json.loads((CONFIG_DIR / "residual.json").read_text())
     lines = _dry(capsys, ["--modes", "residual", "--scenarios", "hard", "--seeds", "1",
-                          "--budget-scale", "0.5", "--skip-gains", "--out", str(tmp_path)])  # fmt: skip
+                          "--budget-scale", "0.5", "--skip-gains", "--ablation-seeds", "0",
+                          "--out", str(tmp_path)])  # fmt: skip
     (train,) = [line for line in lines if "train_ppo" in line]
     assert f"--total-timesteps {round(hp['total_timesteps'] * 0.5)} " in train
     assert f"--eval-freq {round(hp['eval_freq'] * 0.5)}" in train
@@ -98,25 +114,27 @@ def test_strip_run_keeps_the_data_files_only(tmp_path):
     ]  # fmt: skip
 
 
-def test_the_per_preset_step_trains_each_other_scenario_and_compares_on_it(capsys, tmp_path):
-    lines = _dry(capsys, ["--per-preset-seeds", "2", "--seeds", "1", "--out", str(tmp_path),
+def test_the_ablation_trains_without_the_options_and_compares_on_the_preset(capsys, tmp_path):
+    lines = _dry(capsys, ["--ablation-seeds", "2", "--seeds", "3", "--out", str(tmp_path),
                           "--skip-gains"])  # fmt: skip
-    presets = [s for s in SCENARIO_NAMES if s not in study.TRAIN_SCENARIOS]
+    presets = list(study.PRESET_OBSERVATION)
     trains = [line for line in lines if "training.train_ppo" in line and "scratch" in line]
     compares = [
         line for line in lines if "training.compare" in line and "--scenario all" not in line
     ]
-    assert len(trains) == 2 * len(presets) and len(compares) == len(presets)
+    assert len(trains) == 2 * len(presets) * len(study.ABLATION_MODES)
+    assert len(compares) == len(presets)
+    # Without the options, so the residual on the plain QP (the predictor needs them).
+    assert not any("--env-kwargs" in t or "--predictor" in t for t in trains)
     for preset, line in zip(presets, compares, strict=True):
         assert f"--scenario {preset} " in line
         groups = [g.split() for g in line.split(" # ")[0].split("--group ")[1:]]
-        assert groups[0] == [
-            str(tmp_path / "scratch" / "per_preset" / preset / "single" / f"seed{k}")
-            for k in (0, 1)
-        ]
-        assert groups[1:] == [
-            [str(tmp_path / "models" / t / "single" / "seed0")] for t in study.TRAIN_SCENARIOS
-        ]
+        want = []
+        for mode in study.ABLATION_MODES:
+            want.append([str(tmp_path / "scratch" / "ablation" / preset / mode / f"seed{k}")
+                         for k in (0, 1)])  # fmt: skip
+            want.append([str(tmp_path / "models" / preset / mode / f"seed{k}") for k in (0, 1)])
+        assert groups == want
 
 
 def test_goals_are_read_off_the_results(tmp_path):
@@ -124,27 +142,54 @@ def test_goals_are_read_off_the_results(tmp_path):
 
     cols = ["scenario", "policy", "mean_tracking_error", "rel_diff_to_tuned_qp",
             "rel_diff_to_tuned_qp_ci_low", "rel_diff_to_tuned_qp_ci_high",
-            "diff_to_tuned_qp_ci_high"]  # fmt: skip
+            "diff_to_tuned_qp_ci_high", "episodes_lost", "episodes"]  # fmt: skip
     rows = []
     for scenario in ("nominal", *study.GOAL_SCENARIOS):
-        rows.append([scenario, "QP, tuned gains (k_v=1)", 0.10, 0, 0, 0, 0])
-        rows.append([scenario, "zero", 0.01, -0.9, -0.95, -0.85, -0.05])  # not learned
-        # mismatch: 35% below with the CI below zero; elsewhere 20% below, or CI across 0.
-        rel, high = {"mismatch": (-0.35, -0.01), "delayed": (-0.4, 0.002)}.get(
-            scenario, (-0.2, -0.01)
-        )
-        rows.append([scenario, "PPO single", 0.1 * (1 + rel), rel, rel - 0.05, rel + 0.05, high])
-        rows.append([scenario, "MAPPO", 0.1 * (1 + rel) * 1.6, 0, 0, 0, 0])
+        qp_lost = 2 if scenario == "failure" else 0
+        rows.append([scenario, "QP, tuned gains (k_v=1)", 0.10, 0, 0, 0, 0, qp_lost, 100])
+        rows.append([scenario, "zero", 0.01, -0.9, -0.95, -0.85, -0.05, 0, 100])  # not learned
+        # 35% below with the CI below zero (met) on mismatch, failure (lost: 2 + 2% of 100),
+        # noisy (one more lost: not met) and delayed (the predictor is better: not met);
+        # elsewhere 20% below, or the CI across 0.
+        rel, high = {"mismatch": (-0.35, -0.01), "noisy": (-0.35, -0.01),
+                     "failure": (-0.35, -0.01), "delayed": (-0.35, -0.01),
+                     "hard": (-0.4, 0.002)}.get(scenario, (-0.2, -0.01))  # fmt: skip
+        lost = {"failure": 4, "noisy": 3}.get(scenario, 0)
+        rows.append([scenario, "PPO single", 0.1 * (1 + rel), rel, rel - 0.05, rel + 0.05, high,
+                     lost, 100])  # fmt: skip
+        rows.append([scenario, "MAPPO", 0.1 * (1 + rel) * 1.6, 0, 0, 0, 0, 0, 100])
+        if scenario in ("delayed", "hard"):
+            pred = 0.06 if scenario == "delayed" else 0.2
+            rows.append([scenario, "QP + predictor, tuned (delay=1)", pred, -0.4, -0.5, -0.3,
+                         -0.01, 0, 100])  # fmt: skip
     with open(tmp_path / "results.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(cols)
         w.writerows(rows)
     goals = {g["goal"].split(":")[0] + (" " + g["policy"] if g["goal"].startswith("nominal") else ""): g["met"]
              for g in study.goal_rows(tmp_path)}  # fmt: skip
-    assert goals == {"mismatch": "yes", "delayed": "no", "disturbed": "no", "hard": "no",
-                     "nominal PPO single": "yes", "nominal MAPPO": "no"}  # fmt: skip
+    assert goals == {"mismatch": "yes", "noisy": "no", "delayed": "no", "disturbed": "no",
+                     "failure": "yes", "hard": "no", "nominal PPO single": "yes",
+                     "nominal MAPPO": "no"}  # fmt: skip
+    by_scenario = {g["goal"].split(":")[0]: g for g in study.goal_rows(tmp_path)}
+    assert "below the QP + predictor" in by_scenario["delayed"]["goal"]
+    assert "QP + predictor 0.06" in by_scenario["delayed"]["value"]
     with pytest.raises(ValueError, match=r"results\.csv is missing"):
         study.goal_rows(tmp_path / "none")
+
+
+def test_the_plateau_is_the_last_quarters_gain(tmp_path):
+    # 8 evaluations up to 800 env-steps: the last quarter is after 600.
+    errors = [0.5, 0.2, 0.1, 0.08, 0.07, 0.07, 0.069, 0.0686]
+    lines = ["env_steps,mean_return,wall_seconds,mean_tracking_error"]
+    lines += [f"{100 * (k + 1)},-1,{k + 1}.0,{e}" for k, e in enumerate(errors)]
+    (tmp_path / "eval_log.csv").write_text("\n".join(lines) + "\n")
+    assert study.last_quarter_gain(tmp_path) == pytest.approx((0.07 - 0.0686) / 0.07)
+    assert study.last_quarter_gain(tmp_path) < study.PLATEAU_GAIN  # a plateau
+    errors[-1] = 0.05  # still improving: 29% in the last quarter
+    lines[-1] = f"800,-1,8.0,{errors[-1]}"
+    (tmp_path / "eval_log.csv").write_text("\n".join(lines) + "\n")
+    assert study.last_quarter_gain(tmp_path) == pytest.approx((0.07 - 0.05) / 0.07)
 
 
 def test_the_overview_has_one_row_per_mode_and_training_preset(tmp_path):
@@ -175,7 +220,7 @@ def test_the_overview_has_one_row_per_mode_and_training_preset(tmp_path):
 
 # --------------------------------------------------------------------- the study, run for real
 TINY = ["--scenarios", "nominal", "--modes", "single", "--seeds", "2", "--budget-scale", "0.002",
-        "--skip-gains", "--per-preset-seeds", "0", "--episodes", "2", "--no-plots"]  # fmt: skip
+        "--skip-gains", "--ablation-seeds", "0", "--episodes", "2", "--no-plots"]  # fmt: skip
 
 
 def _files(folder):
