@@ -159,7 +159,7 @@ def test_every_recorded_field_is_classified():
     # A field in neither list must match; this keeps the lists in step with TransportConfig.
     fields = set(TransportConfig().to_record())
     known = {*compare.MUST_MATCH, *compare.SUITE_SETS, *compare.SCENARIO_SETS, "physics_dt",
-             "n_substeps", *compare.BOOKKEEPING}  # fmt: skip
+             "n_substeps", *compare.BOOKKEEPING, *compare.OWN_OBSERVATION}  # fmt: skip
     assert fields <= known, sorted(fields - known)
     assert not set(compare.MUST_MATCH) & set(compare.SUITE_SETS)
     assert not set(compare.SCENARIO_SETS) & {*compare.MUST_MATCH, *compare.SUITE_SETS}
@@ -370,7 +370,13 @@ def test_every_scenario_gets_its_table_on_the_same_episodes(model, tmp_path, sho
     argv = ["--scenario", "all", "--episodes", "1", "--gains", str(file), "--runs", str(hard)]
     rows = compare.main([*argv, *FAST, "--out", str(out)])
     table = _table(out)
-    assert [r["scenario"] for r in table] == [s for s in SCENARIO_NAMES for _ in range(4)]
+    # Paper and tuned QP, the run, zero; and the QP + predictor where there is a delay.
+    delayed = {s for s in SCENARIO_NAMES if TransportConfig(scenario=s).action_delay[1] > 0}
+    assert delayed == {"delayed", "hard"}
+    assert [r["scenario"] for r in table] == [
+        s for s in SCENARIO_NAMES for _ in range(5 if s in delayed else 4)
+    ]
+    assert [r["policy"].startswith("QP + predictor") for r in rows].count(True) == 2
     label = {r["scenario"]: r["policy"] for r in rows if r["policy"].startswith("PPO")}
     assert label["nominal"] == "PPO single, trained on scenario=hard"
     assert label["hard"] == "PPO single"

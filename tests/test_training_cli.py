@@ -534,7 +534,8 @@ def test_gain_search_never_writes_the_checked_in_gains_unless_asked(tmp_path, mo
     configs.mkdir()
     real = gain_search.tuned_gains_path
     monkeypatch.setattr(gain_search, "tuned_gains_path",
-                        lambda dt, scenario="nominal": configs / real(dt, scenario).name)  # fmt: skip
+                        lambda dt, scenario="nominal", predictor=False:
+                        configs / real(dt, scenario, predictor).name)  # fmt: skip
     monkeypatch.chdir(tmp_path)
     before = _checked_in_gains()
     for dt in ("0.05", "0.01"):
