@@ -513,7 +513,7 @@ def test_the_training_cli_reports_a_bad_argument_without_traceback(tmp_path):
 # ---------------------------------------------------------------------------- gain search
 
 
-def _fake_search(control_dt, episodes, scenario="nominal"):
+def _fake_search(control_dt, episodes, scenario="nominal", predictor=False):
     return {"control_dt": control_dt, "scenario": scenario, "episodes": episodes, "velocity_gain": 4.0,
             "position_gain": 5.0, "mean_tracking_error": 0.01,
             "paper_gains_mean_tracking_error": 0.3,
