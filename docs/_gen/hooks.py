@@ -260,26 +260,32 @@ def _task_table(name: str) -> str:
 
 # ---------------------------------------------------------------------------- the study
 def study_summary(path: str = "docs/results/study/study_summary.json") -> str:
-    """Wall times of the study from the summary it writes."""
+    """The study's jobs and wall times from the summary it writes
+    (``training.evaluation.study``: every job's kind, status and wall time, the backend, the
+    lanes and the last invocation's wall time)."""
     import json
     from pathlib import Path
 
-    summary = json.loads((Path(__file__).resolve().parents[2] / path).read_text())
-    train = summary.get("train_seconds", {})
+    file = Path(__file__).resolve().parents[2] / path
+    summary = json.loads(file.read_text())
+    missing = [k for k in ("jobs", "lanes", "backend", "package_version") if k not in summary]
+    if missing:
+        raise PluginError(f"{path} has no {missing} (not written by this version's study)")
+    jobs = summary["jobs"].values()
     rows = [
-        ("jobs side by side", f"{summary['jobs']}"),
-        ("training seeds per row", f"{summary['seeds']}"),
-        ("gain searches", f"{len(summary['gain_search_seconds'])}, "
-         f"{sum(summary['gain_search_seconds'].values()):.0f} s of job time"),
-        ("training runs", f"{len(train)}, {sum(train.values()):.0f} s of job time "
-         f"({min(train.values()):.0f}-{max(train.values()):.0f} s each)"),
-        ("gains and training, wall", f"{summary['gains_and_train_wall'] / 60:.1f} min"),
-        ("comparison, wall", f"{summary['compare_wall']:.0f} s"),
-        ("per-preset experiment, wall", f"{summary['per_preset_wall'] / 60:.1f} min"),
-        ("total, wall", f"{summary['total_wall'] / 60:.1f} min"),
-    ]  # fmt: skip
-    if "note" in summary:
-        rows.append(("note", summary["note"]))
+        ("package version", summary["package_version"]),
+        ("backend, jobs side by side", f"{summary['backend']}, {summary['lanes']}"),
+        ("jobs by status", ", ".join(f"{n} {s}" for s, n in sorted(summary["counts"].items()))),
+    ]
+    for kind, what in (("gains", "gain searches"), ("train", "training runs"),
+                       ("compare", "comparisons")):  # fmt: skip
+        walls = [j["wall_seconds"] for j in jobs
+                 if j.get("kind") == kind and isinstance(j.get("wall_seconds"), int | float)]  # fmt: skip
+        if walls:
+            rows.append((what, f"{len(walls)}, {sum(walls):.0f} s of job time "
+                               f"({min(walls):.0f}-{max(walls):.0f} s each)"))  # fmt: skip
+    if "wall_seconds" in summary:
+        rows.append(("the last invocation, wall", f"{summary['wall_seconds'] / 60:.1f} min"))
     return _table(rows)
 
 
