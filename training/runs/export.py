@@ -16,6 +16,7 @@ import numpy as np
 from training.runs.files import atomic_write_npz
 from training.runs.record import (
     FORMAT_VERSION,
+    SQUASHED_GAUSSIAN_POLICY,
     STAMP_KEY,
     TAGS,
     TANH_NORMAL_ACTIVATIONS,
@@ -147,6 +148,14 @@ class MlpActor:
       sample), ``mid``/``half`` the centre and half-width of ``[action_low, action_high]``.
       Arrays: ``hidden_<k>_weight``/``_bias``, ``output_weight`` ``(2m, h)``, ``output_bias``,
       ``action_low``, ``action_high``.
+    - ``"SquashedGaussianMlp"`` (:data:`SQUASHED_GAUSSIAN_POLICY`; SAC's actor, from
+      stable-baselines3 or SBX): hidden layers (``relu`` or ``tanh``), then the mean ``mu`` and
+      ``log_std`` heads, stored stacked as ``output_weight`` ``(2m, h)`` (``mu``'s rows first)
+      and ``output_bias``; ``std = exp(clip(log_std, log_std_min, log_std_max))`` (the
+      architecture's keys: SB3's ``LOG_STD_MIN``/``LOG_STD_MAX``, -20 and 2); the action is
+      ``mid + half * tanh(u)`` with ``u = mu`` (deterministic: SB3's and SBX's ``predict``,
+      ``unscale_action(tanh(mu))``) or ``u = mu + std * N(0, 1)`` (a sample of SB3's
+      ``SquashedDiagGaussianDistribution``). Arrays as ``TanhNormalMlp``'s.
     """
 
     def __init__(self, hidden, action, log_std, low, high, architecture: dict,
@@ -164,10 +173,12 @@ class MlpActor:
         self._activation = np.tanh
         if architecture.get("activation") == "relu":
             self._activation = _relu
-        # TanhNormalMlp: (shift, min, lower bound) of the scale, the tanh's clamp, the bounds
+        # TanhNormalMlp: (shift, min, lower bound) of the scale; SquashedGaussianMlp: (log_std
+        # min, max); both: the tanh's clamp, the bounds' centre and half-width
         self._scale = scale
-        if self.policy == TANH_NORMAL_POLICY:
-            self._lim = np.float32(1.0 - architecture["tanh_eps"])
+        if self.policy in (TANH_NORMAL_POLICY, SQUASHED_GAUSSIAN_POLICY):
+            eps = architecture.get("tanh_eps", 0.0)
+            self._lim = np.float32(1.0 - eps)
             self._mid = ((high + low) / 2).astype(np.float32)
             self._half = ((high - low) / 2).astype(np.float32)
 
@@ -187,11 +198,13 @@ class MlpActor:
             fail(f"architecture is not JSON: {exc}")
         if not isinstance(arch, dict):
             fail("architecture is not a JSON object")
-        tanh_normal = arch.get("policy") == TANH_NORMAL_POLICY
+        kind = arch.get("policy")
+        squashed = kind == SQUASHED_GAUSSIAN_POLICY
+        tanh_normal = kind == TANH_NORMAL_POLICY or squashed  # two heads of size m, a tanh
         if tanh_normal:
             checks = {
                 "format_version": FORMAT_VERSION,
-                "distribution": "tanh_normal",
+                "distribution": "squashed_gaussian" if squashed else "tanh_normal",
                 "output": "tanh_affine",
             }
             if arch.get("activation") not in TANH_NORMAL_ACTIVATIONS:
@@ -253,6 +266,17 @@ class MlpActor:
             action = (arr("action_weight", (m, sizes[-2])), arr("action_bias", (m,)))
             return cls(layers, action, arr("log_std", (m,)), low, high, arch, stamp)
         output = (arr("output_weight", (2 * m, sizes[-2])), arr("output_bias", (2 * m,)))
+        if squashed:
+            bounds = [arch.get("log_std_min"), arch.get("log_std_max")]
+            if not (
+                all(is_finite_number(v) for v in bounds) and -30 <= bounds[0] < bounds[1] <= 10
+            ):
+                fail(
+                    "architecture: log_std_min and log_std_max must be finite numbers with "
+                    f"-30 <= log_std_min < log_std_max <= 10 (SB3's: -20 and 2), got {bounds!r}"
+                )
+            return cls(layers, output, None, low, high, arch, stamp,
+                       scale=tuple(np.float32(v) for v in bounds))  # fmt: skip
         scale = []
         for key, lowest in (("scale_shift", -math.inf), ("scale_min", 0.0), ("scale_lb", 0.0)):
             v = arch.get(key)
@@ -278,11 +302,17 @@ class MlpActor:
         return out[..., : self.action_size] if self._scale is not None else out
 
     def loc_scale(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``TanhNormalMlp``: the Normal's ``loc`` and ``scale`` before the tanh."""
+        """``TanhNormalMlp`` and ``SquashedGaussianMlp``: the Normal's ``loc`` and ``scale``
+        before the tanh."""
         if self._scale is None:
-            raise ValueError(f"loc_scale is defined for {TANH_NORMAL_POLICY} only")
+            raise ValueError(
+                f"loc_scale is defined for {TANH_NORMAL_POLICY} and {SQUASHED_GAUSSIAN_POLICY} only"
+            )
         out = self._features(obs)
         loc, s = out[..., : self.action_size], out[..., self.action_size :]
+        if self.policy == SQUASHED_GAUSSIAN_POLICY:
+            lo, hi = self._scale
+            return loc, np.exp(np.clip(s, lo, hi)).astype(np.float32)
         shift, smin, lb = self._scale
         scale = np.logaddexp(np.float32(0), s + shift).astype(np.float32) + smin
         return loc, np.maximum(scale, lb)
@@ -290,8 +320,9 @@ class MlpActor:
     def act(self, obs: np.ndarray, deterministic: bool = True, rng=None) -> np.ndarray:
         """The policy's action for ``(B, obs_size)`` inputs. ``MlpPolicy``: SB3's ``predict``
         for a Box action space, the mean (or a sample, mean + ``exp(log_std)`` times standard
-        normals from ``rng``) clipped to the action bounds. ``TanhNormalMlp``: the tanh of the
-        location (or of a sample of the Normal) mapped onto the bounds (class docstring)."""
+        normals from ``rng``) clipped to the action bounds. ``TanhNormalMlp`` and
+        ``SquashedGaussianMlp``: the tanh of the location (or of a sample of the Normal) mapped
+        onto the bounds (class docstring)."""
         if not deterministic and rng is None:
             raise ValueError("stochastic actions need a generator (rng)")
         if self._scale is not None:

@@ -22,12 +22,14 @@ from training.evaluation.episodes import EVAL_ENV_SEED
 from training.evaluation.gains import read_gains, tuned_gains_path
 from training.runs import check_output_folder, overwrite
 from training.trainers.common import MAX_SEED, env_config, have_module
+from training.trainers.sb3.args import BACKENDS
+from training.trainers.sb3.args import MODES as _ARG_MODES
 
 if TYPE_CHECKING:
     from training.trainers.sb3.args import Args
 
 
-MODES = runs.MODES  # single, multi, residual, mappo
+MODES = _ARG_MODES  # single, multi, residual, mappo (PPO) and sac
 MAX_ROLLOUT_ROWS = 2**22
 # Names of earlier versions of this module (the run-folder rules now live in training.runs).
 CHECKPOINT_FILE_RE = overwrite.CHECKPOINT_FILE_RE
@@ -39,7 +41,9 @@ OLD_RECORD_KEYS = overwrite.OLD_RECORD_KEYS
 OLD_RECORD_OPTIONAL_KEYS = overwrite.OLD_RECORD_OPTIONAL_KEYS
 #: The row label of each mode's runs in a comparison (the record's ``label``).
 LABELS = {"single": "PPO single", "multi": "PPO multi", "residual": "PPO residual",
-          "mappo": "MAPPO"}  # fmt: skip
+          "mappo": "MAPPO", "sac": "SAC single"}  # fmt: skip
+#: Mode sac: the row label and seed-group name of each backend's runs.
+SAC_LABELS = {"sb3": ("SAC single", "sac"), "sbx": ("SBX SAC single", "sac_sbx")}
 #: A residual run on the QP + predictor (``--predictor``): its label's end.
 PREDICTOR_SUFFIX = " on QP + predictor"
 
@@ -50,6 +54,27 @@ REQUIRED_HP = (
     "eval_freq", "n_eval_episodes",
 )  # fmt: skip
 OPTIONAL_HP = ("residual_scale", "lr_schedule", "critic_input")
+#: Mode sac's hyperparameters (``training/configs/sac.json``): all required, none optional.
+#: ``train_freq`` counts vector steps (each ``n_envs`` env-steps, SB3's rule for a VecEnv),
+#: ``learning_starts``, ``total_timesteps`` and ``eval_freq`` env-steps.
+SAC_REQUIRED_HP = (
+    "n_envs", "buffer_size", "batch_size", "learning_rate", "gamma", "tau", "train_freq",
+    "gradient_steps", "learning_starts", "net_arch", "ent_coef", "total_timesteps",
+    "eval_freq", "n_eval_episodes",
+)  # fmt: skip
+SAC_OPTIONAL_HP: tuple[str, ...] = ()
+#: The largest replay buffer (rows) mode sac accepts: 2**24 rows of this env's transitions are
+#: about 2.5 GB.
+MAX_BUFFER_ROWS = 2**24
+
+
+def hyperparameter_names(mode: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """``(required, optional)`` hyperparameters of ``mode``'s config file."""
+    if mode == "sac":
+        return SAC_REQUIRED_HP, SAC_OPTIONAL_HP
+    return REQUIRED_HP, OPTIONAL_HP
+
+
 #: The modes a hyperparameter applies to (any mode when not named here).
 HP_MODES = {"critic_input": ("mappo",)}
 # What may change when a run is resumed; every other hyperparameter must match the record.
@@ -111,21 +136,23 @@ def load_hyperparameters(args: Args) -> dict[str, Any]:
     what = "--config" if args.config is not None else f"hyperparameters of mode {args.mode!r}"
     raw = read_json_object(path, what)
     hp = {k: v for k, v in raw.items() if not k.startswith("_")}
-    unknown = sorted(set(hp) - set(REQUIRED_HP) - set(OPTIONAL_HP))
+    required, optional = hyperparameter_names(args.mode)
+    learner = "SAC (mode sac)" if args.mode == "sac" else "PPO"
+    unknown = sorted(set(hp) - set(required) - set(optional))
     if unknown:
         raise ValueError(
-            f"{path}: unknown hyperparameter(s) {unknown}; known: "
-            f"{sorted(REQUIRED_HP + OPTIONAL_HP)} (keys starting with '_' are comments)"
+            f"{path}: unknown hyperparameter(s) {unknown} for {learner}; known: "
+            f"{sorted(required + optional)} (keys starting with '_' are comments)"
         )
     for name in ("total_timesteps", "n_envs", "eval_freq", "n_eval_episodes"):
         value = getattr(args, name)
         if value is not None:
             hp[name] = _int_at_least(f"--{name.replace('_', '-')}", value, 1)
-    missing = [k for k in REQUIRED_HP if k not in hp]
+    missing = [k for k in required if k not in hp]
     if args.mode == "residual" and "residual_scale" not in hp:
         missing.append("residual_scale")
     if missing:
-        raise ValueError(f"{path}: missing hyperparameter(s) {missing}")
+        raise ValueError(f"{path}: missing hyperparameter(s) {missing} for {learner}")
     for name, modes in HP_MODES.items():
         if name in hp and args.mode not in modes:
             raise ValueError(f"{path}: {name} applies to mode(s) {list(modes)} only, not {args.mode!r}")  # fmt: skip
@@ -139,13 +166,21 @@ def load_hyperparameters(args: Args) -> dict[str, Any]:
                 f"critic_input (from {path}) must be one of {CRITIC_INPUTS}, got "
                 f"{hp['critic_input']!r}"
             )
-    _check_hyperparameters(hp, path)
+    if args.mode == "sac":
+        _check_sac_hyperparameters(hp, path)
+    else:
+        _check_hyperparameters(hp, path)
     return hp
 
 
 def policy_kwargs(mode: str, hp: dict, config, observe_others: bool = False) -> dict:
     """The ``policy_kwargs`` of the run's SB3 ``PPO`` (what its model zips record):
-    ``net_arch`` and ``log_std_init``, and for mappo :func:`training.mappo.policy_kwargs`."""
+    ``net_arch`` and ``log_std_init``, and for mappo :func:`training.mappo.policy_kwargs`;
+    mode sac's SAC: ``net_arch``."""
+    if mode == "sac":
+        from training.trainers.sb3.sac import sac_policy_kwargs
+
+        return sac_policy_kwargs(hp)
     kwargs = {"net_arch": hp["net_arch"], "log_std_init": hp["log_std_init"]}
     if mode == "mappo":
         from training.trainers.sb3.mappo import policy_kwargs as mappo_kwargs
@@ -206,8 +241,59 @@ def _check_hyperparameters(hp: dict, path: Path) -> None:
         )
 
 
+def _layers(value) -> bool:
+    return isinstance(value, list) and all(
+        isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in value
+    )
+
+
+def _check_sac_hyperparameters(hp: dict, path: Path) -> None:
+    """Mode sac's values; ``ValueError`` naming the key, its file and what is expected."""
+
+    def where(name):
+        return f"{name} (from {path} or its option)"
+
+    for name in ("n_envs", "total_timesteps", "eval_freq", "n_eval_episodes", "train_freq",
+                 "gradient_steps"):  # fmt: skip
+        _int_at_least(where(name), hp[name], 1)
+    _int_at_least(where("learning_starts"), hp["learning_starts"], 0)
+    _int_at_least(where("batch_size"), hp["batch_size"], 2)
+    _int_at_least(where("buffer_size"), hp["buffer_size"], 1)
+    if hp["buffer_size"] > MAX_BUFFER_ROWS:
+        raise ValueError(f"{where('buffer_size')} must be <= {MAX_BUFFER_ROWS}, got {hp['buffer_size']}")  # fmt: skip
+    # SB3 keeps buffer_size // n_envs transitions per copy: at least one step of every copy.
+    if hp["buffer_size"] < max(hp["n_envs"], hp["batch_size"]):
+        raise ValueError(
+            f"{where('buffer_size')} = {hp['buffer_size']} must be >= n_envs ({hp['n_envs']}) "
+            f"and >= batch_size ({hp['batch_size']})"
+        )
+    finite_number(where("learning_rate"), hp["learning_rate"], 0, low_open=True)
+    finite_number(where("gamma"), hp["gamma"], 0, 1, low_open=True)
+    finite_number(where("tau"), hp["tau"], 0, 1, low_open=True)
+    coef = hp["ent_coef"]
+    ok = isinstance(coef, str) and (
+        coef == "auto" or re.fullmatch(r"auto_\d+(\.\d*)?(e-?\d+)?", coef)
+    )
+    if isinstance(coef, str):
+        if not ok or (coef != "auto" and float(coef[5:]) <= 0):
+            raise ValueError(
+                f'{where("ent_coef")} must be "auto", "auto_<initial value > 0>" or a number '
+                f">= 0, got {coef!r}"
+            )
+    else:
+        finite_number(where("ent_coef"), coef, 0)
+    if not _layers(hp["net_arch"]):
+        raise ValueError(
+            f"{where('net_arch')} must be a list of layer sizes >= 1 (actor and critics), got "
+            f"{hp['net_arch']!r}"
+        )
+
+
 def _check_imports(args: Args) -> None:
     needs = [("stable_baselines3", "stable-baselines3"), ("torch", "torch")]
+    if args.mode == "sac" and args.backend == "sbx":
+        needs += [("sbx", "sbx-rl (for --backend sbx)"), ("jax", "jax (for --backend sbx)"),
+                  ("flax", "flax (for --backend sbx)")]  # fmt: skip
     if args.progress_bar:
         needs += [("tqdm", "tqdm (for --progress-bar)"), ("rich", "rich (for --progress-bar)")]
     if args.tensorboard:
@@ -215,9 +301,10 @@ def _check_imports(args: Args) -> None:
     missing = [what for module, what in needs if not have_module(module)]
     if missing:
         hint = " (or pass --no-progress-bar)" if any("progress" in m for m in missing) else ""
+        extra = "train,sbx" if any("sbx" in m for m in missing) else "train"
         raise ValueError(
-            f"missing package(s): {', '.join(missing)}; install the train extra: "
-            f"pip install 'cotransport-env[train]'{hint}"
+            f"missing package(s): {', '.join(missing)}; install the {extra} extra: "
+            f"pip install 'cotransport-env[{extra}]'{hint}"
         )
 
 
@@ -305,14 +392,22 @@ def _compare_with_checkpoint(plan: Plan) -> None:
         elif _json_roundtrip(in_zip) != _json_roundtrip(run):
             diffs.append(f"{name}: checkpoint {in_zip!r}, run {run!r}")
 
-    for name in ("n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "ent_coef",
-                 "max_grad_norm"):  # fmt: skip
+    mode, observe_others = record["mode"], record["observe_others"]
+    sac = plan.args.mode == "sac"
+    names = (("buffer_size", "batch_size", "gamma", "tau", "gradient_steps", "learning_starts")
+             if sac else ("n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda",
+                          "ent_coef", "max_grad_norm"))  # fmt: skip
+    for name in names:
         check(name, data.get(name, _MISSING), hp[name])
+    if sac:
+        mode = "sac"  # its policy_kwargs (the record says single)
+        coef = data.get("ent_coef", _MISSING)
+        if not _serialized(coef):
+            check("ent_coef", coef, hp["ent_coef"])
     # SB3 counts one env per batch row: copies x robots in multi mode.
     check("n_envs (batch rows)", data.get("n_envs", _MISSING), hp["n_envs"] * plan.rows_per_step)
     check("seed", data.get("seed", _MISSING), plan.args.seed)
     kwargs = data.get("policy_kwargs", _MISSING)
-    mode, observe_others = record["mode"], record["observe_others"]
     expected = policy_kwargs(mode, hp, plan.config, observe_others)
     if isinstance(kwargs, dict) and not _serialized(kwargs):
         for name, value in expected.items():
@@ -323,14 +418,16 @@ def _compare_with_checkpoint(plan: Plan) -> None:
     else:
         check("policy_kwargs", _MISSING, expected)
     lr = data.get("learning_rate", _MISSING)
-    if hp.get("lr_schedule", "constant") == "constant":
+    if sac:
+        check("learning_rate", "a schedule" if _serialized(lr) else lr, hp["learning_rate"])
+    elif hp.get("lr_schedule", "constant") == "constant":
         check("learning_rate", "a schedule" if _serialized(lr) else lr, hp["learning_rate"])
     elif not _serialized(lr):
         diffs.append(f"lr_schedule: checkpoint a constant learning_rate {lr!r}, run 'linear'")
     clip = _schedule_constant(data.get("clip_range"))
     if clip is not _MISSING:  # readable in the SB3 versions that write ConstantSchedule
         check("clip_range", clip, hp["clip_range"])
-    row = sb3_obs_size(mode, plan.config, observe_others)  # mappo: + the critic's state
+    row = sb3_obs_size(record["mode"], plan.config, observe_others)  # mappo: + the critic's state
     check("observation size", _space_shape(data.get("observation_space")), [row])
     check("action size", _space_shape(data.get("action_space")), [record["action_size"]])
     run_id, zip_id = record.get("run_id"), data.get(RUN_ID_ATTRIBUTE)
@@ -393,6 +490,8 @@ def _compare_with_record(plan: Plan) -> None:
     new = plan.record
     for name in ("env_id", "mode", "observe_others", "gains", "residual_scale"):
         check(name, old.get(name), new[name])
+    for name in ("algorithm", "backend"):  # mode sac's (PPO records have neither)
+        check(name, old.get(name), new.get(name))
     check("seed", old_args.get("seed"), plan.args.seed)
     recorded_env = old.get("env_config")
     recorded_env = recorded_env if isinstance(recorded_env, dict) else {}
@@ -438,6 +537,10 @@ def prepare(args: Args) -> Plan:
         raise ValueError("--gains applies to --mode residual only")
     if args.predictor and args.mode != "residual":
         raise ValueError("--predictor applies to --mode residual only")
+    if args.backend not in BACKENDS:
+        raise ValueError(f"--backend must be one of {BACKENDS}, got {args.backend!r}")
+    if args.backend != "sb3" and args.mode != "sac":
+        raise ValueError(f"--backend {args.backend} applies to --mode sac only (PPO runs on SB3)")
     _check_imports(args)
     hp = load_hyperparameters(args)
     config = env_config(args)
@@ -456,27 +559,33 @@ def prepare(args: Args) -> Plan:
             residual_base(config, gains)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"gains: {exc}") from None
+    sac = args.mode == "sac"
+    label, group = SAC_LABELS[args.backend] if sac else (LABELS[args.mode], args.mode)
+    # SAC's policy acts on the single-agent observation: its record's mode is single, its
+    # learner the record's algorithm and backend.
+    learner = {"algorithm": "sac", "backend": args.backend} if sac else {}
     try:
         record = runs.make_record(
-            mode=args.mode,
+            mode="single" if sac else args.mode,
             config=config,
             args=vars(args),
             hyperparameters=hp,
             gains=gains,
             observe_others=args.observe_others,
             residual_scale=hp.get("residual_scale"),
-            label=LABELS[args.mode] + (PREDICTOR_SUFFIX if args.predictor else ""),
-            group_name=args.mode,
+            label=label + (PREDICTOR_SUFFIX if args.predictor else ""),
+            group_name=group,
             seeds_used=[
                 [args.seed, args.seed + hp["n_envs"]],
                 [EVAL_ENV_SEED + args.seed, EVAL_ENV_SEED + args.seed + hp["n_eval_episodes"]],
             ],
             gains_source=gains_source,
+            **learner,
         )
     except (TypeError, ValueError) as exc:
         raise ValueError(f"the run cannot be recorded: {exc}") from None
     rows = config.n_robots if args.mode in runs.PER_AGENT_MODES else 1
-    if hp["n_steps"] * hp["n_envs"] * rows < 2:
+    if not sac and hp["n_steps"] * hp["n_envs"] * rows < 2:
         raise ValueError("n_steps * n_envs must be >= 2 (PPO normalises advantages over it)")
 
     resume = None

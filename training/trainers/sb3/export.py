@@ -1,4 +1,4 @@
-"""SB3's side of the run-folder export: a ``PPO`` model and its ``VecNormalize`` as the
+"""SB3's side of the run-folder export: a ``PPO`` (or ``SAC``) model and its ``VecNormalize`` as the
 data files of :mod:`training.runs.export` (imports torch and SB3 when called)."""
 
 from __future__ import annotations
@@ -31,7 +31,9 @@ def export_policy(model, vecnormalize, out_dir: str | Path, tag: str) -> tuple[P
     ``Tanh`` activations (shared or separate ``net_arch``); anything else is a ``ValueError``
     naming it. Of a ``MappoPolicy`` only the actor is exported, with the statistics of the
     observation entries it reads (the agent observation, the first ``actor_obs_size`` of a
-    row): the files are those of a multi-mode run. Returns the two paths. Imports torch and
+    row): the files are those of a multi-mode run. A ``SAC`` model (stable-baselines3's or
+    SBX's, ``--mode sac``) is written as a ``SquashedGaussianMlp`` actor
+    (:mod:`training.trainers.sb3.sac`). Returns the two paths. Imports torch and
     SB3 (the writer needs them; readers do not).
     """
     check_tag(tag)  # before the model is read
@@ -43,7 +45,10 @@ def export_arrays(model, vecnormalize) -> tuple[dict[str, np.ndarray], dict[str,
     """The arrays :func:`export_policy` writes into ``policy_<tag>.npz`` and
     ``normalization_<tag>.npz`` (one new ``export_stamp`` in both), checked by reading the
     policy's back; ``ValueError`` as there."""
-    arrays = _actor_arrays(model)
+    from training.trainers.sb3.sac import is_sac, sac_actor_arrays
+
+    # SAC (mode sac, SB3 or SBX): a SquashedGaussianMlp file; PPO: an MlpPolicy file.
+    arrays = sac_actor_arrays(model) if is_sac(model) else _actor_arrays(model)
     norm = _normalization_arrays(vecnormalize, arrays.pop("_row_size"), arrays["_obs_size"])
     del arrays["_obs_size"]
     return stamped_export(arrays, norm, getattr(model, "num_timesteps", 0), "export")
