@@ -276,7 +276,7 @@ def test_sac_trains_exports_resumes_and_is_compared(tmp_path, backend):
     np.testing.assert_allclose(res.returns, returns[int(np.argmax(returns.mean(axis=1)))],
                                rtol=1e-9)  # fmt: skip
     # Resume from the checkpoint continues in the run's own folder.
-    ckpt = sorted((out / "checkpoints").glob("rl_model_*_steps.zip"))[0]
+    ckpt = out / "checkpoints" / "rl_model_96_steps.zip"
     main(_args(tmp_path, backend, config=cfg, resume=ckpt, total_timesteps=288))
     assert json.loads((out / "train_summary.json").read_text())["env_steps"] >= 288
     assert runs.read_record(out)["resumed_from"][0]["env_steps"] == 96

@@ -412,7 +412,10 @@ def _compare_with_checkpoint(plan: Plan) -> None:
     if isinstance(kwargs, dict) and not _serialized(kwargs):
         for name, value in expected.items():
             check(name, kwargs.get(name, _MISSING), value)
-        extra = sorted(set(kwargs) - set(expected))
+        # SB3's SAC records use_sde=False in its policy_kwargs by itself
+        added = {"use_sde": False} if sac else {}
+        extra = sorted(k for k in set(kwargs) - set(expected)
+                       if k not in added or kwargs[k] != added[k])  # fmt: skip
         if extra:
             diffs.append(f"policy_kwargs: the checkpoint has {extra}, this script sets none")
     else:

@@ -184,7 +184,6 @@ def _sb3_layers(policy):
 
 
 def _sbx_layers(policy):
-    import flax.linen as nn
     from sbx.common.policies import SquashedGaussianActor
 
     actor = policy.actor
@@ -195,8 +194,16 @@ def _sbx_layers(policy):
     if (actor.log_std_min, actor.log_std_max) != LOG_STD_BOUNDS:
         raise ValueError(f"SBX actor clips its log-std to {(actor.log_std_min, actor.log_std_max)}, "
                          f"this export writes {LOG_STD_BOUNDS}")  # fmt: skip
-    names = {nn.relu: "relu", nn.tanh: "tanh"}
-    activation = names.get(actor.activation_fn)
+    # Told by what it computes (an unpickled model holds a copy of flax's relu, not flax's).
+    x = np.linspace(-3.0, 3.0, 25, dtype=np.float32)
+    try:
+        y = np.asarray(actor.activation_fn(x), dtype=np.float32)
+    except Exception:  # anything that is not an elementwise function of one array
+        y = None
+    references = {"relu": np.maximum(x, 0), "tanh": np.tanh(x)}
+    activation = next((name for name, ref in references.items()
+                       if y is not None and y.shape == x.shape
+                       and np.allclose(y, ref, atol=1e-6)), None)  # fmt: skip
     if activation is None:
         raise ValueError(f"unsupported SBX activation {actor.activation_fn!r} (relu or tanh)")
     params = policy.actor_state.params["params"]
