@@ -1,6 +1,6 @@
-"""Mode sac of train_ppo (issue 22): SAC of stable-baselines3 and SBX, exported as a
-SquashedGaussianMlp policy file that load_run plays in numpy, equal to each library's own
-deterministic predict; its hyperparameter checks; bad policy files."""
+"""Mode sac of train_ppo (issue 22): stable-baselines3's SAC, exported as a SquashedGaussianMlp
+policy file that load_run plays in numpy, equal to SB3's own deterministic predict; its
+hyperparameter checks; bad policy files."""
 
 import json
 from pathlib import Path
@@ -12,13 +12,6 @@ from cotransport_env import TransportConfig
 from training import runs
 from training.policies import load_run
 from training.trainers.sb3.export import export_policy
-
-# SBX is in the test extra (pyproject.toml), so CI has it; a local install without it skips.
-BACKENDS = ["sb3", "sbx"]
-
-
-def _sbx():
-    return pytest.importorskip("sbx")
 
 
 def _observations(config, n=256, seed=0):
@@ -32,16 +25,14 @@ def _observations(config, n=256, seed=0):
     return obs
 
 
-def _sac_model(backend, seed=0, net_arch=(32, 16), sharpen=True):
-    """A fresh SAC of ``backend`` with a VecNormalize holding non-trivial statistics; the mean
+def _sac_model(seed=0, net_arch=(32, 16), sharpen=True):
+    """A fresh SB3 SAC with a VecNormalize holding non-trivial statistics; the mean
     head scaled up so that the tanh saturates on some entries and not on others."""
     from stable_baselines3.common.vec_env import VecNormalize
 
     from cotransport_env.sb3 import CoTransportSB3VecEnv
     from training.trainers.sb3.sac import make_sac
 
-    if backend == "sbx":
-        _sbx()
     vn = VecNormalize(CoTransportSB3VecEnv(num_envs=2))
     vn.seed(seed)
     vn.reset()
@@ -51,32 +42,15 @@ def _sac_model(backend, seed=0, net_arch=(32, 16), sharpen=True):
     hp = {"learning_rate": 3e-4, "buffer_size": 100, "learning_starts": 10, "batch_size": 8,
           "tau": 0.005, "gamma": 0.98, "train_freq": 1, "gradient_steps": 1,
           "ent_coef": "auto", "net_arch": list(net_arch)}  # fmt: skip
-    model = make_sac(backend, vn, hp, seed, 0, None)
+    model = make_sac(vn, hp, seed, 0, None)
     if not sharpen:
         return model, vn
-    if backend == "sb3":
-        import torch
+    import torch
 
-        with torch.no_grad():
-            model.policy.actor.mu.weight.mul_(30.0)
-            model.policy.actor.mu.bias.copy_(torch.linspace(-0.5, 0.5, 6))
-            model.policy.actor.log_std.bias.copy_(torch.linspace(-25.0, 5.0, 6))  # both clips
-    else:
-        import jax
-
-        k = len(net_arch)
-
-        def scale(path, leaf):
-            names = [getattr(p, "key", None) for p in path]
-            if f"Dense_{k}" in names:
-                return leaf * 30.0
-            if f"Dense_{k + 1}" in names and "bias" in names:
-                return leaf + np.linspace(-25.0, 5.0, 6, dtype=np.float32)
-            return leaf
-
-        state = model.policy.actor_state
-        params = jax.tree_util.tree_map_with_path(scale, state.params)
-        model.policy.actor_state = state.replace(params=params)
+    with torch.no_grad():
+        model.policy.actor.mu.weight.mul_(30.0)
+        model.policy.actor.mu.bias.copy_(torch.linspace(-0.5, 0.5, 6))
+        model.policy.actor.log_std.bias.copy_(torch.linspace(-25.0, 5.0, 6))  # both clips
     return model, vn
 
 
@@ -90,9 +64,8 @@ def _run_folder(folder: Path, model, vn):
     return folder
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_the_numpy_sac_policy_is_the_librarys_deterministic_predict(tmp_path, backend):
-    model, vn = _sac_model(backend)
+def test_the_numpy_sac_policy_is_sb3s_deterministic_predict(tmp_path):
+    model, vn = _sac_model()
     policy = load_run(_run_folder(tmp_path / "run", model, vn))
     assert policy.actor.policy == runs.SQUASHED_GAUSSIAN_POLICY
     obs = _observations(TransportConfig())
@@ -104,25 +77,21 @@ def test_the_numpy_sac_policy_is_the_librarys_deterministic_predict(tmp_path, ba
     assert np.any(np.abs(ref) > 0.999) and np.any(np.abs(ref) < 0.5) and ref.std() > 0.1
     one, _ = policy.predict(obs[7])
     np.testing.assert_allclose(one, ref[7], rtol=0, atol=1e-5)
-    # The Gaussian before the tanh: the library's mean and std (log_std clipped to [-20, 2]).
+    # The Gaussian before the tanh: SB3's mean and std (log_std clipped to [-20, 2]).
+    import torch
+
     x = vn.normalize_obs(obs).astype(np.float32)
     loc, scale = policy.actor.loc_scale(policy.normalize(obs))
-    if backend == "sb3":
-        import torch
-
-        with torch.no_grad():
-            mu, log_std, _ = model.policy.actor.get_action_dist_params(torch.as_tensor(x))
-        mu, std = mu.numpy(), np.exp(log_std.numpy())
-    else:
-        dist = model.policy.actor_state.apply_fn(model.policy.actor_state.params, x)
-        mu, std = np.asarray(dist.distribution.mean()), np.asarray(dist.distribution.stddev())
+    with torch.no_grad():
+        mu, log_std, _ = model.policy.actor.get_action_dist_params(torch.as_tensor(x))
+    mu, std = mu.numpy(), np.exp(log_std.numpy())
     np.testing.assert_allclose(loc, mu, rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(scale, std, rtol=1e-5, atol=1e-9)
     assert np.isclose(scale.min(), np.exp(-20.0)) and np.isclose(scale.max(), np.exp(2.0))
 
 
 def test_stochastic_sac_actions_are_squashed_gaussian_samples(tmp_path):
-    model, vn = _sac_model("sb3", sharpen=False)  # std about 1: samples spread, rarely saturate
+    model, vn = _sac_model(sharpen=False)  # std about 1: samples spread, rarely saturate
     policy = load_run(_run_folder(tmp_path / "run", model, vn), seed=3)
     obs = np.repeat(_observations(TransportConfig(), n=1), 20000, axis=0)
     a = policy.predict(obs, deterministic=False)[0]
@@ -154,7 +123,7 @@ def _edit_arch(**changes):
 
 @pytest.fixture(scope="module")
 def sac_run(tmp_path_factory):
-    model, vn = _sac_model("sb3", net_arch=(8,))
+    model, vn = _sac_model(net_arch=(8,))
     return _run_folder(tmp_path_factory.mktemp("sac") / "run", model, vn)
 
 
@@ -208,11 +177,11 @@ def test_a_tanh_normal_file_read_as_a_sac_file_is_refused(sac_run, tmp_path):
 
 
 # --------------------------------------------------------------------------- the trainer
-def _args(tmp_path, backend="sb3", **kw):
+def _args(tmp_path, **kw):
     from training.train_ppo import Args
 
     options = {
-        "mode": "sac", "backend": backend, "seed": 1, "out": tmp_path / f"sac-{backend}",
+        "mode": "sac", "seed": 1, "out": tmp_path / "sac-run",
         "total_timesteps": 192, "n_envs": 4, "eval_freq": 96, "checkpoint_freq": 96,
         "progress_bar": False, "env_kwargs": json.dumps({"episode_seconds": 1.0}),
     }  # fmt: skip
@@ -230,33 +199,29 @@ def _tiny_config(tmp_path, **changes):
     return path
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_sac_trains_exports_resumes_and_is_compared(tmp_path, backend):
+def test_sac_trains_exports_resumes_and_is_compared(tmp_path):
     from training.compare import main as compare
     from training.train_ppo import EVAL_ENV_SEED, main
 
-    if backend == "sbx":
-        _sbx()
     cfg = _tiny_config(tmp_path)
-    out = main(_args(tmp_path, backend, config=cfg))
+    out = main(_args(tmp_path, config=cfg))
     names = {p.name for p in out.iterdir()}
     assert {"args.json", "policy_best.npz", "policy_final.npz", "normalization_best.npz",
             "normalization_final.npz", "evaluations.npz", "eval_log.csv", "train_summary.json",
             "final_model.zip", "best_model.zip", "vecnormalize.pkl", "vecnormalize_best.pkl",
             "checkpoints"} == names  # fmt: skip
     record = runs.read_record(out)
-    assert (record["mode"], record["algorithm"], record["backend"]) == ("single", "sac", backend)
-    assert record["label"] == {"sb3": "SAC single", "sbx": "SBX SAC single"}[backend]
+    assert (record["mode"], record["algorithm"]) == ("single", "sac")
+    assert "backend" not in record and "backend" not in record["args"]
+    assert (record["label"], record["group_name"]) == ("SAC single", "sac")
     assert record["hyperparameters"]["gradient_steps"] == 2
     summary = json.loads((out / "train_summary.json").read_text())
     assert summary["env_steps"] == summary["sb3_timesteps"] >= 192
     # The final export is the trained model's deterministic predict, with its statistics.
+    from stable_baselines3 import SAC
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from training.trainers.sb3.sac import sac_class
-
-    model = sac_class(backend).load(out / "final_model.zip", device="cpu") if backend == "sb3" \
-        else sac_class(backend).load(out / "final_model.zip")  # fmt: skip
+    model = SAC.load(out / "final_model.zip", device="cpu")
     import pickle
 
     with open(out / "vecnormalize.pkl", "rb") as f:  # our own run's pickle
@@ -277,7 +242,7 @@ def test_sac_trains_exports_resumes_and_is_compared(tmp_path, backend):
                                rtol=1e-9)  # fmt: skip
     # Resume from the checkpoint continues in the run's own folder.
     ckpt = out / "checkpoints" / "rl_model_96_steps.zip"
-    main(_args(tmp_path, backend, config=cfg, resume=ckpt, total_timesteps=288))
+    main(_args(tmp_path, config=cfg, resume=ckpt, total_timesteps=288))
     assert json.loads((out / "train_summary.json").read_text())["env_steps"] >= 288
     assert runs.read_record(out)["resumed_from"][0]["env_steps"] == 96
     # compare plays the run beside the baselines on 2 episodes.
@@ -323,10 +288,10 @@ def test_bad_sac_hyperparameters_are_refused_before_anything_is_written(tmp_path
 
     with pytest.raises(ValueError, match=message):
         prepare(_args(tmp_path, config=_tiny_config(tmp_path, **changes)))
-    assert not (tmp_path / "sac-sb3").exists()
+    assert not (tmp_path / "sac-run").exists()
 
 
-def test_the_shipped_sac_config_and_the_backend_option(tmp_path):
+def test_the_shipped_sac_config(tmp_path):
     from training.train_ppo import prepare
     from training.trainers.sb3.checks import SAC_REQUIRED_HP
 
@@ -334,7 +299,17 @@ def test_the_shipped_sac_config_and_the_backend_option(tmp_path):
                          eval_freq=None))  # fmt: skip
     assert set(plan.hp) == set(SAC_REQUIRED_HP)
     assert (plan.hp["n_envs"], plan.hp["batch_size"], plan.hp["gradient_steps"]) == (128, 256, 16)
-    with pytest.raises(ValueError, match="--backend sbx applies to --mode sac only"):
-        prepare(_args(tmp_path, mode="single", backend="sbx"))
     with pytest.raises(ValueError, match=r"unknown hyperparameter\(s\) \['buffer_size'"):
         prepare(_args(tmp_path, mode="single", config=_tiny_config(tmp_path)))
+
+
+def test_there_is_no_backend_option(capsys):
+    """SAC runs on stable-baselines3 only (SBX was dropped: docs/guide/training.md)."""
+    from training.train_ppo import Args, build_parser
+
+    with pytest.raises(SystemExit) as info:
+        build_parser().parse_args(["--mode", "sac", "--backend", "sbx"])
+    assert info.value.code == 2
+    assert "unrecognized arguments: --backend sbx" in capsys.readouterr().err
+    with pytest.raises(TypeError, match="backend"):
+        Args(mode="sac", backend="sb3")

@@ -46,7 +46,7 @@ The run record, ``args.json`` (format 1; the writer is ``training.train_ppo`` th
                      :data:`cotransport_env.ENV_ID` then)
 ``mode``             ``"single"``, ``"multi"``, ``"residual"`` or ``"mappo"`` (how the
                      policy acts; a SAC run, ``train_ppo --mode sac``, is ``"single"`` with
-                     ``"algorithm": "sac"`` and its ``"backend"``, ``"sb3"`` or ``"sbx"``)
+                     ``"algorithm": "sac"``)
 ``env_config``       ``TransportConfig.to_record()`` of the training env: every field,
                      the command as data (and whatever derived keys ``to_record`` adds,
                      e.g. ``n_substeps``, passed through as they are); ``load_run``

@@ -149,11 +149,11 @@ class MlpActor:
       Arrays: ``hidden_<k>_weight``/``_bias``, ``output_weight`` ``(2m, h)``, ``output_bias``,
       ``action_low``, ``action_high``.
     - ``"SquashedGaussianMlp"`` (:data:`SQUASHED_GAUSSIAN_POLICY`; SAC's actor, from
-      stable-baselines3 or SBX): hidden layers (``relu`` or ``tanh``), then the mean ``mu`` and
+      stable-baselines3): hidden layers (``relu`` or ``tanh``), then the mean ``mu`` and
       ``log_std`` heads, stored stacked as ``output_weight`` ``(2m, h)`` (``mu``'s rows first)
       and ``output_bias``; ``std = exp(clip(log_std, log_std_min, log_std_max))`` (the
       architecture's keys: SB3's ``LOG_STD_MIN``/``LOG_STD_MAX``, -20 and 2); the action is
-      ``mid + half * tanh(u)`` with ``u = mu`` (deterministic: SB3's and SBX's ``predict``,
+      ``mid + half * tanh(u)`` with ``u = mu`` (deterministic: SB3's ``predict``,
       ``unscale_action(tanh(mu))``) or ``u = mu + std * N(0, 1)`` (a sample of SB3's
       ``SquashedDiagGaussianDistribution``). Arrays as ``TanhNormalMlp``'s.
     """

@@ -30,10 +30,10 @@ SUPPORTED_ACTIVATIONS = {"Tanh": "tanh"}
 TANH_NORMAL_POLICY = "TanhNormalMlp"
 #: Its hidden activations (numpy functions by name).
 TANH_NORMAL_ACTIVATIONS = ("tanh", "relu")
-#: The third architecture: SAC's actor (stable-baselines3's and SBX's ``SquashedGaussian``
-#: actor): an MLP whose last hidden layer feeds two linear heads, the mean ``mu`` and
-#: ``log_std`` (stored stacked as one ``(2m, h)`` output layer), ``std = exp(clip(log_std,
-#: log_std_min, log_std_max))``, the action ``mid + half * tanh(u)`` on the bounds.
+#: The third architecture: SAC's actor (stable-baselines3's): an MLP whose last hidden layer
+#: feeds two linear heads, the mean ``mu`` and ``log_std`` (stored stacked as one ``(2m, h)``
+#: output layer), ``std = exp(clip(log_std, log_std_min, log_std_max))``, the action
+#: ``mid + half * tanh(u)`` on the bounds.
 SQUASHED_GAUSSIAN_POLICY = "SquashedGaussianMlp"
 REQUIRED_RECORD_KEYS = (
     "format_version",

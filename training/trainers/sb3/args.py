@@ -13,8 +13,6 @@ from training.trainers.common import MAX_SEED
 #: The modes of ``train_ppo``: PPO's (each a run-record mode) and ``sac``, SAC on the
 #: single-agent env (its runs are recorded as mode ``single`` with ``"algorithm": "sac"``).
 MODES = (*RECORD_MODES, "sac")
-#: The libraries of mode ``sac`` (``--backend``): stable-baselines3 (torch) or SBX (JAX).
-BACKENDS = ("sb3", "sbx")
 
 
 @dataclass
@@ -22,13 +20,6 @@ class Args:
     """Options of ``train_ppo``; each field's ``help`` is its ``--help`` text."""
 
     mode: str = field(default="single", metadata={"help": "what is trained", "choices": MODES})
-    backend: str = field(
-        default="sb3",
-        metadata={
-            "help": "mode sac: stable-baselines3's SAC (torch) or SBX's (JAX; the sbx extra)",
-            "choices": BACKENDS,
-        },
-    )
     seed: int = field(
         default=0,
         metadata={"help": f"seed of the learner and of the training envs (0..{MAX_SEED})"},

@@ -22,7 +22,6 @@ from training.evaluation.episodes import EVAL_ENV_SEED
 from training.evaluation.gains import read_gains, tuned_gains_path
 from training.runs import check_output_folder, overwrite
 from training.trainers.common import MAX_SEED, env_config, have_module
-from training.trainers.sb3.args import BACKENDS
 from training.trainers.sb3.args import MODES as _ARG_MODES
 
 if TYPE_CHECKING:
@@ -42,8 +41,6 @@ OLD_RECORD_OPTIONAL_KEYS = overwrite.OLD_RECORD_OPTIONAL_KEYS
 #: The row label of each mode's runs in a comparison (the record's ``label``).
 LABELS = {"single": "PPO single", "multi": "PPO multi", "residual": "PPO residual",
           "mappo": "MAPPO", "sac": "SAC single"}  # fmt: skip
-#: Mode sac: the row label and seed-group name of each backend's runs.
-SAC_LABELS = {"sb3": ("SAC single", "sac"), "sbx": ("SBX SAC single", "sac_sbx")}
 #: A residual run on the QP + predictor (``--predictor``): its label's end.
 PREDICTOR_SUFFIX = " on QP + predictor"
 
@@ -291,9 +288,6 @@ def _check_sac_hyperparameters(hp: dict, path: Path) -> None:
 
 def _check_imports(args: Args) -> None:
     needs = [("stable_baselines3", "stable-baselines3"), ("torch", "torch")]
-    if args.mode == "sac" and args.backend == "sbx":
-        needs += [("sbx", "sbx-rl (for --backend sbx)"), ("jax", "jax (for --backend sbx)"),
-                  ("flax", "flax (for --backend sbx)")]  # fmt: skip
     if args.progress_bar:
         needs += [("tqdm", "tqdm (for --progress-bar)"), ("rich", "rich (for --progress-bar)")]
     if args.tensorboard:
@@ -301,10 +295,9 @@ def _check_imports(args: Args) -> None:
     missing = [what for module, what in needs if not have_module(module)]
     if missing:
         hint = " (or pass --no-progress-bar)" if any("progress" in m for m in missing) else ""
-        extra = "train,sbx" if any("sbx" in m for m in missing) else "train"
         raise ValueError(
-            f"missing package(s): {', '.join(missing)}; install the {extra} extra: "
-            f"pip install 'cotransport-env[{extra}]'{hint}"
+            f"missing package(s): {', '.join(missing)}; install the train extra: "
+            f"pip install 'cotransport-env[train]'{hint}"
         )
 
 
@@ -493,8 +486,7 @@ def _compare_with_record(plan: Plan) -> None:
     new = plan.record
     for name in ("env_id", "mode", "observe_others", "gains", "residual_scale"):
         check(name, old.get(name), new[name])
-    for name in ("algorithm", "backend"):  # mode sac's (PPO records have neither)
-        check(name, old.get(name), new.get(name))
+    check("algorithm", old.get("algorithm"), new.get("algorithm"))  # mode sac's (PPO: none)
     check("seed", old_args.get("seed"), plan.args.seed)
     recorded_env = old.get("env_config")
     recorded_env = recorded_env if isinstance(recorded_env, dict) else {}
@@ -540,10 +532,6 @@ def prepare(args: Args) -> Plan:
         raise ValueError("--gains applies to --mode residual only")
     if args.predictor and args.mode != "residual":
         raise ValueError("--predictor applies to --mode residual only")
-    if args.backend not in BACKENDS:
-        raise ValueError(f"--backend must be one of {BACKENDS}, got {args.backend!r}")
-    if args.backend != "sb3" and args.mode != "sac":
-        raise ValueError(f"--backend {args.backend} applies to --mode sac only (PPO runs on SB3)")
     _check_imports(args)
     hp = load_hyperparameters(args)
     config = env_config(args)
@@ -563,10 +551,10 @@ def prepare(args: Args) -> Plan:
         except (TypeError, ValueError) as exc:
             raise ValueError(f"gains: {exc}") from None
     sac = args.mode == "sac"
-    label, group = SAC_LABELS[args.backend] if sac else (LABELS[args.mode], args.mode)
+    label, group = LABELS[args.mode], args.mode
     # SAC's policy acts on the single-agent observation: its record's mode is single, its
-    # learner the record's algorithm and backend.
-    learner = {"algorithm": "sac", "backend": args.backend} if sac else {}
+    # learner the record's algorithm.
+    learner = {"algorithm": "sac"} if sac else {}
     try:
         record = runs.make_record(
             mode="single" if sac else args.mode,

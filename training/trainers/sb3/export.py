@@ -31,8 +31,8 @@ def export_policy(model, vecnormalize, out_dir: str | Path, tag: str) -> tuple[P
     ``Tanh`` activations (shared or separate ``net_arch``); anything else is a ``ValueError``
     naming it. Of a ``MappoPolicy`` only the actor is exported, with the statistics of the
     observation entries it reads (the agent observation, the first ``actor_obs_size`` of a
-    row): the files are those of a multi-mode run. A ``SAC`` model (stable-baselines3's or
-    SBX's, ``--mode sac``) is written as a ``SquashedGaussianMlp`` actor
+    row): the files are those of a multi-mode run. A stable-baselines3 ``SAC`` model
+    (``--mode sac``) is written as a ``SquashedGaussianMlp`` actor
     (:mod:`training.trainers.sb3.sac`). Returns the two paths. Imports torch and
     SB3 (the writer needs them; readers do not).
     """
@@ -47,7 +47,7 @@ def export_arrays(model, vecnormalize) -> tuple[dict[str, np.ndarray], dict[str,
     policy's back; ``ValueError`` as there."""
     from training.trainers.sb3.sac import is_sac, sac_actor_arrays
 
-    # SAC (mode sac, SB3 or SBX): a SquashedGaussianMlp file; PPO: an MlpPolicy file.
+    # SAC (mode sac): a SquashedGaussianMlp file; PPO: an MlpPolicy file.
     arrays = sac_actor_arrays(model) if is_sac(model) else _actor_arrays(model)
     norm = _normalization_arrays(vecnormalize, arrays.pop("_row_size"), arrays["_obs_size"])
     del arrays["_obs_size"]

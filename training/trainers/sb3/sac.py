@@ -1,13 +1,11 @@
-"""SAC for ``train_ppo --mode sac``: the model (stable-baselines3's ``SAC`` or, with
-``--backend sbx``, SBX's JAX one, same hyperparameters and replay logic) and its actor as the
-arrays of a ``SquashedGaussianMlp`` policy file (:data:`training.runs.SQUASHED_GAUSSIAN_POLICY`).
+"""SAC for ``train_ppo --mode sac``: the model (stable-baselines3's ``SAC``, torch on the CPU)
+and its actor as the arrays of a ``SquashedGaussianMlp`` policy file
+(:data:`training.runs.SQUASHED_GAUSSIAN_POLICY`).
 
-Both libraries build the same actor: ``net_arch`` hidden layers (ReLU by default), two linear
-heads ``mu`` and ``log_std``, ``log_std`` clipped to ``[-20, 2]``, a tanh on the Gaussian, and
-``predict`` maps ``tanh(mu)`` (deterministic) onto the action bounds (``unscale_action``).
-The export reads the weights out of the torch modules (SB3) or the flax parameter tree (SBX:
-``Dense_0 .. Dense_{k-1}`` the hidden layers, ``Dense_k`` the mean, ``Dense_{k+1}`` the
-log-std, kernels ``(in, out)``, transposed here to torch's ``(out, in)``).
+SB3's actor: ``net_arch`` hidden layers (ReLU by default), two linear heads ``mu`` and
+``log_std``, ``log_std`` clipped to ``[-20, 2]``, a tanh on the Gaussian, and ``predict`` maps
+``tanh(mu)`` (deterministic) onto the action bounds (``unscale_action``). The export reads the
+weights out of the torch modules.
 """
 
 from __future__ import annotations
@@ -19,24 +17,8 @@ import numpy as np
 
 from training.runs.record import FORMAT_VERSION, SQUASHED_GAUSSIAN_POLICY
 
-#: The backends of ``--mode sac`` (``--backend``).
-BACKENDS = ("sb3", "sbx")
-#: SB3's clip of the actor's log-std (stable_baselines3.sac.policies LOG_STD_MIN/MAX; SBX's
-#: SquashedGaussianActor has the same defaults).
+#: SB3's clip of the actor's log-std (stable_baselines3.sac.policies LOG_STD_MIN/MAX).
 LOG_STD_BOUNDS = (-20.0, 2.0)
-
-
-def sac_class(backend: str):
-    """The ``SAC`` class of ``backend`` (imports its library)."""
-    if backend == "sb3":
-        from stable_baselines3 import SAC
-
-        return SAC
-    if backend == "sbx":
-        from sbx import SAC
-
-        return SAC
-    raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
 
 
 def sac_policy_kwargs(hp: dict) -> dict:
@@ -44,8 +26,11 @@ def sac_policy_kwargs(hp: dict) -> dict:
     return {"net_arch": list(hp["net_arch"])}
 
 
-def make_sac(backend: str, venv, hp: dict, seed: int, verbose: int, tensorboard_log):
-    """A new SAC model of ``backend`` on ``venv`` with the run's hyperparameters."""
+def make_sac(venv, hp: dict, seed: int, verbose: int, tensorboard_log):
+    """A new stable-baselines3 SAC model (on the CPU) on ``venv`` with the run's
+    hyperparameters."""
+    from stable_baselines3 import SAC
+
     kwargs: dict[str, Any] = {
         "learning_rate": float(hp["learning_rate"]),
         "buffer_size": hp["buffer_size"],
@@ -60,23 +45,16 @@ def make_sac(backend: str, venv, hp: dict, seed: int, verbose: int, tensorboard_
         "seed": seed,
         "verbose": verbose,
         "tensorboard_log": tensorboard_log,
+        "device": "cpu",
     }
-    if backend == "sb3":
-        kwargs["device"] = "cpu"
-    return sac_class(backend)("MlpPolicy", venv, **kwargs)
+    return SAC("MlpPolicy", venv, **kwargs)
 
 
 def is_sac(model) -> bool:
-    """Whether ``model`` is a SAC model of one of :data:`BACKENDS` (without importing SBX
-    unless it is already imported)."""
-    import sys
-
+    """Whether ``model`` is a stable-baselines3 SAC model."""
     from stable_baselines3 import SAC
 
-    if isinstance(model, SAC):
-        return True
-    sbx = sys.modules.get("sbx")
-    return sbx is not None and isinstance(model, sbx.SAC)
+    return isinstance(model, SAC)
 
 
 def _check_spaces(policy) -> tuple[int, int, np.ndarray, np.ndarray]:
@@ -96,13 +74,13 @@ def _check_spaces(policy) -> tuple[int, int, np.ndarray, np.ndarray]:
 
 
 def _f32(a) -> np.ndarray:
-    """A float32 copy of a numpy, torch (detached) or jax array."""
+    """A float32 copy of a numpy or (detached) torch array."""
     a = a.numpy() if hasattr(a, "numpy") else np.asarray(a)
     return a.astype(np.float32, copy=True)
 
 
 def sac_actor_arrays(model) -> dict:
-    """The arrays of ``policy_<tag>.npz`` for a SAC model of SB3 or SBX (``MlpPolicy``);
+    """The arrays of ``policy_<tag>.npz`` for a stable-baselines3 SAC model (``MlpPolicy``);
     ``ValueError`` naming what is not supported. Adds ``_obs_size`` and ``_row_size`` (the
     export's bookkeeping, removed before writing)."""
     import stable_baselines3
@@ -111,10 +89,7 @@ def sac_actor_arrays(model) -> dict:
     if policy is None:
         raise ValueError("a SAC model without a policy")
     obs_size, m, low, high = _check_spaces(policy)
-    if type(model).__module__.startswith("sbx"):
-        hidden, mu, log_std, activation, library = _sbx_layers(policy)
-    else:
-        hidden, mu, log_std, activation, library = _sb3_layers(policy)
+    hidden, mu, log_std, activation, library = _sb3_layers(policy)
     arrays: dict[str, Any] = {}
     for k, (w, b) in enumerate(hidden):
         arrays[f"hidden_{k}_weight"], arrays[f"hidden_{k}_bias"] = w, b
@@ -181,40 +156,3 @@ def _sb3_layers(policy):
             raise ValueError(f"unsupported SAC head {type(head).__name__} (only Linear)")
         heads.append((_f32(head.weight.detach()), _f32(head.bias.detach())))
     return hidden, heads[0], heads[1], activation or "relu", "stable-baselines3 SAC"
-
-
-def _sbx_layers(policy):
-    from sbx.common.policies import SquashedGaussianActor
-
-    actor = policy.actor
-    if type(actor) is not SquashedGaussianActor:
-        raise ValueError(
-            f"unsupported SBX actor {type(actor).__name__}: only SquashedGaussianActor"
-        )
-    if (actor.log_std_min, actor.log_std_max) != LOG_STD_BOUNDS:
-        raise ValueError(f"SBX actor clips its log-std to {(actor.log_std_min, actor.log_std_max)}, "
-                         f"this export writes {LOG_STD_BOUNDS}")  # fmt: skip
-    # Told by what it computes (an unpickled model holds a copy of flax's relu, not flax's).
-    x = np.linspace(-3.0, 3.0, 25, dtype=np.float32)
-    try:
-        y = np.asarray(actor.activation_fn(x), dtype=np.float32)
-    except Exception:  # anything that is not an elementwise function of one array
-        y = None
-    references = {"relu": np.maximum(x, 0), "tanh": np.tanh(x)}
-    activation = next((name for name, ref in references.items()
-                       if y is not None and y.shape == x.shape
-                       and np.allclose(y, ref, atol=1e-6)), None)  # fmt: skip
-    if activation is None:
-        raise ValueError(f"unsupported SBX activation {actor.activation_fn!r} (relu or tanh)")
-    params = policy.actor_state.params["params"]
-    k = len(actor.net_arch)
-    expected = {f"Dense_{i}" for i in range(k + 2)}
-    if set(params) != expected:
-        raise ValueError(f"unexpected SBX actor parameters {sorted(params)}, expected {sorted(expected)}")  # fmt: skip
-
-    def dense(i):
-        layer = params[f"Dense_{i}"]
-        return _f32(np.asarray(layer["kernel"]).T), _f32(np.asarray(layer["bias"]))
-
-    hidden = [dense(i) for i in range(k)]
-    return hidden, dense(k), dense(k + 1), activation, "SBX SAC (JAX)"

@@ -10,11 +10,10 @@ batch, through the agent-flattening adapter; actor and critic see the robot's ow
 observation), ``mappo`` (the same shared actor with a centralised critic that also sees the
 global state, ``training.mappo``), ``residual`` (the action is the tuned QP baseline's action
 plus a learned residual that starts at zero), ``sac`` (off-policy: soft actor-critic on the
-single mode's env, stable-baselines3's ``SAC`` or with ``--backend sbx`` SBX's JAX one; its
-actor is exported as a ``SquashedGaussianMlp`` policy file, its run recorded as mode
-``single`` with ``"algorithm": "sac"``; a resumed SAC run starts with an empty replay buffer (the
-model zips do not hold it: a million transitions are about 150 MB) and trains on what it
-collects from then on). Hyperparameters come from
+single mode's env, stable-baselines3's ``SAC``; its actor is exported as a
+``SquashedGaussianMlp`` policy file, its run recorded as mode ``single`` with ``"algorithm":
+"sac"``; a resumed SAC run starts with an empty replay buffer (the model zips do not hold it: a
+million transitions are about 150 MB) and trains on what it collects from then on). Hyperparameters come from
 ``training/configs/<mode>.json``; command-line values override them. ``--scenario`` (a name
 of ``cotransport_env.task.SCENARIO_NAMES``, default ``nominal``) sets the task of training
 and of the training-time evaluation, and in residual mode which tuned gains the base
@@ -236,7 +235,7 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
     import torch
 
     torch.set_num_threads(1)  # two threads on two cores oversubscribe them, up to 10x slower
-    from stable_baselines3 import PPO
+    from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
@@ -261,19 +260,15 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
     eval_policy = RunPolicy(None, None, args.mode, config, gains=gains,
                             residual_scale=hp.get("residual_scale"),
                             observe_others=args.observe_others)  # fmt: skip
-    if args.mode == "sac":
-        from training.trainers.sb3.sac import make_sac, sac_class
-
-        if args.backend == "sbx":
-            _one_jax_thread()
     if resume is not None:
         # A SAC checkpoint holds no replay buffer: the resumed run refills it (module docstring).
-        load = sac_class(args.backend).load if args.mode == "sac" else PPO.load
-        device = {} if args.mode == "sac" and args.backend == "sbx" else {"device": "cpu"}
+        load = SAC.load if args.mode == "sac" else PPO.load
         model = load(str(resume.checkpoint), env=venv, verbose=args.verbose,
-                     tensorboard_log=tb_log, **device)  # fmt: skip
+                     tensorboard_log=tb_log, device="cpu")  # fmt: skip
     elif args.mode == "sac":
-        model = make_sac(args.backend, venv, hp, args.seed, args.verbose, tb_log)
+        from training.trainers.sb3.sac import make_sac
+
+        model = make_sac(venv, hp, args.seed, args.verbose, tb_log)
     else:
         if args.mode == "mappo":
             from training.trainers.sb3.mappo import MappoPolicy
@@ -445,19 +440,6 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
         }
         runs.atomic_write_text(out / "train_summary.json", json.dumps(summary, indent=2) + "\n")
     return Outcome(out, interrupted, summary, signum)
-
-
-def _one_jax_thread() -> None:
-    """SBX: XLA's CPU client on one thread, as torch's (set before jax is first imported; a
-    jax already imported keeps its own setting)."""
-    import os
-
-    if "jax" not in sys.modules:
-        flags = os.environ.get("XLA_FLAGS", "")
-        if "intra_op_parallelism_threads" not in flags:
-            os.environ["XLA_FLAGS"] = (
-                f"{flags} --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-            ).strip()
 
 
 def main(args: Args) -> Path:
