@@ -44,7 +44,9 @@ The run record, ``args.json`` (format 1; the writer is ``training.train_ppo`` th
                      ``python -m training.convert_run RUN_DIR``
 ``env_id``           the Gymnasium id of the env the run was trained on (the package's
                      :data:`cotransport_env.ENV_ID` then)
-``mode``             ``"single"``, ``"multi"``, ``"residual"`` or ``"mappo"``
+``mode``             ``"single"``, ``"multi"``, ``"residual"`` or ``"mappo"`` (how the
+                     policy acts; a SAC run, ``train_ppo --mode sac``, is ``"single"`` with
+                     ``"algorithm": "sac"``)
 ``env_config``       ``TransportConfig.to_record()`` of the training env: every field,
                      the command as data (and whatever derived keys ``to_record`` adds,
                      e.g. ``n_substeps``, passed through as they are); ``load_run``
@@ -110,6 +112,7 @@ from training.runs.record import (
     PER_AGENT_MODES,
     RECORD_NAME,
     REQUIRED_RECORD_KEYS,
+    SQUASHED_GAUSSIAN_POLICY,
     STAMP_KEY,
     SUPPORTED_ACTIVATIONS,
     TAGS,
@@ -138,6 +141,7 @@ __all__ = [
     "PER_AGENT_MODES",
     "RECORD_NAME",
     "REQUIRED_RECORD_KEYS",
+    "SQUASHED_GAUSSIAN_POLICY",
     "STAMP_KEY",
     "SUPPORTED_ACTIVATIONS",
     "TAGS",
