@@ -26,8 +26,11 @@ def run_episode(env, policy, seed):
     per-step tracking errors, the return and how it ended (``"terminated"``/``"truncated"``)."""
     obs, info = env.reset(seed=seed)
     errors, ret = [], 0.0
+    state, start = None, True  # a recurrent policy's state, carried within the episode
     while True:
-        obs, r, term, trunc, info = env.step(policy.predict(obs)[0])
+        action, state = policy.predict(obs, state, np.array([start]))
+        start = False
+        obs, r, term, trunc, info = env.step(action)
         errors.append(info["tracking_error"])
         ret += r
         if term or trunc:

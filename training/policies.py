@@ -85,7 +85,17 @@ class RunPolicy:
     location mapped onto the bounds, or a ``TanhNormal`` sample (:class:`training.runs.MlpActor`).
     Samples come from the policy's own generator (``seed`` here or :meth:`seed`). Attributes: ``mode``, ``config``
     (the recorded ``TransportConfig``), ``record`` (the run record), ``env_id``, ``actor``
-    (:class:`training.runs.MlpActor`), ``normalize`` (:class:`training.runs.ObsNormalization`).
+    (:class:`training.runs.MlpActor`, or :class:`training.runs.LstmActor` for a recurrent run),
+    ``normalize`` (:class:`training.runs.ObsNormalization`).
+
+    A feed-forward policy ignores ``state`` and ``episode_start`` and returns ``None`` as its
+    state. A recurrent run's policy (mode ``recurrent``, :attr:`recurrent`) is sb3-contrib's
+    ``RecurrentPPO.predict``: ``predict(obs, state, episode_start)`` returns the action and the
+    new state ``(h, c)`` (each ``(layers, batch, hidden)``; a single observation is a batch of
+    one), ``state=None`` starts from zeros and the rows where ``episode_start`` is true are
+    reset to zeros first. Whoever plays it over episodes passes the state back at every step
+    and ``episode_start`` true at each episode's first observation
+    (:func:`training.evaluation.evaluate_policy_on` does, one state row per env copy).
     """
 
     def __init__(self, actor: runs.MlpActor, normalize: runs.ObsNormalization, mode: str,
@@ -108,6 +118,11 @@ class RunPolicy:
             self.base = QPController(config, **gains)
         self.rng = np.random.default_rng(seed)
 
+    @property
+    def recurrent(self) -> bool:
+        """Whether the policy carries a hidden state from step to step (an LSTM)."""
+        return bool(getattr(self.actor, "recurrent", False))
+
     def seed(self, seed: int | None = None) -> None:
         """Reseed the generator of ``predict(..., deterministic=False)``."""
         self.rng = np.random.default_rng(seed)
@@ -122,6 +137,12 @@ class RunPolicy:
                 f"(the run's env: n_robots={self.config.n_robots}, dim={self.config.dim}), got "
                 f"{obs.shape}"
             )
+        if self.recurrent:
+            act, state = self.actor.act(
+                self.normalize(obs2), state, episode_start, deterministic, self.rng
+            )
+            act = act.astype(np.float32)
+            return (act[0] if single else act), state
         if self.mode in runs.PER_AGENT_MODES:
             from cotransport_env.pettingzoo_env import agent_observations
 
@@ -177,6 +198,13 @@ def load_run(
             f"{runs.normalization_path(run_dir, tag)}: statistics for {normalize.size} "
             f"observation entries, the run's env and mode give {sizes[0]}"
         )
+    recurrent = record["mode"] in runs.RECURRENT_MODES
+    if actor.recurrent != recurrent:
+        raise ValueError(
+            f"{path}: a {'recurrent' if actor.recurrent else 'feed-forward'} policy "
+            f"({actor.policy}), but the run's mode {record['mode']!r} (args.json) expects a "
+            + (f"recurrent one ({runs.LSTM_POLICY})" if recurrent else "feed-forward one")
+        )
     # Two files, each atomic: check they come from one export (not a new policy with the
     # statistics of the previous best, as a read during training could see).
     runs.check_same_export(run_dir, tag, actor, normalize)
@@ -211,11 +239,15 @@ def _probe(policy: RunPolicy, path: Path) -> None:
     obs = rng.uniform(-1.0, 1.0, (N_PROBES, bound.size)) * bound
     obs[0], obs[1], obs[2] = 0.0, bound, -bound
     with np.errstate(all="ignore"):
-        actions, _ = policy.predict(obs, deterministic=True)
+        actions, state = policy.predict(obs, deterministic=True)
+        if policy.recurrent and np.isfinite(actions).all():
+            # a second step, from the state the first left (W_hh is used)
+            again, _ = policy.predict(obs[::-1], state, deterministic=True)
+            actions = np.concatenate([actions, again])
     bad = ~np.isfinite(actions).all(axis=1)
     if bad.any():
         raise ValueError(
-            f"{path}: the policy's actions are not finite on {int(bad.sum())} of {N_PROBES} "
+            f"{path}: the policy's actions are not finite on {int(bad.sum())} of {len(actions)} "
             "observations inside its env's observation space (weights or statistics that "
             "overflow); refusing it before any episode"
         )

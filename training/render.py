@@ -78,7 +78,16 @@ def _run_action_fn(run, env: gym.Env, name: str) -> Callable[[np.ndarray], np.nd
             f"--policy {name}: the run takes observations of shape ({run.obs_size},), the env "
             f"gives {expected} (n_robots, dim: keep the run's own config)"
         )
-    return lambda obs: run.predict(obs)[0]
+    # One rollout from the env's reset: a recurrent run's state is carried from step to step,
+    # starting from zeros at the first observation (a feed-forward run's is None).
+    memory = {"state": None, "start": True}
+
+    def act(obs):
+        action, memory["state"] = run.predict(obs, memory["state"], np.array([memory["start"]]))
+        memory["start"] = False
+        return action
+
+    return act
 
 
 def _load_run_arg(name_or_path: str, allow_env_id=()):

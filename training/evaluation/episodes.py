@@ -11,7 +11,10 @@ every group, the paper's included: the same episodes (starts, commands) under th
 knobs (their per-episode draws come from the same seeds).
 
 Every policy is anything with SB3's ``predict(obs, state, episode_start, deterministic)``
-taking a batch ``(B, obs_dim)``. All episodes of a suite run side by side in the batched
+taking a batch ``(B, obs_dim)``; the state it returns is passed back at the next step, and
+``episode_start`` is true for a sub-env's first observation of an episode (a recurrent
+policy's hidden state is carried within an episode and reset at its start, one state row per
+sub-env). All episodes of a suite run side by side in the batched
 vector env; each sub-env's first episode is recorded, whatever it does after is masked out.
 """
 
@@ -120,11 +123,16 @@ def evaluate_policy_on(policy, config: TransportConfig, seeds: list[int]) -> Epi
     returns = np.zeros(k)
     alive = np.ones(k, dtype=bool)
     lost = np.zeros(k, dtype=bool)
-    episode_start = np.ones(k, dtype=bool)
+    # A recurrent policy's state (one row per sub-env) is carried from step to step and reset
+    # where a sub-env's episode starts (feed-forward policies return None and ignore it).
+    state, episode_start = None, np.ones(k, dtype=bool)
+    ended = np.zeros(k, dtype=bool)
     for t in range(steps):
-        action, _ = policy.predict(obs, None, episode_start, True)
-        episode_start[:] = False
+        action, state = policy.predict(obs, state, episode_start, True)
         obs, reward, term, trunc, info = env.step(action)
+        # next-step autoreset: a sub-env that ended at the previous step was reset by this one,
+        # so obs is its next episode's first observation (masked out below, but played right)
+        episode_start, ended = ended, term | trunc
         errors[alive, t] = info["tracking_error"][alive]
         positions[alive, t + 1] = info["object_position"][alive]
         returns[alive] += reward[alive]

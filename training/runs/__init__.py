@@ -44,7 +44,7 @@ The run record, ``args.json`` (format 1; the writer is ``training.train_ppo`` th
                      ``python -m training.convert_run RUN_DIR``
 ``env_id``           the Gymnasium id of the env the run was trained on (the package's
                      :data:`cotransport_env.ENV_ID` then)
-``mode``             ``"single"``, ``"multi"``, ``"residual"`` or ``"mappo"``
+``mode``             ``"single"``, ``"multi"``, ``"residual"``, ``"mappo"`` or ``"recurrent"``
 ``env_config``       ``TransportConfig.to_record()`` of the training env: every field,
                      the command as data (and whatever derived keys ``to_record`` adds,
                      e.g. ``n_substeps``, passed through as they are); ``load_run``
@@ -81,8 +81,10 @@ a trainer's adapter turns its model into arrays and writes them through :func:`w
 
 from training.runs.export import (
     NO_NORMALIZATION,
+    LstmActor,
     MlpActor,
     ObsNormalization,
+    actor_from_arrays,
     check_same_export,
     new_stamp,
     normalization_path,
@@ -105,10 +107,12 @@ from training.runs.history import History
 from training.runs.overwrite import check_overwritable
 from training.runs.record import (
     FORMAT_VERSION,
+    LSTM_POLICY,
     MODES,
     OLD_FORMAT_ENV_ID,
     PER_AGENT_MODES,
     RECORD_NAME,
+    RECURRENT_MODES,
     REQUIRED_RECORD_KEYS,
     STAMP_KEY,
     SUPPORTED_ACTIVATIONS,
@@ -132,11 +136,13 @@ __all__ = [
     "EXIT_INTERRUPTED",
     "EXIT_TERMINATED",
     "FORMAT_VERSION",
+    "LSTM_POLICY",
     "MODES",
     "NO_NORMALIZATION",
     "OLD_FORMAT_ENV_ID",
     "PER_AGENT_MODES",
     "RECORD_NAME",
+    "RECURRENT_MODES",
     "REQUIRED_RECORD_KEYS",
     "STAMP_KEY",
     "SUPPORTED_ACTIVATIONS",
@@ -144,10 +150,12 @@ __all__ = [
     "TANH_NORMAL_ACTIVATIONS",
     "TANH_NORMAL_POLICY",
     "History",
+    "LstmActor",
     "MlpActor",
     "ObsNormalization",
     "StopSignals",
     "Stopped",
+    "actor_from_arrays",
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_npz",

@@ -16,6 +16,7 @@ import numpy as np
 from training.runs.files import atomic_write_npz
 from training.runs.record import (
     FORMAT_VERSION,
+    LSTM_POLICY,
     STAMP_KEY,
     TAGS,
     TANH_NORMAL_ACTIVATIONS,
@@ -48,8 +49,15 @@ MAX_FILE_BYTES = 128 * 2**20
 #: The arrays each file may hold (names as ``np.savez`` writes them).
 POLICY_ARRAY_RE = re.compile(
     r"hidden_\d{1,3}_(weight|bias)|(output|action)_(weight|bias)|log_std|action_(low|high)"
-    r"|architecture|" + STAMP_KEY
+    r"|lstm_\d_(weight|bias)_(ih|hh)|architecture|" + STAMP_KEY
 )
+#: The largest LSTM a recurrent policy file may declare (:class:`LstmActor`): layers, and
+#: hidden units per layer (a 1024-unit layer's ``weight_hh`` is 16 MiB of float32, inside
+#: :data:`MAX_ARRAY_BYTES`).
+MAX_LSTM_LAYERS = 4
+MAX_LSTM_HIDDEN = 1024
+#: The arrays of LSTM layer ``k``: ``lstm_<k>_<name>``, torch.nn.LSTM's ``<name>_l<k>``.
+LSTM_ARRAYS = ("weight_ih", "weight_hh", "bias_ih", "bias_hh")
 NORMALIZATION_ARRAY_RE = re.compile(
     r"norm_(obs|reward)|clip_(obs|reward)|epsilon|gamma|(obs|ret)_(mean|var|count)|" + STAMP_KEY
 )
@@ -131,6 +139,37 @@ def _read_stamp(data: dict[str, np.ndarray], source) -> dict:
     return stamp
 
 
+def read_architecture(data: dict[str, np.ndarray], source) -> dict:
+    """The ``architecture`` JSON object of a policy file's arrays; ``ValueError`` naming
+    ``source`` if it is missing or not a JSON object."""
+    if "architecture" not in data:
+        raise ValueError(f"{source}: no architecture")
+    try:
+        arch = json.loads(str(data["architecture"]))
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{source}: architecture is not JSON: {exc}") from None
+    if not isinstance(arch, dict):
+        raise ValueError(f"{source}: architecture is not a JSON object")
+    return arch
+
+
+def _float_array(data: dict[str, np.ndarray], key: str, shape: tuple, source) -> np.ndarray:
+    """``data[key]`` as float32, checked: a finite float array of exactly ``shape``."""
+    a = data[key]
+    if a.dtype.kind != "f" or a.shape != shape:
+        raise ValueError(
+            f"{source}: {key} must be a float array of shape {shape}, got {a.dtype} {a.shape}"
+        )
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{source}: {key} holds NaN or infinity")
+    return a.astype(np.float32)
+
+
+def _whole(value, low: int, high: int | None = None) -> bool:
+    return (isinstance(value, int) and not isinstance(value, bool) and value >= low
+            and (high is None or value <= high))  # fmt: skip
+
+
 class MlpActor:
     """A policy network of a run in numpy, float32 like the torch original. Two
     architectures (the ``policy`` key of the file's ``architecture`` JSON):
@@ -147,7 +186,13 @@ class MlpActor:
       sample), ``mid``/``half`` the centre and half-width of ``[action_low, action_high]``.
       Arrays: ``hidden_<k>_weight``/``_bias``, ``output_weight`` ``(2m, h)``, ``output_bias``,
       ``action_low``, ``action_high``.
+
+    A feed-forward policy: :meth:`act` maps observations to actions (no state); the recurrent
+    one is :class:`LstmActor`.
     """
+
+    #: Whether the policy carries a hidden state (:class:`LstmActor`).
+    recurrent = False
 
     def __init__(self, hidden, action, log_std, low, high, architecture: dict,
                  stamp: dict | None = None, scale=None):  # fmt: skip
@@ -179,14 +224,13 @@ class MlpActor:
         def fail(msg):
             raise ValueError(f"{source}: {msg}")
 
-        if "architecture" not in data:
-            fail("no architecture")
-        try:
-            arch = json.loads(str(data["architecture"]))
-        except json.JSONDecodeError as exc:
-            fail(f"architecture is not JSON: {exc}")
-        if not isinstance(arch, dict):
-            fail("architecture is not a JSON object")
+        arch = read_architecture(data, source)
+        if arch.get("policy") == LSTM_POLICY:
+            fail(
+                f"a recurrent policy ({LSTM_POLICY}: an LSTM whose hidden state is carried "
+                "from step to step), where a feed-forward policy (MlpPolicy or "
+                f"{TANH_NORMAL_POLICY}) is expected"
+            )
         tanh_normal = arch.get("policy") == TANH_NORMAL_POLICY
         if tanh_normal:
             checks = {
@@ -230,12 +274,7 @@ class MlpActor:
             )
 
         def arr(key, shape):
-            a = data[key]
-            if a.dtype.kind != "f" or a.shape != shape:
-                fail(f"{key} must be a float array of shape {shape}, got {a.dtype} {a.shape}")
-            if not np.all(np.isfinite(a)):
-                fail(f"{key} holds NaN or infinity")
-            return a.astype(np.float32)
+            return _float_array(data, key, shape, source)
 
         layers = []
         for k in range(len(net)):
@@ -310,6 +349,177 @@ def _relu(x: np.ndarray) -> np.ndarray:
     return np.maximum(x, np.float32(0))
 
 
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    # 1 / (1 + exp(-x)) without exp's overflow for large -x (the same function)
+    return np.float32(0.5) * (np.float32(1) + np.tanh(np.float32(0.5) * x))
+
+
+class LstmActor:
+    """sb3-contrib's ``MlpLstmPolicy`` actor (``RecurrentPPO``, architecture ``policy``
+    :data:`~training.runs.record.LSTM_POLICY`) in numpy, float32 like the torch original.
+
+    ``layers`` LSTM layers of ``H`` hidden units (``torch.nn.LSTM``, one direction, biases, no
+    projection) read the normalised observation; layer ``k`` maps its input ``x`` (the
+    observation for ``k = 0``, else the new ``h`` of layer ``k - 1``) and its state ``(h, c)``
+    to a new state::
+
+        z = W_ih x + b_ih + W_hh h + b_hh        # 4H entries: gates i, f, g, o (torch's order)
+        i, f, o = sigmoid(z_i), sigmoid(z_f), sigmoid(z_o);  g = tanh(z_g)
+        c' = f * c + i * g;  h' = o * tanh(c')
+
+    and the last layer's ``h'`` goes through an ``MlpPolicy`` head (:class:`MlpActor`:
+    ``tanh`` layers ``net_arch_pi``, a linear mean, ``log_std``, clipping to the bounds).
+
+    The state is ``(h, c)``, each ``(layers, batch, H)`` as sb3-contrib's ``predict`` returns
+    it; ``None`` is all zeros, and rows where ``episode_start`` is true start from zeros (as
+    sb3-contrib resets them). Arrays: ``lstm_<k>_weight_ih`` ``(4H, in)``,
+    ``lstm_<k>_weight_hh`` ``(4H, H)``, ``lstm_<k>_bias_ih`` and ``lstm_<k>_bias_hh`` ``(4H,)``
+    (torch's ``weight_ih_l<k>`` ...), and the head's (``hidden_<k>_weight``/``_bias``,
+    ``action_weight``/``_bias``, ``log_std``, ``action_low``/``_high``).
+    """
+
+    recurrent = True
+
+    def __init__(self, lstm, head: MlpActor, architecture: dict):
+        self.lstm = lstm  # [(W_ih, W_hh, b_ih + b_hh)] per layer
+        self.head = head
+        self.architecture = architecture
+        self.policy = LSTM_POLICY
+        self.stamp = head.stamp
+        self.obs_size = int(architecture["obs_size"])
+        self.action_size = head.action_size
+        self.hidden_size = int(architecture["lstm_hidden_size"])
+        self.layers = len(lstm)
+        self.log_std, self.std = head.log_std, head.std
+        self.low, self.high = head.low, head.high
+
+    @classmethod
+    def from_arrays(cls, data: dict[str, np.ndarray], source) -> LstmActor:
+        """Check ``data`` (the arrays of a recurrent ``policy_<tag>.npz``) and build the actor;
+        ``ValueError`` naming ``source`` on anything inconsistent."""
+
+        def fail(msg):
+            raise ValueError(f"{source}: {msg}")
+
+        arch = read_architecture(data, source)
+        if arch.get("policy") != LSTM_POLICY:
+            fail(
+                f"a feed-forward policy (architecture policy {arch.get('policy', 'MlpPolicy')!r})"
+                f", where a recurrent one ({LSTM_POLICY}) is expected"
+            )
+        checks = {"format_version": FORMAT_VERSION, "activation": "tanh",
+                  "distribution": "diag_gaussian", "output": "clip", "state_reset": "zeros"}  # fmt: skip
+        for key, want in checks.items():
+            if arch.get(key) != want:
+                fail(f"unsupported architecture: {key} = {arch.get(key)!r} (supported: {want!r})")
+        hidden, n_layers = arch.get("lstm_hidden_size"), arch.get("lstm_layers")
+        obs_size = arch.get("obs_size")
+        if not (_whole(hidden, 1, MAX_LSTM_HIDDEN) and _whole(n_layers, 1, MAX_LSTM_LAYERS)
+                and _whole(obs_size, 1)):  # fmt: skip
+            fail(
+                f"bad sizes in architecture: lstm_hidden_size {hidden!r} (1..{MAX_LSTM_HIDDEN}), "
+                f"lstm_layers {n_layers!r} (1..{MAX_LSTM_LAYERS}), obs_size {obs_size!r} (>= 1)"
+            )
+        expected = {f"lstm_{k}_{name}" for k in range(n_layers) for name in LSTM_ARRAYS}
+        found = {key for key in data if key.startswith("lstm_")}
+        if found != expected:
+            fail(
+                f"LSTM arrays {sorted(found - expected)} unexpected, "
+                f"{sorted(expected - found)} missing (an LSTM of {n_layers} layer(s))"
+            )
+        lstm = []
+        for k in range(n_layers):
+            size_in = obs_size if k == 0 else hidden
+            w_ih = _float_array(data, f"lstm_{k}_weight_ih", (4 * hidden, size_in), source)
+            w_hh = _float_array(data, f"lstm_{k}_weight_hh", (4 * hidden, hidden), source)
+            b_ih = _float_array(data, f"lstm_{k}_bias_ih", (4 * hidden,), source)
+            b_hh = _float_array(data, f"lstm_{k}_bias_hh", (4 * hidden,), source)
+            lstm.append((w_ih, w_hh, b_ih + b_hh))
+        # The head is an MlpPolicy on the LSTM's output: checked by MlpActor's reader.
+        head_arch = {key: arch.get(key) for key in
+                     ("format_version", "net_arch_pi", "activation", "action_size",
+                      "distribution", "output")}  # fmt: skip
+        head_arch.update(policy="MlpPolicy", obs_size=hidden)
+        head_data = {key: value for key, value in data.items() if key not in expected}
+        head_data["architecture"] = np.array(json.dumps(head_arch))
+        head = MlpActor.from_arrays(head_data, f"{source} (the network on the LSTM's output)")
+        return cls(lstm, head, arch)
+
+    def initial_state(self, batch: int) -> tuple[np.ndarray, np.ndarray]:
+        """All-zero ``(h, c)`` for ``batch`` rows (what an episode starts from)."""
+        shape = (self.layers, batch, self.hidden_size)
+        return np.zeros(shape, np.float32), np.zeros(shape, np.float32)
+
+    def check_state(self, state, batch: int, episode_start=None):
+        """``state`` (``None`` or ``(h, c)``) as float32 copies, zero in the rows where
+        ``episode_start`` (``None`` or ``batch`` booleans) is true; ``ValueError`` saying
+        which shapes are expected."""
+        want = (self.layers, batch, self.hidden_size)
+        if state is None:
+            h, c = self.initial_state(batch)
+        else:
+            if not (isinstance(state, tuple | list) and len(state) == 2):
+                raise ValueError(
+                    f"the recurrent policy's state must be None or (h, c), two arrays of shape "
+                    f"{want} (layers, batch, hidden), got {type(state).__name__}"
+                )
+            h, c = (np.array(x, dtype=np.float32) for x in state)
+            if h.shape != want or c.shape != want:
+                raise ValueError(
+                    f"the recurrent policy's state (h, c) must be two arrays of shape {want} "
+                    f"(layers, batch, hidden), got {h.shape} and {c.shape}"
+                )
+            if not (np.all(np.isfinite(h)) and np.all(np.isfinite(c))):
+                raise ValueError("the recurrent policy's state (h, c) holds NaN or infinity")
+        if episode_start is not None:
+            start = np.asarray(episode_start)
+            if start.size != batch or start.dtype.kind not in "biuf":
+                raise ValueError(
+                    f"episode_start must be None or {batch} booleans (one per observation), "
+                    f"got {start.dtype} of shape {start.shape}"
+                )
+            start = start.reshape(batch).astype(bool)
+            h[:, start] = 0.0
+            c[:, start] = 0.0
+        return h, c
+
+    def step(self, obs: np.ndarray, state) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """One step of the LSTM for ``(B, obs_size)`` normalised inputs and a checked state
+        (:meth:`check_state`): the last layer's new ``h`` ``(B, H)`` and the new state."""
+        x = np.asarray(obs, dtype=np.float32)
+        h_in, c_in = state
+        hs, cs = [], []
+        n = self.hidden_size
+        for k, (w_ih, w_hh, b) in enumerate(self.lstm):
+            z = x @ w_ih.T + h_in[k] @ w_hh.T + b
+            i, f = _sigmoid(z[:, :n]), _sigmoid(z[:, n : 2 * n])
+            g, o = np.tanh(z[:, 2 * n : 3 * n]), _sigmoid(z[:, 3 * n :])
+            c = f * c_in[k] + i * g
+            x = o * np.tanh(c)
+            hs.append(x)
+            cs.append(c)
+        return x, (np.stack(hs), np.stack(cs))
+
+    def act(self, obs: np.ndarray, state=None, episode_start=None, deterministic: bool = True,
+            rng=None) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:  # fmt: skip
+        """The actions for ``(B, obs_size)`` normalised inputs and the new state:
+        sb3-contrib's ``predict(obs, state, episode_start, deterministic)`` for a Box action
+        space (the mean, or a Gaussian sample from ``rng``, clipped to the bounds)."""
+        if not deterministic and rng is None:
+            raise ValueError("stochastic actions need a generator (rng)")
+        x = np.asarray(obs, dtype=np.float32)
+        latent, new = self.step(x, self.check_state(state, x.shape[0], episode_start))
+        return self.head.act(latent, deterministic, rng), new
+
+
+def actor_from_arrays(data: dict[str, np.ndarray], source) -> MlpActor | LstmActor:
+    """The actor a policy file's arrays describe: :class:`LstmActor` for the recurrent
+    architecture, else :class:`MlpActor` (``ValueError`` naming ``source`` as there)."""
+    if read_architecture(data, source).get("policy") == LSTM_POLICY:
+        return LstmActor.from_arrays(data, source)
+    return MlpActor.from_arrays(data, source)
+
+
 class ObsNormalization:
     """``VecNormalize``'s observation normalisation: ``clip((obs - mean) / sqrt(var + eps),
     -clip_obs, clip_obs)`` in float64, returned as float32 (as SB3 does)."""
@@ -367,11 +577,12 @@ class ObsNormalization:
                    stamp)  # fmt: skip
 
 
-def read_policy(run_dir: str | Path, tag: str = "best") -> MlpActor:
+def read_policy(run_dir: str | Path, tag: str = "best") -> MlpActor | LstmActor:
     """The actor of ``policy_<tag>.npz`` (plain arrays only; ``ValueError`` naming the file
-    if it is missing, unreadable or not an architecture this loader runs)."""
+    if it is missing, unreadable or not an architecture this loader runs): an
+    :class:`LstmActor` for a recurrent policy, else an :class:`MlpActor`."""
     path = policy_path(run_dir, tag)
-    return MlpActor.from_arrays(_load_npz(path, f"the run's {tag} policy", POLICY_ARRAY_RE), path)
+    return actor_from_arrays(_load_npz(path, f"the run's {tag} policy", POLICY_ARRAY_RE), path)
 
 
 def read_normalization(run_dir: str | Path, tag: str = "best") -> ObsNormalization:
@@ -383,7 +594,7 @@ def read_normalization(run_dir: str | Path, tag: str = "best") -> ObsNormalizati
 
 
 def check_same_export(
-    run_dir: str | Path, tag: str, actor: MlpActor, normalize: ObsNormalization
+    run_dir: str | Path, tag: str, actor: MlpActor | LstmActor, normalize: ObsNormalization
 ) -> None:
     """``ValueError`` naming both files unless ``actor`` (read from ``policy_<tag>.npz``) and
     ``normalize`` (from ``normalization_<tag>.npz``) carry the same ``export_stamp``, i.e.
@@ -424,14 +635,14 @@ def stamped_export(
     actor_arrays: dict, norm_arrays: dict | None, num_timesteps, source: str
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """The two files' arrays of one export, as every trainer makes them: the actor's arrays
-    (:class:`MlpActor`'s format) and the statistics (``None``: no normalisation) with one new
+    (:class:`MlpActor`'s or :class:`LstmActor`'s format) and the statistics (``None``: no normalisation) with one new
     stamp in both, checked by reading them back (``ValueError`` naming ``source`` if they do not
     describe an architecture this module runs)."""
     stamp = new_stamp(num_timesteps)
     arrays = {k: np.asarray(v) for k, v in actor_arrays.items()}
     norm = dict(NO_NORMALIZATION if norm_arrays is None else norm_arrays)
     arrays[STAMP_KEY] = norm[STAMP_KEY] = stamp
-    MlpActor.from_arrays(arrays, source)
+    actor_from_arrays(arrays, source)
     ObsNormalization.from_arrays(norm, source)
     return arrays, norm
 

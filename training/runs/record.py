@@ -19,9 +19,12 @@ RECORD_NAME = "args.json"
 STAMP_KEY = "export_stamp"
 # Runs written before format 1 (no "format_version") were all trained on this env.
 OLD_FORMAT_ENV_ID = "CoTransport-v0"
-MODES = ("single", "multi", "residual", "mappo")
+MODES = ("single", "multi", "residual", "mappo", "recurrent")
 #: The modes whose policy acts per agent (one row per robot, on the PettingZoo observation).
 PER_AGENT_MODES = ("multi", "mappo")
+#: The modes whose policy carries a hidden state from step to step (an LSTM: the
+#: :data:`LSTM_POLICY` architecture); every other mode's policy is feed-forward.
+RECURRENT_MODES = ("recurrent",)
 # The architecture this loader can run: what training/configs/*.json train.
 SUPPORTED_ACTIVATIONS = {"Tanh": "tanh"}
 #: The second architecture (``MlpActor``'s ``policy`` key): an MLP whose output is split into
@@ -30,6 +33,11 @@ SUPPORTED_ACTIVATIONS = {"Tanh": "tanh"}
 TANH_NORMAL_POLICY = "TanhNormalMlp"
 #: Its hidden activations (numpy functions by name).
 TANH_NORMAL_ACTIVATIONS = ("tanh", "relu")
+#: The third architecture: sb3-contrib's ``MlpLstmPolicy`` (``RecurrentPPO``): LSTM layers on
+#: the normalised observation, then an ``MlpPolicy`` head on the last layer's hidden state.
+#: Its files hold ``lstm_<k>_*`` arrays, which readers before it refuse (unknown members, and
+#: an architecture ``policy`` they do not run).
+LSTM_POLICY = "MlpLstmPolicy"
 REQUIRED_RECORD_KEYS = (
     "format_version",
     "env_id",

@@ -21,13 +21,14 @@ from training.cli import finite_number, read_json_object
 from training.evaluation.episodes import EVAL_ENV_SEED
 from training.evaluation.gains import read_gains, tuned_gains_path
 from training.runs import check_output_folder, overwrite
+from training.runs.export import MAX_LSTM_HIDDEN, MAX_LSTM_LAYERS
 from training.trainers.common import MAX_SEED, env_config, have_module
 
 if TYPE_CHECKING:
     from training.trainers.sb3.args import Args
 
 
-MODES = runs.MODES  # single, multi, residual, mappo
+MODES = runs.MODES  # single, multi, residual, mappo, recurrent
 MAX_ROLLOUT_ROWS = 2**22
 # Names of earlier versions of this module (the run-folder rules now live in training.runs).
 CHECKPOINT_FILE_RE = overwrite.CHECKPOINT_FILE_RE
@@ -39,7 +40,7 @@ OLD_RECORD_KEYS = overwrite.OLD_RECORD_KEYS
 OLD_RECORD_OPTIONAL_KEYS = overwrite.OLD_RECORD_OPTIONAL_KEYS
 #: The row label of each mode's runs in a comparison (the record's ``label``).
 LABELS = {"single": "PPO single", "multi": "PPO multi", "residual": "PPO residual",
-          "mappo": "MAPPO"}  # fmt: skip
+          "mappo": "MAPPO", "recurrent": "PPO recurrent"}  # fmt: skip
 
 # Hyperparameters a config file may set (keys starting with "_" are comments).
 REQUIRED_HP = (
@@ -47,9 +48,13 @@ REQUIRED_HP = (
     "clip_range", "ent_coef", "max_grad_norm", "net_arch", "log_std_init", "total_timesteps",
     "eval_freq", "n_eval_episodes",
 )  # fmt: skip
-OPTIONAL_HP = ("residual_scale", "lr_schedule", "critic_input")
+OPTIONAL_HP = ("residual_scale", "lr_schedule", "critic_input", "lstm_hidden_size",
+               "n_lstm_layers", "shared_lstm")  # fmt: skip
 #: The modes a hyperparameter applies to (any mode when not named here).
-HP_MODES = {"critic_input": ("mappo",)}
+HP_MODES = {"critic_input": ("mappo",), "lstm_hidden_size": ("recurrent",),
+            "n_lstm_layers": ("recurrent",), "shared_lstm": ("recurrent",)}  # fmt: skip
+# The recurrent mode's LSTM (sb3-contrib's MlpLstmPolicy) has at most MAX_LSTM_LAYERS layers
+# of MAX_LSTM_HIDDEN units: what training.runs.LstmActor reads back.
 # What may change when a run is resumed; every other hyperparameter must match the record.
 RESUME_MAY_CHANGE = ("total_timesteps", "eval_freq")
 # The options a resumed invocation may change (the rest is compared with the run record).
@@ -122,6 +127,8 @@ def load_hyperparameters(args: Args) -> dict[str, Any]:
     missing = [k for k in REQUIRED_HP if k not in hp]
     if args.mode == "residual" and "residual_scale" not in hp:
         missing.append("residual_scale")
+    if args.mode == "recurrent" and "lstm_hidden_size" not in hp:
+        missing.append("lstm_hidden_size")
     if missing:
         raise ValueError(f"{path}: missing hyperparameter(s) {missing}")
     for name, modes in HP_MODES.items():
@@ -137,14 +144,23 @@ def load_hyperparameters(args: Args) -> dict[str, Any]:
                 f"critic_input (from {path}) must be one of {CRITIC_INPUTS}, got "
                 f"{hp['critic_input']!r}"
             )
+    if args.mode == "recurrent":
+        # Recorded in args.json (and compared on --resume) even where the file omits them.
+        hp.setdefault("n_lstm_layers", 1)
+        hp.setdefault("shared_lstm", False)
     _check_hyperparameters(hp, path)
     return hp
 
 
 def policy_kwargs(mode: str, hp: dict, config, observe_others: bool = False) -> dict:
     """The ``policy_kwargs`` of the run's SB3 ``PPO`` (what its model zips record):
-    ``net_arch`` and ``log_std_init``, and for mappo :func:`training.mappo.policy_kwargs`."""
+    ``net_arch`` and ``log_std_init``, for mappo :func:`training.mappo.policy_kwargs`, for
+    recurrent sb3-contrib's LSTM options (one LSTM shared by actor and critic, or one each)."""
     kwargs = {"net_arch": hp["net_arch"], "log_std_init": hp["log_std_init"]}
+    if mode == "recurrent":
+        shared = bool(hp["shared_lstm"])
+        kwargs.update(lstm_hidden_size=hp["lstm_hidden_size"], n_lstm_layers=hp["n_lstm_layers"],
+                      shared_lstm=shared, enable_critic_lstm=not shared)  # fmt: skip
     if mode == "mappo":
         from training.trainers.sb3.mappo import policy_kwargs as mappo_kwargs
 
@@ -186,6 +202,18 @@ def _check_hyperparameters(hp: dict, path: Path) -> None:
     finite_number(where("log_std_init"), hp["log_std_init"])
     if "residual_scale" in hp:
         finite_number(where("residual_scale"), hp["residual_scale"], 0, low_open=True)
+    if "lstm_hidden_size" in hp:
+        size = _int_at_least(where("lstm_hidden_size"), hp["lstm_hidden_size"], 1)
+        if size > MAX_LSTM_HIDDEN:
+            raise ValueError(
+                f"{where('lstm_hidden_size')} must be <= {MAX_LSTM_HIDDEN}, got {size}"
+            )
+    if "n_lstm_layers" in hp:
+        layers = _int_at_least(where("n_lstm_layers"), hp["n_lstm_layers"], 1)
+        if layers > MAX_LSTM_LAYERS:
+            raise ValueError(f"{where('n_lstm_layers')} must be <= {MAX_LSTM_LAYERS}, got {layers}")
+    if "shared_lstm" in hp and not isinstance(hp["shared_lstm"], bool):
+        raise ValueError(f"{where('shared_lstm')} must be true or false, got {hp['shared_lstm']!r}")
     schedule = hp.get("lr_schedule", "constant")
     if schedule not in ("constant", "linear"):
         raise ValueError(f"{where('lr_schedule')} must be 'constant' or 'linear', got {schedule!r}")
@@ -206,6 +234,8 @@ def _check_hyperparameters(hp: dict, path: Path) -> None:
 
 def _check_imports(args: Args) -> None:
     needs = [("stable_baselines3", "stable-baselines3"), ("torch", "torch")]
+    if args.mode == "recurrent":
+        needs.append(("sb3_contrib", "sb3-contrib (for --mode recurrent)"))
     if args.progress_bar:
         needs += [("tqdm", "tqdm (for --progress-bar)"), ("rich", "rich (for --progress-bar)")]
     if args.tensorboard:

@@ -10,13 +10,15 @@ from typing import Any
 import numpy as np
 
 from training.runs.export import (
+    LstmActor,
     MlpActor,
     ObsNormalization,
+    actor_from_arrays,
     check_tag,
     stamped_export,
     write_export,
 )
-from training.runs.record import FORMAT_VERSION, SUPPORTED_ACTIVATIONS
+from training.runs.record import FORMAT_VERSION, LSTM_POLICY, SUPPORTED_ACTIVATIONS
 
 
 def export_policy(model, vecnormalize, out_dir: str | Path, tag: str) -> tuple[Path, Path]:
@@ -31,8 +33,11 @@ def export_policy(model, vecnormalize, out_dir: str | Path, tag: str) -> tuple[P
     ``Tanh`` activations (shared or separate ``net_arch``); anything else is a ``ValueError``
     naming it. Of a ``MappoPolicy`` only the actor is exported, with the statistics of the
     observation entries it reads (the agent observation, the first ``actor_obs_size`` of a
-    row): the files are those of a multi-mode run. Returns the two paths. Imports torch and
-    SB3 (the writer needs them; readers do not).
+    row): the files are those of a multi-mode run. sb3-contrib's ``RecurrentPPO`` with
+    ``MlpLstmPolicy`` (``RecurrentActorCriticPolicy``, the same head on a one-direction LSTM with
+    biases and no projection) exports its actor LSTM and head
+    (:class:`training.runs.LstmActor`); the critic and its LSTM are not exported. Returns the
+    two paths. Imports torch and SB3 (the writer needs them; readers do not).
     """
     check_tag(tag)  # before the model is read
     arrays, norm = export_arrays(model, vecnormalize)
@@ -49,13 +54,13 @@ def export_arrays(model, vecnormalize) -> tuple[dict[str, np.ndarray], dict[str,
     return stamped_export(arrays, norm, getattr(model, "num_timesteps", 0), "export")
 
 
-def exported_policy(model, vecnormalize) -> tuple[MlpActor, ObsNormalization]:
+def exported_policy(model, vecnormalize) -> tuple[MlpActor | LstmActor, ObsNormalization]:
     """The actor and normalisation that :func:`read_policy` and :func:`read_normalization`
     would return after :func:`export_policy`, built in memory (no file is written): what
     ``train_ppo`` evaluates during training, so that the evaluated policy is the one
     ``load_run`` loads."""
     arrays, norm = export_arrays(model, vecnormalize)
-    return MlpActor.from_arrays(arrays, "export"), ObsNormalization.from_arrays(norm, "export")
+    return actor_from_arrays(arrays, "export"), ObsNormalization.from_arrays(norm, "export")
 
 
 def _actor_arrays(model) -> dict:
@@ -68,10 +73,12 @@ def _actor_arrays(model) -> dict:
     from training.trainers.sb3.mappo import MappoPolicy
 
     policy = getattr(model, "policy", None)
-    if type(policy) not in (ActorCriticPolicy, MappoPolicy):
+    recurrent = _is_recurrent(policy)
+    if type(policy) not in (ActorCriticPolicy, MappoPolicy) and not recurrent:
         raise ValueError(
-            f"unsupported policy {type(policy).__name__}: only MlpPolicy (ActorCriticPolicy) "
-            "and MappoPolicy can be exported"
+            f"unsupported policy {type(policy).__name__}: only MlpPolicy (ActorCriticPolicy), "
+            "MappoPolicy and sb3-contrib's MlpLstmPolicy (RecurrentActorCriticPolicy) can be "
+            "exported"
         )
     obs_space, act_space = policy.observation_space, policy.action_space
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
@@ -144,9 +151,58 @@ def _actor_arrays(model) -> dict:
     }
     if isinstance(policy, MappoPolicy):
         architecture["trained_as"] = "MappoPolicy (the actor only; the critic is not exported)"
+    if recurrent:
+        arrays.update(_lstm_arrays(policy.lstm_actor, obs_size))
+        import sb3_contrib
+
+        architecture.update(
+            policy=LSTM_POLICY,
+            lstm_hidden_size=int(policy.lstm_actor.hidden_size),
+            lstm_layers=int(policy.lstm_actor.num_layers),
+            # sb3-contrib's predict: zero (h, c) where episode_start is true
+            state_reset="zeros",
+            sb3_contrib_version=sb3_contrib.__version__,
+            trained_as="RecurrentPPO MlpLstmPolicy (the actor's LSTM and head; the critic is "
+            "not exported)",
+        )
     arrays["architecture"] = np.array(json.dumps(architecture))
     arrays["_obs_size"], arrays["_row_size"] = obs_size, row_size
     return arrays
+
+
+def _is_recurrent(policy) -> bool:
+    """Whether ``policy`` is exactly sb3-contrib's ``RecurrentActorCriticPolicy`` (what
+    ``MlpLstmPolicy`` names); sb3-contrib is imported only when it is installed."""
+    from training.trainers.common import have_module
+
+    if not have_module("sb3_contrib"):
+        return False
+    from sb3_contrib.common.recurrent.policies import RecurrentActorCriticPolicy
+
+    return type(policy) is RecurrentActorCriticPolicy
+
+
+def _lstm_arrays(lstm, obs_size: int) -> dict[str, np.ndarray]:
+    """The arrays of a ``torch.nn.LSTM`` (``lstm_<k>_weight_ih`` ... of
+    :class:`training.runs.LstmActor`); ``ValueError`` for what its numpy version does not run."""
+    import torch
+
+    if not isinstance(lstm, torch.nn.LSTM):
+        raise ValueError(f"unsupported recurrent layer {type(lstm).__name__} (only torch.nn.LSTM)")
+    if lstm.bidirectional or lstm.proj_size or not lstm.bias or lstm.batch_first:
+        raise ValueError(
+            "unsupported LSTM: only one direction, with biases, no projection, sequence-first "
+            f"(got bidirectional={lstm.bidirectional}, proj_size={lstm.proj_size}, "
+            f"bias={lstm.bias}, batch_first={lstm.batch_first})"
+        )
+    if lstm.input_size != obs_size:
+        raise ValueError(f"the LSTM reads {lstm.input_size} features, observations have {obs_size}")
+    out = {}
+    for k in range(lstm.num_layers):
+        for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
+            tensor = getattr(lstm, f"{name}_l{k}")
+            out[f"lstm_{k}_{name}"] = tensor.detach().cpu().numpy().astype(np.float32, copy=True)
+    return out
 
 
 def _normalization_arrays(vecnormalize, row_size: int, obs_size: int) -> dict:

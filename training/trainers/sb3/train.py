@@ -9,7 +9,9 @@ CoTransport-v1), ``multi`` (parameter-sharing PPO: every robot of every copy is 
 batch, through the agent-flattening adapter; actor and critic see the robot's own
 observation), ``mappo`` (the same shared actor with a centralised critic that also sees the
 global state, ``training.mappo``), ``residual`` (the action is the tuned QP baseline's action
-plus a learned residual that starts at zero). Hyperparameters come from
+plus a learned residual that starts at zero), ``recurrent`` (sb3-contrib's ``RecurrentPPO`` with
+``MlpLstmPolicy`` on the env of ``single``: an LSTM whose state is carried within an episode
+and reset at its start; exported, actor LSTM and head, as data like the others). Hyperparameters come from
 ``training/configs/<mode>.json``; command-line values override them. ``--scenario`` (a name
 of ``cotransport_env.task.SCENARIO_NAMES``, default ``nominal``) sets the task of training
 and of the training-time evaluation, and in residual mode which tuned gains the base
@@ -256,17 +258,24 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
     eval_policy = RunPolicy(None, None, args.mode, config, gains=gains,
                             residual_scale=hp.get("residual_scale"),
                             observe_others=args.observe_others)  # fmt: skip
+    algorithm = PPO
+    if args.mode == "recurrent":
+        from sb3_contrib import RecurrentPPO
+
+        algorithm = RecurrentPPO
     if resume is not None:
-        model = PPO.load(str(resume.checkpoint), env=venv, device="cpu",
-                         verbose=args.verbose, tensorboard_log=tb_log)  # fmt: skip
+        model = algorithm.load(str(resume.checkpoint), env=venv, device="cpu",
+                               verbose=args.verbose, tensorboard_log=tb_log)  # fmt: skip
     else:
         if args.mode == "mappo":
             from training.trainers.sb3.mappo import MappoPolicy
 
             policy = MappoPolicy
+        elif args.mode == "recurrent":
+            policy = "MlpLstmPolicy"
         else:
             policy = "MlpPolicy"
-        model = PPO(
+        model = algorithm(
             policy,
             venv,
             n_steps=hp["n_steps"],
