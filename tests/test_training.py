@@ -30,7 +30,7 @@ def _tiny(mode, tmp_path, **kw):
     return main(Args(**{**options, **kw}))
 
 
-@pytest.mark.parametrize("mode", ["single", "residual", "multi", "mappo"])
+@pytest.mark.parametrize("mode", ["single", "residual", "multi", "mappo", "recurrent"])
 def test_training_smoke_per_mode(mode, tmp_path, monkeypatch):
     # A tiny config so the smoke test runs in seconds.
     small = {
@@ -39,6 +39,8 @@ def test_training_smoke_per_mode(mode, tmp_path, monkeypatch):
         "max_grad_norm": 0.5, "net_arch": [16, 16], "log_std_init": -1.0,
         "total_timesteps": 256, "residual_scale": 0.3, "eval_freq": 128, "n_eval_episodes": 2,
     }  # fmt: skip
+    if mode == "recurrent":  # sb3-contrib's LSTM options apply to this mode only
+        small.update(lstm_hidden_size=8, n_lstm_layers=1, shared_lstm=False)
     cfg = tmp_path / "hp.json"
     cfg.write_text(json.dumps(small))
     out = _tiny(mode, tmp_path, config=cfg)
@@ -54,7 +56,11 @@ def test_training_smoke_per_mode(mode, tmp_path, monkeypatch):
     env = CoTransportEnv(episode_seconds=1.0)
     obs, _ = env.reset(seed=0)
     act, state = policy.predict(obs)
-    assert act.shape == env.action_space.shape and state is None
+    assert act.shape == env.action_space.shape
+    if mode == "recurrent":  # (h, c) of one layer of 8 units, for a batch of one
+        assert policy.recurrent and [s.shape for s in state] == [(1, 1, 8)] * 2
+    else:
+        assert state is None and not policy.recurrent
     assert env.action_space.contains(act)
     batch = np.stack([obs, obs])
     np.testing.assert_allclose(policy.predict(batch)[0][0], act, atol=1e-6)
