@@ -9,11 +9,14 @@ CoTransport-v1), ``multi`` (parameter-sharing PPO: every robot of every copy is 
 batch, through the agent-flattening adapter; actor and critic see the robot's own
 observation), ``mappo`` (the same shared actor with a centralised critic that also sees the
 global state, ``training.mappo``), ``residual`` (the action is the tuned QP baseline's action
-plus a learned residual that starts at zero), ``sac`` (off-policy: soft actor-critic on the
-single mode's env, stable-baselines3's ``SAC``; its actor is exported as a
-``SquashedGaussianMlp`` policy file, its run recorded as mode ``single`` with ``"algorithm":
-"sac"``; a resumed SAC run starts with an empty replay buffer (the model zips do not hold it: a
-million transitions are about 150 MB) and trains on what it collects from then on). Hyperparameters come from
+plus a learned residual that starts at zero), ``recurrent`` (sb3-contrib's ``RecurrentPPO`` with
+``MlpLstmPolicy`` on the env of ``single``: an LSTM whose state is carried within an episode
+and reset at its start; exported, actor LSTM and head, as data like the others), ``sac``
+(off-policy: soft actor-critic on the single mode's env, stable-baselines3's ``SAC``; its actor
+is exported as a ``SquashedGaussianMlp`` policy file, its run recorded as mode ``single`` with
+``"algorithm": "sac"``; a resumed SAC run starts with an empty replay buffer (the model zips do
+not hold it: a million transitions are about 150 MB) and trains on what it collects from then
+on). Hyperparameters come from
 ``training/configs/<mode>.json``; command-line values override them. ``--scenario`` (a name
 of ``cotransport_env.task.SCENARIO_NAMES``, default ``nominal``) sets the task of training
 and of the training-time evaluation, and in residual mode which tuned gains the base
@@ -260,9 +263,14 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
     eval_policy = RunPolicy(None, None, args.mode, config, gains=gains,
                             residual_scale=hp.get("residual_scale"),
                             observe_others=args.observe_others)  # fmt: skip
+    algorithm = PPO
+    if args.mode == "recurrent":
+        from sb3_contrib import RecurrentPPO
+
+        algorithm = RecurrentPPO
     if resume is not None:
         # A SAC checkpoint holds no replay buffer: the resumed run refills it (module docstring).
-        load = SAC.load if args.mode == "sac" else PPO.load
+        load = SAC.load if args.mode == "sac" else algorithm.load
         model = load(str(resume.checkpoint), env=venv, verbose=args.verbose,
                      tensorboard_log=tb_log, device="cpu")  # fmt: skip
     elif args.mode == "sac":
@@ -274,9 +282,11 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
             from training.trainers.sb3.mappo import MappoPolicy
 
             policy = MappoPolicy
+        elif args.mode == "recurrent":
+            policy = "MlpLstmPolicy"
         else:
             policy = "MlpPolicy"
-        model = PPO(
+        model = algorithm(
             policy,
             venv,
             n_steps=hp["n_steps"],
