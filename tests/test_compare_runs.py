@@ -17,7 +17,7 @@ import pytest
 from cotransport_env import TransportConfig
 from cotransport_env.config import V0_OVERRIDES
 from cotransport_env.task import SCENARIO_NAMES
-from training import compare, gains, runs
+from training import MODELS_DIR, compare, gains, runs
 from training.evaluation import evaluation_suite
 from training.policies import load_run
 from training.trainers.sb3.checks import LABELS
@@ -339,7 +339,11 @@ def test_one_scenario_writes_every_column_and_the_labels(tmp_path):
     shipped = []
     for name in compare.SHIPPED_RUNS:
         preset, mode = name.split("/")
-        label = LABELS[mode]
+        # The record's label (a residual on the QP + predictor says so) and what the group
+        # observes beyond the built-in fields (the hard runs: the preset's options).
+        policy = load_run(MODELS_DIR / name / "seed0")
+        label = runs.row_label(policy.record) + compare.observing_label(policy.config)
+        assert label.startswith(LABELS[mode])
         shipped.append(label if preset == "nominal" else f"{label}, trained on scenario={preset}")
     assert labels[0].startswith("QP, paper gains") and labels[1].startswith("QP, tuned")
     assert labels[2:-1] == shipped and labels[-1] == "zero"

@@ -345,8 +345,15 @@ def test_shipped_runs_are_data_and_load_without_torch_or_sb3():
     study = [
         r for r in runs if json.loads((r / "args.json").read_text()).get("trainer", "sb3") == "sb3"
     ]
-    assert {r.parent.relative_to(models).as_posix() for r in study} == set(compare.SHIPPED_RUNS)
-    assert len(study) >= 5 * len(compare.SHIPPED_RUNS)
+    # The study's groups (training.evaluation.study.jobs.MODE_PRESETS); compare's default
+    # table (SHIPPED_RUNS) among them, each with its 5 seeds.
+    from training.evaluation.study.jobs import MODE_PRESETS
+
+    groups = {r.parent.relative_to(models).as_posix() for r in study}
+    designed = {f"{p}/{m}" for m, presets in MODE_PRESETS.items() for p in presets}
+    assert set(compare.SHIPPED_RUNS) <= groups <= designed, sorted(groups - designed)
+    for group in compare.SHIPPED_RUNS:
+        assert len([r for r in study if r.parent.relative_to(models).as_posix() == group]) >= 5
     for run in runs:
         names = {p.name for p in run.iterdir()}
         assert {"args.json", "policy_best.npz", "normalization_best.npz"} <= names
@@ -360,13 +367,14 @@ import numpy as np
 import cotransport_env
 from training.policies import load_run
 from training.runs import read_record
-env = cotransport_env.CoTransportEnv()
-obs, _ = env.reset(seed=0)
 for name in {rel!r}:
     run = {str(models)!r} + "/" + name
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         policy = load_run(run, allow_env_id=read_record(run)["env_id"])
+    # The env of the run's observation options (what it observes), the default task else.
+    env = cotransport_env.CoTransportEnv(**policy.config.observation_options())
+    obs, _ = env.reset(seed=0)
     act, _ = policy.predict(obs)
     assert act.shape == (6,) and np.all(np.abs(act) <= 1), act
     print(name.split("/")[1], policy.mode, "ok")

@@ -24,6 +24,9 @@ tracking_tolerance: 0.1
 action_penalty: 0.0
 penetration_penalty: 0.0
 termination_penalty: 1.0
+# observation options (each agent its own rows; the others' with observe_others)
+observe_last_actions: 0
+observe_robot_velocity: false
 # a name of cotransport_env.task.SCENARIO_NAMES; the knobs below default to its values
 scenario: nominal
 contact_gain_scale: null
