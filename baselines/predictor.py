@@ -26,7 +26,20 @@ from cotransport_env.config import TransportConfig
 from cotransport_env.dynamics import step_zoh
 from cotransport_env.sim import ObsLayout
 
-__all__ = ["PredictorQPController"]
+__all__ = ["PredictorQPController", "predictor_config"]
+
+
+def predictor_config(config: TransportConfig) -> TransportConfig:
+    """``config`` observing the pending actions of its longest delay (what the predictor needs,
+    whatever delay it assumes); ``ValueError`` for a config without an action delay."""
+    if config.action_delay[1] == 0:
+        raise ValueError(
+            f"the predictor compensates an action delay; scenario {config.scenario!r} has none "
+            "(action_delay=(0, 0))"
+        )
+    return config.replace(
+        observe_last_actions=max(config.observe_last_actions, config.action_delay[1])
+    )
 
 
 class PredictorQPController:

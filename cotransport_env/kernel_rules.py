@@ -730,14 +730,19 @@ def _names_table(var: str, prefix: str, names) -> str:
     return "\n".join(lines)
 
 
-# The state array each option field reads, and its shape in the kernels (checked there).
-_ACCESSOR_OF_OPTION = {"last_action": "last_actions.shape", "robot_vel": "robot_vel.shape"}
-
-
-def _option_shape(entry) -> str:
-    if entry.name == "last_action":
-        return f"(nb, {_count_var(entry)}, n, d)"
-    return "(nb, n, d)"
+def _option_shape_check(entry, rule) -> str:
+    """The kernels' shape check of the state array an option field's rule reads: ``(nb, c,
+    n, d)`` for one with blocks (``r``: an int option), ``(nb, n, d)`` otherwise (``d`` for a
+    field that is not per robot)."""
+    names = set(re.findall(r"\b(" + "|".join(_ACCESSORS) + r")\(", rule.code))
+    if len(names) != 1:
+        raise ValueError(
+            f"the option field {entry.name!r} must read one state array, got {rule.code!r}"
+        )
+    state, _ = _ACCESSORS[names.pop()]
+    blocks = (_count_var(entry),) if re.search(r"\br\b", rule.code) else ()
+    axes = ("n", "d") if entry.per_robot else ("d",)
+    return f"{state}.shape != ({', '.join(('nb', *blocks, *axes))})"
 
 
 def _blocks(decl, rules: KernelRules) -> dict:
@@ -790,9 +795,7 @@ def _blocks(decl, rules: KernelRules) -> dict:
         "OBS_SIZE": _terms(n_nd, len(fixed) - n_nd),
         "OPTION_COUNTS": _option_counts(options) or ["pass"],
         "OPTION_SIZE": _option_size(options),
-        "OPTION_SHAPES": " or ".join(
-            f"{_ACCESSOR_OF_OPTION[e.name]} != {_option_shape(e)}" for e, _ in options
-        ) or "False",
+        "OPTION_SHAPES": " or ".join(_option_shape_check(e, r) for e, r in options) or "False",
         "N_TERMS": str(len(terms)),
         "SENSOR_SIGMAS": [
             f"{s} = scenario[S_{e.knob.upper()}]"

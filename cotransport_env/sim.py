@@ -264,9 +264,12 @@ class TransportSim:
             raise ValueError(
                 f"reset_many needs one generator per index: {m} indices, {len(rngs)} generators"
             )
-        # The observation options' memory (both backends; the reset kernel reads it).
-        self.last_actions[idx] = 0.0
-        self.robot_vel[idx] = 0.0
+        # The observation options' memory (both backends; the reset kernel reads it), where
+        # kept: a reset of a config without the options writes nothing more.
+        if self.last_actions.shape[1]:
+            self.last_actions[idx] = 0.0
+        if self._keep_robot_vel:
+            self.robot_vel[idx] = 0.0
         if self._reset_kernel is not None:
             return self._reset_compiled(idx, rngs)
         if m == 0:
@@ -442,8 +445,8 @@ class TransportSim:
         # sim's hidden parameters and delay line too.
         self._reset_scenario = compiled.scenario_spec(cfg)
         # The observation options run the scenario kernel (the nominal one observes none).
-        nominal = cfg.is_nominal and len(self._observed) == len(
-            task.active_fields(self.declaration.observation)
+        nominal = cfg.is_nominal and not any(
+            f.count(cfg) for f in self.declaration.observation if f.option is not None
         )
         self._scenario = None if nominal else self._reset_scenario
         self._kernel = kernels.control_step if nominal else kernels.scenario_step

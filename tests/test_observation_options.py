@@ -10,6 +10,7 @@ import pytest
 
 from baselines.qp_controller import DecentralizedQPController, QPController
 from cotransport_env import CoTransportEnv, TransportConfig, cotransport_v1, task
+from cotransport_env.pettingzoo_env import agent_observations
 from cotransport_env.vector_env import CoTransportVectorEnv
 
 FIXED = ("robot_rel_pos", "object_vel", "command_vel", "command_acc", "tracking_error")
@@ -178,13 +179,16 @@ def test_the_baseline_reads_neither_option():
     a, _ = plain.reset(seed=3)
     b, _ = rich.reset(seed=3)
     qp, qp_rich = QPController(cfg), QPController(rich_cfg)
-    multi = DecentralizedQPController(rich_cfg)
+    # The decentralised controller on each agent's observation, with the options and without.
+    multi, multi_rich = DecentralizedQPController(cfg), DecentralizedQPController(rich_cfg)
+    assert multi_rich.layout.size == cotransport_v1.parallel_env(config=rich_cfg).agent_layout.size
     for _ in range(30):
         act, _ = qp.predict(a)
         act_rich, _ = qp_rich.predict(b)
         np.testing.assert_array_equal(act, act_rich)
-        per_agent = cotransport_v1.parallel_env(config=rich_cfg).agent_layout.size
-        assert multi.layout.size == per_agent
+        own = multi.predict(agent_observations(a[None], cfg)[0])[0]
+        own_rich = multi_rich.predict(agent_observations(b[None], rich_cfg)[0])[0]
+        np.testing.assert_array_equal(own, own_rich)
         a, *_ = plain.step(act)
         b, *_ = rich.step(act_rich)
 

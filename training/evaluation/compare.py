@@ -204,11 +204,10 @@ def _predictor_label(gains: dict) -> str:
 def predictor_policy(config, gains: dict):
     """The predictor QP on ``config`` (observing the pending actions of its longest delay;
     an evaluation gives it that option: the episodes are the same)."""
-    from baselines.predictor import PredictorQPController
+    from baselines.predictor import PredictorQPController, predictor_config
 
-    own = config.replace(observe_last_actions=max(config.action_delay[1], gains["delay"]))
     kw = {k: gains[k] for k in ("velocity_gain", "position_gain")}
-    return PredictorQPController(own, gains["delay"], **kw)
+    return PredictorQPController(predictor_config(config), gains["delay"], **kw)
 
 
 #: ``TransportConfig.to_record()`` fields that give an action (``max_robot_speed`` scales it),

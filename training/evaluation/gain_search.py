@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from baselines.predictor import PredictorQPController
+from baselines.predictor import predictor_config as predictor_config_of
 from baselines.qp_controller import QPController
 from cotransport_env import TransportConfig
 from cotransport_env.task import SCENARIO_NAMES
@@ -69,13 +70,7 @@ def score(config: TransportConfig, seeds, kv: float, kp: float, delay: int | Non
 def predictor_config(control_dt: float, scenario: str) -> TransportConfig:
     """The predictor's config: the scenario's, observing the pending actions of its longest
     delay. ``ValueError`` for a scenario without a delay."""
-    config = TransportConfig(control_dt=control_dt, scenario=scenario)
-    if config.action_delay[1] == 0:
-        raise ValueError(
-            f"the predictor compensates an action delay; scenario {scenario!r} has none "
-            "(action_delay=(0, 0))"
-        )
-    return config.replace(observe_last_actions=config.action_delay[1])
+    return predictor_config_of(TransportConfig(control_dt=control_dt, scenario=scenario))
 
 
 def search(

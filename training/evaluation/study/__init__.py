@@ -76,9 +76,9 @@ from training.evaluation.study.jobs import (
     gain_jobs,
     gains_staleness,
     install_run,
-    mode_presets,
     run_staleness,
     strip_run,
+    study_pairs,
     train_jobs,
 )
 from training.evaluation.study.tables import (
@@ -117,11 +117,11 @@ __all__ = [
     "goal_rows",
     "last_quarter_gain",
     "main",
-    "mode_presets",
     "overview_rows",
     "quality_table",
     "run_folder",
     "strip_run",
+    "study_pairs",
     "time_to_quality",
 ]
 
@@ -434,8 +434,7 @@ def _tables(study: Study) -> list[str]:
     written = []
     names = ("time_to_quality", "goals", "overview")
     if ran or not all((out / f"{n}.md").is_file() for n in names):
-        pairs = [(s, m) for s in args.scenarios for m in args.modes if s in MODE_PRESETS[m]]
-        rows = quality_table(layout.models, args.seeds, pairs)
+        rows = quality_table(layout.models, args.seeds, study_pairs(args.modes, args.scenarios))
         write_quality(rows, out)
         write_table(goal_rows(out), out / "goals", "written by python -m training.study")
         write_table(overview_rows(out), out / "overview", "written by python -m training.study")

@@ -162,9 +162,10 @@ def preset_observation(scenario: str, ablation: bool = False) -> dict:
     return {} if ablation else dict(PRESET_OBSERVATION.get(scenario, {}))
 
 
-def mode_presets(mode: str, scenarios) -> list[str]:
-    """The presets of ``scenarios`` that ``mode`` is trained on, in ``scenarios``' order."""
-    return [s for s in scenarios if s in MODE_PRESETS[mode]]
+def study_pairs(modes, scenarios) -> list[tuple[str, str]]:
+    """The ``(preset, mode)`` rows of the study for ``modes`` and ``scenarios``, in table
+    order: each preset's modes, where :data:`MODE_PRESETS` trains that mode on it."""
+    return [(s, m) for s in scenarios for m in modes if s in MODE_PRESETS[m]]
 
 
 def _hyperparameters(mode: str, budget_scale: float) -> tuple[dict, list[str]]:
@@ -227,8 +228,7 @@ def train_jobs(layout: Layout, seeds: int, modes, scenarios, budget_scale: float
     # Seed-major order: with fewer lanes than runs, every (mode, preset) gets its first
     # seeds early.
     return [train_job(layout.models, layout, s, m, k, budget_scale, skip_gains)
-            for k in range(seeds) for s in scenarios for m in modes
-            if s in MODE_PRESETS[m]]  # fmt: skip
+            for k in range(seeds) for s, m in study_pairs(modes, scenarios)]  # fmt: skip
 
 
 def _gains_options(layout: Layout, skip_gains: bool) -> list[str]:
@@ -245,10 +245,8 @@ def compare_job(layout: Layout, seeds: int, modes, scenarios, episodes: int | No
         argv += ["--episodes", str(episodes)]
     # One row per (preset, mode): exactly its seeds 0..seeds-1 (never whatever seed<k>/
     # folders lie there), so a missing seed is an error naming it, not a smaller row.
-    for s in scenarios:
-        for m in modes:
-            if s in MODE_PRESETS[m]:
-                argv += ["--group", *(shown(run_folder(layout.models, s, m, k)) for k in range(seeds))]  # fmt: skip
+    for s, m in study_pairs(modes, scenarios):
+        argv += ["--group", *(shown(run_folder(layout.models, s, m, k)) for k in range(seeds))]
     gains = tuple(layout.gains_file(s, skip_gains) for s in SCENARIO_NAMES)
     gains += tuple(layout.gains_file(s, skip_gains, True) for s in PREDICTOR_PRESETS)
     searches = [f"gains/{s}" for s in SCENARIO_NAMES] + [f"gains-predictor/{s}" for s in PREDICTOR_PRESETS]  # fmt: skip
