@@ -28,6 +28,8 @@ theme:
     - search.highlight
   palette:
     scheme: default
+  # no web fonts: an offline reader could not load them (the system's fonts are used)
+  font: false
 
 plugins:
   - search

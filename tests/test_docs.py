@@ -87,6 +87,17 @@ def test_the_site_builds_strictly_and_offline(tmp_path):
     # offline: file:// links end in .html and the search index ships as a script
     assert (site / "search" / "search_index.js").is_file()
     assert 'href="guide/env-single.html"' in (site / "index.html").read_text()
+    # ... and nothing is fetched from the network: no remote script, stylesheet or font (the
+    # search worker's file:// shim is the site's own, docs/assets/javascripts/file-worker.js)
+    for html in site.rglob("*.html"):
+        text = html.read_text()
+        remote = re.findall(r'<(?:script|link)\b[^>]*(?:src|href)="(?:https?:)?//[^"]*"', text)
+        assert not remote, (html, remote)
+        if "bundle." in text:
+            depth = len(html.relative_to(site).parts) - 1
+            shim = f'<script src="{"../" * depth}assets/javascripts/file-worker.js"></script>'
+            assert shim in text, html
+    assert (site / "assets" / "javascripts" / "file-worker.js").is_file()
     # generated content is there: the task's tables, the env summary, the results, the GIFs
     single = (site / "guide" / "env-single.html").read_text()
     assert "robot_rel_pos" in single and "reward_termination" in single

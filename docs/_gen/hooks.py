@@ -321,3 +321,15 @@ def on_page_markdown(markdown: str, page, config, files) -> str:
     if "<!-- gen:version -->" in markdown:  # the one directive allowed inside a line
         markdown = markdown.replace("<!-- gen:version -->", expand("version", "", where))
     return markdown
+
+
+# Material's offline plugin loads its worker shim from unpkg.com, which a reader without a
+# network cannot reach; the site ships its own (docs/assets/javascripts/file-worker.js).
+REMOTE_WORKER_SHIM = re.compile(r'<script src="https://unpkg\.com/iframe-worker/shim"></script>')
+LOCAL_WORKER_SHIM = "assets/javascripts/file-worker.js"
+
+
+def on_post_page(output: str, page, config) -> str:
+    depth = page.url.count("/")  # use_directory_urls is off: "guide/speed.html" is one down
+    local = f'<script src="{"../" * depth}{LOCAL_WORKER_SHIM}"></script>'
+    return REMOTE_WORKER_SHIM.sub(lambda _: local, output)
