@@ -1,6 +1,6 @@
 """Env-steps/s of BenchMARL MAPPO training on the TorchRL env against our SB3 MAPPO, one run.
 
-    python -m benchmarks.benchmarl_mappo [--frames 40960] [--repeats 2]
+    python -m benchmarks.benchmarl_mappo [--frames 40960] [--repeats 2] [--out FILE]
 
 Both train the nominal task from scratch through their own command's ``main`` (so each
 figure includes what a user's run pays: collection, updates and the run's seeded
@@ -22,6 +22,7 @@ from pathlib import Path
 
 import torch
 
+from benchmarks.report import add_out_argument, publish
 from training import train_benchmarl, train_ppo
 
 
@@ -57,6 +58,7 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=40960, help="env-steps per measurement")
     parser.add_argument("--repeats", type=int, default=2)
+    add_out_argument(parser, "benchmarl_mappo")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     rates: dict[str, list[float]] = {name: [] for name in TRAINERS}
@@ -66,14 +68,15 @@ def main(argv=None) -> None:
                 rates[name].append(run(args.frames, Path(tmp), k))
     median = {name: statistics.median(v) for name, v in rates.items()}
     sb3 = median[next(iter(TRAINERS))]
-    print(
-        f"torch {torch.__version__}, {args.frames} env-steps per run, median of "
-        f"{args.repeats} interleaved runs, 1 torch thread\n"
-    )
-    print("| trainer | env-steps/s (training) | / SB3 |")
-    print("|---|---:|---:|")
-    for name in TRAINERS:
-        print(f"| {name} | {median[name]:,.0f} | {median[name] / sb3:.2f}x |")
+    lines = [
+        f"{args.frames} env-steps per run, median of {args.repeats} interleaved runs, "
+        "1 torch thread.",
+        "",
+        "| trainer | env-steps/s (training) | / SB3 |",
+        "|---|---:|---:|",
+    ]
+    lines += [f"| {name} | {median[name]:,.0f} | {median[name] / sb3:.2f}x |" for name in TRAINERS]
+    publish("benchmarl_mappo", "\n".join(lines), args.out, argv)
 
 
 if __name__ == "__main__":

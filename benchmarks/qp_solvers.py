@@ -1,6 +1,6 @@
 """Solve time of the allocation QP: piqp (single) and the exact solver (single, batched).
 
-    python -m benchmarks.qp_solvers [--batch 1024] [--seconds 0.5]
+    python -m benchmarks.qp_solvers [--batch 1024] [--seconds 0.5] [--out FILE]
 
 scipy's NNLS on the same problems is the reference measured in the same run (these machines
 are noisy: compare ratios). piqp's time includes the linear-term update and the active-set
@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from baselines.qp import AllocationQP
+from benchmarks.report import add_out_argument, publish
 from cotransport_env.geometry import default_contact_directions
 
 
@@ -79,14 +80,18 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=1024)
     parser.add_argument("--seconds", type=float, default=0.5)
+    add_out_argument(parser, "qp_solvers")
     args = parser.parse_args(argv)
-    print("| N | dim | solver | us per solve | solves/s | speed vs scipy nnls |")
-    print("|---:|---:|---|---:|---:|---:|")
-    for r in rows(args.batch, args.seconds):
-        print(
-            f"| {r['N']} | {r['dim']} | {r['solver']} | {r['us']:.2f} | {1e6 / r['us']:,.0f} "
-            f"| {r['vs_nnls']:.2f}x |"
-        )
+    lines = [
+        "| N | dim | solver | us per solve | solves/s | speed vs scipy nnls |",
+        "|---:|---:|---|---:|---:|---:|",
+    ]
+    lines += [
+        f"| {r['N']} | {r['dim']} | {r['solver']} | {r['us']:.2f} | {1e6 / r['us']:,.0f} "
+        f"| {r['vs_nnls']:.2f}x |"
+        for r in rows(args.batch, args.seconds)
+    ]
+    publish("qp_solvers", "\n".join(lines), args.out, argv)
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import torch
 
+from benchmarks.report import add_out_argument, publish
 from cotransport_env import TransportConfig
 from training import train_rllib
 
@@ -80,7 +81,7 @@ def main(argv=None) -> str:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--iterations", type=int, default=3)
     p.add_argument("--runners", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--out", type=Path, default=None, help="also write the table here")
+    add_out_argument(p, "rllib_training")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     import ray
@@ -107,11 +108,7 @@ def main(argv=None) -> str:
         "|---|---|---:|---:|",
     ]
     lines += [f"| {m} | {t} | {rate:,.0f} | {ratio:.2f}x |" for m, t, rate, ratio in rows]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out is not None:
-        args.out.write_text(text)
-    return text
+    return publish("rllib_training", "\n".join(lines), args.out, argv)
 
 
 if __name__ == "__main__":

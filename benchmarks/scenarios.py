@@ -16,11 +16,11 @@ from __future__ import annotations
 
 import argparse
 import statistics
-from pathlib import Path
 
 import numpy as np
 
 import cotransport_env  # noqa: F401  (registers CoTransport-v1)
+from benchmarks.report import add_out_argument, publish
 from benchmarks.throughput import _rate
 from benchmarks.throughput import single_env_case as throughput_single_env_case
 from cotransport_env.task import SCENARIO_NAMES
@@ -50,7 +50,7 @@ def main(argv=None) -> dict[tuple[str, str, int], float]:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--ks", type=int, nargs="+", default=[1, 256, 1024])
     parser.add_argument("--scenarios", nargs="+", default=list(SCENARIO_NAMES))
-    parser.add_argument("--out", type=Path, default=None, help="also write the table here")
+    add_out_argument(parser, "scenarios")
     args = parser.parse_args(argv)
     if "nominal" not in args.scenarios:
         args.scenarios.insert(0, "nominal")  # the reference of the ratios
@@ -90,18 +90,15 @@ def main(argv=None) -> dict[tuple[str, str, int], float]:
         speedups.append(f"- {scenario}: numba / numpy backend: " + ", ".join(parts))
     text = "\n".join(
         [
-            f"<!-- python -m benchmarks.scenarios (median of {args.repeats}, "
-            f"{args.seconds} s each) -->",
+            f"Median of {args.repeats} interleaved measurements of {args.seconds} s each.",
+            "",
             *lines,
             "",
             *speedups,
             "",
         ]
     )
-    print(text)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
+    publish("scenarios", text, args.out, argv)
     return med
 
 

@@ -1,6 +1,6 @@
 """Single-env throughput of CoTransport-v1 next to Pendulum-v1, measured in the same run.
 
-    python -m benchmarks.single_env [--seconds 1.0] [--repeats 5]
+    python -m benchmarks.single_env [--seconds 1.0] [--repeats 5] [--out FILE]
 
 Both envs are created with ``gymnasium.make`` (so both carry the same wrappers) and stepped
 with a fixed action, resetting at episode ends. Measurements are interleaved and the median
@@ -19,6 +19,7 @@ import gymnasium as gym
 import numpy as np
 
 import cotransport_env  # noqa: F401  (registers CoTransport-v1)
+from benchmarks.report import add_out_argument, publish
 from cotransport_env.checks import as_action
 from cotransport_env.dynamics import step_zoh
 from cotransport_env.sim import TransportSim
@@ -52,6 +53,7 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=1.0, help="per measurement")
     parser.add_argument("--repeats", type=int, default=5)
+    add_out_argument(parser, "single_env")
     args = parser.parse_args(argv)
 
     pend = gym.make("Pendulum-v1")
@@ -65,12 +67,20 @@ def main(argv=None) -> None:
         rates["CoTransport-v1"].append(steps_per_second(ours, act, args.seconds))
     ratios = [o / p for o, p in zip(rates["CoTransport-v1"], rates["Pendulum-v1"], strict=True)]
 
-    print("| env (gymnasium.make, default config) | steps/s (median) | us/step |")
-    print("|---|---:|---:|")
+    lines = [
+        f"Median of {args.repeats} interleaved measurements of {args.seconds} s each.",
+        "",
+        "| env (gymnasium.make, default config) | steps/s (median) | us/step |",
+        "|---|---:|---:|",
+    ]
     for name, r in rates.items():
         med = statistics.median(r)
-        print(f"| {name} | {med:,.0f} | {1e6 / med:.1f} |")
-    print(f"\nCoTransport-v1 / Pendulum-v1 = {statistics.median(ratios):.3f} (median of ratios)\n")
+        lines.append(f"| {name} | {med:,.0f} | {1e6 / med:.1f} |")
+    lines += [
+        "",
+        f"CoTransport-v1 / Pendulum-v1 = {statistics.median(ratios):.3f} (median of ratios)",
+        "",
+    ]
 
     env = ours.unwrapped
     env.reset(seed=0)
@@ -121,10 +131,15 @@ def main(argv=None) -> None:
         ),
         ("numpy backend: TransportSim.observation", per_call_us(ref.observation, s)),
     ]
-    print("| part of one CoTransport-v1 step | us |")
-    print("|---|---:|")
-    for name, us in parts:
-        print(f"| {name} | {us:.1f} |")
+    lines += ["| part of one CoTransport-v1 step | us |", "|---|---:|"]
+    # leading spaces mark the nesting; markdown would drop them, so they become a prefix
+    lines += [f"| {_nested(name)} | {us:.1f} |" for name, us in parts]
+    publish("single_env", "\n".join(lines), args.out, argv)
+
+
+def _nested(name: str) -> str:
+    depth = (len(name) - len(name.lstrip(" "))) // 2
+    return "&nbsp;&nbsp;" * depth + ("└ " if depth else "") + name.lstrip(" ")
 
 
 def _act_into(env, a2, out):

@@ -1,7 +1,7 @@
 """Start-up time: a fresh process, from ``import`` to the first step, with numba's cache warm
 and cold, next to Pendulum-v1.
 
-    python -m benchmarks.startup [--repeats 3]
+    python -m benchmarks.startup [--repeats 3] [--out FILE]
 
 Each figure is the median wall time of ``--repeats`` fresh interpreters running ``import
 cotransport_env``, making the env, ``reset`` and one ``step``. "Cold" points numba's cache at
@@ -18,6 +18,8 @@ import subprocess
 import sys
 import tempfile
 import time
+
+from benchmarks.report import add_out_argument, publish
 
 SNIPPETS = {
     "single env": (
@@ -41,6 +43,10 @@ PENDULUM = (
 )
 
 
+WARM_TARGET_ROW = ("single env", "numba, warm cache")
+WARM_TARGET_SECONDS = 1.5
+
+
 def wall(code: str, env: dict) -> float:
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-c", code], check=True, env=env)
@@ -50,6 +56,7 @@ def wall(code: str, env: dict) -> float:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
+    add_out_argument(parser, "startup")
     args = parser.parse_args(argv)
     base = {**os.environ}
     base.pop("NUMBA_CACHE_DIR", None)
@@ -77,11 +84,22 @@ def main(argv=None) -> None:
                 (name, "numba, warm cache", statistics.median(warm)),
                 (name, "numpy backend", statistics.median(plain)),
             ]
-    print(f"<!-- python -m benchmarks.startup (median of {args.repeats} fresh processes) -->")
-    print("| import to first step | backend | s |")
-    print("|---|---|---:|")
-    for name, backend, s in rows:
-        print(f"| {name} | {backend} | {s:.2f} |")
+    lines = [
+        f"Median of {args.repeats} fresh processes.",
+        "",
+        "| import to first step | backend | s | / Pendulum-v1 |",
+        "|---|---|---:|---:|",
+    ]
+    ref = rows[0][2]
+    lines += [f"| {name} | {backend} | {s:.2f} | {s / ref:.1f}x |" for name, backend, s in rows]
+    # the core issue's target: a warm start of the single env under 1.5 s
+    warm = next(s for name, backend, s in rows if (name, backend) == WARM_TARGET_ROW)
+    verdict = "met" if warm < WARM_TARGET_SECONDS else "NOT met"
+    lines += [
+        "",
+        f"Target: single env, warm cache, < {WARM_TARGET_SECONDS} s: {warm:.2f} s, {verdict}.",
+    ]
+    publish("startup", "\n".join(lines), args.out, argv)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Throughput of the environments against peers, all measured in one run.
 
-    python -m benchmarks.throughput [--seconds 1.0] [--repeats 3] [--out benchmarks/results/throughput.md]
+    python -m benchmarks.throughput [--seconds 1.0] [--repeats 3] [--out FILE]
 
 Table 1: env-steps/s and agent-steps/s (one agent per robot) with random actions (drawn in
 advance from a pool, so the RNG is not timed) for CoTransport-v1 through ``gymnasium.make``,
@@ -21,13 +21,13 @@ import argparse
 import statistics
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 
 import cotransport_env  # noqa: F401  (registers CoTransport-v1)
 from baselines.qp_controller import QPController
+from benchmarks.report import add_out_argument, publish
 from cotransport_env.vector_env import CoTransportVectorEnv
 
 POOL = 64  # pre-drawn random action batches, cycled
@@ -201,7 +201,7 @@ def main(argv=None) -> dict[str, float]:
     parser.add_argument("--seconds", type=float, default=1.0, help="per measurement")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--ks", type=int, nargs="+", default=[1, 64, 1024, 16384])
-    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/throughput.md"))
+    add_out_argument(parser, "throughput")
     args = parser.parse_args(argv)
 
     cases = build_cases(args.ks)
@@ -243,6 +243,30 @@ def main(argv=None) -> dict[str, float]:
     ratio("numpy backend: CoTransportVectorEnv K=1024", "VMAS transport (CPU, 1 thread) K=1024",
           "numpy backend: vector env K=1024 / VMAS transport K=1024")  # fmt: skip
 
+    # The core issue's speed targets, judged on this run's figures.
+    targets = ["| target | this run | |", "|---|---:|---|"]
+
+    def target(label: str, value: float | None, bound: float, unit: str = "x"):
+        if value is None:
+            targets.append(f"| {label} | not measured (reference not installed) | |")
+            return
+        shown = f"{value:.3g}x" if unit == "x" else f"{value / 1e6:.2f}M"
+        targets.append(f"| {label} | {shown} | {'met' if value >= bound else 'NOT met'} |")
+
+    def over(a: str, b: str) -> float | None:
+        return med[a] / med[b] if a in med and b in med else None
+
+    pend = "Pendulum-v1, gymnasium.make (reference)"
+    target("single env (gymnasium.make) >= 1.0x Pendulum-v1",
+           over("CoTransport-v1, gymnasium.make (single env)", pend), 1.0)  # fmt: skip
+    target("PettingZoo parallel env >= 0.5x Pendulum-v1",
+           over("cotransport_v1 PettingZoo parallel env", pend), 0.5)  # fmt: skip
+    target("vector env K=1024 >= 10x VMAS transport K=1024",
+           over("CoTransportVectorEnv K=1024", "VMAS transport (CPU, 1 thread) K=1024"), 10.0)  # fmt: skip
+    qp_key = "CoTransportVectorEnv K=1024 + batched QP controller"
+    target("QP controller in the loop, K=1024, >= 1.5M env-steps/s", med.get(qp_key), 1.5e6,
+           unit="steps")  # fmt: skip
+
     from benchmarks.qp_solvers import case_rows
 
     qp_lines = ["| N | dim | solver | us per solve | solves/s |", "|---:|---:|---|---:|---:|"]
@@ -253,18 +277,19 @@ def main(argv=None) -> dict[str, float]:
             )
     text = "\n".join(
         [
-            f"<!-- python -m benchmarks.throughput (median of {args.repeats}, {args.seconds} s each) -->",
+            f"Median of {args.repeats} interleaved measurements of {args.seconds} s each.",
+            "",
             *lines,
             "",
             *ratios,
+            "",
+            *targets,
             "",
             *qp_lines,
             "",
         ]
     )
-    print(text)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text)
+    publish("throughput", text, args.out, argv)
     return med
 
 

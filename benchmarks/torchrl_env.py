@@ -1,6 +1,6 @@
 """Env-steps/s of the TorchRL env against the vector env it drives, measured in one run.
 
-    python -m benchmarks.torchrl_env [--seconds 1.0] [--repeats 3] [--sizes 64 1024]
+    python -m benchmarks.torchrl_env [--seconds 1.0] [--repeats 3] [--sizes 64 1024] [--out FILE]
 
 Random actions, drawn in advance from a pool (so the RNG is not timed), for
 ``CoTransportTorchRLEnv`` (``step_and_maybe_reset``, TorchRL's own rollout loop, with partial
@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torchrl.envs import GymWrapper
 
+from benchmarks.report import add_out_argument, publish
 from cotransport_env.torchrl import CoTransportTorchRLEnv
 from cotransport_env.vector_env import CoTransportVectorEnv
 
@@ -92,6 +93,7 @@ def main(argv=None) -> None:
     parser.add_argument("--seconds", type=float, default=1.0)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--sizes", type=int, nargs="+", default=[64, 1024])
+    add_out_argument(parser, "torchrl_env")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     rates: dict[tuple[str, int], list[float]] = {}
@@ -102,13 +104,17 @@ def main(argv=None) -> None:
                 rates.setdefault((name, k), []).append(_rate(step, k, args.seconds))
     median = {key: statistics.median(v) for key, v in rates.items()}
     vec = "CoTransportVectorEnv"
-    print(f"torch {torch.__version__}, median of {args.repeats} interleaved runs, 1 torch thread\n")
-    print("| env | K | env-steps/s | / vector env |")
-    print("|---|---:|---:|---:|")
+    lines = [
+        f"Median of {args.repeats} interleaved runs of {args.seconds} s each, 1 torch thread.",
+        "",
+        "| env | K | env-steps/s | / vector env |",
+        "|---|---:|---:|---:|",
+    ]
     for k in args.sizes:
         for name in ENVS:
             r = median[name, k]
-            print(f"| {name} | {k} | {r:,.0f} | {r / median[vec, k]:.2f}x |")
+            lines.append(f"| {name} | {k} | {r:,.0f} | {r / median[vec, k]:.2f}x |")
+    publish("torchrl_env", "\n".join(lines), args.out, argv)
 
 
 if __name__ == "__main__":

@@ -284,6 +284,11 @@ def study_summary(path: str = "docs/results/study/study_summary.json") -> str:
         if walls:
             rows.append((what, f"{len(walls)}, {sum(walls):.0f} s of job time "
                                f"({min(walls):.0f}-{max(walls):.0f} s each)"))  # fmt: skip
+    timed = [j["wall_seconds"] for j in jobs if isinstance(j.get("wall_seconds"), int | float)]
+    if timed:
+        rows.append(("all recorded job time over the lanes",
+                     f"{sum(timed) / summary['lanes'] / 3600:.2f} h (a study from nothing, "
+                     "without the untimed jobs)"))  # fmt: skip
     if "wall_seconds" in summary:
         rows.append(("the last invocation, wall", f"{summary['wall_seconds'] / 60:.1f} min"))
     return _table(rows)
@@ -333,3 +338,8 @@ def on_post_page(output: str, page, config) -> str:
     depth = page.url.count("/")  # use_directory_urls is off: "guide/speed.html" is one down
     local = f'<script src="{"../" * depth}{LOCAL_WORKER_SHIM}"></script>'
     return REMOTE_WORKER_SHIM.sub(lambda _: local, output)
+
+
+def on_post_template(output: str, template_name: str, config) -> str:
+    # the static templates (404.html) are written at the site's root
+    return REMOTE_WORKER_SHIM.sub(lambda _: f'<script src="{LOCAL_WORKER_SHIM}"></script>', output)
