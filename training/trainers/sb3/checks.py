@@ -52,7 +52,7 @@ REQUIRED_HP = (
     "eval_freq", "n_eval_episodes",
 )  # fmt: skip
 OPTIONAL_HP = ("residual_scale", "lr_schedule", "critic_input", "lstm_hidden_size",
-               "n_lstm_layers", "shared_lstm")  # fmt: skip
+               "n_lstm_layers", "shared_lstm", "critic_warmup_steps")  # fmt: skip
 #: Mode sac's hyperparameters (``training/configs/sac.json``): all required, none optional.
 #: ``train_freq`` counts vector steps (each ``n_envs`` env-steps, SB3's rule for a VecEnv),
 #: ``learning_starts``, ``total_timesteps`` and ``eval_freq`` env-steps.
@@ -76,7 +76,8 @@ def hyperparameter_names(mode: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
 
 #: The modes a hyperparameter applies to (any mode when not named here).
 HP_MODES = {"critic_input": ("mappo",), "lstm_hidden_size": ("recurrent",),
-            "n_lstm_layers": ("recurrent",), "shared_lstm": ("recurrent",)}  # fmt: skip
+            "n_lstm_layers": ("recurrent",), "shared_lstm": ("recurrent",),
+            "critic_warmup_steps": ("single", "multi", "residual")}  # fmt: skip
 # The recurrent mode's LSTM (sb3-contrib's MlpLstmPolicy) has at most MAX_LSTM_LAYERS layers
 # of MAX_LSTM_HIDDEN units: what training.runs.LstmActor reads back.
 # What may change when a run is resumed; every other hyperparameter must match the record.
@@ -236,6 +237,13 @@ def _check_hyperparameters(hp: dict, path: Path) -> None:
     finite_number(where("log_std_init"), hp["log_std_init"])
     if "residual_scale" in hp:
         finite_number(where("residual_scale"), hp["residual_scale"], 0, low_open=True)
+    if "critic_warmup_steps" in hp:
+        warmup = _int_at_least(where("critic_warmup_steps"), hp["critic_warmup_steps"], 0)
+        if warmup >= hp["total_timesteps"]:
+            raise ValueError(
+                f"{where('critic_warmup_steps')} = {warmup} must be below total_timesteps "
+                f"({hp['total_timesteps']}): the actor would never be trained"
+            )
     if "lstm_hidden_size" in hp:
         size = _int_at_least(where("lstm_hidden_size"), hp["lstm_hidden_size"], 1)
         if size > MAX_LSTM_HIDDEN:

@@ -11,6 +11,7 @@ policy's action mean, so at the start of training the deterministic policy *is* 
 from __future__ import annotations
 
 import gymnasium as gym
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from cotransport_env.config import check_positive
@@ -83,3 +84,43 @@ def zero_init_policy(model, log_std: float | None = None) -> None:
         net.bias.zero_()
         if log_std is not None and hasattr(model.policy, "log_std"):
             model.policy.log_std.fill_(log_std)
+
+
+def actor_parameters(model) -> list:
+    """The parameters of ``model``'s actor (SB3 ``MlpPolicy``: the policy network, the action
+    head and the log std), not the critic's."""
+    policy = model.policy
+    params = [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
+    if hasattr(policy, "log_std"):
+        params.append(policy.log_std)
+    return params
+
+
+def freeze_actor(model, frozen: bool) -> None:
+    """Stop (``frozen=True``) or restart the actor's updates; the critic keeps learning. With
+    no gradient, SB3's Adam leaves a frozen parameter (and its moments) as they are."""
+    for param in actor_parameters(model):
+        param.requires_grad_(not frozen)
+
+
+class CriticWarmup(BaseCallback):
+    """The first ``steps`` SB3 timesteps (``critic_warmup_steps`` of the config, in env-steps,
+    times the rows of a step) train the critic only: the actor (a residual's zero correction,
+    so its base's actions) is frozen until the value function fits the returns, so the first
+    policy updates follow advantages of a fitted critic. Rollouts are collected before each
+    update, so the actor learns from the first update after the warm-up; a resumed run past it
+    trains both at once."""
+
+    def __init__(self, steps: int):
+        super().__init__()
+        self.steps = steps
+
+    def _on_training_start(self) -> None:
+        freeze_actor(self.model, self.model.num_timesteps < self.steps)
+
+    def _on_rollout_end(self) -> None:
+        if self.model.num_timesteps >= self.steps:
+            freeze_actor(self.model, False)
+
+    def _on_step(self) -> bool:
+        return True

@@ -244,7 +244,7 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
 
     from training.evaluation import evaluate_policy_on
     from training.policies import RunPolicy
-    from training.trainers.sb3.residual import zero_init_policy
+    from training.trainers.sb3.residual import CriticWarmup, zero_init_policy
 
     args, hp, config, out, gains = plan.args, plan.hp, plan.config, plan.out, plan.gains
     resume, rows = plan.resume, plan.rows_per_step
@@ -410,6 +410,8 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
 
     eval_cb = Evaluation(hp["eval_freq"] * rows)
     callbacks = [eval_cb, Checkpoint(args.checkpoint_freq * rows)]
+    if hp.get("critic_warmup_steps"):
+        callbacks.append(CriticWarmup(hp["critic_warmup_steps"] * rows))
     budget = hp["total_timesteps"] * rows
     t0 = time.perf_counter()
     interrupted = False
