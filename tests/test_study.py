@@ -90,6 +90,35 @@ def test_the_budget_scale_multiplies_the_budget_and_the_evaluation_period(capsys
     assert not [line for line in lines if "gain_search" in line]
 
 
+def test_a_pair_of_its_own_budget_trains_for_it_and_the_others_for_their_file(capsys, tmp_path):
+    import json
+
+    from training import CONFIG_DIR
+    from training.evaluation.study.jobs import PRESET_BUDGET
+
+    (pair, budget), *_ = PRESET_BUDGET.items()
+    preset, mode = pair
+    other = next(s for s in SCENARIO_NAMES if (s, mode) not in PRESET_BUDGET)
+    hp = json.loads((CONFIG_DIR / f"{mode}.json").read_text())
+    assert budget != hp["total_timesteps"]
+    for scale in (1.0, 0.5):
+        lines = _dry(capsys, ["--modes", mode, "--scenarios", f"{preset},{other}", "--seeds",
+                              "1", "--budget-scale", str(scale), "--skip-gains",
+                              "--ablation-seeds", "0", "--out", str(tmp_path)])  # fmt: skip
+        own, plain = (next(line for line in lines if "train_ppo" in line and f"--scenario {s} " in line)
+                      for s in (preset, other))  # fmt: skip
+        assert f"--total-timesteps {round(budget * scale)}" in own
+        if scale == 1.0:
+            assert "--total-timesteps" not in plain  # the config file's budget
+        else:
+            assert f"--total-timesteps {round(hp['total_timesteps'] * scale)}" in plain
+    # the job expects what train_ppo will record, so a finished run of it is kept
+    from training.evaluation.study.jobs import Layout, train_job
+
+    job = train_job(tmp_path / "models", Layout.of(tmp_path), preset, mode, 0, 1.0, True)
+    assert job.expect["hyperparameters"]["total_timesteps"] == budget
+
+
 def test_time_to_quality_is_the_first_evaluation_at_the_target(tmp_path):
     (tmp_path / "eval_log.csv").write_text(
         "env_steps,mean_return,wall_seconds,mean_tracking_error\n"

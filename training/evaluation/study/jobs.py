@@ -56,6 +56,13 @@ PRESET_OBSERVATION = {
 #: The presets whose residual runs on the QP + predictor (``train_ppo --predictor``; its own
 #: gain search): the baseline that uses the pending actions, as the learner does.
 PREDICTOR_PRESETS = ("delayed", "hard")
+#: Budgets (env-steps) of the (preset, mode) pairs that do not train for their config file's
+#: ``total_timesteps``. PPO single on the nominal task was not at the plateau at 4M env-steps
+#: (the last quarter still improved every seed's best evaluation return by 11-26%); seed 0 run
+#: to 16M (``train_ppo --mode single --total-timesteps 16000000``) improved its best
+#: training-time evaluation from 0.0084 m/s at 4M to 0.0060 at 8M, 0.0057 at 12M and 0.0052 at
+#: 14M, in 774 s on a machine shared with another run.
+PRESET_BUDGET = {("nominal", "single"): 16_000_000}
 #: The modes of the ablation (the presets of :data:`PRESET_OBSERVATION`).
 ABLATION_MODES = ("single", "residual")
 #: What a run keeps (the rest is code or scratch: docs/guide/training.md, "Files you can trust").
@@ -168,18 +175,24 @@ def study_pairs(modes, scenarios) -> list[tuple[str, str]]:
     return [(s, m) for s in scenarios for m in modes if s in MODE_PRESETS[m]]
 
 
-def _hyperparameters(mode: str, budget_scale: float) -> tuple[dict, list[str]]:
+def _hyperparameters(mode: str, budget_scale: float, scenario: str | None = None
+                     ) -> tuple[dict, list[str]]:  # fmt: skip
     """What ``train_ppo`` records as the run's hyperparameters (its config file, comments
-    left out, with the study's budget) and the options that give that budget."""
+    left out, with the study's budget: :data:`PRESET_BUDGET` for its pair, else the file's,
+    times ``budget_scale``) and the options that give that budget."""
     path = CONFIG_DIR / f"{mode}.json"
     hp = {k: v for k, v in json.loads(path.read_text(encoding="utf-8")).items()
           if not k.startswith("_")}  # fmt: skip
     options = []
+    preset_budget = PRESET_BUDGET.get((scenario, mode))
+    if preset_budget is not None:
+        hp["total_timesteps"] = preset_budget
     if budget_scale != 1.0:
         hp["total_timesteps"] = max(1, round(hp["total_timesteps"] * budget_scale))
         hp["eval_freq"] = max(1, round(hp["eval_freq"] * budget_scale))
-        options = ["--total-timesteps", str(hp["total_timesteps"]), "--eval-freq",
-                   str(hp["eval_freq"])]  # fmt: skip
+        options = ["--eval-freq", str(hp["eval_freq"])]
+    if preset_budget is not None or budget_scale != 1.0:
+        options = ["--total-timesteps", str(hp["total_timesteps"]), *options]
     return hp, options
 
 
@@ -190,7 +203,7 @@ def train_job(models: Path, layout: Layout, scenario: str, mode: str, seed: int,
 
     out = run_folder(models, scenario, mode, seed)
     staging = staging_folder(out)
-    hp, budget = _hyperparameters(mode, budget_scale)
+    hp, budget = _hyperparameters(mode, budget_scale, scenario)
     argv = ["training.train_ppo", "--mode", mode, "--scenario", scenario, "--seed", str(seed),
             "--out", shown(staging), "--no-progress-bar", *budget]  # fmt: skip
     observe = preset_observation(scenario, ablation)
