@@ -25,3 +25,14 @@ def both_backends(request):
     previous = compiled.set_default_backend(request.param)
     yield request.param
     compiled.set_default_backend(previous)
+
+
+@pytest.fixture
+def tiny_ppo_hp() -> dict:
+    """A PPO config file's keys at a size that trains in seconds (a fresh dict each test)."""
+    return {
+        "n_envs": 4, "n_steps": 32, "batch_size": 64, "n_epochs": 1, "learning_rate": 3e-4,
+        "gamma": 0.98, "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0,
+        "max_grad_norm": 0.5, "net_arch": [16, 16], "log_std_init": -1.0,
+        "total_timesteps": 256, "residual_scale": 0.3, "eval_freq": 128, "n_eval_episodes": 2,
+    }  # fmt: skip

@@ -16,12 +16,10 @@ from training.trainers.sb3.residual import (
     zero_init_policy,
 )
 
-SMALL = {
-    "n_envs": 4, "n_steps": 32, "batch_size": 64, "n_epochs": 2, "learning_rate": 1e-3,
-    "gamma": 0.98, "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0,
-    "max_grad_norm": 0.5, "net_arch": [16, 16], "log_std_init": -1.0,
-    "total_timesteps": 256, "residual_scale": 0.3, "eval_freq": 128, "n_eval_episodes": 2,
-}  # fmt: skip
+
+@pytest.fixture
+def small(tiny_ppo_hp):
+    return {**tiny_ppo_hp, "n_epochs": 2, "learning_rate": 1e-3}
 
 
 def _model():
@@ -83,12 +81,12 @@ def test_the_warmup_ends_at_the_first_update_after_its_steps():
     assert not any(p.requires_grad for p in actor_parameters(model))
 
 
-def test_a_run_with_the_warmup_trains_records_it_and_loads(tmp_path):
+def test_a_run_with_the_warmup_trains_records_it_and_loads(tmp_path, small):
     from training.policies import load_run
     from training.train_ppo import Args, main
 
     cfg = tmp_path / "hp.json"
-    cfg.write_text(json.dumps({**SMALL, "critic_warmup_steps": 128}))
+    cfg.write_text(json.dumps({**small, "critic_warmup_steps": 128}))
     out = main(Args(mode="residual", seed=1, out=tmp_path / "run", config=cfg, n_envs=4,
                     progress_bar=False, checkpoint_freq=128,
                     env_kwargs=json.dumps({"episode_seconds": 1.0})))  # fmt: skip
@@ -107,20 +105,20 @@ def test_a_run_with_the_warmup_trains_records_it_and_loads(tmp_path):
         (256, "must be below total_timesteps"),
     ],
 )
-def test_bad_warmup_values_are_refused_naming_the_key(tmp_path, value, message):
+def test_bad_warmup_values_are_refused_naming_the_key(tmp_path, small, value, message):
     from training.train_ppo import Args, main
 
     cfg = tmp_path / "hp.json"
-    cfg.write_text(json.dumps({**SMALL, "critic_warmup_steps": value}))
+    cfg.write_text(json.dumps({**small, "critic_warmup_steps": value}))
     with pytest.raises(ValueError, match=message):
         main(Args(mode="residual", seed=1, out=tmp_path / "run", config=cfg, progress_bar=False))
     assert not (tmp_path / "run").exists()
 
 
-def test_the_warmup_is_refused_for_modes_whose_actor_it_does_not_know(tmp_path):
+def test_the_warmup_is_refused_for_modes_whose_actor_it_does_not_know(tmp_path, small):
     from training.train_ppo import Args, main
 
     cfg = tmp_path / "hp.json"
-    cfg.write_text(json.dumps({**SMALL, "critic_warmup_steps": 64}))
+    cfg.write_text(json.dumps({**small, "critic_warmup_steps": 64}))
     with pytest.raises(ValueError, match="critic_warmup_steps applies to mode"):
         main(Args(mode="mappo", seed=1, out=tmp_path / "run", config=cfg, progress_bar=False))

@@ -230,19 +230,14 @@ def test_the_docstring_tables_name_the_options():
     assert [f.name for f in fields][-2:] == ["last_action_1", "last_action_2"]
 
 
-def test_a_run_trained_with_an_option_loads_and_is_evaluated_with_it(tmp_path):
+def test_a_run_trained_with_an_option_loads_and_is_evaluated_with_it(tmp_path, tiny_ppo_hp):
     # The run's record carries the options; load_run's policy needs them observed, and the
     # evaluation gives a policy its own (the episodes are the same without them).
     from training.evaluation import evaluate_policy_on, evaluation_suite
     from training.policies import load_run
     from training.train_ppo import Args, main
 
-    small = {
-        "n_envs": 4, "n_steps": 32, "batch_size": 64, "n_epochs": 1, "learning_rate": 3e-4,
-        "gamma": 0.98, "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0,
-        "max_grad_norm": 0.5, "net_arch": [16, 16], "log_std_init": -1.0,
-        "total_timesteps": 128, "residual_scale": 0.3, "eval_freq": 128, "n_eval_episodes": 2,
-    }  # fmt: skip
+    small = {**tiny_ppo_hp, "total_timesteps": 128}
     hp = tmp_path / "hp.json"
     hp.write_text(json.dumps(small))
     env_kwargs = {"episode_seconds": 1.0, "observe_last_actions": 2, "observe_robot_velocity": True}

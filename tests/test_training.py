@@ -31,14 +31,9 @@ def _tiny(mode, tmp_path, **kw):
 
 
 @pytest.mark.parametrize("mode", ["single", "residual", "multi", "mappo", "recurrent"])
-def test_training_smoke_per_mode(mode, tmp_path, monkeypatch):
+def test_training_smoke_per_mode(mode, tmp_path, monkeypatch, tiny_ppo_hp):
     # A tiny config so the smoke test runs in seconds.
-    small = {
-        "n_envs": 4, "n_steps": 32, "batch_size": 64, "n_epochs": 1, "learning_rate": 3e-4,
-        "gamma": 0.98, "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0,
-        "max_grad_norm": 0.5, "net_arch": [16, 16], "log_std_init": -1.0,
-        "total_timesteps": 256, "residual_scale": 0.3, "eval_freq": 128, "n_eval_episodes": 2,
-    }  # fmt: skip
+    small = tiny_ppo_hp
     if mode == "recurrent":  # sb3-contrib's LSTM options apply to this mode only
         small.update(lstm_hidden_size=8, n_lstm_layers=1, shared_lstm=False)
     cfg = tmp_path / "hp.json"
