@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from policy_files import edit_architecture
 
 from cotransport_env import CoTransportEnv, TransportConfig
 from training import runs
@@ -225,15 +226,6 @@ def _edit_policy(folder: Path, dest: Path, edit) -> Path:
     return dest
 
 
-def _arch(**changes):
-    def edit(arrays):
-        arch = json.loads(str(arrays["architecture"]))
-        arch.update(changes)
-        arrays["architecture"] = np.array(json.dumps(arch))
-
-    return edit
-
-
 @pytest.mark.parametrize(
     ("edit", "message"),
     [
@@ -247,11 +239,11 @@ def _arch(**changes):
          r"LSTM arrays \[\] unexpected, \['lstm_0_bias_hh'\] missing \(an LSTM of 1 layer"),
         (lambda a: a.update(lstm_1_weight_ih=np.zeros((64, 16), np.float32)),
          r"LSTM arrays \['lstm_1_weight_ih'\] unexpected, \[\] missing"),
-        (_arch(lstm_layers=2), r"\[\] unexpected, \['lstm_1_bias_hh', 'lstm_1_bias_ih'"),
-        (_arch(lstm_hidden_size=8), r"lstm_0_weight_ih must be a float array of shape \(32, 14\)"),
-        (_arch(lstm_hidden_size=4096), r"lstm_hidden_size 4096 \(1\.\.1024\)"),
-        (_arch(lstm_layers=0), r"lstm_layers 0 \(1\.\.4\)"),
-        (_arch(state_reset="carry"), r"state_reset = 'carry' \(supported: 'zeros'\)"),
+        (edit_architecture(lstm_layers=2), r"\[\] unexpected, \['lstm_1_bias_hh', 'lstm_1_bias_ih'"),
+        (edit_architecture(lstm_hidden_size=8), r"lstm_0_weight_ih must be a float array of shape \(32, 14\)"),
+        (edit_architecture(lstm_hidden_size=4096), r"lstm_hidden_size 4096 \(1\.\.1024\)"),
+        (edit_architecture(lstm_layers=0), r"lstm_layers 0 \(1\.\.4\)"),
+        (edit_architecture(state_reset="carry"), r"state_reset = 'carry' \(supported: 'zeros'\)"),
         (lambda a: a.update(lstm_0_weight_hh=np.full((64, 16), np.nan, np.float32)),
          "lstm_0_weight_hh holds NaN or infinity"),
         (lambda a: a.update(hidden_0_weight=np.zeros((16, 15), np.float32)),

@@ -7,22 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from policy_files import edit_architecture, random_step_observations
 
 from cotransport_env import TransportConfig
 from training import runs
 from training.policies import load_run
 from training.trainers.sb3.export import export_policy
-
-
-def _observations(config, n=256, seed=0):
-    from cotransport_env.vector_env import CoTransportVectorEnv
-
-    env = CoTransportVectorEnv(num_envs=n, config=config)
-    obs, _ = env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    for _ in range(5):
-        obs, *_ = env.step(rng.uniform(-1, 1, env.action_space.shape))
-    return obs
 
 
 def _sac_model(seed=0, net_arch=(32, 16), sharpen=True):
@@ -68,7 +58,7 @@ def test_the_numpy_sac_policy_is_sb3s_deterministic_predict(tmp_path):
     model, vn = _sac_model()
     policy = load_run(_run_folder(tmp_path / "run", model, vn))
     assert policy.actor.policy == runs.SQUASHED_GAUSSIAN_POLICY
-    obs = _observations(TransportConfig())
+    obs = random_step_observations(TransportConfig(), n=256)
     act, _ = policy.predict(obs)
     ref = np.asarray(model.predict(vn.normalize_obs(obs), deterministic=True)[0])
     assert act.shape == ref.shape == (256, 6)
@@ -93,7 +83,7 @@ def test_the_numpy_sac_policy_is_sb3s_deterministic_predict(tmp_path):
 def test_stochastic_sac_actions_are_squashed_gaussian_samples(tmp_path):
     model, vn = _sac_model(sharpen=False)  # std about 1: samples spread, rarely saturate
     policy = load_run(_run_folder(tmp_path / "run", model, vn), seed=3)
-    obs = np.repeat(_observations(TransportConfig(), n=1), 20000, axis=0)
+    obs = np.repeat(random_step_observations(TransportConfig(), n=1), 20000, axis=0)
     a = policy.predict(obs, deterministic=False)[0]
     loc, scale = policy.actor.loc_scale(policy.normalize(obs[:1]))
     u = np.arctanh(np.clip(a, -1 + 1e-7, 1 - 1e-7))  # bounds [-1, 1]: mid 0, half 1
@@ -112,15 +102,6 @@ def _edit_policy(run: Path, edit) -> None:
     np.savez(path, **arrays)
 
 
-def _edit_arch(**changes):
-    def edit(arrays):
-        arch = json.loads(str(arrays["architecture"]))
-        arch.update(changes)
-        arrays["architecture"] = np.array(json.dumps(arch))
-
-    return edit
-
-
 @pytest.fixture(scope="module")
 def sac_run(tmp_path_factory):
     model, vn = _sac_model(net_arch=(8,))
@@ -135,15 +116,15 @@ def sac_run(tmp_path_factory):
         (lambda a: a.update(hidden_0_bias=np.zeros(9, np.float32)),
          r"hidden_0_bias must be a float array of shape \(8,\)"),
         (lambda a: a.pop("output_bias"), r"\['output_bias'\] missing"),
-        (_edit_arch(policy="TanhNormalMlp"),
+        (edit_architecture(policy="TanhNormalMlp"),
          r"distribution = 'squashed_gaussian' \(supported: 'tanh_normal'\)"),
-        (_edit_arch(policy="MlpPolicy"),
+        (edit_architecture(policy="MlpPolicy"),
          r"activation = 'relu' \(supported: 'tanh'\)"),
-        (_edit_arch(distribution="tanh_normal"),
+        (edit_architecture(distribution="tanh_normal"),
          r"distribution = 'tanh_normal' \(supported: 'squashed_gaussian'\)"),
-        (_edit_arch(log_std_max=None), r"log_std_min and log_std_max must be finite numbers"),
-        (_edit_arch(log_std_min=3.0), r"-30 <= log_std_min < log_std_max <= 10.*\[3.0, 2.0\]"),
-        (_edit_arch(activation="gelu"), r"activation = 'gelu' \(supported: \['tanh', 'relu'\]\)"),
+        (edit_architecture(log_std_max=None), r"log_std_min and log_std_max must be finite numbers"),
+        (edit_architecture(log_std_min=3.0), r"-30 <= log_std_min < log_std_max <= 10.*\[3.0, 2.0\]"),
+        (edit_architecture(activation="gelu"), r"activation = 'gelu' \(supported: \['tanh', 'relu'\]\)"),
     ],
 )  # fmt: skip
 def test_a_bad_sac_policy_file_is_refused_naming_it(sac_run, tmp_path, edit, message):
@@ -226,7 +207,7 @@ def test_sac_trains_exports_resumes_and_is_compared(tmp_path):
 
     with open(out / "vecnormalize.pkl", "rb") as f:  # our own run's pickle
         vn: VecNormalize = pickle.load(f)
-    obs = _observations(TransportConfig(episode_seconds=1.0), n=64)
+    obs = random_step_observations(TransportConfig(episode_seconds=1.0), n=64)
     final = load_run(out, best=False)
     ref = np.asarray(model.predict(vn.normalize_obs(obs), deterministic=True)[0])
     np.testing.assert_allclose(final.predict(obs)[0], ref, rtol=0, atol=1e-5)

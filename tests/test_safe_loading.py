@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from policy_files import random_step_observations
 
 from cotransport_env import ENV_ID, TransportConfig, agent_observations
 from cotransport_env.config import V0_OVERRIDES
@@ -80,17 +81,6 @@ def _write_run(folder, mode, model, vn, config=None, observe_others=False, **rec
     return folder
 
 
-def _observations(config, n=64, seed=0):
-    from cotransport_env.vector_env import CoTransportVectorEnv
-
-    env = CoTransportVectorEnv(num_envs=n, config=config)
-    obs, _ = env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    for _ in range(5):
-        obs, *_ = env.step(rng.uniform(-1, 1, env.action_space.shape))
-    return obs
-
-
 def _copy_run(folder, dest, keep=lambda name: True):
     dest.mkdir()
     for p in folder.iterdir():
@@ -124,7 +114,7 @@ def test_numpy_policy_matches_sb3_predict(tmp_path, mode, observe_others):
     config = TransportConfig()
     model, vn = _sb3_run(mode, config, observe_others, net_arch=(64, 64))
     policy = load_run(_write_run(tmp_path / "run", mode, model, vn, config, observe_others))
-    obs = _observations(config)
+    obs = random_step_observations(config)
     act, state = policy.predict(obs)
     assert state is None and act.dtype == np.float32 and act.shape == (64, 6)
     if mode == "multi":
@@ -145,7 +135,7 @@ def test_residual_policy_is_the_baseline_plus_the_sb3_residual(tmp_path):
     config = TransportConfig(control_dt=0.1)
     model, vn = _sb3_run("residual", config)
     policy = load_run(_write_run(tmp_path / "run", "residual", model, vn, config))
-    obs = _observations(config)
+    obs = random_step_observations(config)
     base, _ = QPController(config, **GAINS).predict(obs)
     residual = model.predict(vn.normalize_obs(obs), deterministic=True)[0]
     np.testing.assert_allclose(policy.predict(obs)[0], compose(base, residual, 0.3), atol=1e-5)
@@ -154,7 +144,7 @@ def test_residual_policy_is_the_baseline_plus_the_sb3_residual(tmp_path):
 def test_stochastic_actions_are_seeded_gaussian_samples(tmp_path):
     model, vn = _sb3_run("single", log_std=-3.0)
     folder = _write_run(tmp_path / "run", "single", model, vn)
-    obs = np.repeat(_observations(TransportConfig(), n=1), 4000, axis=0)
+    obs = np.repeat(random_step_observations(TransportConfig(), n=1), 4000, axis=0)
     a = load_run(folder, seed=7)
     b = load_run(folder, seed=7)
     x, y = a.predict(obs, deterministic=False)[0], b.predict(obs, deterministic=False)[0]
@@ -222,7 +212,7 @@ def test_loading_compare_and_render_execute_nothing_from_a_run_folder(tmp_path):
     planted = _plant_payloads(folder, marker, model)
 
     for best in (True, False):
-        load_run(folder, best=best).predict(_observations(TransportConfig(), n=2))
+        load_run(folder, best=best).predict(random_step_observations(TransportConfig(), n=2))
     compare(["--runs", str(folder), "--episodes", "1", "--no-plots", "--out", str(tmp_path / "c")])
     render(["--policy", str(folder), "--out", str(tmp_path / "r.gif"), "--steps", "2"])
     for path in planted:  # a code file given directly is refused, not loaded
@@ -409,7 +399,7 @@ def test_load_run_uses_the_recorded_config_not_todays_defaults(tmp_path):
     assert policy.config == config != TransportConfig()
     assert policy.config.to_record() == config.to_record()
     assert policy.base.config == config
-    act, _ = policy.predict(_observations(config, n=3))
+    act, _ = policy.predict(random_step_observations(config, n=3))
     assert act.shape == (3, 12)
     # The rendering script plays a run on its recorded config.
     from training.render import main as render
@@ -580,7 +570,7 @@ def test_dict_net_arch_and_no_normalization_export_and_load(tmp_path):
             folder, runs.make_record(mode="single", config=TransportConfig(), **_labels("single"))
         )
         policy = load_run(folder)
-        obs = _observations(TransportConfig(), n=8)
+        obs = random_step_observations(TransportConfig(), n=8)
         ref = model.predict(obs.astype(np.float32), deterministic=True)[0]
         np.testing.assert_allclose(policy.predict(obs)[0], ref, atol=1e-5)
         assert policy.actor.architecture["net_arch_pi"] == arch["pi"]
@@ -632,7 +622,7 @@ def test_convert_run_writes_data_files_equal_to_the_sb3_model(tmp_path, mode):
     with pytest.warns(UserWarning):
         policy = load_run(out, allow_env_id="CoTransport-v0")
     assert policy.config == config
-    obs = _observations(TransportConfig(), n=16)
+    obs = random_step_observations(TransportConfig(), n=16)
     ref = model.predict(vn.normalize_obs(obs), deterministic=True)[0]
     if mode == "residual":
         from baselines.qp_controller import QPController
