@@ -304,6 +304,40 @@ def test_a_tiny_study_runs_end_to_end_and_a_second_invocation_does_nothing(tiny,
     assert "hyperparameters differs" in lines[0]
 
 
+def test_a_run_replaced_outside_the_study_is_kept_with_its_own_time(tiny, tmp_path):
+    """A kept run's time in the summary is its job's, unless the run is no longer the one the
+    job trained (its recorded training time differs): then the run's own time, so marked."""
+    import json
+    import shutil
+
+    root = tmp_path / "copy"
+    shutil.copytree(tiny[0], root)
+    first = json.loads((root / "results" / "study_summary.json").read_text())["jobs"]
+    run = root / "models" / "nominal" / "single" / "seed0"
+    record = json.loads((run / "train_summary.json").read_text())
+    assert first["train/nominal/single/seed0"]["run_seconds"] == record["wall_seconds"]
+    record["wall_seconds"] = 1234.5  # the same run, trained again by hand
+    (run / "train_summary.json").write_text(json.dumps(record))
+    jobs = study.main([*TINY, "--out", str(root)])["jobs"]
+    replaced, other = jobs["train/nominal/single/seed0"], jobs["train/nominal/single/seed1"]
+    assert replaced["status"] == "kept" and replaced["wall_seconds"] == 1234.5
+    assert replaced["where"].startswith("outside the study")
+    assert other["wall_seconds"] == first["train/nominal/single/seed1"]["wall_seconds"]
+    assert other["where"] == "local"
+    # a summary from before the run's time was recorded: a job shorter than its run's training
+    # did not train it
+    path = root / "results" / "study_summary.json"
+    summary = json.loads(path.read_text())
+    legacy = summary["jobs"]["train/nominal/single/seed1"]
+    del legacy["run_seconds"]
+    legacy["wall_seconds"] = 0.001
+    path.write_text(json.dumps(summary))
+    again = study.main([*TINY, "--out", str(root)])["jobs"]["train/nominal/single/seed1"]
+    own = json.loads((root / "models/nominal/single/seed1/train_summary.json").read_text())
+    assert again["wall_seconds"] == own["wall_seconds"] > 0.001
+    assert again["where"].startswith("outside the study")
+
+
 def test_the_ray_backend_gives_the_same_runs(tiny, tmp_path):
     """The same study as Ray tasks on a local Ray: the same policy arrays (one torch thread,
     the same seeds; the export stamps differ)."""

@@ -251,10 +251,21 @@ class Study:
 
     def _kept_entry(self, job: Job) -> dict:
         entry = dict(self.previous.get(job.key) or {})
-        if job.kind == "train" and not isinstance(entry.get("wall_seconds"), int | float):
-            summary = _read_json(job.output / "train_summary.json")
-            entry["wall_seconds"] = summary.get("wall_seconds")
-            entry.setdefault("where", "unknown (before the study recorded it)")
+        if job.kind == "train":
+            run = _run_seconds(job.output)
+            wall = entry.get("wall_seconds")
+            if not isinstance(wall, int | float):
+                entry["wall_seconds"] = run
+                entry.setdefault("where", "unknown (before the study recorded it)")
+            elif run is not None and (
+                entry["run_seconds"] != run if "run_seconds" in entry else run > wall
+            ):
+                # Not the run this job trained: its training time differs from the one recorded
+                # with the job (or, in a summary from before that record, exceeds the job's
+                # whole time). The run was replaced outside the study; its own time stands.
+                entry["wall_seconds"] = run
+                entry["where"] = "outside the study (the run's train_summary.json)"
+            entry["run_seconds"] = run
         entry.update(status="kept", kind=job.kind, label=job.label, command=job.command_line())
         return entry
 
@@ -316,6 +327,7 @@ class Study:
                 if job.staging is not None:
                     install_run(job)
                     entry["staleness_after"] = run_staleness(job)
+                    entry["run_seconds"] = _run_seconds(job.output)
                 if job.kind == "compare":
                     entry["fingerprint"] = fingerprint(job)
             except OSError as exc:
@@ -368,6 +380,12 @@ class Study:
         self.layout.results.mkdir(parents=True, exist_ok=True)
         atomic_write_json(self.layout.results / SUMMARY, summary)
         return summary
+
+
+def _run_seconds(run: Path) -> float | None:
+    """The training time a run recorded (``train_summary.json``), ``None`` without one."""
+    wall = _read_json(run / "train_summary.json").get("wall_seconds")
+    return float(wall) if isinstance(wall, int | float) and math.isfinite(wall) else None
 
 
 def _read_json(path: Path) -> dict:
