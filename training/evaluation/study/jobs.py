@@ -45,10 +45,14 @@ MODE_PRESETS = {"single": SCENARIO_NAMES, "residual": SCENARIO_NAMES, "mappo": (
 #: Every preset some learner is trained on (``--scenarios``' default).
 TRAIN_SCENARIOS = SCENARIO_NAMES
 #: What the learners of a preset observe beyond the built-in fields (the config's observation
-#: options): under a delay the pending actions (without them the observation is not Markov),
-#: under a failure the robots' velocities (what tells which robot stopped). The ablation
-#: (:func:`ablation_jobs`) trains the same runs without them.
+#: options): under sensor noise the last actions (the commands sent, exact where the sensing is
+#: not: a feed-forward policy can filter through them; PPO single seed 0's training-time error
+#: at 3.9M env-steps 0.0312 m/s with them, 0.0337 without), under a delay the pending actions
+#: (without them the observation is not Markov), under a failure the robots' velocities (what
+#: tells which robot stopped). The ablation (:func:`ablation_jobs`) trains the same runs
+#: without them.
 PRESET_OBSERVATION = {
+    "noisy": {"observe_last_actions": 2},
     "delayed": {"observe_last_actions": 2},
     "failure": {"observe_robot_velocity": True},
     "hard": {"observe_last_actions": 2, "observe_robot_velocity": True},
@@ -61,8 +65,12 @@ PREDICTOR_PRESETS = ("delayed", "hard")
 #: (the last quarter still improved every seed's best evaluation return by 11-26%); seed 0 run
 #: to 16M (``train_ppo --mode single --total-timesteps 16000000``) improved its best
 #: training-time evaluation from 0.0084 m/s at 4M to 0.0060 at 8M, 0.0057 at 12M and 0.0052 at
-#: 14M, in 774 s on a machine shared with another run.
-PRESET_BUDGET = {("nominal", "single"): 16_000_000}
+#: 14M, in 774 s on a machine shared with another run. PPO single on disturbed was still
+#: improving at 4M too (4 of 5 seeds not at the plateau, median last-quarter gain 11.5%). A
+#: learning rate decayed linearly to 0 (``lr_schedule``) did not help on nominal: seed 0 at 16M
+#: got worse as the rate fell (0.0072 m/s at 12M, 0.0081 at 15.5M; the constant rate 0.0058
+#: and 0.0055), and on noisy at 4M 0.0351 against 0.0335.
+PRESET_BUDGET = {("nominal", "single"): 16_000_000, ("disturbed", "single"): 16_000_000}
 #: The modes of the ablation (the presets of :data:`PRESET_OBSERVATION`).
 ABLATION_MODES = ("single", "residual")
 #: What a run keeps (the rest is code or scratch: docs/guide/training.md, "Files you can trust").
