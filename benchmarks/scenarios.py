@@ -20,8 +20,8 @@ import statistics
 import numpy as np
 
 import cotransport_env  # noqa: F401  (registers CoTransport-v1)
+from benchmarks import timing
 from benchmarks.report import add_out_argument, publish
-from benchmarks.throughput import _rate
 from benchmarks.throughput import single_env_case as throughput_single_env_case
 from cotransport_env.task import SCENARIO_NAMES
 from cotransport_env.vector_env import CoTransportVectorEnv
@@ -64,7 +64,7 @@ def main(argv=None) -> dict[tuple[str, str, int], float]:
     rates: dict[tuple, list[float]] = {key: [] for key in built}
     for _ in range(args.repeats):
         for key, step in built.items():
-            rates[key].append(_rate(step, key[2], args.seconds))
+            rates[key].append(timing.rate(step, key[2], args.seconds))
     med = {key: statistics.median(r) for key, r in rates.items()}
 
     def cell(k: int) -> str:

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 from collections.abc import Callable
 
 import gymnasium as gym
@@ -27,23 +26,11 @@ import numpy as np
 
 import cotransport_env  # noqa: F401  (registers CoTransport-v1)
 from baselines.qp_controller import QPController
+from benchmarks import timing
 from benchmarks.report import add_out_argument, publish
 from cotransport_env.vector_env import CoTransportVectorEnv
 
 POOL = 64  # pre-drawn random action batches, cycled
-
-
-def _rate(step: Callable[[int], None], batch: int, seconds: float) -> float:
-    """Env-steps per second of ``step(i)``, which advances ``batch`` envs by one step."""
-    step(0)  # warm-up (allocations, lazy set-up)
-    n, t0 = 0, time.perf_counter()
-    while True:
-        for i in range(10):
-            step(n + i)
-        n += 10
-        elapsed = time.perf_counter() - t0
-        if elapsed >= seconds:
-            return n * batch / elapsed
 
 
 def single_env_case(backend=None, **env_kwargs):
@@ -209,7 +196,7 @@ def main(argv=None) -> dict[str, float]:
     rates: dict[str, list[float]] = {name: [] for name in built}
     for _ in range(args.repeats):
         for name, (step, batch, _) in built.items():
-            rates[name].append(_rate(step, batch, args.seconds))
+            rates[name].append(timing.rate(step, batch, args.seconds))
     med = {name: statistics.median(r) for name, r in rates.items()}
 
     lines = [

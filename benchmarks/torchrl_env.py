@@ -14,30 +14,18 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 from collections.abc import Callable
 
 import numpy as np
 import torch
 from torchrl.envs import GymWrapper
 
+from benchmarks import timing
 from benchmarks.report import add_out_argument, publish
 from cotransport_env.torchrl import CoTransportTorchRLEnv
 from cotransport_env.vector_env import CoTransportVectorEnv
 
 POOL = 16  # pre-drawn random action batches, cycled
-
-
-def _rate(step: Callable[[int], None], batch: int, seconds: float) -> float:
-    """Env-steps per second of ``step(i)``, which advances ``batch`` envs by one step."""
-    step(0)  # warm-up
-    n, t0 = 0, time.perf_counter()
-    while True:
-        step(n)
-        n += 1
-        elapsed = time.perf_counter() - t0
-        if elapsed >= seconds:
-            return n * batch / elapsed
 
 
 def _vector(k: int) -> Callable[[int], None]:
@@ -101,7 +89,7 @@ def main(argv=None) -> None:
         steppers = {name: make(k) for name, make in ENVS.items()}
         for _ in range(args.repeats):
             for name, step in steppers.items():
-                rates.setdefault((name, k), []).append(_rate(step, k, args.seconds))
+                rates.setdefault((name, k), []).append(timing.rate(step, k, args.seconds, chunk=1))
     median = {key: statistics.median(v) for key, v in rates.items()}
     vec = "CoTransportVectorEnv"
     lines = [
