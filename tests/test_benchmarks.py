@@ -127,3 +127,22 @@ def test_torchrl_env_runs_and_writes(tmp_path):
     body = _table_rows(out.read_text())[1:]
     assert {r[0] for r in body} == set(torchrl_env.ENVS)
     assert [r[3] for r in body if r[0] == "CoTransportVectorEnv"] == ["1.00x"]
+
+
+def test_the_timing_loop_counts_the_calls_after_the_warm_up():
+    """``timing.rate`` is the calls after the warm-up times the batch over the time they took:
+    counted here by the step itself, with a fake clock that advances one second a read."""
+    from unittest import mock
+
+    from benchmarks import timing
+
+    for chunk in (1, 4):
+        calls = []
+        clock = map(float, range(100))
+        with mock.patch.object(timing.time, "perf_counter", side_effect=clock):
+            got = timing.rate(calls.append, batch=3, seconds=2.0, chunk=chunk)
+        # clock: 0 at the start, 1 after the first chunk, 2 after the second (>= 2 s: stop)
+        assert calls == [0, *range(2 * chunk)]
+        assert got == 2 * chunk * 3 / 2.0
+    with pytest.raises(ValueError, match="chunk"):
+        timing.rate(calls.append, 1, 1.0, chunk=0)
