@@ -41,8 +41,9 @@ def test_every_benchmark_publishes_under_its_own_name():
     names = _published_names()
     # each script writes the file named after itself (so the page's include names the script)
     assert names and all(name == script for name, script in names.items()), names
-    # the scripts that measure speed all publish (sac_vs_ppo measures learning, not speed)
-    scripts = {p.stem for p in (ROOT / "benchmarks").glob("*.py")} - {"__init__", "report"}
+    # the scripts that measure speed all publish (sac_vs_ppo measures learning, not speed;
+    # report and timing are their helpers)
+    scripts = {p.stem for p in (ROOT / "benchmarks").glob("*.py")} - {"__init__", "report", "timing"}
     assert scripts - set(names) == {"sac_vs_ppo"}
 
 
