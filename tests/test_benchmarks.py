@@ -43,7 +43,8 @@ def test_every_benchmark_publishes_under_its_own_name():
     assert names and all(name == script for name, script in names.items()), names
     # the scripts that measure speed all publish (sac_vs_ppo measures learning, not speed;
     # report and timing are their helpers)
-    scripts = {p.stem for p in (ROOT / "benchmarks").glob("*.py")} - {"__init__", "report", "timing"}
+    helpers = {"__init__", "report", "timing"}
+    scripts = {p.stem for p in (ROOT / "benchmarks").glob("*.py")} - helpers
     assert scripts - set(names) == {"sac_vs_ppo"}
 
 
