@@ -52,7 +52,7 @@ REQUIRED_HP = (
     "eval_freq", "n_eval_episodes",
 )  # fmt: skip
 OPTIONAL_HP = ("residual_scale", "lr_schedule", "critic_input", "lstm_hidden_size",
-               "n_lstm_layers", "shared_lstm", "critic_warmup_steps")  # fmt: skip
+               "n_lstm_layers", "shared_lstm", "critic_warmup_steps", "target_kl")  # fmt: skip
 #: Mode sac's hyperparameters (``training/configs/sac.json``): all required, none optional.
 #: ``train_freq`` counts vector steps (each ``n_envs`` env-steps, SB3's rule for a VecEnv),
 #: ``learning_starts``, ``total_timesteps`` and ``eval_freq`` env-steps.
@@ -237,6 +237,8 @@ def _check_hyperparameters(hp: dict, path: Path) -> None:
     finite_number(where("log_std_init"), hp["log_std_init"])
     if "residual_scale" in hp:
         finite_number(where("residual_scale"), hp["residual_scale"], 0, low_open=True)
+    if "target_kl" in hp:  # SB3's early stop of an update's epochs (None: off)
+        finite_number(where("target_kl"), hp["target_kl"], 0, low_open=True)
     if "critic_warmup_steps" in hp:
         warmup = _int_at_least(where("critic_warmup_steps"), hp["critic_warmup_steps"], 0)
         if warmup >= hp["total_timesteps"]:
@@ -430,6 +432,8 @@ def _compare_with_checkpoint(plan: Plan) -> None:
                           "ent_coef", "max_grad_norm"))  # fmt: skip
     for name in names:
         check(name, data.get(name, _MISSING), hp[name])
+    if not sac:  # SB3 saves target_kl (None when off) with every PPO model
+        check("target_kl", data.get("target_kl", _MISSING), hp.get("target_kl"))
     if sac:
         mode = "sac"  # its policy_kwargs (the record says single)
         coef = data.get("ent_coef", _MISSING)

@@ -298,6 +298,7 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
             clip_range=hp["clip_range"],
             ent_coef=hp["ent_coef"],
             max_grad_norm=hp["max_grad_norm"],
+            target_kl=hp.get("target_kl"),
             policy_kwargs=policy_kwargs(args.mode, hp, config, args.observe_others),
             seed=args.seed,
             device="cpu",
