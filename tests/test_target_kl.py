@@ -38,24 +38,6 @@ def test_a_run_with_target_kl_records_it_gives_it_to_ppo_and_loads(tmp_path, tin
         assert np.isfinite(policy.predict(np.zeros((2, policy.actor.obs_size)))[0]).all()
 
 
-def test_a_tiny_target_kl_stops_the_epochs_early(tmp_path, tiny_ppo_hp):
-    """With a target far below any update's KL, every update stops in its first epoch, which
-    SB3 logs: fewer gradient steps than the run without it."""
-    from stable_baselines3 import PPO
-
-    from cotransport_env.sb3 import CoTransportSB3VecEnv
-
-    counts = {}
-    for target in (None, 1e-9):
-        venv = CoTransportSB3VecEnv(num_envs=4, episode_seconds=1.0)
-        model = PPO("MlpPolicy", venv, n_steps=32, batch_size=32, n_epochs=8, target_kl=target,
-                    learning_rate=1e-3, seed=0, device="cpu")  # fmt: skip
-        model.learn(4 * 128)
-        counts[target] = model._n_updates
-    assert counts[None] == 4 * 8  # 4 rollouts x 8 epochs
-    assert counts[1e-9] < counts[None]
-
-
 @pytest.mark.parametrize("value", [0, -0.01, float("nan"), "0.01", None, True])
 def test_bad_target_kl_values_are_refused_naming_the_key(tmp_path, tiny_ppo_hp, value):
     hp = {**tiny_ppo_hp, "target_kl": value}

@@ -408,6 +408,9 @@ def test_resume_checks_the_checkpoint_itself_not_only_the_invocation(base, tmp_p
     _refused(capsys, argv, "run_id")
     _rewrite_zip_data(own, lambda data: data.pop(train_ppo.RUN_ID_ATTRIBUTE))
     assert train_ppo.prepare(train_ppo.parse_args(argv)).out == old.resolve()
+    # an optional hyperparameter is checked too: SB3's target_kl, off in the run
+    _rewrite_zip_data(own, lambda data: data.update(target_kl=0.05))
+    _refused(capsys, argv, "not a checkpoint of the run", "target_kl: checkpoint 0.05, run None")
 
 
 def test_the_docs_say_exactly_which_options_a_resume_may_change(run, monkeypatch):

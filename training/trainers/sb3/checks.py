@@ -237,7 +237,7 @@ def _check_hyperparameters(hp: dict, path: Path) -> None:
     finite_number(where("log_std_init"), hp["log_std_init"])
     if "residual_scale" in hp:
         finite_number(where("residual_scale"), hp["residual_scale"], 0, low_open=True)
-    if "target_kl" in hp:  # SB3's early stop of an update's epochs (None: off)
+    if "target_kl" in hp:  # SB3's early stop of an update's epochs (left out: off)
         finite_number(where("target_kl"), hp["target_kl"], 0, low_open=True)
     if "critic_warmup_steps" in hp:
         warmup = _int_at_least(where("critic_warmup_steps"), hp["critic_warmup_steps"], 0)
@@ -432,13 +432,13 @@ def _compare_with_checkpoint(plan: Plan) -> None:
                           "ent_coef", "max_grad_norm"))  # fmt: skip
     for name in names:
         check(name, data.get(name, _MISSING), hp[name])
-    if not sac:  # SB3 saves target_kl (None when off) with every PPO model
-        check("target_kl", data.get("target_kl", _MISSING), hp.get("target_kl"))
     if sac:
         mode = "sac"  # its policy_kwargs (the record says single)
         coef = data.get("ent_coef", _MISSING)
         if not _serialized(coef):
             check("ent_coef", coef, hp["ent_coef"])
+    else:  # SB3 saves target_kl (None when off) with every PPO model
+        check("target_kl", data.get("target_kl", _MISSING), hp.get("target_kl"))
     # SB3 counts one env per batch row: copies x robots in multi mode.
     check("n_envs (batch rows)", data.get("n_envs", _MISSING), hp["n_envs"] * plan.rows_per_step)
     check("seed", data.get("seed", _MISSING), plan.args.seed)
