@@ -43,7 +43,7 @@ ENV_ID = "CoTransport-v1"
 #: The keywords that turn v1 into v0 exactly (v0 counted every step without contact as lost).
 V0_OVERRIDES = {"tracking_tolerance": 0.0}
 
-START_MODES = ("random", "paper")
+START_MODES = ("random", "paper", "ring")
 
 # Section V of the paper: p_1(0), p_2(0), p_3(0) and p_o(0); v_o(0) = 0.
 PAPER_ROBOT_START = ((-7.0, 1.0), (-9.0, 1.0), (-9.0, -1.0))
@@ -85,8 +85,8 @@ class TransportConfig:
     ``None`` picks the largest step ``h`` dividing ``control_dt`` with
     ``h sqrt(k_f N) <= 0.3``; 0.025 s at the defaults), ``episode_seconds``.
     Task: ``command`` (a name in :data:`cotransport_env.commands.COMMANDS` or a
-    :class:`~cotransport_env.commands.VelocityCommand`), ``start`` (``"random"`` or
-    ``"paper"``, or a start of the task). Observation options (off by default):
+    :class:`~cotransport_env.commands.VelocityCommand`), ``start`` (``"random"``,
+    ``"paper"`` or ``"ring"``, or a start of the task). Observation options (off by default):
     ``observe_last_actions`` (the last k actions as commanded, normalised, newest first) and
     ``observe_robot_velocity`` (each robot's velocity in the last step, as sensed), fields
     after the built-in ones (:data:`cotransport_env.task.OBSERVATION`). Scenario: ``scenario`` (a name in

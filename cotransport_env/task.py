@@ -583,6 +583,38 @@ def _random_start(sim, idx: np.ndarray, u: np.ndarray) -> None:
     sim.object_vel[idx] = cfg.start_velocity_noise * ball[:, n]
 
 
+#: The ring start's spread of directions: robot ``i`` starts in the direction ``l_i + b_i``, ``b_i``
+#: uniform in the ball of this radius (so within ``asin(0.75)``, 48.6 degrees, of ``l_i``: the
+#: paper's Section V start is 45 degrees off for robot 1 and 15 for the others).
+RING_DIRECTION_SPREAD = 0.75
+
+
+def _ring_start_uniforms(cfg) -> int:
+    return _random_start_uniforms(cfg) + cfg.n_robots
+
+
+def _ring_start(sim, idx: np.ndarray, u: np.ndarray) -> None:
+    # Robot i in the direction l_i + b_i (b_i uniform in the ball of radius
+    # RING_DIRECTION_SPREAD < 1 = |l_i|, so never opposite l_i) at a distance uniform in
+    # [D + D_o, D + D_o + noise] from the object, so never inside it; the object's velocity
+    # as in the random start.
+    from cotransport_env.commands import normals_from_uniforms
+
+    cfg = sim.config
+    m, n, d = idx.size, cfg.n_robots, cfg.dim
+    k_dir = _even((n + 1) * d)
+    normal = normals_from_uniforms(u[:, :k_dir])[:, : (n + 1) * d].reshape(m, n + 1, d)
+    radius = u[:, k_dir : k_dir + n + 1] ** (1.0 / d)
+    norm = np.sqrt(np.einsum("mkd,mkd->mk", normal, normal))[..., None]
+    ball = normal / np.where(norm > 0.0, norm, 1.0) * radius[..., None]
+    heading = sim.directions + RING_DIRECTION_SPREAD * ball[:, :n]
+    heading /= np.sqrt(np.einsum("mkd,mkd->mk", heading, heading))[..., None]
+    distance = cfg.contact_radius + cfg.start_position_noise * u[:, k_dir + n + 1 :]
+    sim.object_pos[idx] = 0.0
+    sim.robot_pos[idx] = heading * distance[..., None]
+    sim.object_vel[idx] = cfg.start_velocity_noise * ball[:, n]
+
+
 def _paper_start(sim, idx: np.ndarray, u: np.ndarray) -> None:
     from cotransport_env.config import PAPER_OBJECT_START, PAPER_ROBOT_START
 
@@ -606,6 +638,17 @@ STARTS: dict[str, StartRule] = {
         "``p_o = [-8, 0]``, ``v_o = 0`` (dim 2, N 3 only)",
         lambda cfg: 0,
         _paper_start,
+    ),
+    "ring": StartRule(
+        "ring",
+        "``p_o = 0``, robot ``i`` in the direction ``l_i + b_i`` (``b_i`` uniform in the ball "
+        "of radius ``RING_DIRECTION_SPREAD`` 0.75: within 48.6 degrees of ``l_i``) at a "
+        "distance uniform in ``[D + D_o, D + D_o + start_position_noise]`` from the object "
+        "(never inside it), ``v_o`` as in ``random``; "
+        "a wider start for training (with ``start_position_noise`` 0.7 it holds the paper's "
+        "Section V start)",
+        _ring_start_uniforms,
+        _ring_start,
     ),
 }
 

@@ -33,12 +33,21 @@ def test_dry_run_lists_every_gain_search_run_and_the_comparison(capsys, tmp_path
         for seed in (0, 1):  # trained in a staging folder beside its place
             folder = tmp_path / "models" / scenario / mode / f".seed{seed}.incomplete"
             (line,) = [t for t in trains if f"--out {folder} " in t]
-            # What the preset's learners observe, and the residual's base.
-            observe = study.PRESET_OBSERVATION.get(scenario)
-            if observe:
-                assert f"--env-kwargs {json.dumps(observe, sort_keys=True)}" in line
+            # Where the preset's learners start and what they observe, and the residual's base.
+            from training.evaluation.study.jobs import PRESET_CONFIG, PRESET_START
+
+            kwargs = {
+                **PRESET_START.get(scenario, {}),
+                **study.PRESET_OBSERVATION.get(scenario, {}),
+            }
+            if kwargs:
+                assert f"--env-kwargs {json.dumps(kwargs, sort_keys=True)}" in line
             else:
                 assert "--env-kwargs" not in line
+            own = PRESET_CONFIG.get((scenario, mode))
+            assert ("--config" in line) == (own is not None)
+            if own is not None:
+                assert f"--config training/configs/{own} " in line
             predictor = mode == "residual" and scenario in study.PREDICTOR_PRESETS
             assert ("--predictor" in line) == predictor
             if mode == "residual":

@@ -364,6 +364,11 @@ def test_start_rules_and_config_starts_agree():
             from cotransport_env.config import PAPER_ROBOT_START
 
             np.testing.assert_array_equal(world["robot_pos"], PAPER_ROBOT_START)
+        elif name == "ring":
+            cfg = env.config
+            dist = np.linalg.norm(world["robot_pos"] - world["object_pos"], axis=1)
+            assert (dist >= cfg.contact_radius).all()
+            assert (dist <= cfg.contact_radius + cfg.start_position_noise).all()
         else:
             cfg = env.config
             offset = world["robot_pos"] - cfg.direction_matrix * cfg.contact_radius
@@ -396,3 +401,66 @@ def test_the_qp_controllers_read_the_observation_through_the_configs_task():
     ctrl = DecentralizedQPController(par.config)
     assert ctrl.layout == par.agent_layout
     ctrl.predict(observations["robot_0"])
+
+
+def _ring_world(cfg, batch=4000, seed=0):
+    sim = TransportSim(cfg, batch_size=batch, backend="numpy")
+    sim.reset_many(range(batch), [np.random.default_rng(seed + k) for k in range(batch)])
+    return sim
+
+
+@pytest.mark.parametrize(("n", "d"), [(2, 1), (3, 2), (4, 3)])
+def test_ring_start_lies_around_the_object_never_inside(n, d):
+    """The ring start's support, checked against its definition on many draws: robot ``i`` at a
+    distance in ``[D + D_o, D + D_o + noise]`` (never penetrating), within asin(0.75) of
+    ``l_i``; the distances fill the range (uniform: mean at its middle); the object's speed
+    below ``start_velocity_noise``."""
+    cfg = TransportConfig(n_robots=n, dim=d, start="ring", start_position_noise=0.7)
+    sim = _ring_world(cfg)
+    rel = sim.robot_pos - sim.object_pos[:, None, :]
+    dist = np.linalg.norm(rel, axis=-1)
+    lo, hi = cfg.contact_radius, cfg.contact_radius + 0.7
+    assert dist.min() >= lo - 1e-12 and dist.max() <= hi + 1e-12
+    assert abs(dist.mean() - (lo + hi) / 2) < 0.02
+    cos = np.einsum("bnd,nd->bn", rel / dist[..., None], cfg.direction_matrix)
+    assert cos.min() >= np.sqrt(1 - task.RING_DIRECTION_SPREAD**2) - 1e-12
+    if d > 1:  # the directions spread (in 1D each robot stays on its side)
+        assert cos.min() < np.cos(np.radians(40))
+    assert np.linalg.norm(sim.object_vel, axis=-1).max() <= cfg.start_velocity_noise
+    np.testing.assert_array_equal(sim.object_pos, 0.0)
+
+
+def test_ring_start_holds_the_papers_start():
+    """With ``start_position_noise`` 0.7 the paper's Section V start (relative to the object)
+    is inside the ring's support: some draws come within 0.15 m of every robot's place."""
+    from cotransport_env.config import PAPER_OBJECT_START, PAPER_ROBOT_START
+
+    cfg = TransportConfig(start="ring", start_position_noise=0.7)
+    want = np.asarray(PAPER_ROBOT_START) - np.asarray(PAPER_OBJECT_START)
+    sim = _ring_world(cfg, batch=20000)
+    rel = sim.robot_pos - sim.object_pos[:, None, :]
+    for i in range(3):
+        assert np.linalg.norm(rel[:, i] - want[i], axis=-1).min() < 0.15
+    narrow = _ring_world(cfg.replace(start_position_noise=0.1), batch=20000)
+    rel = narrow.robot_pos - narrow.object_pos[:, None, :]
+    assert np.linalg.norm(rel[:, 0] - want[0], axis=-1).min() > 0.4  # the default noise does not
+
+
+def test_ring_start_same_on_both_backends():
+    """The compiled backend resets a ring start with the numpy rule (no kernel for it) and
+    steps it compiled: the same episodes as the numpy reference, across an autoreset."""
+    from cotransport_env import compiled
+
+    if not compiled.AVAILABLE:
+        pytest.fail("numba is a dependency of the package; it must be importable here")
+    cfg = TransportConfig(start="ring", start_position_noise=0.7, scenario="disturbed",
+                          episode_seconds=1.0)  # fmt: skip
+    envs = [CoTransportVectorEnv(3, config=cfg, backend=b) for b in ("numpy", "numba")]
+    obs = [e.reset(seed=7)[0] for e in envs]
+    np.testing.assert_allclose(obs[0], obs[1], rtol=1e-9, atol=1e-12)
+    rng = np.random.default_rng(0)
+    for _ in range(30):  # episodes of 20 steps: one autoreset
+        a = rng.uniform(-1, 1, size=envs[0].action_space.shape)
+        out = [e.step(a) for e in envs]
+        np.testing.assert_allclose(out[0][0], out[1][0], rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(out[0][1], out[1][1], rtol=1e-7, atol=1e-9)

@@ -71,6 +71,19 @@ PREDICTOR_PRESETS = ("delayed", "hard")
 #: got worse as the rate fell (0.0072 m/s at 12M, 0.0081 at 15.5M; the constant rate 0.0058
 #: and 0.0055), and on noisy at 4M 0.0351 against 0.0335.
 PRESET_BUDGET = {("nominal", "single"): 16_000_000, ("disturbed", "single"): 16_000_000}
+#: Where the learners of a preset start their training episodes, when not at the suite's start
+#: (config fields given with ``--env-kwargs``; the suite plays every policy from its own starts,
+#: and the row label names the difference). The paper's episode starts out of the default start's
+#: distribution (robot 1 is 1.02 m from its place in the formation, the default draws within
+#: 0.1 m): PPO single on disturbed trained from it lost the object there (seed 0 at 16M
+#: env-steps; from the paper's start on circle commands 4 of 5 seeds lost it at least once in 8
+#: episodes, while from random starts none did). The ``ring`` start with
+#: ``start_position_noise`` 0.7 holds the paper's start and never starts a robot inside the
+#: object (seed 0 at 4M env-steps: no loss from the paper's start in 8 episodes).
+PRESET_START = {"disturbed": {"start": "ring", "start_position_noise": 0.7}}
+#: The hyperparameter file of the (preset, mode) pairs that do not train with
+#: ``training/configs/<mode>.json`` (a file of that folder).
+PRESET_CONFIG = {("delayed", "residual"): "residual_fine.json"}
 #: The modes of the ablation (the presets of :data:`PRESET_OBSERVATION`).
 ABLATION_MODES = ("single", "residual")
 #: What a run keeps (the rest is code or scratch: docs/guide/training.md, "Files you can trust").
@@ -177,6 +190,19 @@ def preset_observation(scenario: str, ablation: bool = False) -> dict:
     return {} if ablation else dict(PRESET_OBSERVATION.get(scenario, {}))
 
 
+def preset_env_kwargs(scenario: str, ablation: bool = False) -> dict:
+    """Every config field the study's learners of ``scenario`` train with beyond the
+    scenario: its start (:data:`PRESET_START`) and observation options (none in the
+    ablation)."""
+    return {**PRESET_START.get(scenario, {}), **preset_observation(scenario, ablation)}
+
+
+def config_file(mode: str, scenario: str | None = None) -> Path:
+    """The hyperparameter file the study trains ``mode`` on ``scenario`` with:
+    :data:`PRESET_CONFIG`'s for the pair, else ``training/configs/<mode>.json``."""
+    return CONFIG_DIR / PRESET_CONFIG.get((scenario, mode), f"{mode}.json")
+
+
 def study_pairs(modes, scenarios) -> list[tuple[str, str]]:
     """The ``(preset, mode)`` rows of the study for ``modes`` and ``scenarios``, in table
     order: each preset's modes, where :data:`MODE_PRESETS` trains that mode on it."""
@@ -185,22 +211,24 @@ def study_pairs(modes, scenarios) -> list[tuple[str, str]]:
 
 def _hyperparameters(mode: str, budget_scale: float, scenario: str | None = None
                      ) -> tuple[dict, list[str]]:  # fmt: skip
-    """What ``train_ppo`` records as the run's hyperparameters (its config file, comments
-    left out, with the study's budget: :data:`PRESET_BUDGET` for its pair, else the file's,
-    times ``budget_scale``) and the options that give that budget."""
-    path = CONFIG_DIR / f"{mode}.json"
+    """What ``train_ppo`` records as the run's hyperparameters (its config file,
+    :func:`config_file`, comments left out, with the study's budget: :data:`PRESET_BUDGET` for
+    its pair, else the file's, times ``budget_scale``) and the options that give that file and
+    budget."""
+    path = config_file(mode, scenario)
     hp = {k: v for k, v in json.loads(path.read_text(encoding="utf-8")).items()
           if not k.startswith("_")}  # fmt: skip
-    options = []
+    options = [] if path.name == f"{mode}.json" else ["--config", shown(path)]
     preset_budget = PRESET_BUDGET.get((scenario, mode))
     if preset_budget is not None:
         hp["total_timesteps"] = preset_budget
     if budget_scale != 1.0:
         hp["total_timesteps"] = max(1, round(hp["total_timesteps"] * budget_scale))
         hp["eval_freq"] = max(1, round(hp["eval_freq"] * budget_scale))
-        options = ["--eval-freq", str(hp["eval_freq"])]
     if preset_budget is not None or budget_scale != 1.0:
-        options = ["--total-timesteps", str(hp["total_timesteps"]), *options]
+        options += ["--total-timesteps", str(hp["total_timesteps"])]
+    if budget_scale != 1.0:
+        options += ["--eval-freq", str(hp["eval_freq"])]
     return hp, options
 
 
@@ -214,9 +242,9 @@ def train_job(models: Path, layout: Layout, scenario: str, mode: str, seed: int,
     hp, budget = _hyperparameters(mode, budget_scale, scenario)
     argv = ["training.train_ppo", "--mode", mode, "--scenario", scenario, "--seed", str(seed),
             "--out", shown(staging), "--no-progress-bar", *budget]  # fmt: skip
-    observe = preset_observation(scenario, ablation)
-    if observe:
-        argv += ["--env-kwargs", json.dumps(observe, sort_keys=True)]
+    env_kwargs = preset_env_kwargs(scenario, ablation)
+    if env_kwargs:
+        argv += ["--env-kwargs", json.dumps(env_kwargs, sort_keys=True)]
     deps: tuple[str, ...] = ()
     gains_file, predictor = None, False
     if mode == "residual":
@@ -228,7 +256,7 @@ def train_job(models: Path, layout: Layout, scenario: str, mode: str, seed: int,
             argv += ["--gains", shown(gains_file)]
         if not skip_gains:
             deps = (f"{'gains-predictor' if predictor else 'gains'}/{scenario}",)
-    config = TransportConfig(control_dt=DEFAULT_CONTROL_DT, scenario=scenario, **observe)
+    config = TransportConfig(control_dt=DEFAULT_CONTROL_DT, scenario=scenario, **env_kwargs)
     expect = {
         "mode": mode,
         "seed": seed,
