@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -458,3 +459,47 @@ def test_a_second_study_on_the_same_root_and_an_out_that_is_a_file_are_refused(t
     with pytest.raises(SystemExit) as exc:
         study.main([*TINY, "--out", str(tmp_path / "afile")])
     assert exc.value.code == 2 and "exists and is not a folder" in capsys.readouterr().err
+
+
+def test_a_pair_of_its_own_config_file_trains_with_it_and_is_kept_when_it_did(tmp_path):
+    """PRESET_CONFIG: the job passes the pair's file, expects its hyperparameters (what
+    train_ppo records from it, checked like any config), and so does the ablation's job of the
+    same pair; the other presets' runs of that mode keep the mode's file."""
+    import json
+
+    from training import CONFIG_DIR
+    from training.evaluation.study.jobs import PRESET_CONFIG, Layout, train_job
+    from training.train_ppo import Args, load_hyperparameters
+
+    assert PRESET_CONFIG
+    for (preset, mode), name in PRESET_CONFIG.items():
+        path = CONFIG_DIR / name
+        hp = load_hyperparameters(Args(mode=mode, config=str(path)))  # a valid file of the mode
+        plain = json.loads((CONFIG_DIR / f"{mode}.json").read_text())
+        assert any(hp[k] != plain[k] for k in hp)  # it is not the mode's file again
+        for ablation in (False, True):
+            job = train_job(tmp_path / "models", Layout.of(tmp_path), preset, mode, 0, 1.0,
+                            True, ablation=ablation)  # fmt: skip
+            k = job.argv.index("--config")
+            assert Path(job.argv[k + 1]).resolve() == path.resolve()
+            assert job.expect["hyperparameters"] == hp
+        other = next(s for s in SCENARIO_NAMES if (s, mode) not in PRESET_CONFIG)
+        job = train_job(tmp_path / "models", Layout.of(tmp_path), other, mode, 0, 1.0, True)
+        assert "--config" not in job.argv
+        want = {k: v for k, v in plain.items() if not k.startswith("_")}
+        assert job.expect["hyperparameters"] == want
+
+
+def test_a_preset_of_its_own_start_trains_from_it(tmp_path):
+    """PRESET_START: the preset's runs (every mode) train from its start, and the job expects
+    that config, so a finished run from the suite's start is not kept."""
+    from cotransport_env import TransportConfig
+    from training.evaluation.study.jobs import PRESET_START, Layout, train_job
+
+    assert PRESET_START
+    for preset, start in PRESET_START.items():
+        for mode in ("single", "residual"):
+            job = train_job(tmp_path / "models", Layout.of(tmp_path), preset, mode, 0, 1.0, True)
+            cfg = TransportConfig.from_record(job.expect["env_config"])
+            assert {k: getattr(cfg, k) for k in start} == start
+            assert cfg.scenario == preset
