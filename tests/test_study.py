@@ -243,14 +243,27 @@ def test_the_overview_has_one_row_per_mode_and_training_preset(tmp_path):
         ["hard", "QP, tuned gains (k_v=2)", 0.5, "", 3, 25],
         ["hard", "PPO single, trained on scenario=nominal", 0.6, 0.2, 10, 125],
         ["hard", "PPO single", 0.25, -0.5, 0, 125],
+        # a run trained from another start: the suite's start here, its label says so
+        [
+            "nominal",
+            "PPO single, trained on scenario=hard, trained with start=ring (here random)",
+            0.05,
+            4.0,
+            0,
+            125,
+        ],
+        ["hard", "PPO single, trained with start=ring (here random)", 0.3, -0.4, 1, 125],
     ]
     with open(tmp_path / "results.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(cols)
         w.writerows(rows)
     table = {r["policy"]: r for r in study.overview_rows(tmp_path)}
+    ring = "PPO single, trained on hard, trained with start=ring (here random)"
     assert list(table) == ["QP, tuned gains (per scenario)", "PPO single, trained on nominal",
-                           "PPO single, trained on hard"]  # fmt: skip
+                           "PPO single, trained on hard", ring]  # fmt: skip
+    assert table[ring]["nominal"] == "0.0500 (+400%)"
+    assert table[ring]["hard"] == "0.3000 (-40%), 1/125 lost"  # one row, both cells
     assert table["QP, tuned gains (per scenario)"]["hard"] == "0.5000, 3/25 lost"
     assert table["PPO single, trained on nominal"]["nominal"] == "0.0200 (+100%)"
     assert table["PPO single, trained on nominal"]["hard"] == "0.6000 (+20%), 10/125 lost"

@@ -224,9 +224,13 @@ def overview_rows(out: Path) -> list[dict]:
             label = "QP + predictor, tuned (per scenario with a delay)"
         elif is_learned(label):
             # "PPO single" on its own training preset, "PPO single, trained on scenario=X"
-            # elsewhere: one row per (mode, training preset).
+            # elsewhere: one row per (mode, training preset). A training field the suite sets
+            # for everyone follows the preset in both ("..., trained with start=ring ...").
             base, _, trained = label.partition(", trained on scenario=")
-            label = f"{base}, trained on {trained or r['scenario']}"
+            if not trained:
+                base, sep, rest = base.partition(", trained with ")
+                trained = r["scenario"] + (sep + rest if sep else "")
+            label = f"{base}, trained on {trained}"
         cell = f"{float(r['mean_tracking_error']):.4f}"
         rel = r.get("rel_diff_to_tuned_qp", "")
         if rel not in ("", "nan") and not r["policy"].startswith("QP, tuned"):
