@@ -52,7 +52,8 @@ REQUIRED_HP = (
     "eval_freq", "n_eval_episodes",
 )  # fmt: skip
 OPTIONAL_HP = ("residual_scale", "lr_schedule", "critic_input", "lstm_hidden_size",
-               "n_lstm_layers", "shared_lstm", "critic_warmup_steps", "target_kl")  # fmt: skip
+               "n_lstm_layers", "shared_lstm", "critic_warmup_steps", "target_kl",
+               "log_std_min")  # fmt: skip
 #: Mode sac's hyperparameters (``training/configs/sac.json``): all required, none optional.
 #: ``train_freq`` counts vector steps (each ``n_envs`` env-steps, SB3's rule for a VecEnv),
 #: ``learning_starts``, ``total_timesteps`` and ``eval_freq`` env-steps.
@@ -239,6 +240,13 @@ def _check_hyperparameters(hp: dict, path: Path) -> None:
         finite_number(where("residual_scale"), hp["residual_scale"], 0, low_open=True)
     if "target_kl" in hp:  # SB3's early stop of an update's epochs (left out: off)
         finite_number(where("target_kl"), hp["target_kl"], 0, low_open=True)
+    if "log_std_min" in hp:  # a floor on the policy's log-std, kept after every update
+        finite_number(where("log_std_min"), hp["log_std_min"])
+        if hp["log_std_min"] > hp["log_std_init"]:
+            raise ValueError(
+                f"{where('log_std_min')} = {hp['log_std_min']} must be <= log_std_init "
+                f"({hp['log_std_init']}): the floor would raise the initial exploration noise"
+            )
     if "critic_warmup_steps" in hp:
         warmup = _int_at_least(where("critic_warmup_steps"), hp["critic_warmup_steps"], 0)
         if warmup >= hp["total_timesteps"]:

@@ -124,3 +124,35 @@ class CriticWarmup(BaseCallback):
 
     def _on_step(self) -> bool:
         return True
+
+
+class LogStdFloor(BaseCallback):
+    """``log_std_min`` of the config: the policy's state-independent log standard deviation
+    (SB3's ``policy.log_std``, one per action entry) is clamped to at least ``floor`` before
+    every rollout and when training ends, so every rollout explores with a standard deviation of
+    at least ``exp(floor)`` and the exported policy has it too (a projected gradient step: the
+    update itself is SB3's). Against a policy whose noise shrinks until one clipped step moves
+    its mean by many standard deviations (MAPPO's collapses at long budgets,
+    docs/guide/training.md)."""
+
+    def __init__(self, floor: float):
+        super().__init__()
+        self.floor = float(floor)
+
+    def _clamp(self) -> None:
+        import torch
+
+        with torch.no_grad():
+            self.model.policy.log_std.clamp_(min=self.floor)
+
+    def _on_training_start(self) -> None:
+        self._clamp()
+
+    def _on_rollout_start(self) -> None:
+        self._clamp()
+
+    def _on_training_end(self) -> None:
+        self._clamp()
+
+    def _on_step(self) -> bool:
+        return True

@@ -244,7 +244,7 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
 
     from training.evaluation import evaluate_policy_on
     from training.policies import RunPolicy
-    from training.trainers.sb3.residual import CriticWarmup, zero_init_policy
+    from training.trainers.sb3.residual import CriticWarmup, LogStdFloor, zero_init_policy
 
     args, hp, config, out, gains = plan.args, plan.hp, plan.config, plan.out, plan.gains
     resume, rows = plan.resume, plan.rows_per_step
@@ -413,6 +413,8 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
     callbacks = [eval_cb, Checkpoint(args.checkpoint_freq * rows)]
     if hp.get("critic_warmup_steps"):
         callbacks.append(CriticWarmup(hp["critic_warmup_steps"] * rows))
+    if "log_std_min" in hp:
+        callbacks.append(LogStdFloor(hp["log_std_min"]))
     budget = hp["total_timesteps"] * rows
     t0 = time.perf_counter()
     interrupted = False

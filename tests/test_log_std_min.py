@@ -1,0 +1,107 @@
+"""``log_std_min``: a floor on a PPO policy's log standard deviation (an optional
+hyperparameter, off in every shipped config), kept after every update."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+
+def _train(tmp_path, hp, mode="single", **kwargs):
+    from training.train_ppo import Args, main
+
+    cfg = tmp_path / "hp.json"
+    cfg.write_text(json.dumps(hp))
+    return main(Args(mode=mode, seed=1, out=tmp_path / "run", config=cfg, n_envs=4,
+                     progress_bar=False, checkpoint_freq=128,
+                     env_kwargs=json.dumps({"episode_seconds": 1.0}), **kwargs))  # fmt: skip
+
+
+@pytest.mark.parametrize("mode", ["single", "mappo"])
+def test_a_run_with_a_floor_keeps_it_records_it_and_loads(tmp_path, tiny_ppo_hp, mode):
+    """With a large learning rate the log-std moves in the first updates; with the floor at
+    its initial value every exported log-std (best, final) and every checkpoint's stays at or
+    above it (single: some entry was pushed down onto it, where the run without the floor
+    goes below, the next test)."""
+    from stable_baselines3 import PPO
+
+    from training.policies import load_run
+
+    hp = {**tiny_ppo_hp, "learning_rate": 0.05, "n_epochs": 4, "log_std_min": -1.0}
+    if mode == "mappo":
+        hp["critic_input"] = "agent_specific"
+    out = _train(tmp_path, hp, mode=mode)
+    record = json.loads((out / "args.json").read_text())
+    assert record["hyperparameters"]["log_std_min"] == -1.0
+    exported = [np.load(out / f"policy_{w}.npz")["log_std"] for w in ("best", "final")]
+    zips = sorted((out / "checkpoints").glob("*.zip"))
+    assert zips
+    saved = [PPO.load(z, device="cpu").policy.log_std.detach().numpy() for z in zips]
+    for log_std in [*exported, *saved]:
+        assert (log_std >= -1.0 - 1e-7).all(), log_std
+    if mode == "single":
+        assert np.isclose(exported[1], -1.0, atol=1e-7).any(), exported[1]  # the floor held
+    load_run(out)  # the exported arrays, as for any run
+
+
+def test_without_the_floor_the_same_run_goes_below_it(tmp_path, tiny_ppo_hp):
+    """The test above can fail: the same run without the floor ends with a log-std below
+    the initial value."""
+    hp = {**tiny_ppo_hp, "learning_rate": 0.05, "n_epochs": 4}
+    out = _train(tmp_path, hp)
+    assert (np.load(out / "policy_final.npz")["log_std"] < -1.0 - 1e-3).any()
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        (
+            float("nan"),
+            r"log_std_min \(from .*hp.json or its option\) must be a finite number, got nan",
+        ),
+        ("0.01", r"log_std_min \(from .*\) must be a number, got '0.01'"),
+        (None, r"log_std_min \(from .*\) must be a number, got None"),
+        (True, r"log_std_min \(from .*\) must be a number, got True"),
+        (-0.5, r"log_std_min \(from .*\) = -0.5 must be <= log_std_init \(-1.0\)"),
+    ],
+)
+def test_bad_floors_are_refused_naming_the_key(tmp_path, tiny_ppo_hp, value, message):
+    hp = {**tiny_ppo_hp, "log_std_min": value}
+    with pytest.raises(ValueError, match=message):
+        _train(tmp_path, hp)
+    assert not (tmp_path / "run").exists()
+
+
+def test_sac_refuses_the_floor(tmp_path):
+    """SAC's log-std is a network output (clipped by SB3), not a parameter: its own set
+    refuses the key, naming it."""
+    from training import CONFIG_DIR
+
+    hp = json.loads((CONFIG_DIR / "sac.json").read_text())
+    hp["log_std_min"] = -3.0
+    with pytest.raises(ValueError, match=r"unknown hyperparameter\(s\) \['log_std_min'\]"):
+        _train(tmp_path, hp, mode="sac")
+
+
+def test_a_resumed_run_keeps_its_floor_and_refuses_another(tmp_path, tiny_ppo_hp, capsys):
+    from training import train_ppo
+
+    hp = {**tiny_ppo_hp, "learning_rate": 0.05, "n_epochs": 4, "log_std_min": -1.0}
+    out = _train(tmp_path, hp)
+    ckpt = sorted((out / "checkpoints").glob("*.zip"))[-1]
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({**hp, "log_std_min": -1.5}))
+    argv = ["--config", str(other), "--no-progress-bar", "--resume", str(ckpt), "--seed", "1",
+            "--n-envs", "4", "--checkpoint-freq", "128",
+            "--total-timesteps", "512", "--env-kwargs", json.dumps({"episode_seconds": 1.0})]  # fmt: skip
+    with pytest.raises(SystemExit) as exc:
+        train_ppo.cli(argv)
+    assert exc.value.code == 2
+    assert "hyperparameter log_std_min" in capsys.readouterr().err
+    argv[1] = str(tmp_path / "hp.json")  # the run's own file: resumes, the floor still held
+    train_ppo.cli(argv)
+    record = json.loads((out / "args.json").read_text())
+    assert record["hyperparameters"]["total_timesteps"] == 512
+    assert (np.load(out / "policy_final.npz")["log_std"] >= -1.0 - 1e-7).all()
