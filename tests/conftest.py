@@ -36,3 +36,22 @@ def tiny_ppo_hp() -> dict:
         "max_grad_norm": 0.5, "net_arch": [16, 16], "log_std_init": -1.0,
         "total_timesteps": 256, "residual_scale": 0.3, "eval_freq": 128, "n_eval_episodes": 2,
     }  # fmt: skip
+
+
+@pytest.fixture
+def train_tiny(tmp_path):
+    """``train_tiny(hp, mode="single", **args)``: ``train_ppo`` with the config ``hp`` (written
+    to ``tmp_path/hp.json``) on 1-second episodes, 4 copies, seed 1, into ``tmp_path/run``;
+    returns the run folder."""
+    import json
+
+    def train(hp: dict, mode: str = "single", **kwargs):
+        from training.train_ppo import Args, main
+
+        cfg = tmp_path / "hp.json"
+        cfg.write_text(json.dumps(hp))
+        return main(Args(mode=mode, seed=1, out=tmp_path / "run", config=cfg, n_envs=4,
+                         progress_bar=False, checkpoint_freq=128,
+                         env_kwargs=json.dumps({"episode_seconds": 1.0}), **kwargs))  # fmt: skip
+
+    return train

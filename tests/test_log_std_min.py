@@ -9,18 +9,8 @@ import numpy as np
 import pytest
 
 
-def _train(tmp_path, hp, mode="single", **kwargs):
-    from training.train_ppo import Args, main
-
-    cfg = tmp_path / "hp.json"
-    cfg.write_text(json.dumps(hp))
-    return main(Args(mode=mode, seed=1, out=tmp_path / "run", config=cfg, n_envs=4,
-                     progress_bar=False, checkpoint_freq=128,
-                     env_kwargs=json.dumps({"episode_seconds": 1.0}), **kwargs))  # fmt: skip
-
-
 @pytest.mark.parametrize("mode", ["single", "mappo"])
-def test_a_run_with_a_floor_keeps_it_records_it_and_loads(tmp_path, tiny_ppo_hp, mode):
+def test_a_run_with_a_floor_keeps_it_records_it_and_loads(tmp_path, train_tiny, tiny_ppo_hp, mode):
     """With a large learning rate the log-std moves in the first updates; with the floor at
     its initial value every exported log-std (best, final) and every checkpoint's stays at or
     above it (single: some entry was pushed down onto it, where the run without the floor
@@ -32,7 +22,7 @@ def test_a_run_with_a_floor_keeps_it_records_it_and_loads(tmp_path, tiny_ppo_hp,
     hp = {**tiny_ppo_hp, "learning_rate": 0.05, "n_epochs": 4, "log_std_min": -1.0}
     if mode == "mappo":
         hp["critic_input"] = "agent_specific"
-    out = _train(tmp_path, hp, mode=mode)
+    out = train_tiny(hp, mode=mode)
     record = json.loads((out / "args.json").read_text())
     assert record["hyperparameters"]["log_std_min"] == -1.0
     exported = [np.load(out / f"policy_{w}.npz")["log_std"] for w in ("best", "final")]
@@ -46,11 +36,11 @@ def test_a_run_with_a_floor_keeps_it_records_it_and_loads(tmp_path, tiny_ppo_hp,
     load_run(out)  # the exported arrays, as for any run
 
 
-def test_without_the_floor_the_same_run_goes_below_it(tmp_path, tiny_ppo_hp):
+def test_without_the_floor_the_same_run_goes_below_it(tmp_path, train_tiny, tiny_ppo_hp):
     """The test above can fail: the same run without the floor ends with a log-std below
     the initial value."""
     hp = {**tiny_ppo_hp, "learning_rate": 0.05, "n_epochs": 4}
-    out = _train(tmp_path, hp)
+    out = train_tiny(hp)
     assert (np.load(out / "policy_final.npz")["log_std"] < -1.0 - 1e-3).any()
 
 
@@ -67,14 +57,14 @@ def test_without_the_floor_the_same_run_goes_below_it(tmp_path, tiny_ppo_hp):
         (-0.5, r"log_std_min \(from .*\) = -0.5 must be <= log_std_init \(-1.0\)"),
     ],
 )
-def test_bad_floors_are_refused_naming_the_key(tmp_path, tiny_ppo_hp, value, message):
+def test_bad_floors_are_refused_naming_the_key(tmp_path, train_tiny, tiny_ppo_hp, value, message):
     hp = {**tiny_ppo_hp, "log_std_min": value}
     with pytest.raises(ValueError, match=message):
-        _train(tmp_path, hp)
+        train_tiny(hp)
     assert not (tmp_path / "run").exists()
 
 
-def test_sac_refuses_the_floor(tmp_path):
+def test_sac_refuses_the_floor(tmp_path, train_tiny):
     """SAC's log-std is a network output (clipped by SB3), not a parameter: its own set
     refuses the key, naming it."""
     from training import CONFIG_DIR
@@ -82,14 +72,16 @@ def test_sac_refuses_the_floor(tmp_path):
     hp = json.loads((CONFIG_DIR / "sac.json").read_text())
     hp["log_std_min"] = -3.0
     with pytest.raises(ValueError, match=r"unknown hyperparameter\(s\) \['log_std_min'\]"):
-        _train(tmp_path, hp, mode="sac")
+        train_tiny(hp, mode="sac")
 
 
-def test_a_resumed_run_keeps_its_floor_and_refuses_another(tmp_path, tiny_ppo_hp, capsys):
+def test_a_resumed_run_keeps_its_floor_and_refuses_another(
+    tmp_path, train_tiny, tiny_ppo_hp, capsys
+):
     from training import train_ppo
 
     hp = {**tiny_ppo_hp, "learning_rate": 0.05, "n_epochs": 4, "log_std_min": -1.0}
-    out = _train(tmp_path, hp)
+    out = train_tiny(hp)
     ckpt = sorted((out / "checkpoints").glob("*.zip"))[-1]
     other = tmp_path / "other.json"
     other.write_text(json.dumps({**hp, "log_std_min": -1.5}))

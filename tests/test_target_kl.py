@@ -9,18 +9,10 @@ import numpy as np
 import pytest
 
 
-def _train(tmp_path, hp, mode="single", **kwargs):
-    from training.train_ppo import Args, main
-
-    cfg = tmp_path / "hp.json"
-    cfg.write_text(json.dumps(hp))
-    return main(Args(mode=mode, seed=1, out=tmp_path / "run", config=cfg, n_envs=4,
-                     progress_bar=False, checkpoint_freq=128,
-                     env_kwargs=json.dumps({"episode_seconds": 1.0}), **kwargs))  # fmt: skip
-
-
 @pytest.mark.parametrize("mode", ["single", "mappo"])
-def test_a_run_with_target_kl_records_it_gives_it_to_ppo_and_loads(tmp_path, tiny_ppo_hp, mode):
+def test_a_run_with_target_kl_records_it_gives_it_to_ppo_and_loads(
+    tmp_path, train_tiny, tiny_ppo_hp, mode
+):
     from stable_baselines3 import PPO
 
     from training.policies import load_run
@@ -28,7 +20,7 @@ def test_a_run_with_target_kl_records_it_gives_it_to_ppo_and_loads(tmp_path, tin
     hp = {**tiny_ppo_hp, "target_kl": 0.015, "n_epochs": 4}
     if mode == "mappo":
         hp["critic_input"] = "agent_specific"
-    out = _train(tmp_path, hp, mode=mode)
+    out = train_tiny(hp, mode=mode)
     record = json.loads((out / "args.json").read_text())
     assert record["hyperparameters"]["target_kl"] == 0.015
     zips = sorted((out / "checkpoints").glob("*.zip"))
@@ -39,8 +31,8 @@ def test_a_run_with_target_kl_records_it_gives_it_to_ppo_and_loads(tmp_path, tin
 
 
 @pytest.mark.parametrize("value", [0, -0.01, float("nan"), "0.01", None, True])
-def test_bad_target_kl_values_are_refused_naming_the_key(tmp_path, tiny_ppo_hp, value):
+def test_bad_target_kl_values_are_refused_naming_the_key(tmp_path, train_tiny, tiny_ppo_hp, value):
     hp = {**tiny_ppo_hp, "target_kl": value}
     with pytest.raises(ValueError, match="target_kl"):
-        _train(tmp_path, hp)
+        train_tiny(hp)
     assert not (tmp_path / "run").exists()
