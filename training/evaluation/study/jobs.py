@@ -82,8 +82,14 @@ PRESET_BUDGET = {("nominal", "single"): 16_000_000, ("disturbed", "single"): 16_
 #: object (seed 0 at 4M env-steps: no loss from the paper's start in 8 episodes).
 PRESET_START = {"disturbed": {"start": "ring", "start_position_noise": 0.7}}
 #: The hyperparameter file of the (preset, mode) pairs that do not train with
-#: ``training/configs/<mode>.json`` (a file of that folder).
-PRESET_CONFIG = {("delayed", "residual"): "residual_fine.json"}
+#: ``training/configs/<mode>.json`` (a file of that folder; its ``_comment`` says why): the
+#: residual on delayed explores less (its base, the QP + predictor, is close to the best it can
+#: do), MAPPO on nominal trains for 8M env-steps with a floor on its log-std (without it, it
+#: collapses at long budgets). MAPPO on hard keeps ``mappo.json``.
+PRESET_CONFIG = {
+    ("delayed", "residual"): "residual_fine.json",
+    ("nominal", "mappo"): "mappo_floor.json",
+}
 #: The modes of the ablation (the presets of :data:`PRESET_OBSERVATION`).
 ABLATION_MODES = ("single", "residual")
 #: What a run keeps (the rest is code or scratch: docs/guide/training.md, "Files you can trust").
