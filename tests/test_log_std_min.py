@@ -1,5 +1,6 @@
 """``log_std_min``: a floor on a PPO policy's log standard deviation (an optional
-hyperparameter, off in every shipped config), kept after every update."""
+hyperparameter; of the shipped configs only ``mappo_floor.json`` sets it), kept after every
+update."""
 
 from __future__ import annotations
 
@@ -97,3 +98,65 @@ def test_a_resumed_run_keeps_its_floor_and_refuses_another(
     record = json.loads((out / "args.json").read_text())
     assert record["hyperparameters"]["total_timesteps"] == 512
     assert (np.load(out / "policy_final.npz")["log_std"] >= -1.0 - 1e-7).all()
+
+
+@pytest.mark.parametrize("policy", ["single", "mappo"])
+def test_the_callback_raises_every_entry_below_the_floor_to_it_and_leaves_the_others(policy):
+    """On both policy classes (SB3's and MAPPO's own), whatever the tiny runs above do to
+    their log-std: entries below the floor are set to it at training start and before every
+    rollout, the others are left alone."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import PPO
+
+    from training.trainers.sb3.mappo import MappoPolicy
+    from training.trainers.sb3.residual import LogStdFloor
+
+    env = gym.make("Pendulum-v1")  # 3 observations: MAPPO's actor reads the first 2
+    env.action_space = gym.spaces.Box(-2.0, 2.0, (2,))
+    if policy == "mappo":
+        model = PPO(MappoPolicy, env, n_steps=8, batch_size=8, device="cpu",
+                    policy_kwargs={"actor_obs_size": 2})  # fmt: skip
+    else:
+        model = PPO("MlpPolicy", env, n_steps=8, batch_size=8, device="cpu")
+    cb = LogStdFloor(-2.5)
+    cb.init_callback(model)
+    for hook in (lambda: cb.on_training_start({}, {}), cb.on_rollout_start):
+        with torch.no_grad():
+            model.policy.log_std.copy_(torch.tensor([-5.0, -1.0]))
+        hook()
+        np.testing.assert_array_equal(model.policy.log_std.detach().numpy(), [-2.5, -1.0])
+
+
+def test_an_interrupted_run_saves_its_final_policy_above_the_floor(
+    tmp_path, train_tiny, tiny_ppo_hp, monkeypatch
+):
+    """A stop (SIGINT/SIGTERM) during an update ends learn() without on_training_end: the
+    final model and policy are still clamped before they are saved."""
+    import signal
+
+    import torch
+    from stable_baselines3 import PPO
+
+    from training.runs.stop_signals import Stopped
+
+    calls = []
+    original = PPO.train
+
+    def train_then_stop(self):
+        original(self)
+        calls.append(1)
+        if len(calls) == 3:  # an update pushed the log-std below the floor, then the signal
+            with torch.no_grad():
+                self.policy.log_std.fill_(-1.7)
+            raise Stopped(int(signal.SIGINT))
+
+    monkeypatch.setattr(PPO, "train", train_then_stop)
+    hp = {**tiny_ppo_hp, "log_std_min": -1.0, "total_timesteps": 2048, "eval_freq": 100000}
+    out = train_tiny(hp)
+    summary = json.loads((out / "train_summary.json").read_text())
+    assert summary["interrupted"] and len(calls) == 3
+    for name in ("policy_final.npz", "policy_best.npz"):
+        assert (np.load(out / name)["log_std"] >= -1.0 - 1e-7).all(), name
+    final = PPO.load(out / "final_model.zip", device="cpu")
+    assert (final.policy.log_std.detach().numpy() >= -1.0 - 1e-7).all()

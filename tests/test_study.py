@@ -481,7 +481,7 @@ def test_a_pair_of_its_own_config_file_trains_with_it_and_is_kept_when_it_did(tm
     import json
 
     from training import CONFIG_DIR
-    from training.evaluation.study.jobs import PRESET_CONFIG, Layout, train_job
+    from training.evaluation.study.jobs import PRESET_BUDGET, PRESET_CONFIG, Layout, train_job
     from training.train_ppo import Args, load_hyperparameters
 
     assert PRESET_CONFIG
@@ -489,25 +489,33 @@ def test_a_pair_of_its_own_config_file_trains_with_it_and_is_kept_when_it_did(tm
         path = CONFIG_DIR / name
         hp = load_hyperparameters(Args(mode=mode, config=str(path)))  # a valid file of the mode
         plain = json.loads((CONFIG_DIR / f"{mode}.json").read_text())
-        assert any(hp[k] != plain[k] for k in hp)  # it is not the mode's file again
+        assert any(hp[k] != plain.get(k) for k in hp)  # it is not the mode's file again
         for ablation in (False, True):
             job = train_job(tmp_path / "models", Layout.of(tmp_path), preset, mode, 0, 1.0,
                             True, ablation=ablation)  # fmt: skip
             k = job.argv.index("--config")
             assert Path(job.argv[k + 1]).resolve() == path.resolve()
             assert job.expect["hyperparameters"] == hp
-        other = next(s for s in SCENARIO_NAMES if (s, mode) not in PRESET_CONFIG)
-        job = train_job(tmp_path / "models", Layout.of(tmp_path), other, mode, 0, 1.0, True)
-        assert "--config" not in job.argv
-        want = {k: v for k, v in plain.items() if not k.startswith("_")}
-        assert job.expect["hyperparameters"] == want
+        # the study's other presets of that mode keep the mode's file (MAPPO on hard)
+        others = [s for s in study.MODE_PRESETS[mode] if (s, mode) not in PRESET_CONFIG]
+        assert others
+        for other in others:
+            job = train_job(tmp_path / "models", Layout.of(tmp_path), other, mode, 0, 1.0, True)
+            assert "--config" not in job.argv
+            want = {k: v for k, v in plain.items() if not k.startswith("_")}
+            if (other, mode) in PRESET_BUDGET:
+                want["total_timesteps"] = PRESET_BUDGET[(other, mode)]
+            assert job.expect["hyperparameters"] == want
 
 
 def test_a_preset_of_its_own_start_trains_from_it(tmp_path):
     """PRESET_START: the preset's runs (every mode) train from its start, and the job expects
-    that config, so a finished run from the suite's start is not kept."""
+    that config, so a finished run from the suite's start is not kept (and one from its own
+    start is)."""
+    import json
+
     from cotransport_env import TransportConfig
-    from training.evaluation.study.jobs import PRESET_START, Layout, train_job
+    from training.evaluation.study.jobs import PRESET_START, Layout, run_staleness, train_job
 
     assert PRESET_START
     for preset, start in PRESET_START.items():
@@ -516,3 +524,15 @@ def test_a_preset_of_its_own_start_trains_from_it(tmp_path):
             cfg = TransportConfig.from_record(job.expect["env_config"])
             assert {k: getattr(cfg, k) for k in start} == start
             assert cfg.scenario == preset
+        # the shipped run of the last job (trained from that start) is kept; the same run with
+        # a record from the suite's start is not
+        import shutil
+
+        from training import MODELS_DIR
+
+        shutil.copytree(MODELS_DIR / preset / mode / "seed0", job.output)
+        assert run_staleness(job) is None
+        record = json.loads((job.output / "args.json").read_text())
+        record["env_config"] = cfg.replace(start="random", start_position_noise=0.1).to_record()
+        (job.output / "args.json").write_text(json.dumps(record))
+        assert "env_config differs" in run_staleness(job)

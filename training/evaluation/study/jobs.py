@@ -79,7 +79,9 @@ PRESET_BUDGET = {("nominal", "single"): 16_000_000, ("disturbed", "single"): 16_
 #: env-steps; from the paper's start on circle commands 4 of 5 seeds lost it at least once in 8
 #: episodes, while from random starts none did). The ``ring`` start with
 #: ``start_position_noise`` 0.7 holds the paper's start and never starts a robot inside the
-#: object (seed 0 at 4M env-steps: no loss from the paper's start in 8 episodes).
+#: object (seed 0 at 4M env-steps: no loss from the paper's start in 8 episodes). The run's
+#: training-time evaluations, and so its best model, are on episodes of its training config
+#: (ring starts); the suite plays the random and paper starts.
 PRESET_START = {"disturbed": {"start": "ring", "start_position_noise": 0.7}}
 #: The hyperparameter file of the (preset, mode) pairs that do not train with
 #: ``training/configs/<mode>.json`` (a file of that folder; its ``_comment`` says why): the

@@ -126,24 +126,30 @@ class CriticWarmup(BaseCallback):
         return True
 
 
+def clamp_log_std(model, floor: float) -> None:
+    """Clamp ``model.policy.log_std`` (SB3's state-independent log standard deviation, one
+    per action entry) to at least ``floor``, in place."""
+    import torch
+
+    with torch.no_grad():
+        model.policy.log_std.clamp_(min=float(floor))
+
+
 class LogStdFloor(BaseCallback):
-    """``log_std_min`` of the config: the policy's state-independent log standard deviation
-    (SB3's ``policy.log_std``, one per action entry) is clamped to at least ``floor`` before
-    every rollout and when training ends, so every rollout explores with a standard deviation of
-    at least ``exp(floor)`` and the exported policy has it too (a projected gradient step: the
-    update itself is SB3's). Against a policy whose noise shrinks until one clipped step moves
-    its mean by many standard deviations (MAPPO's collapses at long budgets,
-    docs/guide/training.md)."""
+    """``log_std_min`` of the config: the policy's log standard deviation is clamped to at least
+    ``floor`` (:func:`clamp_log_std`) when training starts, before every rollout and when it
+    ends, so every rollout explores with a standard deviation of at least ``exp(floor)`` (a
+    projected gradient step: the update itself is SB3's). The trainer clamps once more before it
+    saves the final model, which an interrupted run reaches without ``on_training_end``. Against
+    a policy whose noise shrinks until one clipped step moves its mean by many standard
+    deviations (MAPPO's collapses at long budgets, docs/guide/training.md)."""
 
     def __init__(self, floor: float):
         super().__init__()
         self.floor = float(floor)
 
     def _clamp(self) -> None:
-        import torch
-
-        with torch.no_grad():
-            self.model.policy.log_std.clamp_(min=self.floor)
+        clamp_log_std(self.model, self.floor)
 
     def _on_training_start(self) -> None:
         self._clamp()

@@ -244,7 +244,12 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
 
     from training.evaluation import evaluate_policy_on
     from training.policies import RunPolicy
-    from training.trainers.sb3.residual import CriticWarmup, LogStdFloor, zero_init_policy
+    from training.trainers.sb3.residual import (
+        CriticWarmup,
+        LogStdFloor,
+        clamp_log_std,
+        zero_init_policy,
+    )
 
     args, hp, config, out, gains = plan.args, plan.hp, plan.config, plan.out, plan.gains
     resume, rows = plan.resume, plan.rows_per_step
@@ -439,6 +444,8 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
 
     # A second signal must not cut the saving short: it is held (and recorded).
     with stops.held():
+        if "log_std_min" in hp:  # an interrupted learn() never reached on_training_end
+            clamp_log_std(model, hp["log_std_min"])
         _save_sb3(model, venv, out, "final_model.zip", "vecnormalize.pkl")
         export_policy(model, venv, out, "final")
         if not eval_cb.valid:  # no evaluation ran (a very short or early-stopped run)
