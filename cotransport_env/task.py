@@ -564,23 +564,29 @@ def _random_start_uniforms(cfg) -> int:
     return _even((cfg.n_robots + 1) * cfg.dim) + cfg.n_robots + 1
 
 
-def _random_start(sim, idx: np.ndarray, u: np.ndarray) -> None:
-    # Uniform points in balls: a Gaussian direction and a radius u^(1/dim); rows 0..N-1
-    # are the robots' offsets from the formation, row N the object velocity.
+def _unit_balls(u: np.ndarray, n: int, d: int) -> np.ndarray:
+    """``(m, n + 1, d)`` points uniform in the unit ball of ``R^d`` from the first
+    :func:`_random_start_uniforms` uniforms of each row of ``u``: a Gaussian direction and a
+    radius ``u^(1/d)``."""
     from cotransport_env.commands import normals_from_uniforms
 
-    cfg = sim.config
-    m, n, d = idx.size, cfg.n_robots, cfg.dim
-    k_dir = _even((n + 1) * d)
+    m, k_dir = u.shape[0], _even((n + 1) * d)
     normal = normals_from_uniforms(u[:, :k_dir])[:, : (n + 1) * d].reshape(m, n + 1, d)
-    radius = u[:, k_dir:] ** (1.0 / d)
+    radius = u[:, k_dir : k_dir + n + 1] ** (1.0 / d)
     norm = np.sqrt(np.einsum("mkd,mkd->mk", normal, normal))[..., None]
-    ball = normal / np.where(norm > 0.0, norm, 1.0) * radius[..., None]
+    return normal / np.where(norm > 0.0, norm, 1.0) * radius[..., None]
+
+
+def _random_start(sim, idx: np.ndarray, u: np.ndarray) -> None:
+    # Rows 0..N-1 of the balls are the robots' offsets from the formation, row N the object
+    # velocity.
+    cfg = sim.config
+    ball = _unit_balls(u, cfg.n_robots, cfg.dim)
     sim.object_pos[idx] = 0.0
     sim.robot_pos[idx] = (
-        sim.directions * cfg.contact_radius + cfg.start_position_noise * ball[:, :n]
+        sim.directions * cfg.contact_radius + cfg.start_position_noise * ball[:, : cfg.n_robots]
     )
-    sim.object_vel[idx] = cfg.start_velocity_noise * ball[:, n]
+    sim.object_vel[idx] = cfg.start_velocity_noise * ball[:, cfg.n_robots]
 
 
 #: The ring start's spread of directions: robot ``i`` starts in the direction ``l_i + b_i``, ``b_i``
@@ -596,20 +602,14 @@ def _ring_start_uniforms(cfg) -> int:
 def _ring_start(sim, idx: np.ndarray, u: np.ndarray) -> None:
     # Robot i in the direction l_i + b_i (b_i uniform in the ball of radius
     # RING_DIRECTION_SPREAD < 1 = |l_i|, so never opposite l_i) at a distance uniform in
-    # [D + D_o, D + D_o + noise] from the object, so never inside it; the object's velocity
-    # as in the random start.
-    from cotransport_env.commands import normals_from_uniforms
-
+    # [D + D_o, D + D_o + noise] from the object (the last N uniforms), so never inside it;
+    # the object's velocity as in the random start.
     cfg = sim.config
-    m, n, d = idx.size, cfg.n_robots, cfg.dim
-    k_dir = _even((n + 1) * d)
-    normal = normals_from_uniforms(u[:, :k_dir])[:, : (n + 1) * d].reshape(m, n + 1, d)
-    radius = u[:, k_dir : k_dir + n + 1] ** (1.0 / d)
-    norm = np.sqrt(np.einsum("mkd,mkd->mk", normal, normal))[..., None]
-    ball = normal / np.where(norm > 0.0, norm, 1.0) * radius[..., None]
+    n = cfg.n_robots
+    ball = _unit_balls(u, n, cfg.dim)
     heading = sim.directions + RING_DIRECTION_SPREAD * ball[:, :n]
     heading /= np.sqrt(np.einsum("mkd,mkd->mk", heading, heading))[..., None]
-    distance = cfg.contact_radius + cfg.start_position_noise * u[:, k_dir + n + 1 :]
+    distance = cfg.contact_radius + cfg.start_position_noise * u[:, -n:]
     sim.object_pos[idx] = 0.0
     sim.robot_pos[idx] = heading * distance[..., None]
     sim.object_vel[idx] = cfg.start_velocity_noise * ball[:, n]

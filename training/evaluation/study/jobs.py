@@ -226,7 +226,7 @@ def _hyperparameters(mode: str, budget_scale: float, scenario: str | None = None
     path = config_file(mode, scenario)
     hp = {k: v for k, v in json.loads(path.read_text(encoding="utf-8")).items()
           if not k.startswith("_")}  # fmt: skip
-    options = [] if path.name == f"{mode}.json" else ["--config", shown(path)]
+    options = ["--config", shown(path)] if (scenario, mode) in PRESET_CONFIG else []
     preset_budget = PRESET_BUDGET.get((scenario, mode))
     if preset_budget is not None:
         hp["total_timesteps"] = preset_budget

@@ -137,10 +137,10 @@ def clamp_log_std(model, floor: float) -> None:
 
 class LogStdFloor(BaseCallback):
     """``log_std_min`` of the config: the policy's log standard deviation is clamped to at least
-    ``floor`` (:func:`clamp_log_std`) when training starts, before every rollout and when it
-    ends, so every rollout explores with a standard deviation of at least ``exp(floor)`` (a
-    projected gradient step: the update itself is SB3's). The trainer clamps once more before it
-    saves the final model, which an interrupted run reaches without ``on_training_end``. Against
+    ``floor`` (:func:`clamp_log_std`) when training starts and before every rollout, so every
+    rollout explores with a standard deviation of at least ``exp(floor)`` (a projected gradient
+    step: the update itself is SB3's). The trainer clamps once more before it saves the final
+    model, finished or interrupted (an interrupted run never reaches ``on_training_end``). Against
     a policy whose noise shrinks until one clipped step moves its mean by many standard
     deviations (MAPPO's collapses at long budgets, docs/guide/training.md)."""
 
@@ -155,9 +155,6 @@ class LogStdFloor(BaseCallback):
         self._clamp()
 
     def _on_rollout_start(self) -> None:
-        self._clamp()
-
-    def _on_training_end(self) -> None:
         self._clamp()
 
     def _on_step(self) -> bool:

@@ -444,7 +444,7 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
 
     # A second signal must not cut the saving short: it is held (and recorded).
     with stops.held():
-        if "log_std_min" in hp:  # an interrupted learn() never reached on_training_end
+        if "log_std_min" in hp:  # after the last update, finished or interrupted
             clamp_log_std(model, hp["log_std_min"])
         _save_sb3(model, venv, out, "final_model.zip", "vecnormalize.pkl")
         export_policy(model, venv, out, "final")
