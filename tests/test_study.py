@@ -341,9 +341,18 @@ def test_a_run_replaced_outside_the_study_is_kept_with_its_own_time(tiny, tmp_pa
     assert first["train/nominal/single/seed0"]["run_seconds"] == record["wall_seconds"]
     record["wall_seconds"] = 1234.5  # the same run, trained again by hand
     (run / "train_summary.json").write_text(json.dumps(record))
-    jobs = study.main([*TINY, "--out", str(root)])["jobs"]
+    summary = study.main([*TINY, "--out", str(root)])
+    jobs = summary["jobs"]
     replaced, other = jobs["train/nominal/single/seed0"], jobs["train/nominal/single/seed1"]
     assert replaced["status"] == "kept" and replaced["wall_seconds"] == 1234.5
+    # the study's job time sums what every job took, the replaced run's own time included
+    # (this invocation, which kept everything, took next to nothing: its wall_seconds)
+    walls = [j["wall_seconds"] for j in jobs.values()]
+    assert summary["job_seconds"]["total"] == pytest.approx(sum(walls), abs=0.2)
+    assert summary["job_seconds"]["total"] > 1234.5
+    assert summary["job_seconds"]["by_kind"]["train"] > 1234.5
+    assert summary["job_seconds"]["untimed"] == []
+    assert summary["wall_seconds"] < summary["job_seconds"]["total"]
     assert replaced["where"].startswith("outside the study")
     assert other["wall_seconds"] == first["train/nominal/single/seed1"]["wall_seconds"]
     assert other["where"] == "local"

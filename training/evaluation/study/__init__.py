@@ -376,10 +376,35 @@ class Study:
         for e in jobs.values():
             counts[e["status"]] = counts.get(e["status"], 0) + 1
         summary = {"package_version": cotransport_env.__version__, "counts": counts,
-                   **(extra or {}), "jobs": jobs}  # fmt: skip
+                   "job_seconds": job_seconds(jobs), **(extra or {}), "jobs": jobs}  # fmt: skip
         self.layout.results.mkdir(parents=True, exist_ok=True)
         atomic_write_json(self.layout.results / SUMMARY, summary)
         return summary
+
+
+def job_seconds(jobs: dict) -> dict:
+    """What the study's jobs took, from each job's recorded ``wall_seconds`` (a kept job keeps
+    the time of the invocation that ran it, or its run's own ``train_summary.json``): the
+    total and per kind, in seconds, and the jobs with no recorded time (``untimed``: e.g. gain
+    searches kept from before the study timed them). The whole study's time on ``L`` lanes is
+    about ``total / L`` (README, benchmark page); this invocation's own time is
+    ``wall_seconds``.
+
+    >>> job_seconds({"a": {"kind": "train", "wall_seconds": 10.0},
+    ...              "b": {"kind": "train", "wall_seconds": 5.5}, "c": {"kind": "gains"}})
+    {'total': 15.5, 'by_kind': {'train': 15.5}, 'untimed': ['c']}
+    """
+    by_kind: dict[str, float] = {}
+    untimed = []
+    for key, e in jobs.items():
+        wall = e.get("wall_seconds")
+        if isinstance(wall, int | float) and not isinstance(wall, bool) and math.isfinite(wall):
+            by_kind[e.get("kind", "?")] = by_kind.get(e.get("kind", "?"), 0.0) + float(wall)
+        else:
+            untimed.append(key)
+    total = round(sum(by_kind.values()), 1)
+    return {"total": total, "by_kind": {k: round(v, 1) for k, v in by_kind.items()},
+            "untimed": untimed}  # fmt: skip
 
 
 def _run_seconds(run: Path) -> float | None:

@@ -69,8 +69,13 @@ PREDICTOR_PRESETS = ("delayed", "hard")
 #: improving at 4M too (4 of 5 seeds not at the plateau, median last-quarter gain 11.5%). A
 #: learning rate decayed linearly to 0 (``lr_schedule``) did not help on nominal: seed 0 at 16M
 #: got worse as the rate fell (0.0072 m/s at 12M, 0.0081 at 15.5M; the constant rate 0.0058
-#: and 0.0055), and on noisy at 4M 0.0351 against 0.0335.
-PRESET_BUDGET = {("nominal", "single"): 16_000_000, ("disturbed", "single"): 16_000_000}
+#: and 0.0055), and on noisy at 4M 0.0351 against 0.0335. PPO single on mismatch, delayed and
+#: failure was not at the plateau at 4M either (0/5, 0/5 and 1/5 seeds; median last-quarter
+#: gains 27.7%, 18.6% and 9.3%), so they train for 16M too.
+PRESET_BUDGET = {
+    (scenario, "single"): 16_000_000
+    for scenario in ("nominal", "mismatch", "delayed", "disturbed", "failure")
+}
 #: Where the learners of a preset start their training episodes, when not at the suite's start
 #: (config fields given with ``--env-kwargs``; the suite plays every policy from its own starts,
 #: and the row label names the difference). The paper's episode starts out of the default start's
