@@ -505,9 +505,12 @@ def test_a_pair_of_its_own_config_file_trains_with_it_and_is_kept_when_it_did(tm
             k = job.argv.index("--config")
             assert Path(job.argv[k + 1]).resolve() == path.resolve()
             assert job.expect["hyperparameters"] == hp
-        # the study's other presets of that mode keep the mode's file (MAPPO on hard)
+    # the study's other presets of each mode keep the mode's file (residual on nominal)
+    kept = 0
+    for mode in {mode for _, mode in PRESET_CONFIG}:
+        plain = json.loads((CONFIG_DIR / f"{mode}.json").read_text())
         others = [s for s in study.MODE_PRESETS[mode] if (s, mode) not in PRESET_CONFIG]
-        assert others
+        kept += len(others)
         for other in others:
             job = train_job(tmp_path / "models", Layout.of(tmp_path), other, mode, 0, 1.0, True)
             assert "--config" not in job.argv
@@ -515,6 +518,7 @@ def test_a_pair_of_its_own_config_file_trains_with_it_and_is_kept_when_it_did(tm
             if (other, mode) in PRESET_BUDGET:
                 want["total_timesteps"] = PRESET_BUDGET[(other, mode)]
             assert job.expect["hyperparameters"] == want
+    assert kept
 
 
 def test_a_preset_of_its_own_start_trains_from_it(tmp_path):
