@@ -341,9 +341,18 @@ def test_a_run_replaced_outside_the_study_is_kept_with_its_own_time(tiny, tmp_pa
     assert first["train/nominal/single/seed0"]["run_seconds"] == record["wall_seconds"]
     record["wall_seconds"] = 1234.5  # the same run, trained again by hand
     (run / "train_summary.json").write_text(json.dumps(record))
-    jobs = study.main([*TINY, "--out", str(root)])["jobs"]
+    summary = study.main([*TINY, "--out", str(root)])
+    jobs = summary["jobs"]
     replaced, other = jobs["train/nominal/single/seed0"], jobs["train/nominal/single/seed1"]
     assert replaced["status"] == "kept" and replaced["wall_seconds"] == 1234.5
+    # the study's job time sums what every job took, the replaced run's own time included
+    # (this invocation, which kept everything, took next to nothing: its wall_seconds)
+    walls = [j["wall_seconds"] for j in jobs.values()]
+    assert summary["job_seconds"]["total"] == pytest.approx(sum(walls), abs=0.2)
+    assert summary["job_seconds"]["total"] > 1234.5
+    assert summary["job_seconds"]["by_kind"]["train"] > 1234.5
+    assert summary["job_seconds"]["untimed"] == []
+    assert summary["wall_seconds"] < summary["job_seconds"]["total"]
     assert replaced["where"].startswith("outside the study")
     assert other["wall_seconds"] == first["train/nominal/single/seed1"]["wall_seconds"]
     assert other["where"] == "local"
@@ -496,9 +505,12 @@ def test_a_pair_of_its_own_config_file_trains_with_it_and_is_kept_when_it_did(tm
             k = job.argv.index("--config")
             assert Path(job.argv[k + 1]).resolve() == path.resolve()
             assert job.expect["hyperparameters"] == hp
-        # the study's other presets of that mode keep the mode's file (MAPPO on hard)
+    # the study's other presets of each mode keep the mode's file (residual on nominal)
+    kept = 0
+    for mode in {mode for _, mode in PRESET_CONFIG}:
+        plain = json.loads((CONFIG_DIR / f"{mode}.json").read_text())
         others = [s for s in study.MODE_PRESETS[mode] if (s, mode) not in PRESET_CONFIG]
-        assert others
+        kept += len(others)
         for other in others:
             job = train_job(tmp_path / "models", Layout.of(tmp_path), other, mode, 0, 1.0, True)
             assert "--config" not in job.argv
@@ -506,6 +518,7 @@ def test_a_pair_of_its_own_config_file_trains_with_it_and_is_kept_when_it_did(tm
             if (other, mode) in PRESET_BUDGET:
                 want["total_timesteps"] = PRESET_BUDGET[(other, mode)]
             assert job.expect["hyperparameters"] == want
+    assert kept
 
 
 def test_a_preset_of_its_own_start_trains_from_it(tmp_path):
