@@ -262,13 +262,15 @@ def _task_table(name: str) -> str:
 def study_summary(path: str = "docs/results/study/study_summary.json") -> str:
     """The study's jobs and wall times from the summary it writes
     (``training.evaluation.study``: every job's kind, status and wall time, the backend, the
-    lanes and the last invocation's wall time)."""
+    lanes, the whole study's recorded job time (``job_seconds``) and the last invocation's
+    wall time)."""
     import json
     from pathlib import Path
 
     file = Path(__file__).resolve().parents[2] / path
     summary = json.loads(file.read_text())
-    missing = [k for k in ("jobs", "lanes", "backend", "package_version") if k not in summary]
+    missing = [k for k in ("jobs", "lanes", "backend", "package_version", "job_seconds")
+               if k not in summary]  # fmt: skip
     if missing:
         raise PluginError(f"{path} has no {missing} (not written by this version's study)")
     jobs = summary["jobs"].values()
@@ -284,11 +286,11 @@ def study_summary(path: str = "docs/results/study/study_summary.json") -> str:
         if walls:
             rows.append((what, f"{len(walls)}, {sum(walls):.0f} s of job time "
                                f"({min(walls):.0f}-{max(walls):.0f} s each)"))  # fmt: skip
-    timed = [j["wall_seconds"] for j in jobs if isinstance(j.get("wall_seconds"), int | float)]
-    if timed:
-        rows.append(("all recorded job time over the lanes",
-                     f"{sum(timed) / summary['lanes'] / 3600:.2f} h (a study from nothing, "
-                     "without the untimed jobs)"))  # fmt: skip
+    total, untimed = summary["job_seconds"]["total"], summary["job_seconds"]["untimed"]
+    rows.append(("all recorded job time over the lanes",
+                 f"{total / summary['lanes'] / 3600:.2f} h (a study from nothing; "
+                 f"{len(untimed)} untimed job(s) not counted: "
+                 f"{', '.join(untimed) or 'none'})"))  # fmt: skip
     if "wall_seconds" in summary:
         rows.append(("the last invocation, wall", f"{summary['wall_seconds'] / 60:.1f} min"))
     return _table(rows)
