@@ -86,6 +86,18 @@ def test_the_split_is_the_mean_of_each_part_and_the_parts_weigh_up_to_the_whole(
     assert split["lost"] == 0
 
 
+def test_one_oracle_plays_two_evaluations_as_two_fresh_ones():
+    """Its step counter starts again at an evaluation's first call (every episode starting)."""
+    config = _config()
+    steps = failure.failure_steps(config, SEEDS)
+    oracle = failure.StopAtFailure(_Spy(config), steps)
+    first = evaluate_policy_on(oracle, config, SEEDS)
+    second = evaluate_policy_on(oracle, config, SEEDS)
+    fresh = evaluate_policy_on(failure.StopAtFailure(_Spy(config), steps), config, SEEDS)
+    np.testing.assert_array_equal(second.tracking_error, first.tracking_error)
+    np.testing.assert_array_equal(second.tracking_error, fresh.tracking_error)
+
+
 def test_bad_input_is_refused_naming_it():
     with pytest.raises(ValueError, match="robot_failure=False"):
         failure.failure_steps(TransportConfig(), SEEDS)
@@ -95,6 +107,21 @@ def test_bad_input_is_refused_naming_it():
     oracle = failure.StopAtFailure(_Spy(config), np.array([3, 4]))
     with pytest.raises(ValueError, match="given 2 failing steps, the evaluation plays 4"):
         evaluate_policy_on(oracle, config, SEEDS)
+    for bad, error, match in [
+        ([2.7, 1.2], TypeError, "must be integers, got an array of float64"),
+        ([True, False], TypeError, "must be integers"),
+        (["3", "4"], TypeError, "must be integers"),
+        (5, ValueError, r"one per episode \(1-D\), got shape \(\)"),
+        ([[1], [2]], ValueError, r"got shape \(2, 1\)"),
+        ([3, -1], ValueError, "must be >= 0, got -1"),
+    ]:
+        with pytest.raises(error, match=match):
+            failure.StopAtFailure(_Spy(config), bad)
+    res, steps = failure.failure_results(_Spy(config), config, SEEDS)
+    with pytest.raises(ValueError, match="1 failing steps for 4 episodes"):
+        failure.split_at(res, steps[:1])
+    with pytest.raises(TypeError, match="must be integers"):
+        failure.split_at(res, steps.astype(float))
 
 
 def test_the_command_prints_the_tuned_qp_and_the_oracle(capsys):
@@ -106,5 +133,11 @@ def test_the_command_prints_the_tuned_qp_and_the_oracle(capsys):
     assert rows[0]["before"] == pytest.approx(rows[1]["before"])  # the same until the failure
     assert rows[0]["mean"] < rows[1]["mean"]  # stopping is no answer to the failure
     assert "| QP, tuned gains |" in out
-    with pytest.raises(SystemExit):
-        failure.main(["--scenario", "nominal"])
+    assert rows[0]["reached"] == 25
+    for argv, message in [(["--scenario", "nominal"], "no robot fails there"),
+                          (["--scenario", "nope"], "scenario"),
+                          (["--runs", "/no/such/run"], "--runs /no/such/run")]:  # fmt: skip
+        with pytest.raises(SystemExit) as exit_:
+            failure.main(argv)
+        assert exit_.value.code == 2
+        assert message in capsys.readouterr().err

@@ -370,6 +370,18 @@ def test_a_run_replaced_outside_the_study_is_kept_with_its_own_time(tiny, tmp_pa
     assert again["where"].startswith("outside the study")
 
 
+def test_job_seconds_sums_the_recorded_times_per_kind_and_names_the_untimed():
+    jobs = {"g": {"kind": "gains", "wall_seconds": 2.5}, "t0": {"kind": "train", "wall_seconds": 10},
+            "t1": {"kind": "train", "wall_seconds": 4.5}, "c": {"kind": "compare", "wall_seconds": 1.0},
+            "nan": {"kind": "train", "wall_seconds": float("nan")},
+            "flag": {"kind": "train", "wall_seconds": True}, "none": {"kind": "gains"},
+            "text": {"kind": "train", "wall_seconds": "12"}}  # fmt: skip
+    assert study.job_seconds(jobs) == {
+        "total": 18.0, "by_kind": {"gains": 2.5, "train": 14.5, "compare": 1.0},
+        "untimed": ["nan", "flag", "none", "text"]}  # fmt: skip
+    assert study.job_seconds({}) == {"total": 0.0, "by_kind": {}, "untimed": []}
+
+
 def test_the_ray_backend_gives_the_same_runs(tiny, tmp_path):
     """The same study as Ray tasks on a local Ray: the same policy arrays (one torch thread,
     the same seeds; the export stamps differ)."""

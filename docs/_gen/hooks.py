@@ -286,7 +286,10 @@ def study_summary(path: str = "docs/results/study/study_summary.json") -> str:
         if walls:
             rows.append((what, f"{len(walls)}, {sum(walls):.0f} s of job time "
                                f"({min(walls):.0f}-{max(walls):.0f} s each)"))  # fmt: skip
-    total, untimed = summary["job_seconds"]["total"], summary["job_seconds"]["untimed"]
+    times = summary["job_seconds"]
+    if not isinstance(times, dict) or not {"total", "untimed"} <= times.keys():
+        raise PluginError(f"{path}: job_seconds has no total and untimed (got {times!r})")
+    total, untimed = times["total"], times["untimed"]
     rows.append(("all recorded job time over the lanes",
                  f"{total / summary['lanes'] / 3600:.2f} h (a study from nothing; "
                  f"{len(untimed)} untimed job(s) not counted: "

@@ -5,8 +5,9 @@ robot that holds still from a hidden step on (``sim.episode_failure``). :func:`f
 plays a policy on the comparison suite's episodes (:func:`~training.evaluation.episodes.
 evaluate_policy_on`, the same episodes as ``training.compare``) and splits each episode's
 tracking error at that step: the mean error before it, the mean after it, and the whole
-episode's. :class:`StopAtFailure` is an oracle that knows the step: the policy until then,
-zero velocity for every robot from it on. The command prints the tuned QP, that oracle on
+episode's. :class:`StopAtFailure` is an oracle that knows the step: the policy's commands until then,
+zero commands to every robot from it on (under an action delay the robots still move on the
+commands sent before). The command prints the tuned QP, that oracle on
 the tuned QP, and the given runs::
 
     python -m training.evaluation.failure --runs training/models/failure/residual \\
@@ -28,7 +29,15 @@ from cotransport_env import TransportConfig
 from cotransport_env.vector_env import CoTransportVectorEnv
 from training.evaluation.episodes import EpisodeResults, evaluate_policy_on, evaluation_suite
 
-__all__ = ["StopAtFailure", "failure_results", "failure_split", "failure_steps", "main", "split_at"]
+__all__ = [
+    "StopAtFailure",
+    "check_steps",
+    "failure_results",
+    "failure_split",
+    "failure_steps",
+    "main",
+    "split_at",
+]
 
 
 def failure_steps(config: TransportConfig, seeds: list[int]) -> np.ndarray:
@@ -50,17 +59,35 @@ def failure_steps(config: TransportConfig, seeds: list[int]) -> np.ndarray:
     return steps
 
 
-class StopAtFailure:
-    """An oracle: ``policy``'s actions until each episode's failing step, zero for every robot
-    from it on (it is given the steps, which no observation shows). It counts the calls of
-    one evaluation: its ``t``-th call acts at step ``t`` of every row, as
-    :func:`evaluate_policy_on` calls it; a call with every ``episode_start`` set begins again
-    at step 0."""
+def check_steps(steps, episodes: int | None = None) -> np.ndarray:
+    """``steps`` as a 1-D int64 array of non-negative step indices (``episodes`` long when
+    given); ``TypeError`` for anything but integers, ``ValueError`` for another shape or a
+    negative step."""
+    arr = np.asarray(steps)
+    if arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer):
+        raise TypeError(f"failing steps must be integers, got an array of {arr.dtype}")
+    if arr.ndim != 1:
+        raise ValueError(f"failing steps must be one per episode (1-D), got shape {arr.shape}")
+    if episodes is not None and arr.shape[0] != episodes:
+        raise ValueError(f"{arr.shape[0]} failing steps for {episodes} episodes; expected one "
+                         "per episode")  # fmt: skip
+    if (arr < 0).any():
+        raise ValueError(f"failing steps must be >= 0, got {arr.min()}")
+    return arr.astype(np.int64)
 
-    def __init__(self, policy, steps: np.ndarray):
+
+class StopAtFailure:
+    """An oracle: ``policy``'s actions until each episode's failing step, zero commands to
+    every robot from it on (it is given the steps, which no observation shows). It counts the
+    calls of one evaluation: its ``t``-th call acts at step ``t`` of every row, as
+    :func:`evaluate_policy_on` calls it; a call with every ``episode_start`` set (an
+    evaluation's first) begins again at step 0. ``steps``: one non-negative integer per
+    episode."""
+
+    def __init__(self, policy, steps):
         self.policy = policy
         self.config = getattr(policy, "config", None)
-        self.steps = np.asarray(steps, dtype=np.int64)
+        self.steps = check_steps(steps)
         self.t = 0
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
@@ -79,16 +106,23 @@ class StopAtFailure:
 
 def split_at(res: EpisodeResults, steps: np.ndarray) -> dict[str, float]:
     """Each episode's mean tracking error over all its steps, over the steps before
-    ``steps`` and over those from it on, averaged over the episodes (``after``: over the
-    episodes that reached their step; a lost episode's error covers the steps before it
-    ended), and the episodes lost.
+    ``steps`` (one per episode, :func:`check_steps`) and over those from it on, averaged over
+    the episodes (``after``: over the ``reached`` episodes that played their failing step; a
+    lost episode's error covers the steps before it ended), and the episodes lost.
 
     >>> err = np.array([[1.0, 1.0, 3.0, 3.0], [2.0, 4.0, 6.0, np.nan]])
     >>> res = EpisodeResults(err, np.zeros(2), np.array([False, True]), np.zeros((2, 5, 2)), 0.05)
     >>> split_at(res, np.array([2, 1]))
-    {'mean': 3.0, 'before': 1.5, 'after': 4.0, 'lost': 1}
+    {'mean': 3.0, 'before': 1.5, 'after': 4.0, 'lost': 1, 'reached': 2}
+
+    An episode lost before its failing step has no part after it (``reached`` counts those
+    that have one):
+
+    >>> split_at(res, np.array([2, 3]))
+    {'mean': 3.0, 'before': 2.5, 'after': 3.0, 'lost': 1, 'reached': 1}
     """
     err = res.tracking_error
+    steps = check_steps(steps, err.shape[0])
     t = np.arange(err.shape[1])[None, :]
     before = np.where(t < steps[:, None], err, np.nan)
     after = np.where(t >= steps[:, None], err, np.nan)
@@ -98,7 +132,8 @@ def split_at(res: EpisodeResults, steps: np.ndarray) -> dict[str, float]:
         return float(np.nanmean(x[reached], axis=1).mean()) if reached.any() else float("nan")
 
     return {"mean": mean_of_episodes(err), "before": mean_of_episodes(before),
-            "after": mean_of_episodes(after), "lost": int(res.lost.sum())}  # fmt: skip
+            "after": mean_of_episodes(after), "lost": int(res.lost.sum()),
+            "reached": int(np.isfinite(after).any(axis=1).sum())}  # fmt: skip
 
 
 def failure_results(policy, config: TransportConfig, seeds: list[int],
@@ -156,18 +191,21 @@ def main(argv=None) -> list[dict]:
             ("QP, tuned gains, zero from the failing step (oracle)",
              [lambda c: QPController(c, **gains)], True)]  # fmt: skip
     for path in args.runs:
-        group = run_group(path)
-        rows.append((str(path), [lambda c, r=r: load_run(r) for r in group.runs], False))
+        try:
+            policies = [load_run(run) for run in run_group(path).runs]
+        except (OSError, KeyError, TypeError, ValueError) as exc:
+            p.error(f"--runs {path}: {exc}")
+        rows.append((str(path), [lambda c, q=q: q for q in policies], False))
     table = []
-    print("| policy | mean | before the failure | after | lost | episodes |")
-    print("|---|---:|---:|---:|---:|---:|")
+    print("| policy | mean | before the failure | after | lost | episodes | reached the failure |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
     for label, makers, stop in rows:
         played = [failure_results(make(config), config, seeds, stop)
                   for make in makers for config, seeds in suite.groups.values()]  # fmt: skip
         row = {"policy": label, **_pooled(played)}
         table.append(row)
         print(f"| {label} | {row['mean']:.4f} | {row['before']:.4f} | {row['after']:.4f} | "
-              f"{row['lost']} | {row['episodes']} |")  # fmt: skip
+              f"{row['lost']} | {row['episodes']} | {row['reached']} |")  # fmt: skip
     return table
 
 
