@@ -71,7 +71,8 @@ PREDICTOR_PRESETS = ("delayed", "hard")
 #: got worse as the rate fell (0.0072 m/s at 12M, 0.0081 at 15.5M; the constant rate 0.0058
 #: and 0.0055), and on noisy at 4M 0.0351 against 0.0335. PPO single on mismatch, delayed and
 #: failure was not at the plateau at 4M either (0/5, 0/5 and 1/5 seeds; median last-quarter
-#: gains 27.7%, 18.6% and 9.3%), so they train for 16M too.
+#: gains 27.7%, 18.6% and 9.3%), so they train for 16M too (then 3, 3 and 4 of 5 seeds at the
+#: plateau: docs/guide/benchmark.md).
 PRESET_BUDGET = {
     (scenario, "single"): 16_000_000
     for scenario in ("nominal", "mismatch", "delayed", "disturbed", "failure")
