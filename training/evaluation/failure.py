@@ -1,10 +1,10 @@
 """Where the tracking error of a robot failure comes from: before and after the failing step.
 
 On a config with ``robot_failure`` (the ``failure`` and ``hard`` presets) each episode has one
-robot that holds still from a hidden step on (``sim.episode_failure``). :func:`failure_split`
+robot that holds still from a hidden step on (``sim.episode_failure``). :func:`failure_results`
 plays a policy on the comparison suite's episodes (:func:`~training.evaluation.episodes.
-evaluate_policy_on`, the same episodes as ``training.compare``) and splits each episode's
-tracking error at that step: the mean error before it, the mean after it, and the whole
+evaluate_policy_on`, the same episodes as ``training.compare``) and :func:`split_at` splits
+each episode's tracking error at that step: the mean error before it, the mean after it, and the whole
 episode's. :class:`StopAtFailure` is an oracle that knows the step: the policy's commands until then,
 zero commands to every robot from it on (under an action delay the robots still move on the
 commands sent before). The command prints the tuned QP, that oracle on
@@ -33,7 +33,6 @@ __all__ = [
     "StopAtFailure",
     "check_steps",
     "failure_results",
-    "failure_split",
     "failure_steps",
     "main",
     "split_at",
@@ -144,12 +143,6 @@ def failure_results(policy, config: TransportConfig, seeds: list[int],
     if stop_at_failure:
         policy = StopAtFailure(policy, steps)
     return evaluate_policy_on(policy, config, seeds), steps
-
-
-def failure_split(policy, config: TransportConfig, seeds: list[int],
-                  stop_at_failure: bool = False) -> dict[str, float]:  # fmt: skip
-    """:func:`split_at` of :func:`failure_results`."""
-    return split_at(*failure_results(policy, config, seeds, stop_at_failure))
 
 
 def _pooled(played: list[tuple[EpisodeResults, np.ndarray]]) -> dict:
