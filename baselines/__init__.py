@@ -1,6 +1,7 @@
 """Policies that need no training: the paper's QP allocation and position-tracking controller,
-and the same with a predictor for delayed actions."""
+the same with a predictor for delayed actions, and with a new formation once a robot stops."""
 
+from baselines.failover import FailoverQPController
 from baselines.predictor import PredictorQPController
 from baselines.qp import AllocationQP, QPError, SolverFailedError, UnknownSolverError
 from baselines.qp_controller import PAPER_GAINS, DecentralizedQPController, QPController
@@ -9,6 +10,7 @@ __all__ = [
     "PAPER_GAINS",
     "AllocationQP",
     "DecentralizedQPController",
+    "FailoverQPController",
     "PredictorQPController",
     "QPController",
     "QPError",

@@ -374,12 +374,15 @@ def test_every_scenario_gets_its_table_on_the_same_episodes(model, tmp_path, sho
     argv = ["--scenario", "all", "--episodes", "1", "--gains", str(file), "--runs", str(hard)]
     rows = compare.main([*argv, *FAST, "--out", str(out)])
     table = _table(out)
-    # Paper and tuned QP, the run, zero; and the QP + predictor where there is a delay.
+    # Paper and tuned QP, the run, zero; and the QP + predictor where there is a delay, the
+    # QP + failover where robots fail.
     delayed = {s for s in SCENARIO_NAMES if TransportConfig(scenario=s).action_delay[1] > 0}
-    assert delayed == {"delayed", "hard"}
+    failing = {s for s in SCENARIO_NAMES if TransportConfig(scenario=s).robot_failure}
+    assert delayed == {"delayed", "hard"} and failing == {"failure", "hard"}
     assert [r["scenario"] for r in table] == [
-        s for s in SCENARIO_NAMES for _ in range(5 if s in delayed else 4)
+        s for s in SCENARIO_NAMES for _ in range(4 + (s in delayed) + (s in failing))
     ]
+    assert [r["policy"].startswith("QP + failover") for r in rows].count(True) == 2
     assert [r["policy"].startswith("QP + predictor") for r in rows].count(True) == 2
     label = {r["scenario"]: r["policy"] for r in rows if r["policy"].startswith("PPO")}
     assert label["nominal"] == "PPO single, trained on scenario=hard"

@@ -23,8 +23,13 @@ def test_dry_run_lists_every_gain_search_run_and_the_comparison(capsys, tmp_path
     lines = _dry(capsys, ["--seeds", "2", "--out", str(tmp_path), "--ablation-seeds", "0"])
     gains = [line for line in lines if "training.gain_search" in line]
     trains = [line for line in lines if "training.train_ppo" in line]
-    assert len(gains) == len(SCENARIO_NAMES) + len(study.PREDICTOR_PRESETS)
+    assert len(gains) == (len(SCENARIO_NAMES) + len(study.PREDICTOR_PRESETS)
+                          + len(study.FAILOVER_ROWS))  # fmt: skip
     assert sum("--predictor" in line for line in gains) == len(study.PREDICTOR_PRESETS)
+    assert study.FAILOVER_ROWS == ("failure", "hard")  # every preset with robot failures
+    for scenario in study.FAILOVER_ROWS:
+        (line,) = [g for g in gains if f"--scenario {scenario} --failover" in g]
+        assert f"tuned_gains_failover_{scenario}.json" in line
     assert all(f"--out {tmp_path / 'configs'}/tuned_gains" in line for line in gains)
     pairs = [(s, m) for s in study.TRAIN_SCENARIOS for m in study.MODES
              if s in study.MODE_PRESETS[m]]  # fmt: skip
@@ -50,9 +55,14 @@ def test_dry_run_lists_every_gain_search_run_and_the_comparison(capsys, tmp_path
             if own is not None:
                 assert f"--config training/configs/{own} " in line
             predictor = mode == "residual" and scenario in study.PREDICTOR_PRESETS
+            failover = mode == "residual" and scenario in study.FAILOVER_PRESETS
             assert ("--predictor" in line) == predictor
+            assert ("--failover" in line) == failover
             if mode == "residual":
-                assert f"tuned_gains{'_predictor' if predictor else ''}" in line
+                kind = "_predictor" if predictor else "_failover" if failover else ""
+                assert f"tuned_gains{kind}_{scenario}" in line or (
+                    scenario == "nominal" and "tuned_gains.json" in line
+                )
     # Seed-major: every (mode, preset) has seed 0 before any has seed 1.
     first_seed1 = next(k for k, line in enumerate(trains) if "--seed 1 " in line)
     assert first_seed1 == len(pairs)
@@ -201,10 +211,17 @@ def test_goals_are_read_off_the_results(tmp_path):
             pred = 0.06 if scenario == "delayed" else 0.2
             rows.append([scenario, "QP + predictor, tuned (delay=1)", pred, -0.4, -0.5, -0.3,
                          -0.01, 0, 100])  # fmt: skip
-    with open(tmp_path / "results.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(cols)
-        w.writerows(rows)
+        if scenario in ("failure", "hard"):  # above PPO single's 0.065 and 0.06
+            rows.append([scenario, "QP + failover, tuned (k_v=1)", 0.07, -0.3, -0.4, -0.2,
+                         -0.01, 0, 100])  # fmt: skip
+
+    def write(rows):
+        with open(tmp_path / "results.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(cols)
+            w.writerows(rows)
+
+    write(rows)
     goals = {g["goal"].split(":")[0] + (" " + g["policy"] if g["goal"].startswith("nominal") else ""): g["met"]
              for g in study.goal_rows(tmp_path)}  # fmt: skip
     assert goals == {"mismatch": "yes", "noisy": "no", "delayed": "no", "disturbed": "no",
@@ -213,6 +230,12 @@ def test_goals_are_read_off_the_results(tmp_path):
     by_scenario = {g["goal"].split(":")[0]: g for g in study.goal_rows(tmp_path)}
     assert "below the QP + predictor" in by_scenario["delayed"]["goal"]
     assert "QP + predictor 0.06" in by_scenario["delayed"]["value"]
+    assert "below the QP + failover" in by_scenario["failure"]["goal"]
+    assert "QP + failover 0.07" in by_scenario["failure"]["value"]
+    # a QP + failover below the best learned row: not met
+    write([r if not r[1].startswith("QP + failover") else [*r[:2], 0.05, *r[3:]] for r in rows])
+    by_scenario = {g["goal"].split(":")[0]: g for g in study.goal_rows(tmp_path)}
+    assert by_scenario["failure"]["met"] == "no" and by_scenario["mismatch"]["met"] == "yes"
     with pytest.raises(ValueError, match=r"results\.csv is missing"):
         study.goal_rows(tmp_path / "none")
 

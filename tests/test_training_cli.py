@@ -516,7 +516,7 @@ def test_the_training_cli_reports_a_bad_argument_without_traceback(tmp_path):
 # ---------------------------------------------------------------------------- gain search
 
 
-def _fake_search(control_dt, episodes, scenario="nominal", predictor=False):
+def _fake_search(control_dt, episodes, scenario="nominal", predictor=False, failover=False):
     return {"control_dt": control_dt, "scenario": scenario, "episodes": episodes, "velocity_gain": 4.0,
             "position_gain": 5.0, "mean_tracking_error": 0.01,
             "paper_gains_mean_tracking_error": 0.3,
@@ -537,8 +537,8 @@ def test_gain_search_never_writes_the_checked_in_gains_unless_asked(tmp_path, mo
     configs.mkdir()
     real = gain_search.tuned_gains_path
     monkeypatch.setattr(gain_search, "tuned_gains_path",
-                        lambda dt, scenario="nominal", predictor=False:
-                        configs / real(dt, scenario, predictor).name)  # fmt: skip
+                        lambda dt, scenario="nominal", predictor=False, failover=False:
+                        configs / real(dt, scenario, predictor, failover).name)  # fmt: skip
     monkeypatch.chdir(tmp_path)
     before = _checked_in_gains()
     for dt in ("0.05", "0.01"):

@@ -76,8 +76,14 @@ def compose(base: np.ndarray, residual: np.ndarray, scale: float) -> np.ndarray:
 def residual_base(config: TransportConfig, gains: dict):
     """The base controller of a residual run: the QP with ``gains``, or with a ``delay`` among
     them (``--predictor``) the QP + predictor (:class:`baselines.predictor.
-    PredictorQPController`, which needs ``observe_last_actions >= delay``)."""
+    PredictorQPController`, which needs ``observe_last_actions >= delay``), or with
+    ``"failover": True`` (``--failover``) the QP + failover (:class:`baselines.failover.
+    FailoverQPController`, which needs a planar config observing the robots' velocities)."""
     gains = dict(gains)
+    if gains.pop("failover", False):
+        from baselines.failover import FailoverQPController
+
+        return FailoverQPController(config, **gains)
     if "delay" in gains:
         from baselines.predictor import PredictorQPController
 

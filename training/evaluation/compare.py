@@ -168,23 +168,27 @@ COLUMNS = [
 TUNED_LABEL = "QP, tuned gains"
 #: The delay-compensating baseline's row (baselines.predictor), on scenarios with a delay.
 PREDICTOR_LABEL = "QP + predictor, tuned"
+#: The failover baseline's row (baselines.failover), on planar scenarios with robot failures.
+FAILOVER_LABEL = "QP + failover, tuned"
 #: The row labels SB3's modes record (kept for code of earlier versions; compare reads the
 #: record's ``label``).
 MODE_LABELS = dict(runs_module.record.LEGACY_SB3_LABELS)
 #: How the baselines' row labels start (every other row is a trained policy's).
-BASELINE_LABELS = ("QP, ", "QP + predictor", "zero", "random")
+BASELINE_LABELS = ("QP, ", "QP + predictor", "QP + failover", "zero", "random")
 #: The seed of every bootstrap (the same inputs give the same table).
 BOOTSTRAP_SEED = 0
 
 
 def _tuned_gains(
-    control_dt: float, path: Path | None = None, scenario: str = "nominal", predictor: bool = False
-) -> dict:
+    control_dt: float, path: Path | None = None, scenario: str = "nominal", predictor: bool = False,
+    failover: bool = False,
+) -> dict:  # fmt: skip
     """:func:`training.gains.read_gains` of ``path`` (or of the checked-in gains for
     ``control_dt`` and ``scenario``, then its error also says how to leave the tuned baseline
-    out); ``predictor``: the predictor QP's gains and delay."""
+    out); ``predictor``: the predictor QP's gains and delay; ``failover``: the failover QP's."""
     try:
-        return read_gains(path, control_dt, scenario=scenario, predictor=predictor)
+        return read_gains(path, control_dt, scenario=scenario, predictor=predictor,
+                          failover=failover)  # fmt: skip
     except ValueError as exc:
         if path is not None:
             raise
@@ -208,6 +212,24 @@ def predictor_policy(config, gains: dict):
 
     kw = {k: gains[k] for k in ("velocity_gain", "position_gain")}
     return PredictorQPController(predictor_config(config), gains["delay"], **kw)
+
+
+def has_failover(config) -> bool:
+    """Whether ``config``'s suite has the failover QP's row: robot failures, planar."""
+    return bool(config.robot_failure) and config.dim == 2
+
+
+def _failover_label(gains: dict) -> str:
+    return f"{FAILOVER_LABEL} (k_v={gains['velocity_gain']:g}, k_p={gains['position_gain']:g})"
+
+
+def failover_policy(config, gains: dict):
+    """The failover QP on ``config`` (observing the robots' velocities; an evaluation gives it
+    that option: the episodes are the same)."""
+    from baselines.failover import FailoverQPController, failover_config
+
+    kw = {k: gains[k] for k in ("velocity_gain", "position_gain")}
+    return FailoverQPController(failover_config(config), **kw)
 
 
 #: ``TransportConfig.to_record()`` fields that give an action (``max_robot_speed`` scales it),
@@ -531,7 +553,8 @@ def _run_label(group: RunGroup, policy, differences: dict, by_path: bool) -> str
 
 
 def build_policies(config, runs, control_dt: float, include_random: bool, gains=_UNSET,
-                   allow_env_id=(), groups=(), predictor_gains=_UNSET) -> dict[str, list]:  # fmt: skip
+                   allow_env_id=(), groups=(), predictor_gains=_UNSET,
+                   failover_gains=_UNSET) -> dict[str, list]:  # fmt: skip
     """The rows of the table, in order, ``{label: [policy, ...]}`` (one policy per training
     seed; one for the baselines), all to be played on ``config`` (the suite's) and scored with
     its reward. ``runs``: paths, each one row (:func:`run_group`: a run or a folder of seed
@@ -542,8 +565,11 @@ def build_policies(config, runs, control_dt: float, include_random: bool, gains=
     :func:`training.policies.load_run`. ``predictor_gains``: on a scenario with an action
     delay, the gains and delay of the predictor QP's row (:data:`PREDICTOR_LABEL`,
     :class:`baselines.predictor.PredictorQPController`; default the checked-in
-    ``tuned_gains_predictor_<scenario>``; ``None`` leaves it out); it is left out with the
-    tuned baseline.
+    ``tuned_gains_predictor_<scenario>``; ``None`` leaves it out); ``failover_gains``: on a
+    planar scenario with robot failures (:func:`has_failover`), the gains of the failover
+    QP's row (:data:`FAILOVER_LABEL`, :class:`baselines.failover.FailoverQPController`;
+    default the checked-in ``tuned_gains_failover_<scenario>``; ``None`` leaves it out); both
+    are left out with the tuned baseline.
 
     A row's runs are checked by :func:`check_seed_group` and compared with ``config`` by
     :func:`config_differences`; its label says how it was trained where that differs (``,
@@ -565,6 +591,13 @@ def build_policies(config, runs, control_dt: float, include_random: bool, gains=
             if predictor_gains is not None:
                 policies[_predictor_label(predictor_gains)] = [
                     predictor_policy(config, predictor_gains)
+                ]
+        if has_failover(config):
+            if failover_gains is _UNSET:
+                failover_gains = _tuned_gains(control_dt, scenario=config.scenario, failover=True)
+            if failover_gains is not None:
+                policies[_failover_label(failover_gains)] = [
+                    failover_policy(config, failover_gains)
                 ]
     rows = [run_group(Path(run)) for run in runs] + [explicit_group(g) for g in groups]
     loaded, seen = [], {}
@@ -955,10 +988,24 @@ def main(argv=None) -> list[dict]:
                         raise
                     raise ValueError(f"--gains-dir {args.gains_dir}, scenario {scenario}: "
                                      + str(exc).removeprefix("--gains: ")) from None  # fmt: skip
+            failover = None
+            if gains is not None and has_failover(config):
+                # The failover QP's own tuned gains, found as the predictor's are.
+                path = None
+                if args.gains_dir is not None:
+                    path = args.gains_dir / tuned_gains_path(args.control_dt, scenario,
+                                                             failover=True).name  # fmt: skip
+                try:
+                    failover = _tuned_gains(args.control_dt, path, scenario, failover=True)
+                except ValueError as exc:
+                    if args.gains_dir is None:
+                        raise
+                    raise ValueError(f"--gains-dir {args.gains_dir}, scenario {scenario}: "
+                                     + str(exc).removeprefix("--gains: ")) from None  # fmt: skip
             policies[scenario] = build_policies(config, runs, args.control_dt, args.random,
                                                 gains=gains, allow_env_id=args.allow_env_id,
-                                                groups=args.group,
-                                                predictor_gains=predictor)  # fmt: skip
+                                                groups=args.group, predictor_gains=predictor,
+                                                failover_gains=failover)  # fmt: skip
         except ValueError as exc:
             parser.error(str(exc))
     # A suite on the episodes a run was trained, evaluated or selected on scores it on them.

@@ -22,7 +22,10 @@ checked before the search starts.
 ``--predictor`` tunes the delay-compensating controller instead
 (:class:`baselines.predictor.PredictorQPController`, a scenario with an action delay): the
 same grids for each delay it may assume (the scenario's ``action_delay`` range), the winner's
-delay with its gains, into ``tuned_gains_predictor_<scenario>*.json``.
+delay with its gains, into ``tuned_gains_predictor_<scenario>*.json``. ``--failover`` tunes
+the failover controller (:class:`baselines.failover.FailoverQPController`, a planar scenario
+with robot failures, observing the robots' velocities) on the same grids, into
+``tuned_gains_failover_<scenario>*.json``.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from baselines.failover import FailoverQPController, failover_config
 from baselines.predictor import PredictorQPController
 from baselines.predictor import predictor_config as predictor_config_of
 from baselines.qp_controller import QPController
@@ -55,10 +59,14 @@ def coarse_kp(control_dt: float) -> list[float]:
     return [float(x) for x in np.unique(np.round(np.geomspace(1.0, top, 9), 3))]
 
 
-def score(config: TransportConfig, seeds, kv: float, kp: float, delay: int | None = None) -> dict:
-    """The controller's summary on ``seeds``: the plain QP, or with ``delay`` the predictor."""
+def score(config: TransportConfig, seeds, kv: float, kp: float, delay: int | None = None,
+          failover: bool = False) -> dict:  # fmt: skip
+    """The controller's summary on ``seeds``: the plain QP, with ``delay`` the predictor,
+    with ``failover`` the failover QP."""
     gains = {"velocity_gain": kv, "position_gain": kp}
-    if delay is None:
+    if failover:
+        ctrl = FailoverQPController(config, **gains)
+    elif delay is None:
         ctrl = QPController(config, **gains)
     else:
         ctrl = PredictorQPController(config, delay, **gains)
@@ -74,16 +82,21 @@ def predictor_config(control_dt: float, scenario: str) -> TransportConfig:
 
 
 def search(
-    control_dt: float, episodes: int, scenario: str = "nominal", predictor: bool = False
-) -> dict:
+    control_dt: float, episodes: int, scenario: str = "nominal", predictor: bool = False,
+    failover: bool = False,
+) -> dict:  # fmt: skip
+    if predictor and failover:
+        raise ValueError("search one controller: predictor or failover, not both")
     config = TransportConfig(control_dt=control_dt, scenario=scenario)
     delays = [None]
+    if failover:
+        config = failover_config(config)
     if predictor:
         config = predictor_config(control_dt, scenario)
         delays = list(range(config.action_delay[0], config.action_delay[1] + 1))
     seeds = [GAIN_SEARCH_SEED + k for k in range(episodes)]
     table = [
-        score(config, seeds, kv, kp, delay)
+        score(config, seeds, kv, kp, delay, failover)
         for delay in delays
         for kv, kp in itertools.product(COARSE_KV, coarse_kp(control_dt))
     ]
@@ -102,7 +115,8 @@ def search(
     ]
     fine = [(kv, kp) for kv, kp in fine if kp * control_dt < 1.95]
     delay = b.get("delay")
-    table += [score(config, seeds, round(kv, 4), round(kp, 4), delay) for kv, kp in fine]
+    table += [score(config, seeds, round(kv, 4), round(kp, 4), delay, failover)
+              for kv, kp in fine]  # fmt: skip
     b = best_of(table)
     paper = score(config, seeds, 0.5, 1.0)
     from training.runs import current_env_id
@@ -121,13 +135,15 @@ def search(
     }
     if predictor:
         out.update(predictor=True, delay=b["delay"])
+    if failover:
+        out.update(failover=True)
     return out
 
 
 def _output_path(parser, args) -> Path:
     """Where the result goes; ``parser.error`` for a place it cannot go (checked before the
     search, so that a long search never ends in a failed write)."""
-    checked_in = tuned_gains_path(args.control_dt, args.scenario, args.predictor)
+    checked_in = tuned_gains_path(args.control_dt, args.scenario, args.predictor, args.failover)
     if args.write_configs:
         out = checked_in
     elif args.out is not None:
@@ -170,6 +186,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--predictor", action="store_true",
                         help="tune the delay-compensating QP (baselines.predictor; a scenario "
                         "with an action delay) and its assumed delay")  # fmt: skip
+    parser.add_argument("--failover", action="store_true",
+                        help="tune the failover QP (baselines.failover; a planar scenario with "
+                        "robot failures)")  # fmt: skip
     where = parser.add_mutually_exclusive_group()
     where.add_argument("--out", type=Path, default=None,
                        help=f"result JSON (default {DEFAULT_OUT_DIR}/tuned_gains*.json)")  # fmt: skip
@@ -181,14 +200,21 @@ def main(argv=None) -> dict:
         TransportConfig(control_dt=args.control_dt, scenario=args.scenario)
     except (TypeError, ValueError) as exc:
         parser.error(f"--control-dt: {exc}")
+    if args.predictor and args.failover:
+        parser.error("--predictor and --failover: tune one controller at a time")
     if args.predictor:
         try:
             predictor_config(args.control_dt, args.scenario)
         except ValueError as exc:
             parser.error(f"--predictor: {exc}")
+    if args.failover:
+        try:
+            failover_config(TransportConfig(control_dt=args.control_dt, scenario=args.scenario))
+        except ValueError as exc:
+            parser.error(f"--failover: {exc}")
     out = _output_path(parser, args)
 
-    result = search(args.control_dt, args.episodes, args.scenario, args.predictor)
+    result = search(args.control_dt, args.episodes, args.scenario, args.predictor, args.failover)
     from training.runs import atomic_write_json
 
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -199,7 +225,7 @@ def main(argv=None) -> dict:
         f"k_p={result['position_gain']} mean |v_o - v_c| {result['mean_tracking_error']:.4f} "
         f"(paper gains {result['paper_gains_mean_tracking_error']:.4f}) -> {out}"
     )
-    checked_in = tuned_gains_path(args.control_dt, args.scenario, args.predictor)
+    checked_in = tuned_gains_path(args.control_dt, args.scenario, args.predictor, args.failover)
     if out.resolve() != checked_in.resolve():
         print(
             f"(compare and residual training read the checked-in {checked_in}; use these gains "

@@ -33,14 +33,28 @@ def _check_scenario(scenario: str) -> str:
     return scenario
 
 
+def _kind(predictor: bool, failover: bool) -> tuple[str, str, str]:
+    """The file-name part, the ``gain_search`` flag and the words of a gains kind."""
+    if predictor and failover:
+        raise ValueError("gains are of one kind: predictor or failover, not both")
+    if predictor:
+        return "_predictor", " --predictor", "the predictor QP's"
+    if failover:
+        return "_failover", " --failover", "the failover QP's"
+    return "", "", "the plain QP's"
+
+
 def tuned_gains_path(
-    control_dt: float, scenario: str = DEFAULT_SCENARIO, predictor: bool = False
-) -> Path:
+    control_dt: float, scenario: str = DEFAULT_SCENARIO, predictor: bool = False,
+    failover: bool = False,
+) -> Path:  # fmt: skip
     """Where the checked-in tuned gains for ``control_dt`` and ``scenario`` live
     (``training/configs/``): ``tuned_gains[_<scenario>][_dt<dt>].json``, the scenario part
     left out for the nominal task and the period part for :data:`DEFAULT_CONTROL_DT`;
     ``predictor=True``: the predictor QP's (``tuned_gains_predictor_<scenario>...``, a
-    scenario with an action delay). ``ValueError`` for an unknown scenario.
+    scenario with an action delay); ``failover=True``: the failover QP's
+    (``tuned_gains_failover_<scenario>...``, a scenario with robot failures). ``ValueError``
+    for an unknown scenario, and for both kinds at once.
 
     >>> tuned_gains_path(0.05).name, tuned_gains_path(0.01).name
     ('tuned_gains.json', 'tuned_gains_dt0.01.json')
@@ -48,8 +62,10 @@ def tuned_gains_path(
     ('tuned_gains_noisy.json', 'tuned_gains_noisy_dt0.01.json')
     >>> tuned_gains_path(0.05, "delayed", predictor=True).name
     'tuned_gains_predictor_delayed.json'
+    >>> tuned_gains_path(0.05, "failure", failover=True).name
+    'tuned_gains_failover_failure.json'
     """
-    name = "tuned_gains_predictor" if predictor else "tuned_gains"
+    name = f"tuned_gains{_kind(predictor, failover)[0]}"
     if _check_scenario(scenario) != DEFAULT_SCENARIO:
         name += f"_{scenario}"
     if control_dt != DEFAULT_CONTROL_DT:
@@ -62,6 +78,7 @@ def read_gains(
     control_dt: float | None = None,
     scenario: str = DEFAULT_SCENARIO,
     predictor: bool = False,
+    failover: bool = False,
 ) -> dict[str, float]:
     """``velocity_gain``/``position_gain`` from a gains JSON ``path`` (``None``: the checked-in
     tuned gains for ``control_dt``, default :data:`DEFAULT_CONTROL_DT`, and ``scenario``), as
@@ -76,7 +93,10 @@ def read_gains(
     is taken as it is, for any period and scenario. ``predictor=True``: the gains of the
     predictor QP (:class:`baselines.predictor.PredictorQPController`, written by
     ``gain_search --predictor``), with its assumed ``delay`` (an int); a file of one kind
-    read as the other is refused.
+    read as another is refused. ``failover=True``: the gains of the failover QP
+    (:class:`baselines.failover.FailoverQPController`, ``gain_search --failover``), returned
+    with ``"failover": True`` (what tells a residual run's base, like the predictor's
+    ``delay``).
 
     >>> sorted(read_gains(None, 0.05))  # the checked-in training/configs/tuned_gains.json
     ['position_gain', 'velocity_gain']
@@ -86,12 +106,12 @@ def read_gains(
     """
     dt = DEFAULT_CONTROL_DT if control_dt is None else control_dt
     _check_scenario(scenario)
-    flag = " --predictor" if predictor else ""
+    part, flag, _ = _kind(predictor, failover)
     if path is None:
-        path = tuned_gains_path(dt, scenario, predictor)
+        path = tuned_gains_path(dt, scenario, predictor, failover)
         if not path.is_file():
             raise ValueError(
-                f"no tuned{' predictor' if predictor else ''} gains for control_dt={dt:g}, "
+                f"no tuned{part.replace('_', ' ')} gains for control_dt={dt:g}, "
                 f"scenario {scenario} ({path} is missing); make them with `python -m "
                 f"training.gain_search --scenario {scenario} --control-dt {dt:g}{flag} "
                 "--write-configs` or pass --gains FILE"
@@ -112,11 +132,17 @@ def read_gains(
                 f"{what}: {path} holds gains tuned for control_dt={tuned:g}, this run uses "
                 f"control_dt={control_dt:g}"
             )
-    if bool(data.get("predictor", False)) != predictor:
-        kinds = ("the plain QP's", "the predictor QP's")
+    held = (bool(data.get("predictor", False)), bool(data.get("failover", False)))
+    if held != (predictor, failover):
+        try:
+            holds = _kind(*held)[2]
+        except ValueError:
+            holds = "both the predictor QP's and the failover QP's"
         raise ValueError(
-            f"{what}: {path} holds {kinds[not predictor]} gains, {kinds[predictor]} were asked for"
+            f"{what}: {path} holds {holds} gains, {_kind(predictor, failover)[2]} were asked for"
         )
+    if failover:
+        gains["failover"] = True
     if predictor:
         delay = data.get("delay")
         if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:

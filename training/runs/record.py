@@ -117,9 +117,12 @@ def make_record(
         if gains is None or residual_scale is None:
             raise ValueError("a residual run's record needs its gains and residual_scale")
         delay = gains.get("delay")  # the QP + predictor's base (training.policies.residual_base)
+        failover = gains.get("failover", False)  # the QP + failover's base
         gains = {k: float(gains[k]) for k in ("velocity_gain", "position_gain")}
         if delay is not None:
             gains["delay"] = int(delay)
+        if failover:
+            gains["failover"] = True
         residual_scale = float(residual_scale)
     else:
         gains, residual_scale = None, None
@@ -215,7 +218,7 @@ def _check_record(record, path: Path) -> None:
         plain = {"velocity_gain", "position_gain"}
         if not (
             isinstance(gains, dict)
-            and set(gains) in (plain, plain | {"delay"})
+            and set(gains) in (plain, plain | {"delay"}, plain | {"failover"})
             and all(is_finite_number(gains[k]) for k in plain)
             and (
                 "delay" not in gains
@@ -225,11 +228,12 @@ def _check_record(record, path: Path) -> None:
                     and 0 <= gains["delay"] <= record["env_config"].get("observe_last_actions", 0)
                 )
             )
+            and ("failover" not in gains or gains["failover"] is True)
         ):
             raise ValueError(
                 f"{path}: a residual run needs gains {{velocity_gain, position_gain}} (and for "
-                "the QP + predictor base a delay, an int up to the env's observe_last_actions), "
-                f"got {gains!r}"
+                "the QP + predictor base a delay, an int up to the env's observe_last_actions; "
+                f"for the QP + failover base failover: true), got {gains!r}"
             )
         if not (is_finite_number(record["residual_scale"]) and record["residual_scale"] > 0):
             raise ValueError(

@@ -25,8 +25,10 @@ package's own command line that a user can run by hand (printed with ``--dry-run
 Which learner is trained on which preset, what it observes and which baseline a residual
 runs on are :data:`~training.evaluation.study.jobs.MODE_PRESETS`,
 :data:`~training.evaluation.study.jobs.PRESET_OBSERVATION` and
-:data:`~training.evaluation.study.jobs.PREDICTOR_PRESETS` (with the QP + predictor's gain
-searches in step 1).
+:data:`~training.evaluation.study.jobs.PREDICTOR_PRESETS` and
+:data:`~training.evaluation.study.jobs.FAILOVER_PRESETS` (with the QP + predictor's and the QP +
+failover's gain searches in step 1, the failover's on every preset with robot failures,
+:data:`~training.evaluation.study.jobs.FAILOVER_ROWS`).
 
 Running the same command again does only what is missing or stale: a finished run whose
 record matches its job is kept (its wall time too), a gains file that records the job's
@@ -61,6 +63,8 @@ from training.cli import positive_int
 from training.evaluation.study import runner
 from training.evaluation.study.jobs import (
     ABLATION_MODES,
+    FAILOVER_PRESETS,
+    FAILOVER_ROWS,
     MODE_PRESETS,
     MODES,
     PREDICTOR_PRESETS,
@@ -99,6 +103,8 @@ from training.runs import atomic_write_json, check_output_folder
 
 __all__ = [
     "ABLATION_MODES",
+    "FAILOVER_PRESETS",
+    "FAILOVER_ROWS",
     "GOAL_MARGIN",
     "GOAL_SCENARIOS",
     "MODES",

@@ -29,7 +29,7 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from cotransport_env.task import SCENARIO_NAMES
+from cotransport_env.task import SCENARIO_NAMES, SCENARIOS
 from training import CONFIG_DIR, MODELS_DIR
 from training.evaluation.episodes import GAIN_SEARCH_SEED
 from training.evaluation.gains import DEFAULT_CONTROL_DT, read_gains, tuned_gains_path
@@ -60,6 +60,15 @@ PRESET_OBSERVATION = {
 #: The presets whose residual runs on the QP + predictor (``train_ppo --predictor``; its own
 #: gain search): the baseline that uses the pending actions, as the learner does.
 PREDICTOR_PRESETS = ("delayed", "hard")
+#: The presets whose residual runs on the QP + failover (``train_ppo --failover``; its own
+#: gain search): the baseline that reads the robots' velocities, as the learner does, and
+#: answers a stopped robot (on failure the tuned QP's error after the failing step is 0.30
+#: m/s, the failover's 0.03: docs/guide/benchmark.md). Hard keeps the predictor: there the
+#: delay is the larger part of the error (the QP + failover 0.257 m/s, its residual 0.246).
+FAILOVER_PRESETS = ("failure",)
+#: The presets with a QP + failover row (a gain search of its own): every planar preset with
+#: robot failures (``training.compare.has_failover``).
+FAILOVER_ROWS = tuple(s for s in SCENARIO_NAMES if SCENARIOS[s].get("robot_failure"))
 #: Budgets (env-steps) of the (preset, mode) pairs that do not train for their config file's
 #: ``total_timesteps``. PPO single on the nominal task was not at the plateau at 4M env-steps
 #: (the last quarter still improved every seed's best evaluation return by 11-26%); seed 0 run
@@ -136,10 +145,12 @@ class Layout:
     def logs(self) -> Path:
         return self.results / "logs"
 
-    def gains_file(self, scenario: str, skip_gains: bool, predictor: bool = False) -> Path:
+    def gains_file(self, scenario: str, skip_gains: bool, predictor: bool = False,
+                   failover: bool = False) -> Path:  # fmt: skip
         """The tuned gains of ``scenario`` the study's jobs read (``predictor``: the QP +
-        predictor's): its own search's, or with ``skip_gains`` the checked-in ones."""
-        name = tuned_gains_path(DEFAULT_CONTROL_DT, scenario, predictor).name
+        predictor's; ``failover``: the QP + failover's): its own search's, or with
+        ``skip_gains`` the checked-in ones."""
+        name = tuned_gains_path(DEFAULT_CONTROL_DT, scenario, predictor, failover).name
         return (CONFIG_DIR if skip_gains else self.configs) / name
 
 
@@ -178,24 +189,37 @@ def staging_folder(folder: Path) -> Path:
 
 
 # ------------------------------------------------------------------------------ the jobs
+def gain_searches() -> list[tuple[str, str]]:
+    """The study's gain searches as ``(scenario, kind)``, kind ``""`` (the plain QP),
+    ``"predictor"`` (each of :data:`PREDICTOR_PRESETS`) or ``"failover"`` (each of
+    :data:`FAILOVER_ROWS`)."""
+    return ([(s, "") for s in SCENARIO_NAMES] + [(s, "predictor") for s in PREDICTOR_PRESETS]
+            + [(s, "failover") for s in FAILOVER_ROWS])  # fmt: skip
+
+
+def gains_key(scenario: str, kind: str) -> str:
+    """The key of the gain search job of ``scenario`` and ``kind`` (:func:`gain_searches`)."""
+    return f"gains-{kind}/{scenario}" if kind else f"gains/{scenario}"
+
+
 def gain_jobs(layout: Layout) -> list[Job]:
-    """A gain search per scenario, and the QP + predictor's on each of
-    :data:`PREDICTOR_PRESETS`."""
+    """A gain search per scenario, the QP + predictor's on each of :data:`PREDICTOR_PRESETS`
+    and the QP + failover's on each of :data:`FAILOVER_ROWS`."""
     jobs = []
-    searches = [(s, False) for s in SCENARIO_NAMES] + [(s, True) for s in PREDICTOR_PRESETS]
-    for s, predictor in searches:
-        out = layout.gains_file(s, skip_gains=False, predictor=predictor)
+    for s, kind in gain_searches():
+        flags = {"predictor": kind == "predictor", "failover": kind == "failover"}
+        out = layout.gains_file(s, skip_gains=False, **flags)
         where = ["--write-configs"] if layout.shipped else ["--out", shown(out)]
         expect = {"control_dt": DEFAULT_CONTROL_DT, "scenario": s, "episodes": GAIN_EPISODES,
                   "seed_base": GAIN_SEARCH_SEED, "env_id": current_env_id()}  # fmt: skip
-        kind = "gains-predictor" if predictor else "gains"
-        flag = ["--predictor"] if predictor else []
-        if predictor:
-            expect["predictor"] = True
-        jobs.append(Job(f"{kind}/{s}", f"{kind} {s}", "gains",
+        flag = [f"--{kind}"] if kind else []
+        if kind:
+            expect[kind] = True
+        key = gains_key(s, kind)
+        jobs.append(Job(key, key.replace("/", " "), "gains",
                         ["training.gain_search", "--scenario", s, *flag, "--episodes",
                          str(GAIN_EPISODES), *where],
-                        layout.logs / f"gain_search_{s}{'_predictor' if predictor else ''}.log",
+                        layout.logs / f"gain_search_{s}{f'_{kind}' if kind else ''}.log",
                         out, expect=expect))  # fmt: skip
     return jobs
 
@@ -262,16 +286,20 @@ def train_job(models: Path, layout: Layout, scenario: str, mode: str, seed: int,
     if env_kwargs:
         argv += ["--env-kwargs", json.dumps(env_kwargs, sort_keys=True)]
     deps: tuple[str, ...] = ()
-    gains_file, predictor = None, False
+    gains_file, predictor, failover = None, False, False
     if mode == "residual":
         predictor = scenario in PREDICTOR_PRESETS and not ablation
+        failover = scenario in FAILOVER_PRESETS and not ablation
         if predictor:
             argv.append("--predictor")
-        gains_file = layout.gains_file(scenario, skip_gains, predictor)
+        if failover:
+            argv.append("--failover")
+        gains_file = layout.gains_file(scenario, skip_gains, predictor, failover)
         if not layout.shipped and not skip_gains:  # else the checked-in file, train_ppo's default
             argv += ["--gains", shown(gains_file)]
         if not skip_gains:
-            deps = (f"{'gains-predictor' if predictor else 'gains'}/{scenario}",)
+            kind = "predictor" if predictor else "failover" if failover else ""
+            deps = (gains_key(scenario, kind),)
     config = TransportConfig(control_dt=DEFAULT_CONTROL_DT, scenario=scenario, **env_kwargs)
     expect = {
         "mode": mode,
@@ -281,6 +309,7 @@ def train_job(models: Path, layout: Layout, scenario: str, mode: str, seed: int,
         "hyperparameters": hp,
         "gains_file": None if gains_file is None else str(gains_file),
         "predictor": predictor,
+        "failover": failover,
     }
     name = f"{key_prefix}/{scenario}/{mode}/seed{seed}"
     return Job(name, f"{key_prefix} {mode} {scenario} seed {seed}", "train", argv,
@@ -312,9 +341,9 @@ def compare_job(layout: Layout, seeds: int, modes, scenarios, episodes: int | No
     # folders lie there), so a missing seed is an error naming it, not a smaller row.
     for s, m in study_pairs(modes, scenarios):
         argv += ["--group", *(shown(run_folder(layout.models, s, m, k)) for k in range(seeds))]
-    gains = tuple(layout.gains_file(s, skip_gains) for s in SCENARIO_NAMES)
-    gains += tuple(layout.gains_file(s, skip_gains, True) for s in PREDICTOR_PRESETS)
-    searches = [f"gains/{s}" for s in SCENARIO_NAMES] + [f"gains-predictor/{s}" for s in PREDICTOR_PRESETS]  # fmt: skip
+    gains = tuple(layout.gains_file(s, skip_gains, kind == "predictor", kind == "failover")
+                  for s, kind in gain_searches())  # fmt: skip
+    searches = [gains_key(s, kind) for s, kind in gain_searches()]
     deps = tuple(j.key for j in trains) + (() if skip_gains else tuple(searches))
     return Job("compare", "compare", "compare", argv, layout.logs / "compare.log",
                layout.results / "results.csv", deps, reads=gains)  # fmt: skip
@@ -417,7 +446,8 @@ def run_staleness(job: Job) -> str | None:
         try:
             gains = read_gains(Path(e["gains_file"]), DEFAULT_CONTROL_DT,
                                scenario=e["env_config"]["scenario"],
-                               predictor=e.get("predictor", False))  # fmt: skip
+                               predictor=e.get("predictor", False),
+                               failover=e.get("failover", False))  # fmt: skip
         except ValueError:
             return "its gains file cannot be read"
         if not _same(record.get("gains"), gains):

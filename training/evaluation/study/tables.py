@@ -150,8 +150,8 @@ def goal_rows(out: Path) -> list[dict]:
     - On each of :data:`GOAL_SCENARIOS`: the learned row with the lowest mean tracking error
       (any mode, any training preset; picking the best of several rows favours it a little)
       at least :data:`GOAL_MARGIN` below the tuned QP's mean, the 95% CI of the paired
-      difference below zero, below the QP + predictor's mean where the scenario has that
-      row, and no more episodes lost than the tuned QP plus :data:`GOAL_LOST_SHARE` of the
+      difference below zero, below the QP + predictor's and the QP + failover's means where
+      the scenario has those rows, and no more episodes lost than the tuned QP plus :data:`GOAL_LOST_SHARE` of the
       episodes.
     - On ``nominal``: PPO single (trained on nominal) within 1.5x the tuned QP's mean error
       with no episode lost, and MAPPO (trained on nominal) within 1.5x PPO single's.
@@ -163,7 +163,8 @@ def goal_rows(out: Path) -> list[dict]:
         if not mine:
             continue
         qp = next(r for r in mine if r["policy"].startswith("QP, tuned"))
-        predictor = next((r for r in mine if r["policy"].startswith("QP + predictor")), None)
+        stronger = [(name, next((r for r in mine if r["policy"].startswith(name)), None))
+                    for name in ("QP + predictor", "QP + failover")]  # fmt: skip
         learned = [r for r in mine if is_learned(r["policy"])]
         if not learned:
             continue
@@ -178,10 +179,11 @@ def goal_rows(out: Path) -> list[dict]:
                  f"[{float(best['rel_diff_to_tuned_qp_ci_low']):+.1%}, "
                  f"{float(best['rel_diff_to_tuned_qp_ci_high']):+.1%}]; lost {lost} (QP {qp_lost})")  # fmt: skip
         goal = f"{scenario}: best learned >= {GOAL_MARGIN:.0%} below the tuned QP, CI < 0"
-        if predictor is not None:
-            met = met and error < float(predictor["mean_tracking_error"])
-            value += f"; QP + predictor {float(predictor['mean_tracking_error']):.4g}"
-            goal += ", below the QP + predictor"
+        for name, row in stronger:
+            if row is not None:
+                met = met and error < float(row["mean_tracking_error"])
+                value += f"; {name} {float(row['mean_tracking_error']):.4g}"
+                goal += f", below the {name}"
         goals.append({
             "goal": goal + ", lost <= QP's + 2%",
             "policy": best["policy"],
@@ -222,6 +224,8 @@ def overview_rows(out: Path) -> list[dict]:
             label = "QP, tuned gains (per scenario)"
         elif label.startswith("QP + predictor"):
             label = "QP + predictor, tuned (per scenario with a delay)"
+        elif label.startswith("QP + failover"):
+            label = "QP + failover, tuned (per scenario with robot failures)"
         elif is_learned(label):
             # "PPO single" on its own training preset, "PPO single, trained on scenario=X"
             # elsewhere: one row per (mode, training preset). A training field the suite sets
@@ -261,7 +265,8 @@ def ablation_table(out: Path, presets) -> list[dict]:
         with open(path, newline="") as f:
             for r in csv.DictReader(f):
                 label = r["policy"]
-                if not (label.startswith(("QP, tuned", "QP + predictor")) or is_learned(label)):
+                if not (label.startswith(("QP, tuned", "QP + predictor", "QP + failover"))
+                        or is_learned(label)):  # fmt: skip
                     continue
                 qp = label.startswith("QP, tuned")
                 rows.append({

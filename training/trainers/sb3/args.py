@@ -77,6 +77,15 @@ class Args:
             "observe_last_actions >= its delay"
         },
     )
+    failover: bool = field(
+        default=False,
+        metadata={
+            "help": "residual mode: the base controller is the QP + failover "
+            "(baselines.failover) with its tuned gains (default file "
+            "training/configs/tuned_gains_failover_<scenario>.json); needs a planar scenario "
+            "with robot failures and --env-kwargs observe_robot_velocity"
+        },
+    )
     resume: Path | None = field(
         default=None,
         metadata={

@@ -44,6 +44,8 @@ LABELS = {"single": "PPO single", "multi": "PPO multi", "residual": "PPO residua
           "mappo": "MAPPO", "recurrent": "PPO recurrent", "sac": "SAC single"}  # fmt: skip
 #: A residual run on the QP + predictor (``--predictor``): its label's end.
 PREDICTOR_SUFFIX = " on QP + predictor"
+#: A residual run on the QP + failover (``--failover``): its label's end.
+FAILOVER_SUFFIX = " on QP + failover"
 
 # Hyperparameters a config file may set (keys starting with "_" are comments).
 REQUIRED_HP = (
@@ -582,6 +584,10 @@ def prepare(args: Args) -> Plan:
         raise ValueError("--gains applies to --mode residual only")
     if args.predictor and args.mode != "residual":
         raise ValueError("--predictor applies to --mode residual only")
+    if args.failover and args.mode != "residual":
+        raise ValueError("--failover applies to --mode residual only")
+    if args.predictor and args.failover:
+        raise ValueError("--predictor and --failover: a residual run has one base controller")
     _check_imports(args)
     hp = load_hyperparameters(args)
     config = env_config(args)
@@ -589,8 +595,9 @@ def prepare(args: Args) -> Plan:
     if args.mode == "residual":
         try:
             gains = read_gains(
-                args.gains, config.control_dt, scenario=config.scenario, predictor=args.predictor
-            )
+                args.gains, config.control_dt, scenario=config.scenario,
+                predictor=args.predictor, failover=args.failover,
+            )  # fmt: skip
         except ValueError as exc:
             raise ValueError(f"residual mode: {exc}") from None
         gains_source = str(args.gains) if args.gains is not None else "tuned"
@@ -614,7 +621,9 @@ def prepare(args: Args) -> Plan:
             gains=gains,
             observe_others=args.observe_others,
             residual_scale=hp.get("residual_scale"),
-            label=label + (PREDICTOR_SUFFIX if args.predictor else ""),
+            label=label
+            + (PREDICTOR_SUFFIX if args.predictor else "")
+            + (FAILOVER_SUFFIX if args.failover else ""),
             group_name=group,
             seeds_used=[
                 [args.seed, args.seed + hp["n_envs"]],
@@ -659,7 +668,7 @@ def prepare(args: Args) -> Plan:
             inputs.append(("--gains", Path(args.gains)) if args.gains is not None
                           else ("the tuned gains",
                                 tuned_gains_path(config.control_dt, config.scenario,
-                                                 args.predictor)))  # fmt: skip
+                                                 args.predictor, args.failover)))  # fmt: skip
         runs.check_overwritable(out, inputs)
         empty_out = True
     plan = Plan(args, hp, config, record, gains, out, rows, resume, empty_out)
