@@ -10,15 +10,25 @@ after the failing step is about 0.30 m/s on the study's episodes).
 This controller sees which robot stopped from the robots' measured velocities
 (``observe_robot_velocity``): a robot whose measured speed is at most ``still_speed`` while
 another one moves faster than ``moving_speed`` has failed (at reset every robot is still, so
-none is taken for failed). Until then it is :class:`baselines.qp_controller.QPController`,
-action for action. From then on the ``m = N - 1`` robots left drop their fixed directions and
+none is taken for failed). Where the observation also carries the last actions
+(``observe_last_actions``; :func:`failover_config` adds those that can have been held over the
+last step, ``action_delay[1] + 1``), the robot must also have been sent faster than
+``commanded_speed`` by every action the robots can have held over the last step (under a delay
+of ``d`` steps the one sent ``d + 1`` steps ago): under velocity noise a healthy robot sent
+slowly can read as still, one sent that fast cannot; and a robot taken for failed is then sent
+at least that fast (it does not move if it has failed; if it has not, the next observation
+shows it moving). Until a robot is taken for failed it is
+:class:`baselines.qp_controller.QPController`, action for action. The detection holds no
+state: it is decided on each observation (``tests/test_failover.py`` counts its misses under
+noise and a delay, scenario ``"hard"``). From then on the ``m = N - 1`` robots left drop their fixed directions and
 form a fan behind the object, centred on the acceleration the paper's law asks for,
 ``a* = dv_c - k_v (v_o - v_c)`` (the force equation (8) allocates): robot ``r`` (in order of
 angle around the object) takes the direction ``l_r = -R(delta_r) a*/|a*|`` with ``delta_r``
 evenly spaced in ``[-half_angle, half_angle]``, and the penetration ``s = |a*| / (k_f sum_r
 cos delta_r)``, so that the contact force ``k_f s sum_r R(delta_r) a*/|a*|`` is ``a*`` (a
 robot's push is ``-k_f s l_r``, equation (3)). Each robot tracks its place ``p_o + l_r (D +
-D_o - s)`` with equation (12), but a robot more than ``step_angle`` away from it goes round the
+D_o - s)`` with equation (12) (``s`` at most ``max_push`` of the contact distance, so that a
+place never crosses the object's centre), but a robot more than ``step_angle`` away from it goes round the
 object instead of through it: it tracks a point ``step_angle`` further along its way at
 ``clearance`` outside the contact distance (without pushing), on the side it is on, never
 across the front of the object (the side ``a*`` points to).
@@ -42,8 +52,10 @@ __all__ = ["FailoverQPController", "failover_config"]
 
 
 def failover_config(config: TransportConfig) -> TransportConfig:
-    """``config`` observing the robots' velocities (what the failover needs); ``ValueError``
-    for a config without robot failures or not planar."""
+    """``config`` observing the robots' velocities (what the failover needs) and, under
+    velocity noise, the last ``action_delay[1] + 1`` actions (every one the robots can have
+    held over the last step: what tells a robot sent slowly from a stopped one there);
+    ``ValueError`` for a config without robot failures or not planar."""
     if not isinstance(config, TransportConfig):
         raise TypeError(f"config must be a TransportConfig, got {type(config).__name__}")
     if not config.robot_failure:
@@ -53,7 +65,12 @@ def failover_config(config: TransportConfig) -> TransportConfig:
         )
     if config.dim != 2:
         raise ValueError(f"the failover's formation is planar: dim must be 2, got {config.dim}")
-    return config.replace(observe_robot_velocity=True)
+    return config.replace(
+        observe_robot_velocity=True,
+        observe_last_actions=max(config.observe_last_actions, config.action_delay[1] + 1)
+        if config.velocity_noise > 0
+        else config.observe_last_actions,
+    )
 
 
 def _angle(name: str, value, upper: float) -> float:
@@ -80,8 +97,12 @@ class FailoverQPController:
     (:func:`failover_config`); the gains and ``regularization``/``solver`` are
     :class:`QPController`'s. ``still_speed`` defaults to ``1e-6`` plus the largest measured
     speed of a robot at rest under the config's velocity noise (``3 sqrt(2) velocity_noise``,
-    the noise is truncated at 3 sigma); ``moving_speed`` to twice that plus 0.05 m/s. SB3's
-    ``predict`` protocol, like every policy here.
+    the noise is truncated at 3 sigma); ``moving_speed`` to twice that plus 0.05 m/s;
+    ``commanded_speed`` (used where the last actions are observed) to ``moving_speed`` over the
+    lowest speed scale of the config's ``speed_limit_scale``: a healthy robot sent faster moves
+    faster than ``moving_speed``, and reads above ``still_speed`` whatever the noise.
+    ``max_push`` (default 0.5) bounds each robot's penetration, as a share of the contact
+    distance ``D + D_o``. SB3's ``predict`` protocol, like every policy here.
 
     >>> cfg = TransportConfig(scenario="failure", observe_robot_velocity=True)
     >>> ctrl = FailoverQPController(cfg, velocity_gain=2.0, position_gain=20.0)
@@ -100,6 +121,8 @@ class FailoverQPController:
         clearance: float = 0.1,
         still_speed: float | None = None,
         moving_speed: float | None = None,
+        commanded_speed: float | None = None,
+        max_push: float = 0.5,
         regularization: float = 0.01,
         solver: str = "auto",
     ):
@@ -112,10 +135,6 @@ class FailoverQPController:
                 "the failover tells a failed robot from the robots' measured velocities: the "
                 "config must observe them (failover_config(config), or "
                 "config.replace(observe_robot_velocity=True))"
-            )
-        if config.n_robots < 2:
-            raise ValueError(
-                f"the failover needs a robot left: n_robots >= 2, got {config.n_robots}"
             )
         self.law = QPController(
             config, velocity_gain, position_gain, regularization=regularization, solver=solver
@@ -134,16 +153,30 @@ class FailoverQPController:
             raise ValueError(
                 f"moving_speed ({self.moving_speed}) must exceed still_speed ({self.still_speed})"
             )
-        m = config.n_robots - 1
-        # The fan's angles around -a*/|a*|, in order of angle (one robot: straight behind).
-        self.fan = self.half_angle * np.linspace(-1.0, 1.0, m) if m > 1 else np.zeros(1)
+        if commanded_speed is None:
+            commanded_speed = self.moving_speed / config.speed_limit_scale[0]
+        self.commanded_speed = _nonnegative("commanded_speed", commanded_speed)
+        # The observed last actions the robots can have held over the last step (under a
+        # delay d, last_action_{d + 1}); none where the observation carries none of them.
+        low, high = config.action_delay
+        self.held = tuple(j for j in range(low + 1, high + 2) if j <= config.observe_last_actions)
+        self.max_push = _angle("max_push", max_push, 1.0)  # a share in (0, 1)
+        # The fan's angles around -a*/|a*|, in order of angle (a planar config has N >= 3
+        # robots, so at least two are left).
+        self.fan = self.half_angle * np.linspace(-1.0, 1.0, config.n_robots - 1)
 
-    def failed_robot(self, observation: np.ndarray) -> np.ndarray:
-        """The robot each observation ``(B, size)`` shows stopped, ``(B,)`` (-1 for none):
-        the one robot at most ``still_speed`` while another moves faster than
-        ``moving_speed``."""
-        speed = np.linalg.norm(self.layout.unpack(observation)["robot_vel"], axis=-1)
+    def failed_robot(self, observation) -> np.ndarray:
+        """The robot each observation ``(size,)`` or ``(B, size)`` shows stopped, ``(B,)``
+        (-1 for none): the one robot at most ``still_speed`` (and, where the last actions are
+        observed, sent faster than ``commanded_speed`` by each) while another moves faster
+        than ``moving_speed``."""
+        obs, _ = self._batch(observation)
+        parts = self.layout.unpack(obs)
+        speed = np.linalg.norm(parts["robot_vel"], axis=-1)
         still = speed <= self.still_speed
+        for j in self.held:
+            sent = parts[f"last_action_{j}"] * self.config.max_robot_speed
+            still &= np.linalg.norm(sent, axis=-1) > self.commanded_speed
         one = (still.sum(axis=1) == 1) & (speed.max(axis=1) > self.moving_speed)
         return np.where(one, still.argmax(axis=1), -1)
 
@@ -178,6 +211,7 @@ class FailoverQPController:
         rank = np.argsort(np.argsort(relative, axis=1, kind="stable"), axis=1)
         offset = self.fan[rank]  # each robot's place in the fan, in its order of angle
         push = size / (cfg.contact_gain * np.cos(self.fan).sum())  # s of every robot left
+        push = np.minimum(push, self.max_push * cfg.contact_radius)
         way = offset - relative
         far = np.abs(way) > self.step_angle
         angle = behind[:, None] + np.where(far, relative + np.sign(way) * self.step_angle, offset)
@@ -186,16 +220,28 @@ class FailoverQPController:
         place = radius[..., None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
         new = -self.position_gain * (rel - place) + parts["object_vel"][:, None, :]
         vel[rows[:, None], left] = new
+        if self.held:  # send the robot taken for failed fast enough to be told apart next time
+            mine = vel[rows, k]
+            fast = np.linalg.norm(mine, axis=1)
+            probe = 2.0 * self.commanded_speed
+            scale = np.where(fast > 0, probe / np.maximum(fast, 1e-12), 0.0)
+            mine = np.where((fast < probe)[:, None], mine * scale[:, None], mine)
+            mine[fast == 0] = probe * np.array([1.0, 0.0])
+            vel[rows, k] = mine
         return vel
 
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        """SB3's policy protocol: ``(actions, None)`` in normalised action units."""
-        obs, single = observation_batch(
+    def _batch(self, observation) -> tuple[np.ndarray, bool]:
+        return observation_batch(
             observation,
             self.layout.size,
             f"observation must have shape ({{size}},) or (n_envs, {{size}}) for n_robots="
-            f"{self.config.n_robots}, dim=2, observe_robot_velocity=True",
+            f"{self.config.n_robots}, dim=2, observe_robot_velocity=True, observe_last_actions="
+            f"{self.config.observe_last_actions}",
         )
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        """SB3's policy protocol: ``(actions, None)`` in normalised action units."""
+        obs, single = self._batch(observation)
         vel = self.robot_velocities(obs)
         act = to_action(vel.reshape(vel.shape[0], -1), self.config.max_robot_speed)
         return (act[0] if single else act), None

@@ -112,6 +112,16 @@ def test_a_robot_in_front_goes_round_the_object():
     assert np.linalg.norm(place) == pytest.approx(r + failover.clearance, rel=1e-12)
     turned = math.remainder(math.atan2(place[1], place[0]) - start, 2 * math.pi)
     assert turned == pytest.approx(-failover.step_angle, abs=1e-12)  # away from the front
+    # the mirror case (just short of the front on the other side) turns the other way
+    mirror = np.array([[-5.0, 5.0], [r * math.cos(behind + math.pi / 4 - 0.1),
+                       r * math.sin(behind + math.pi / 4 - 0.1)],
+                       [r * math.cos(behind - math.pi + 0.2), r * math.sin(behind - math.pi + 0.2)]])  # fmt: skip
+    back = failover.robot_velocities(
+        _observation(mirror, [[0, 0], [1, 0], [1, 0]], v_o, v_c, dv_c)[None]
+    )[0]
+    there = mirror[2] + (back[2] - v_o) / GAINS["position_gain"]
+    turned = math.remainder(math.atan2(there[1], there[0]) - (behind - math.pi + 0.2), 2 * math.pi)
+    assert turned == pytest.approx(+failover.step_angle, abs=1e-12)
     # robot 1, within step_angle of its place, goes to it: inside the contact distance
     place = rel[1] + (vel[1] - v_o) / GAINS["position_gain"]
     assert np.linalg.norm(place) < r
@@ -128,16 +138,68 @@ def test_it_tracks_far_better_than_the_plain_controller_after_a_failure():
     assert failover["after"] < 0.5 * plain["after"], (failover, plain)
 
 
-def test_the_detection_allows_for_velocity_noise():
-    cfg = TransportConfig(scenario="hard", observe_robot_velocity=True, observe_last_actions=2)
+def test_under_noise_and_delay_it_names_the_stopped_robot_and_no_other():
+    # Scenario hard: velocity noise (a robot at rest reads up to 3 sqrt(2) 0.03 m/s), a 1-2
+    # step delay, speed limits. Before the failing step no robot is taken for failed (a healthy
+    # robot sent slowly can read as still: the sent actions tell them apart); after it, the
+    # stopped robot on nearly every step (the detection is decided on each observation) and
+    # never another.
+    cfg = failover_config(TransportConfig(scenario="hard"))
+    assert cfg.observe_robot_velocity and cfg.observe_last_actions == 3
+    failover = FailoverQPController(cfg, velocity_gain=4.8, position_gain=7.77)
+    env = CoTransportEnv(config=cfg)
+    named = after = 0
+    for seed in range(3_000_000, 3_000_006):
+        obs, _ = env.reset(seed=seed)
+        robot, fail_at = (int(x) for x in env.sim.episode_failure[0])
+        for t in range(cfg.episode_steps):
+            seen = int(failover.failed_robot(obs)[0])
+            if t <= fail_at:
+                assert seen == -1, (seed, t, fail_at)
+            else:
+                assert seen in (-1, robot), (seed, t, robot, seen)
+                named, after = named + (seen == robot), after + 1
+            obs, _, term, trunc, _ = env.step(failover.predict(obs)[0])
+            if term or trunc:
+                break
+    assert after > 1000 and named >= 0.95 * after, (named, after)
+
+
+def test_a_robot_sent_slowly_is_not_taken_for_failed():
+    cfg = failover_config(TransportConfig(scenario="hard"))
     failover = FailoverQPController(cfg, **GAINS)
-    assert failover.still_speed == pytest.approx(1e-6 + 3 * math.sqrt(2) * 0.03)
+    lay = failover.layout
     rel = [[-0.8, 0.0], [0.4, 0.7], [0.4, -0.7]]
-    noisy_rest = [[0.09, -0.09], [0.7, 0.1], [0.6, 0.2]]  # the noise's largest reading
-    obs = _observation(rel, noisy_rest, cfg=cfg)
-    assert failover.failed_robot(obs[None])[0] == 0
-    all_still = [[0.05, 0.0], [0.0, 0.05], [0.01, 0.0]]
-    assert failover.failed_robot(_observation(rel, all_still, cfg=cfg)[None])[0] == -1
+    obs = _observation(rel, [[0.05, -0.05], [0.7, 0.1], [0.6, 0.2]], cfg=cfg)
+    fast = np.tile([0.3, 0.0], 3)  # 0.9 m/s each, above commanded_speed
+    for j in (1, 2, 3):
+        obs[getattr(lay, f"last_action_{j}")] = fast
+    assert failover.failed_robot(obs)[0] == 0
+    obs[lay.last_action_3] = np.r_[0.01, 0.0, fast[2:]]  # robot 0 may have held a slow one
+    assert failover.failed_robot(obs)[0] == -1
+    obs[lay.last_action_3] = fast
+    obs[lay.last_action_1] = np.r_[0.01, 0.0, fast[2:]]  # sent now: not held yet (delay >= 1)
+    assert failover.failed_robot(obs)[0] == 0
+    # the robot taken for failed is sent at least twice commanded_speed (its next readings
+    # tell whether it moves)
+    sent = failover.robot_velocities(obs[None])[0, 0]
+    assert np.linalg.norm(sent) >= 2 * failover.commanded_speed - 1e-12
+
+
+def test_the_penetration_is_bounded():
+    # A huge asked-for acceleration: each robot's place stays on its side, at most max_push
+    # of the contact distance inside it.
+    failover = FailoverQPController(CFG, **GAINS)
+    r = CFG.contact_radius
+    fan = [math.pi + d for d in (0.7, -0.7)]  # about their places (the fan at pi -+ pi/4)
+    rel = [[-5.0, -5.0]] + [[r * math.cos(a), r * math.sin(a)] for a in fan]
+    obs = _observation(rel, [[0, 0], [1, 0], [1, 0]], object_vel=(-20.0, 0.0), command_vel=(1.0, 0.0),
+                       command_acc=(0.0, 0.0))  # fmt: skip
+    vel = failover.robot_velocities(obs[None])[0]
+    places = np.asarray(rel) + (vel - obs[failover.layout.object_vel]) / GAINS["position_gain"]
+    dist = np.linalg.norm(places[1:], axis=1)
+    np.testing.assert_allclose(dist, (1 - failover.max_push) * r, rtol=1e-12)
+    assert (places[1:, 0] < 0).all()  # behind the object, opposite a* (+x)
 
 
 def test_bad_arguments_are_refused():
@@ -165,6 +227,10 @@ def test_bad_arguments_are_refused():
     ctrl = FailoverQPController(CFG, **GAINS)
     with pytest.raises(ValueError, match=r"observation must have shape \(20,\)"):
         ctrl.predict(np.zeros(14))
+    with pytest.raises(ValueError, match=r"observation must have shape \(20,\)"):
+        ctrl.failed_robot(np.zeros((2, 14)))
+    with pytest.raises(ValueError, match=r"max_push must be in \(0, 1\)"):
+        FailoverQPController(CFG, max_push=1.0, **GAINS)
     with pytest.raises(ValueError, match="finite"):
         ctrl.predict(np.full(20, np.nan))
 
@@ -202,6 +268,15 @@ def test_the_gain_search_tunes_the_failover(tmp_path):
         result["position_gain"],
     )
     assert read_gains(out, 0.05, "failure", failover=True)["velocity_gain"] == data["velocity_gain"]
+    # the table scores the failover, not the plain QP: the winner's error played again
+    from training.evaluation import GAIN_SEARCH_SEED, evaluate_policy_on, summarize_episodes
+
+    kw = {"velocity_gain": best["velocity_gain"], "position_gain": best["position_gain"]}
+    seeds = [GAIN_SEARCH_SEED, GAIN_SEARCH_SEED + 1]
+    again = summarize_episodes(evaluate_policy_on(FailoverQPController(CFG, **kw), CFG, seeds))
+    plain = summarize_episodes(evaluate_policy_on(QPController(CFG, **kw), CFG, seeds))
+    assert again["mean_tracking_error"] == pytest.approx(best["mean_tracking_error"], rel=1e-12)
+    assert again["mean_tracking_error"] != pytest.approx(plain["mean_tracking_error"], rel=1e-3)
 
 
 def test_the_comparison_has_the_failover_row_where_robots_fail(tmp_path):
@@ -212,6 +287,9 @@ def test_the_comparison_has_the_failover_row_where_robots_fail(tmp_path):
     )
     names = [r["policy"] for r in rows]
     assert any(n.startswith("QP + failover, tuned (k_v=") for n in names), names
+    (qp,) = [r for r in rows if r["policy"].startswith("QP, tuned")]
+    (failover,) = [r for r in rows if r["policy"].startswith("QP + failover")]
+    assert failover["mean_tracking_error"] < 0.5 * qp["mean_tracking_error"], (failover, qp)
     rows = main(
         ["--scenario", "noisy", "--runs", "--episodes", "2", "--no-plots", "--out", str(tmp_path)]
     )
@@ -250,3 +328,30 @@ def test_a_residual_on_the_failover_round_trips(tmp_path):
     with pytest.raises(ValueError, match="gains: the failover tells a failed robot"):
         main(Args(mode="residual", scenario="failure", failover=True, out=tmp_path / "z",
                   config=hp, progress_bar=False))  # fmt: skip
+
+
+def test_a_record_or_gains_file_that_cannot_hold_the_failover_is_refused(tmp_path):
+    from training.runs import read_record
+    from training.runs.record import make_record
+
+    cfg = TransportConfig(scenario="failure", observe_robot_velocity=True)
+    gains = {**GAINS, "failover": True}
+    record = make_record(mode="residual", config=cfg, args={}, hyperparameters={}, gains=gains,
+                         residual_scale=0.3, label="PPO residual on QP + failover",
+                         group_name="residual", seeds_used=[[0, 1]])  # fmt: skip
+    (tmp_path / "args.json").write_text(json.dumps(record))
+    assert read_record(tmp_path)["gains"] == gains
+    assert record["gains"] == gains
+    for env_change in ({"observe_robot_velocity": False}, {"dim": 3, "n_robots": 4}):
+        bad = {**record, "env_config": {**record["env_config"], **env_change}}
+        (tmp_path / "args.json").write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match="observe_robot_velocity true"):
+            read_record(tmp_path)
+    bad = {**record, "gains": {**GAINS, "failover": "yes"}}
+    (tmp_path / "args.json").write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match="failover: true"):
+        read_record(tmp_path)
+    data = json.loads(tuned_gains_path(0.05, "failure", failover=True).read_text())
+    (tmp_path / "g.json").write_text(json.dumps({**data, "failover": "false"}))
+    with pytest.raises(ValueError, match=r"has failover='false'; expected true or false"):
+        read_gains(tmp_path / "g.json", 0.05, "failure", failover=True)

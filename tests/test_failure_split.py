@@ -128,10 +128,12 @@ def test_the_command_prints_the_tuned_qp_and_the_oracle(capsys):
     rows = failure.main([])
     out = capsys.readouterr().out
     assert [r["policy"] for r in rows] == [
-        "QP, tuned gains", "QP, tuned gains, zero from the failing step (oracle)"]  # fmt: skip
-    assert rows[0]["episodes"] == rows[1]["episodes"] == 25
+        "QP, tuned gains", "QP, tuned gains, zero from the failing step (oracle)",
+        "QP + failover, tuned gains"]  # fmt: skip
+    assert rows[0]["episodes"] == rows[1]["episodes"] == rows[2]["episodes"] == 25
     assert rows[0]["before"] == pytest.approx(rows[1]["before"])  # the same until the failure
     assert rows[0]["mean"] < rows[1]["mean"]  # stopping is no answer to the failure
+    assert rows[2]["after"] < 0.5 * rows[0]["after"]  # a new formation is
     assert "| QP, tuned gains |" in out
     assert rows[0]["reached"] == 25
     for argv, message in [(["--scenario", "nominal"], "no robot fails there"),

@@ -186,6 +186,24 @@ def test_the_ablation_trains_without_the_options_and_compares_on_the_preset(caps
         assert groups == want
 
 
+def test_the_ablation_comparisons_wait_for_and_read_the_baselines_gains(tmp_path):
+    from training.evaluation.study.jobs import Layout, ablation_jobs
+
+    layout = Layout.of(tmp_path)
+    _, compares = ablation_jobs(layout, 2, study.ABLATION_MODES, study.TRAIN_SCENARIOS, 2, 1.0,
+                                False, None)  # fmt: skip
+    by_preset = {job.key.split("/")[-1]: job for job in compares}
+    for preset, job in by_preset.items():
+        kinds = [""] + [k for k, where in (("predictor", study.PREDICTOR_PRESETS),
+                                            ("failover", study.FAILOVER_ROWS)) if preset in where]  # fmt: skip
+        want = {f"gains-{k}/{preset}" if k else f"gains/{preset}" for k in kinds}
+        assert {d for d in job.deps if d.startswith("gains")} == want, preset
+        assert {p.name for p in job.reads} == {
+            f"tuned_gains{f'_{k}' if k else ''}_{preset}.json" for k in kinds
+        }, preset
+    assert "gains-failover/failure" in by_preset["failure"].deps
+
+
 def test_goals_are_read_off_the_results(tmp_path):
     import csv
 

@@ -159,10 +159,11 @@ def _pooled(played: list[tuple[EpisodeResults, np.ndarray]]) -> dict:
 
 
 def main(argv=None) -> list[dict]:
-    """Print the split of the tuned QP, of the oracle on it, and of each ``--runs`` row (a run
-    or a folder of seed runs, pooled) on the comparison suite of ``--scenario``."""
+    """Print the split of the tuned QP, of the oracle on it, of the QP + failover (on a planar
+    scenario) and of each ``--runs`` row (a run or a folder of seed runs, pooled) on the
+    comparison suite of ``--scenario``."""
     from baselines.qp_controller import QPController
-    from training.evaluation.compare import run_group
+    from training.evaluation.compare import failover_policy, has_failover, run_group
     from training.evaluation.gains import read_gains
     from training.policies import load_run
 
@@ -183,6 +184,13 @@ def main(argv=None) -> list[dict]:
     rows = [("QP, tuned gains", [lambda c: QPController(c, **gains)], False),
             ("QP, tuned gains, zero from the failing step (oracle)",
              [lambda c: QPController(c, **gains)], True)]  # fmt: skip
+    if has_failover(suite.groups["random"][0]):  # the QP + failover, with its own gains
+        try:
+            fo = read_gains(None, suite.groups["random"][0].control_dt, scenario=args.scenario,
+                            failover=True)  # fmt: skip
+        except ValueError as exc:
+            p.error(str(exc))
+        rows.append(("QP + failover, tuned gains", [lambda c: failover_policy(c, fo)], False))
     for path in args.runs:
         try:
             policies = [load_run(run) for run in run_group(path).runs]

@@ -132,7 +132,10 @@ def read_gains(
                 f"{what}: {path} holds gains tuned for control_dt={tuned:g}, this run uses "
                 f"control_dt={control_dt:g}"
             )
-    held = (bool(data.get("predictor", False)), bool(data.get("failover", False)))
+    for key in ("predictor", "failover"):
+        if not isinstance(data.get(key, False), bool):
+            raise ValueError(f"{what}: {path} has {key}={data[key]!r}; expected true or false")
+    held = (data.get("predictor", False), data.get("failover", False))
     if held != (predictor, failover):
         try:
             holds = _kind(*held)[2]

@@ -228,12 +228,20 @@ def _check_record(record, path: Path) -> None:
                     and 0 <= gains["delay"] <= record["env_config"].get("observe_last_actions", 0)
                 )
             )
-            and ("failover" not in gains or gains["failover"] is True)
+            and (
+                "failover" not in gains
+                or (
+                    gains["failover"] is True
+                    and record["env_config"].get("observe_robot_velocity") is True
+                    and record["env_config"].get("dim") == 2
+                )
+            )
         ):
             raise ValueError(
                 f"{path}: a residual run needs gains {{velocity_gain, position_gain}} (and for "
                 "the QP + predictor base a delay, an int up to the env's observe_last_actions; "
-                f"for the QP + failover base failover: true), got {gains!r}"
+                f"for the QP + failover base failover: true, on a planar env_config with "
+                f"observe_robot_velocity true), got {gains!r}"
             )
         if not (is_finite_number(record["residual_scale"]) and record["residual_scale"] > 0):
             raise ValueError(

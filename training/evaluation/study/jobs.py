@@ -29,8 +29,10 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from cotransport_env.task import SCENARIO_NAMES, SCENARIOS
+from cotransport_env.config import TransportConfig
+from cotransport_env.task import SCENARIO_NAMES
 from training import CONFIG_DIR, MODELS_DIR
+from training.evaluation.compare import has_failover
 from training.evaluation.episodes import GAIN_SEARCH_SEED
 from training.evaluation.gains import DEFAULT_CONTROL_DT, read_gains, tuned_gains_path
 from training.evaluation.study.tables import run_folder
@@ -68,7 +70,8 @@ PREDICTOR_PRESETS = ("delayed", "hard")
 FAILOVER_PRESETS = ("failure",)
 #: The presets with a QP + failover row (a gain search of its own): every planar preset with
 #: robot failures (``training.compare.has_failover``).
-FAILOVER_ROWS = tuple(s for s in SCENARIO_NAMES if SCENARIOS[s].get("robot_failure"))
+FAILOVER_ROWS = tuple(s for s in SCENARIO_NAMES
+                      if has_failover(TransportConfig(scenario=s)))  # fmt: skip
 #: Budgets (env-steps) of the (preset, mode) pairs that do not train for their config file's
 #: ``total_timesteps``. PPO single on the nominal task was not at the plateau at 4M env-steps
 #: (the last quarter still improved every seed's best evaluation return by 11-26%); seed 0 run
@@ -360,8 +363,9 @@ def ablation_jobs(layout: Layout, seeds: int, modes, scenarios, base_seeds: int,
                   episodes: int | None) -> tuple[list[Job], list[Job]]:  # fmt: skip
     """What the observation options do: each mode of :data:`ABLATION_MODES` on each preset of
     :data:`PRESET_OBSERVATION`, trained without them (``seeds`` seeds into ``scratch``; the
-    residual on the plain QP, as the predictor needs the pending actions), compared on that
-    preset with the study's runs of the same seeds."""
+    residual on the plain QP, as the predictor needs the pending actions and the failover the
+    robots' velocities: on delayed, failure and hard the ablation's residual changes its base
+    too), compared on that preset with the study's runs of the same seeds."""
     runs = layout.scratch / "ablation"
     modes = [m for m in ABLATION_MODES if m in modes]
     presets = ablation_presets(scenarios)
@@ -389,7 +393,11 @@ def ablation_jobs(layout: Layout, seeds: int, modes, scenarios, base_seeds: int,
         if preset in PREDICTOR_PRESETS:
             reads += (layout.gains_file(preset, skip_gains, True),)
             if not skip_gains:
-                deps += (f"gains-predictor/{preset}",)
+                deps += (gains_key(preset, "predictor"),)
+        if preset in FAILOVER_ROWS:  # the comparison's QP + failover row
+            reads += (layout.gains_file(preset, skip_gains, failover=True),)
+            if not skip_gains:
+                deps += (gains_key(preset, "failover"),)
         compares.append(Job(f"ablation/compare/{preset}", f"compare {preset} (ablation)",
                             "compare", argv, layout.logs / f"ablation_compare_{preset}.log",
                             out / "results.csv", deps, reads=reads))  # fmt: skip
