@@ -25,7 +25,8 @@ same grids for each delay it may assume (the scenario's ``action_delay`` range),
 delay with its gains, into ``tuned_gains_predictor_<scenario>*.json``. ``--failover`` tunes
 the failover controller (:class:`baselines.failover.FailoverQPController`, a planar scenario
 with robot failures, observing the robots' velocities) on the same grids, into
-``tuned_gains_failover_<scenario>*.json``.
+``tuned_gains_failover_<scenario>*.json``. Every file's ``paper_gains_mean_tracking_error``
+is the plain QP's at the paper's gains (k_v = 0.5, k_p = 1), the same reference for each kind.
 """
 
 from __future__ import annotations

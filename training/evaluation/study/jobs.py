@@ -65,8 +65,8 @@ PREDICTOR_PRESETS = ("delayed", "hard")
 #: The presets whose residual runs on the QP + failover (``train_ppo --failover``; its own
 #: gain search): the baseline that reads the robots' velocities, as the learner does, and
 #: answers a stopped robot (on failure the tuned QP's error after the failing step is 0.30
-#: m/s, the failover's 0.03: docs/guide/benchmark.md). Hard keeps the predictor: there the
-#: delay is the larger part of the error (the QP + failover 0.257 m/s, its residual 0.246).
+#: m/s, the failover's 0.027: docs/guide/benchmark.md). Hard keeps the predictor's residual
+#: (0.246 m/s; the QP + failover there 0.252).
 FAILOVER_PRESETS = ("failure",)
 #: The presets with a QP + failover row (a gain search of its own): every planar preset with
 #: robot failures (``training.compare.has_failover``).
