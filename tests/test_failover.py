@@ -355,3 +355,21 @@ def test_a_record_or_gains_file_that_cannot_hold_the_failover_is_refused(tmp_pat
     (tmp_path / "g.json").write_text(json.dumps({**data, "failover": "false"}))
     with pytest.raises(ValueError, match=r"has failover='false'; expected true or false"):
         read_gains(tmp_path / "g.json", 0.05, "failure", failover=True)
+
+
+def test_a_gains_folder_without_the_failovers_gains_is_refused(tmp_path, capsys):
+    import shutil
+
+    from training.compare import main
+
+    shutil.copy(tuned_gains_path(0.05, "failure"), tmp_path / "tuned_gains_failure.json")
+    argv = ["--scenario", "failure", "--runs", "--episodes", "1", "--no-plots",
+            "--gains-dir", str(tmp_path), "--out", str(tmp_path / "out")]  # fmt: skip
+    with pytest.raises(SystemExit):
+        main(argv)
+    err = capsys.readouterr().err
+    assert f"--gains-dir {tmp_path}, scenario failure" in err
+    assert "tuned_gains_failover_failure.json" in err
+    shutil.copy(tuned_gains_path(0.05, "failure", failover=True), tmp_path)
+    rows = main(argv)
+    assert any(r["policy"].startswith("QP + failover") for r in rows)

@@ -861,6 +861,22 @@ def shipped_runs(models: Path | None = None) -> list[Path]:
     return found
 
 
+def _own_gains(args, scenario: str, **kind) -> dict:
+    """The tuned gains of a baseline with its own gain search (``predictor=True`` or
+    ``failover=True``): beside the plain ones in ``--gains-dir``, else the checked-in file (a
+    ``--gains`` file holds the plain QP's only)."""
+    path = None
+    if args.gains_dir is not None:
+        path = args.gains_dir / tuned_gains_path(args.control_dt, scenario, **kind).name
+    try:
+        return _tuned_gains(args.control_dt, path, scenario, **kind)
+    except ValueError as exc:
+        if args.gains_dir is None:
+            raise
+        raise ValueError(f"--gains-dir {args.gains_dir}, scenario {scenario}: "
+                         + str(exc).removeprefix("--gains: ")) from None  # fmt: skip
+
+
 def _seed_base(text: str) -> int:
     value = int(text)
     if value < 0:
@@ -974,34 +990,11 @@ def main(argv=None) -> list[dict]:
                         raise
                     raise ValueError(f"--gains-dir {args.gains_dir}, scenario {scenario}: "
                                      + str(exc).removeprefix("--gains: ")) from None  # fmt: skip
-            predictor = None
+            predictor = failover = None
             if gains is not None and config.action_delay[1] > 0:
-                # The predictor QP's own tuned gains: beside the plain ones in --gains-dir,
-                # else the checked-in file (a --gains file holds the plain QP's only).
-                path = None
-                if args.gains_dir is not None:
-                    path = args.gains_dir / tuned_gains_path(args.control_dt, scenario, True).name
-                try:
-                    predictor = _tuned_gains(args.control_dt, path, scenario, predictor=True)
-                except ValueError as exc:
-                    if args.gains_dir is None:
-                        raise
-                    raise ValueError(f"--gains-dir {args.gains_dir}, scenario {scenario}: "
-                                     + str(exc).removeprefix("--gains: ")) from None  # fmt: skip
-            failover = None
+                predictor = _own_gains(args, scenario, predictor=True)
             if gains is not None and has_failover(config):
-                # The failover QP's own tuned gains, found as the predictor's are.
-                path = None
-                if args.gains_dir is not None:
-                    path = args.gains_dir / tuned_gains_path(args.control_dt, scenario,
-                                                             failover=True).name  # fmt: skip
-                try:
-                    failover = _tuned_gains(args.control_dt, path, scenario, failover=True)
-                except ValueError as exc:
-                    if args.gains_dir is None:
-                        raise
-                    raise ValueError(f"--gains-dir {args.gains_dir}, scenario {scenario}: "
-                                     + str(exc).removeprefix("--gains: ")) from None  # fmt: skip
+                failover = _own_gains(args, scenario, failover=True)
             policies[scenario] = build_policies(config, runs, args.control_dt, args.random,
                                                 gains=gains, allow_env_id=args.allow_env_id,
                                                 groups=args.group, predictor_gains=predictor,
