@@ -10,9 +10,9 @@ after the failing step is about 0.30 m/s on the study's episodes).
 This controller sees which robot stopped from the robots' measured velocities
 (``observe_robot_velocity``): a robot whose measured speed is at most ``still_speed`` while
 another one moves faster than ``moving_speed`` has failed (at reset every robot is still, so
-none is taken for failed). Where the observation also carries the last actions
-(``observe_last_actions``; :func:`failover_config` adds those that can have been held over the
-last step, ``action_delay[1] + 1``), the robot must also have been sent faster than
+none is taken for failed). Under velocity noise the observation must also carry the last
+``action_delay[1] + 1`` actions (``observe_last_actions``; :func:`failover_config` adds them),
+and the robot must also have been sent faster than
 ``commanded_speed`` by every action the robots can have held over the last step (under a delay
 of ``d`` steps the one sent ``d + 1`` steps ago): under velocity noise a healthy robot sent
 slowly can read as still, one sent that fast cannot; and a robot taken for failed is then sent
@@ -82,6 +82,16 @@ def _angle(name: str, value, upper: float) -> float:
     return value
 
 
+def _share(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        raise TypeError(f"{name} must be a number (a share of the contact distance), got "
+                        f"{type(value).__name__}")  # fmt: skip
+    value = float(value)
+    if not 0.0 < value < 1.0:
+        raise ValueError(f"{name} must be in (0, 1) (a share of the contact distance), got {value}")
+    return value
+
+
 def _nonnegative(name: str, value) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
         raise TypeError(f"{name} must be a number, got {type(value).__name__}")
@@ -98,7 +108,7 @@ class FailoverQPController:
     :class:`QPController`'s. ``still_speed`` defaults to ``1e-6`` plus the largest measured
     speed of a robot at rest under the config's velocity noise (``3 sqrt(2) velocity_noise``,
     the noise is truncated at 3 sigma); ``moving_speed`` to twice that plus 0.05 m/s;
-    ``commanded_speed`` (used where the last actions are observed) to ``moving_speed`` over the
+    ``commanded_speed`` (used under velocity noise) to ``moving_speed`` over the
     lowest speed scale of the config's ``speed_limit_scale``: a healthy robot sent faster moves
     faster than ``moving_speed``, and reads above ``still_speed`` whatever the noise.
     ``max_push`` (default 0.5) bounds each robot's penetration, as a share of the contact
@@ -156,19 +166,32 @@ class FailoverQPController:
         if commanded_speed is None:
             commanded_speed = self.moving_speed / config.speed_limit_scale[0]
         self.commanded_speed = _nonnegative("commanded_speed", commanded_speed)
-        # The observed last actions the robots can have held over the last step (under a
-        # delay d, last_action_{d + 1}); none where the observation carries none of them.
+        if self.commanded_speed >= config.max_robot_speed:
+            raise ValueError(
+                f"commanded_speed ({self.commanded_speed}) must be below max_robot_speed "
+                f"({config.max_robot_speed}): no robot could be sent faster"
+            )
         low, high = config.action_delay
-        self.held = tuple(j for j in range(low + 1, high + 2) if j <= config.observe_last_actions)
-        self.max_push = _angle("max_push", max_push, 1.0)  # a share in (0, 1)
+        if config.velocity_noise > 0 and config.observe_last_actions < high + 1:
+            raise ValueError(
+                f"under velocity noise the failover tells a robot sent slowly from a stopped one "
+                f"by every action it can have held over the last step: observe_last_actions must "
+                f"be >= action_delay[1] + 1 = {high + 1}, got {config.observe_last_actions} "
+                "(failover_config(config) sets it)"
+            )
+        # The last actions the robots can have held over the last step (under a delay d,
+        # last_action_{d + 1}), checked under velocity noise only (without noise a robot at
+        # rest reads exactly zero).
+        self.held = tuple(range(low + 1, high + 2)) if config.velocity_noise > 0 else ()
+        self.max_push = _share("max_push", max_push)
         # The fan's angles around -a*/|a*|, in order of angle (a planar config has N >= 3
         # robots, so at least two are left).
         self.fan = self.half_angle * np.linspace(-1.0, 1.0, config.n_robots - 1)
 
     def failed_robot(self, observation) -> np.ndarray:
         """The robot each observation ``(size,)`` or ``(B, size)`` shows stopped, ``(B,)``
-        (-1 for none): the one robot at most ``still_speed`` (and, where the last actions are
-        observed, sent faster than ``commanded_speed`` by each) while another moves faster
+        (-1 for none): the one robot at most ``still_speed`` (and, under velocity noise,
+        sent faster than ``commanded_speed`` by every action it can have held over the last step) while another moves faster
         than ``moving_speed``."""
         obs, _ = self._batch(observation)
         parts = self.layout.unpack(obs)

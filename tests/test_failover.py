@@ -175,15 +175,36 @@ def test_a_robot_sent_slowly_is_not_taken_for_failed():
     for j in (1, 2, 3):
         obs[getattr(lay, f"last_action_{j}")] = fast
     assert failover.failed_robot(obs)[0] == 0
-    obs[lay.last_action_3] = np.r_[0.01, 0.0, fast[2:]]  # robot 0 may have held a slow one
-    assert failover.failed_robot(obs)[0] == -1
-    obs[lay.last_action_3] = fast
+    slow = np.r_[0.01, 0.0, fast[2:]]
+    for j in (2, 3):  # robot 0 may have held a slow one (under a delay of 1 or 2 steps)
+        obs[getattr(lay, f"last_action_{j}")] = slow
+        assert failover.failed_robot(obs)[0] == -1, j
+        obs[getattr(lay, f"last_action_{j}")] = fast
     obs[lay.last_action_1] = np.r_[0.01, 0.0, fast[2:]]  # sent now: not held yet (delay >= 1)
     assert failover.failed_robot(obs)[0] == 0
     # the robot taken for failed is sent at least twice commanded_speed (its next readings
     # tell whether it moves)
     sent = failover.robot_velocities(obs[None])[0, 0]
     assert np.linalg.norm(sent) >= 2 * failover.commanded_speed - 1e-12
+
+
+def test_without_noise_nothing_but_the_readings_decide():
+    # On failure (no noise) the sent actions are neither needed nor checked, and no probe is
+    # sent: the compare row and a residual run's base (its record's config) are one controller.
+    for cfg in (failover_config(TransportConfig(scenario="failure")),
+                TransportConfig(scenario="failure", observe_robot_velocity=True,
+                                observe_last_actions=2)):  # fmt: skip
+        assert FailoverQPController(cfg, **GAINS).held == ()
+    assert failover_config(TransportConfig(scenario="failure")).observe_last_actions == 0
+    # Under noise a config that does not carry every action that can have been held is refused
+    # (a healthy robot sent slowly could be taken for failed).
+    hard = TransportConfig(scenario="hard", observe_robot_velocity=True, observe_last_actions=2)
+    with pytest.raises(
+        ValueError, match=r"observe_last_actions must be >= action_delay\[1\] \+ 1 = 3"
+    ):
+        FailoverQPController(hard, **GAINS)
+    with pytest.raises(ValueError, match=r"commanded_speed .* must be below max_robot_speed"):
+        FailoverQPController(failover_config(hard), commanded_speed=3.0, **GAINS)
 
 
 def test_the_penetration_is_bounded():
@@ -341,7 +362,6 @@ def test_a_record_or_gains_file_that_cannot_hold_the_failover_is_refused(tmp_pat
                          group_name="residual", seeds_used=[[0, 1]])  # fmt: skip
     (tmp_path / "args.json").write_text(json.dumps(record))
     assert read_record(tmp_path)["gains"] == gains
-    assert record["gains"] == gains
     for env_change in ({"observe_robot_velocity": False}, {"dim": 3, "n_robots": 4}):
         bad = {**record, "env_config": {**record["env_config"], **env_change}}
         (tmp_path / "args.json").write_text(json.dumps(bad))

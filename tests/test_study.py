@@ -201,7 +201,9 @@ def test_the_ablation_comparisons_wait_for_and_read_the_baselines_gains(tmp_path
         assert {p.name for p in job.reads} == {
             f"tuned_gains{f'_{k}' if k else ''}_{preset}.json" for k in kinds
         }, preset
+    assert study.FAILOVER_ROWS == ("failure", "hard")
     assert "gains-failover/failure" in by_preset["failure"].deps
+    assert {"gains-predictor/hard", "gains-failover/hard"} <= set(by_preset["hard"].deps)
 
 
 def test_goals_are_read_off_the_results(tmp_path):
