@@ -190,9 +190,9 @@ class FailoverQPController:
 
     def failed_robot(self, observation) -> np.ndarray:
         """The robot each observation ``(size,)`` or ``(B, size)`` shows stopped, ``(B,)``
-        (-1 for none): the one robot at most ``still_speed`` (and, under velocity noise,
-        sent faster than ``commanded_speed`` by every action it can have held over the last step) while another moves faster
-        than ``moving_speed``."""
+        (-1 for none): the one robot at most ``still_speed`` (and, under velocity noise, sent
+        faster than ``commanded_speed`` by every action it can have held over the last step)
+        while another moves faster than ``moving_speed``."""
         obs, _ = self._batch(observation)
         parts = self.layout.unpack(obs)
         speed = np.linalg.norm(parts["robot_vel"], axis=-1)
