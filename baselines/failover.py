@@ -45,7 +45,7 @@ import math
 
 import numpy as np
 
-from baselines.qp_controller import QPController, observation_batch, to_action
+from baselines.qp_controller import QPController, observation_batch
 from cotransport_env.config import TransportConfig
 
 __all__ = ["FailoverQPController", "failover_config"]
@@ -101,11 +101,11 @@ def _nonnegative(name: str, value) -> float:
     return value
 
 
-class FailoverQPController:
+class FailoverQPController(QPController):
     """The paper's controller with a fan formation of the robots left after one stops (see the
     module docstring). ``config`` must be planar and observe the robots' velocities
     (:func:`failover_config`); the gains and ``regularization``/``solver`` are
-    :class:`QPController`'s. ``still_speed`` defaults to ``1e-6`` plus the largest measured
+    :class:`QPController`'s, whose ``predict`` it keeps (it changes ``robot_velocities``). ``still_speed`` defaults to ``1e-6`` plus the largest measured
     speed of a robot at rest under the config's velocity noise (``3 sqrt(2) velocity_noise``,
     the noise is truncated at 3 sigma); ``moving_speed`` to twice that plus 0.05 m/s;
     ``commanded_speed`` (used under velocity noise) to ``moving_speed`` over the
@@ -146,12 +146,9 @@ class FailoverQPController:
                 "config must observe them (failover_config(config), or "
                 "config.replace(observe_robot_velocity=True))"
             )
-        self.law = QPController(
+        super().__init__(
             config, velocity_gain, position_gain, regularization=regularization, solver=solver
         )
-        self.config = config
-        self.layout = self.law.layout
-        self.velocity_gain, self.position_gain = self.law.velocity_gain, self.law.position_gain
         self.half_angle = _angle("half_angle", half_angle, math.pi / 2)
         self.step_angle = _angle("step_angle", step_angle, math.pi)
         self.clearance = _nonnegative("clearance", clearance)
@@ -193,8 +190,17 @@ class FailoverQPController:
         (-1 for none): the one robot at most ``still_speed`` (and, under velocity noise, sent
         faster than ``commanded_speed`` by every action it can have held over the last step)
         while another moves faster than ``moving_speed``."""
-        obs, _ = self._batch(observation)
-        parts = self.layout.unpack(obs)
+        obs, _ = observation_batch(
+            observation,
+            self.layout.size,
+            f"observation must have shape ({{size}},) or (n_envs, {{size}}) for n_robots="
+            f"{self.config.n_robots}, dim=2, observe_robot_velocity=True, observe_last_actions="
+            f"{self.config.observe_last_actions}",
+        )
+        return self._failed(self.layout.unpack(obs))
+
+    def _failed(self, parts: dict) -> np.ndarray:
+        """:meth:`failed_robot` of unpacked, checked observations."""
         speed = np.linalg.norm(parts["robot_vel"], axis=-1)
         still = speed <= self.still_speed
         for j in self.held:
@@ -206,13 +212,14 @@ class FailoverQPController:
     def robot_velocities(self, observation: np.ndarray) -> np.ndarray:
         """Physical robot velocities ``(B, N, 2)`` for observations ``(B, size)``: the law's,
         with the fan formation on the rows that show a failed robot."""
-        vel = self.law.robot_velocities(observation)
-        failed = self.failed_robot(observation)
+        vel = super().robot_velocities(observation)
+        parts = self.layout.unpack(observation)
+        failed = self._failed(parts)
         rows = np.flatnonzero(failed >= 0)
         if rows.size == 0:
             return vel
         cfg = self.config
-        parts = self.layout.unpack(observation[rows])
+        parts = {name: part[rows] for name, part in parts.items()}
         k, n_rows = failed[rows], rows.size
         accel = parts["command_acc"] - self.velocity_gain * parts["tracking_error"]
         size = np.linalg.norm(accel, axis=1)
@@ -245,32 +252,11 @@ class FailoverQPController:
         vel[rows[:, None], left] = new
         if self.held:  # send the robot taken for failed fast enough to be told apart next time
             mine = vel[rows, k]
-            fast = np.linalg.norm(mine, axis=1)
+            fast = np.linalg.norm(mine, axis=1, keepdims=True)
+            way = np.where(fast > 0, mine / np.where(fast > 0, fast, 1.0), [1.0, 0.0])
             probe = 2.0 * self.commanded_speed
-            scale = np.where(fast > 0, probe / np.maximum(fast, 1e-12), 0.0)
-            mine = np.where((fast < probe)[:, None], mine * scale[:, None], mine)
-            mine[fast == 0] = probe * np.array([1.0, 0.0])
-            vel[rows, k] = mine
+            vel[rows, k] = np.where(fast < probe, probe * way, mine)
         return vel
-
-    def _batch(self, observation) -> tuple[np.ndarray, bool]:
-        return observation_batch(
-            observation,
-            self.layout.size,
-            f"observation must have shape ({{size}},) or (n_envs, {{size}}) for n_robots="
-            f"{self.config.n_robots}, dim=2, observe_robot_velocity=True, observe_last_actions="
-            f"{self.config.observe_last_actions}",
-        )
-
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        """SB3's policy protocol: ``(actions, None)`` in normalised action units."""
-        obs, single = self._batch(observation)
-        vel = self.robot_velocities(obs)
-        act = to_action(vel.reshape(vel.shape[0], -1), self.config.max_robot_speed)
-        return (act[0] if single else act), None
-
-    def __call__(self, observation):
-        return self.predict(observation)[0]
 
     def __repr__(self) -> str:
         return (
