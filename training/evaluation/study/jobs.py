@@ -84,11 +84,13 @@ FAILOVER_ROWS = tuple(s for s in SCENARIO_NAMES
 #: and 0.0055), and on noisy at 4M 0.0351 against 0.0335. PPO single on mismatch, delayed and
 #: failure was not at the plateau at 4M either (0/5, 0/5 and 1/5 seeds; median last-quarter
 #: gains 27.7%, 18.6% and 9.3%), so they train for 16M too (then 3, 3 and 4 of 5 seeds at the
-#: plateau: docs/guide/benchmark.md).
+#: plateau: docs/guide/benchmark.md). PPO single on disturbed reached the plateau on 1 of 5 seeds
+#: at 16M (median last-quarter gain 12.6%) and trains for 32M: its best models on the hidden
+#: disturbed suite went from 0.0108, 0.0150, 0.0123, 0.0167 and 0.0139 m/s at 16M to 0.0108,
+#: 0.0096, 0.0123, 0.0121 and 0.0117 at 32M (row mean 0.0137 to 0.0113), none lost.
 PRESET_BUDGET = {
-    (scenario, "single"): 16_000_000
-    for scenario in ("nominal", "mismatch", "delayed", "disturbed", "failure")
-}
+    (scenario, "single"): 16_000_000 for scenario in ("nominal", "mismatch", "delayed", "failure")
+} | {("disturbed", "single"): 32_000_000}
 #: Where the learners of a preset start their training episodes, when not at the suite's start
 #: (config fields given with ``--env-kwargs``; the suite plays every policy from its own starts,
 #: and the row label names the difference). The paper's episode starts out of the default start's
