@@ -106,12 +106,14 @@ PRESET_START = {"disturbed": {"start": "ring", "start_position_noise": 0.7}}
 #: The hyperparameter file of the (preset, mode) pairs that do not train with
 #: ``training/configs/<mode>.json`` (a file of that folder; its ``_comment`` says why): the
 #: residual on delayed and on failure explores less (its base, the QP + predictor or the QP +
-#: failover, is close to the best it can do), MAPPO trains for 8M env-steps with a floor on its log-std (without it, it collapses at
+#: failover, is close to the best it can do); on failure it also averages over 4x the rollout,
+#: at a lower rate, after a critic warm-up (episodes differ in whether and when a robot stops),
+#: MAPPO trains for 8M env-steps with a floor on its log-std (without it, it collapses at
 #: long budgets: on nominal, and on hard, where ``mappo.json``'s 1.5M env-steps reached the
 #: plateau on 2 of 5 seeds and lost 28 of 125 episodes).
 PRESET_CONFIG = {
     ("delayed", "residual"): "residual_fine.json",
-    ("failure", "residual"): "residual_fine.json",
+    ("failure", "residual"): "residual_large_batch.json",
     ("nominal", "mappo"): "mappo_floor.json",
     ("hard", "mappo"): "mappo_floor.json",
 }
