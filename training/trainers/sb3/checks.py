@@ -55,7 +55,7 @@ REQUIRED_HP = (
 )  # fmt: skip
 OPTIONAL_HP = ("residual_scale", "lr_schedule", "critic_input", "lstm_hidden_size",
                "n_lstm_layers", "shared_lstm", "critic_warmup_steps", "target_kl",
-               "log_std_min")  # fmt: skip
+               "log_std_min", "normalization_freeze_steps")  # fmt: skip
 #: Mode sac's hyperparameters (``training/configs/sac.json``): all required, none optional.
 #: ``train_freq`` counts vector steps (each ``n_envs`` env-steps, SB3's rule for a VecEnv),
 #: ``learning_starts``, ``total_timesteps`` and ``eval_freq`` env-steps.
@@ -255,6 +255,15 @@ def _check_hyperparameters(hp: dict, path: Path) -> None:
             raise ValueError(
                 f"{where('critic_warmup_steps')} = {warmup} must be below total_timesteps "
                 f"({hp['total_timesteps']}): the actor would never be trained"
+            )
+    if "normalization_freeze_steps" in hp:  # VecNormalize's statistics fixed from then on
+        freeze = _int_at_least(
+            where("normalization_freeze_steps"), hp["normalization_freeze_steps"], 0
+        )
+        if freeze >= hp["total_timesteps"]:
+            raise ValueError(
+                f"{where('normalization_freeze_steps')} = {freeze} must be below total_timesteps "
+                f"({hp['total_timesteps']}): the statistics would never be frozen"
             )
     if "lstm_hidden_size" in hp:
         size = _int_at_least(where("lstm_hidden_size"), hp["lstm_hidden_size"], 1)

@@ -244,6 +244,7 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
 
     from training.evaluation import evaluate_policy_on
     from training.policies import RunPolicy
+    from training.trainers.sb3.callbacks import FreezeNormalization
     from training.trainers.sb3.residual import (
         CriticWarmup,
         LogStdFloor,
@@ -420,6 +421,8 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
         callbacks.append(CriticWarmup(hp["critic_warmup_steps"] * rows))
     if "log_std_min" in hp:
         callbacks.append(LogStdFloor(hp["log_std_min"]))
+    if "normalization_freeze_steps" in hp:
+        callbacks.append(FreezeNormalization(venv, hp["normalization_freeze_steps"] * rows))
     budget = hp["total_timesteps"] * rows
     t0 = time.perf_counter()
     interrupted = False
