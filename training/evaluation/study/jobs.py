@@ -107,7 +107,7 @@ PRESET_START = {"disturbed": {"start": "ring", "start_position_noise": 0.7}}
 #: ``training/configs/<mode>.json`` (a file of that folder; its ``_comment`` says why): the
 #: residual on delayed and on failure explores less (its base, the QP + predictor or the QP +
 #: failover, is close to the best it can do); on failure it also averages over 4x the rollout,
-#: at a lower rate, after a critic warm-up (episodes differ in whether and when a robot stops),
+#: at a lower rate, after a critic warm-up (episodes differ in whether and when a robot stops);
 #: MAPPO trains for 8M env-steps with a floor on its log-std (without it, it collapses at
 #: long budgets: on nominal, and on hard, where ``mappo.json``'s 1.5M env-steps reached the
 #: plateau on 2 of 5 seeds and lost 28 of 125 episodes).
@@ -117,6 +117,9 @@ PRESET_CONFIG = {
     ("nominal", "mappo"): "mappo_floor.json",
     ("hard", "mappo"): "mappo_floor.json",
 }
+#: Step counts of a config file besides its budget that ``--budget-scale`` scales too
+#: (``train_ppo`` takes them as options; each is checked against the scaled budget).
+SCALED_STEP_KEYS = ("critic_warmup_steps", "normalization_freeze_steps")
 #: The modes of the ablation (the presets of :data:`PRESET_OBSERVATION`).
 ABLATION_MODES = ("single", "residual")
 #: What a run keeps (the rest is code or scratch: docs/guide/training.md, "Files you can trust").
@@ -277,6 +280,11 @@ def _hyperparameters(mode: str, budget_scale: float, scenario: str | None = None
         options += ["--total-timesteps", str(hp["total_timesteps"])]
     if budget_scale != 1.0:
         options += ["--eval-freq", str(hp["eval_freq"])]
+        # The file's other step counts scale with the budget, so they keep their share of it.
+        for name in SCALED_STEP_KEYS:
+            if name in hp:
+                hp[name] = round(hp[name] * budget_scale)
+                options += [f"--{name.replace('_', '-')}", str(hp[name])]
     return hp, options
 
 

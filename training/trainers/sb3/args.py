@@ -104,6 +104,19 @@ class Args:
     checkpoint_freq: int = field(
         default=100_000, metadata={"help": "env-steps between checkpoints"}
     )
+    critic_warmup_steps: int | None = field(
+        default=None,
+        metadata={
+            "help": "env-steps of critic-only training (override the config's, which must set it)"
+        },
+    )
+    normalization_freeze_steps: int | None = field(
+        default=None,
+        metadata={
+            "help": "env-steps after which the VecNormalize statistics are fixed "
+            "(override the config's, which must set it)"
+        },
+    )
     verbose: int = field(default=0, metadata={"help": "SB3 verbosity", "choices": (0, 1, 2)})
 
 

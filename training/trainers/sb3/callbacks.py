@@ -10,24 +10,28 @@ __all__ = ["FreezeNormalization"]
 class FreezeNormalization(BaseCallback):
     """``normalization_freeze_steps`` of the config: the training env's ``VecNormalize``
     statistics (the observations' running mean and variance, the returns' variance) are
-    updated by a vector step only while the env-steps taken, that step's included, stay below
-    ``steps`` (SB3 timesteps: the config's env-steps times the rows of a step). From then on
-    they are fixed, so a policy that fine-tunes late in a run sees inputs that no longer shift
-    under it. Before a vector step runs, SB3 calls ``_on_step`` for the one before it, which
-    is where the flag is set; a resumed run past the point starts frozen. Exported runs hold
-    the frozen statistics, as they hold whatever statistics they trained with."""
+    updated by the first reset and by a vector step only while the SB3 timesteps taken, that
+    step's included, stay below ``steps`` (the trainer passes the config's env-steps times the
+    rows of an env-step). From then on they are fixed, so a policy that fine-tunes late in a
+    run sees inputs that no longer shift under it. The flag is set in ``_on_step`` of the
+    vector step before (SB3 calls it after each step); the trainer calls :meth:`apply` before
+    ``learn`` too, so a run resumed past the point is frozen before SB3's first reset, and
+    registers this callback before its checkpoints, so a checkpoint saved at the point holds
+    the flag. Exported runs hold the frozen statistics, as they hold whatever statistics they
+    trained with."""
 
     def __init__(self, normalize, steps: int):
         super().__init__()
         self.normalize, self.steps = normalize, steps
 
-    def _freeze_if_due(self) -> None:
-        if self.model.num_timesteps + self.normalize.num_envs >= self.steps:
+    def apply(self, num_timesteps: int) -> None:
+        """Freeze the statistics if the next vector step would reach ``steps``."""
+        if num_timesteps + self.normalize.num_envs >= self.steps:
             self.normalize.training = False
 
     def _on_training_start(self) -> None:
-        self._freeze_if_due()
+        self.apply(self.model.num_timesteps)
 
     def _on_step(self) -> bool:
-        self._freeze_if_due()
+        self.apply(self.model.num_timesteps)
         return True

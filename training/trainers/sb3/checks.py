@@ -154,6 +154,15 @@ def load_hyperparameters(args: Args) -> dict[str, Any]:
         value = getattr(args, name)
         if value is not None:
             hp[name] = _int_at_least(f"--{name.replace('_', '-')}", value, 1)
+    # Step counts of optional hyperparameters: overridden only where the file sets them (what
+    # a study scaled with --budget-scale passes), so an option never switches one on.
+    for name in ("critic_warmup_steps", "normalization_freeze_steps"):
+        value = getattr(args, name, None)
+        if value is not None:
+            option = f"--{name.replace('_', '-')}"
+            if name not in hp:
+                raise ValueError(f"{option} overrides {name} of {path}, which does not set it")
+            hp[name] = _int_at_least(option, value, 0)
     missing = [k for k in required if k not in hp]
     if args.mode == "residual" and "residual_scale" not in hp:
         missing.append("residual_scale")
@@ -260,6 +269,11 @@ def _check_hyperparameters(hp: dict, path: Path) -> None:
         freeze = _int_at_least(
             where("normalization_freeze_steps"), hp["normalization_freeze_steps"], 0
         )
+        if freeze <= hp["n_envs"]:
+            raise ValueError(
+                f"{where('normalization_freeze_steps')} = {freeze} must be above n_envs "
+                f"({hp['n_envs']}): the statistics would hold the first reset's observations only"
+            )
         if freeze >= hp["total_timesteps"]:
             raise ValueError(
                 f"{where('normalization_freeze_steps')} = {freeze} must be below total_timesteps "

@@ -416,13 +416,16 @@ def _train(plan: Plan, stops: StopSignals) -> Outcome:
         return wall_before + time.perf_counter() - t0
 
     eval_cb = Evaluation(hp["eval_freq"] * rows)
-    callbacks = [eval_cb, Checkpoint(args.checkpoint_freq * rows)]
+    callbacks: list = [eval_cb]
+    if "normalization_freeze_steps" in hp:
+        freeze = FreezeNormalization(venv, hp["normalization_freeze_steps"] * rows)
+        freeze.apply(model.num_timesteps)  # a resumed run past it: frozen before SB3's reset
+        callbacks.append(freeze)  # before the checkpoints: one saved at the point holds it
+    callbacks.append(Checkpoint(args.checkpoint_freq * rows))
     if hp.get("critic_warmup_steps"):
         callbacks.append(CriticWarmup(hp["critic_warmup_steps"] * rows))
     if "log_std_min" in hp:
         callbacks.append(LogStdFloor(hp["log_std_min"]))
-    if "normalization_freeze_steps" in hp:
-        callbacks.append(FreezeNormalization(venv, hp["normalization_freeze_steps"] * rows))
     budget = hp["total_timesteps"] * rows
     t0 = time.perf_counter()
     interrupted = False
