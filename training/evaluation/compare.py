@@ -861,11 +861,12 @@ def shipped_runs(models: Path | None = None) -> list[Path]:
     return found
 
 
-def _own_gains(args, scenario: str, **kind) -> dict:
-    """The tuned gains of a baseline with its own gain search (``predictor=True`` or
-    ``failover=True``): beside the plain ones in ``--gains-dir``, else the checked-in file (a
+def _scenario_gains(args, scenario: str, **kind) -> dict:
+    """The tuned gains of the plain QP on ``scenario`` (``--gains``, ``--gains-dir`` or the
+    checked-in file) or, with ``predictor=True`` or ``failover=True``, of that baseline (its own
+    gain search: beside the plain ones in ``--gains-dir``, else the checked-in file; a
     ``--gains`` file holds the plain QP's only)."""
-    path = None
+    path = None if kind else args.gains
     if args.gains_dir is not None:
         path = args.gains_dir / tuned_gains_path(args.control_dt, scenario, **kind).name
     try:
@@ -977,24 +978,12 @@ def main(argv=None) -> list[dict]:
     for scenario, suite in suites.items():
         config = suite.groups["random"][0]
         try:
-            if args.no_tuned:
-                gains = None
-            else:
-                path = args.gains
-                if args.gains_dir is not None:
-                    path = args.gains_dir / tuned_gains_path(args.control_dt, scenario).name
-                try:
-                    gains = _tuned_gains(args.control_dt, path, scenario=scenario)
-                except ValueError as exc:
-                    if args.gains_dir is None:
-                        raise
-                    raise ValueError(f"--gains-dir {args.gains_dir}, scenario {scenario}: "
-                                     + str(exc).removeprefix("--gains: ")) from None  # fmt: skip
+            gains = None if args.no_tuned else _scenario_gains(args, scenario)
             predictor = failover = None
             if gains is not None and config.action_delay[1] > 0:
-                predictor = _own_gains(args, scenario, predictor=True)
+                predictor = _scenario_gains(args, scenario, predictor=True)
             if gains is not None and has_failover(config):
-                failover = _own_gains(args, scenario, failover=True)
+                failover = _scenario_gains(args, scenario, failover=True)
             policies[scenario] = build_policies(config, runs, args.control_dt, args.random,
                                                 gains=gains, allow_env_id=args.allow_env_id,
                                                 groups=args.group, predictor_gains=predictor,

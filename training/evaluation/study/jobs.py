@@ -37,6 +37,7 @@ from training.evaluation.episodes import GAIN_SEARCH_SEED
 from training.evaluation.gains import DEFAULT_CONTROL_DT, read_gains, tuned_gains_path
 from training.evaluation.study.tables import run_folder
 from training.runs import current_env_id, read_record
+from training.trainers.sb3.checks import STEP_OVERRIDES
 
 #: The learners of the study, in the order of the tables.
 MODES = ("single", "residual", "mappo")
@@ -117,9 +118,6 @@ PRESET_CONFIG = {
     ("nominal", "mappo"): "mappo_floor.json",
     ("hard", "mappo"): "mappo_floor.json",
 }
-#: Step counts of a config file besides its budget that ``--budget-scale`` scales too
-#: (``train_ppo`` takes them as options; each is checked against the scaled budget).
-SCALED_STEP_KEYS = ("critic_warmup_steps", "normalization_freeze_steps")
 #: The modes of the ablation (the presets of :data:`PRESET_OBSERVATION`).
 ABLATION_MODES = ("single", "residual")
 #: What a run keeps (the rest is code or scratch: docs/guide/training.md, "Files you can trust").
@@ -281,7 +279,7 @@ def _hyperparameters(mode: str, budget_scale: float, scenario: str | None = None
     if budget_scale != 1.0:
         options += ["--eval-freq", str(hp["eval_freq"])]
         # The file's other step counts scale with the budget, so they keep their share of it.
-        for name in SCALED_STEP_KEYS:
+        for name in STEP_OVERRIDES:
             if name in hp:
                 hp[name] = round(hp[name] * budget_scale)
                 options += [f"--{name.replace('_', '-')}", str(hp[name])]

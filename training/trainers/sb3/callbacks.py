@@ -29,9 +29,6 @@ class FreezeNormalization(BaseCallback):
         if num_timesteps + self.normalize.num_envs >= self.steps:
             self.normalize.training = False
 
-    def _on_training_start(self) -> None:
-        self.apply(self.model.num_timesteps)
-
     def _on_step(self) -> bool:
         self.apply(self.model.num_timesteps)
         return True

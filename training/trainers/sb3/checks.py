@@ -56,6 +56,9 @@ REQUIRED_HP = (
 OPTIONAL_HP = ("residual_scale", "lr_schedule", "critic_input", "lstm_hidden_size",
                "n_lstm_layers", "shared_lstm", "critic_warmup_steps", "target_kl",
                "log_std_min", "normalization_freeze_steps")  # fmt: skip
+#: Optional step counts (env-steps) that a ``train_ppo`` option of the same name overrides, only
+#: in a file that sets them (what the study passes, scaled, under ``--budget-scale``).
+STEP_OVERRIDES = ("critic_warmup_steps", "normalization_freeze_steps")
 #: Mode sac's hyperparameters (``training/configs/sac.json``): all required, none optional.
 #: ``train_freq`` counts vector steps (each ``n_envs`` env-steps, SB3's rule for a VecEnv),
 #: ``learning_starts``, ``total_timesteps`` and ``eval_freq`` env-steps.
@@ -156,8 +159,8 @@ def load_hyperparameters(args: Args) -> dict[str, Any]:
             hp[name] = _int_at_least(f"--{name.replace('_', '-')}", value, 1)
     # Step counts of optional hyperparameters: overridden only where the file sets them (what
     # a study scaled with --budget-scale passes), so an option never switches one on.
-    for name in ("critic_warmup_steps", "normalization_freeze_steps"):
-        value = getattr(args, name, None)
+    for name in STEP_OVERRIDES:
+        value = getattr(args, name)
         if value is not None:
             option = f"--{name.replace('_', '-')}"
             if name not in hp:
