@@ -119,3 +119,11 @@ def test_a_scaled_study_scales_the_warmup_of_the_failure_residual(tmp_path):
     argv[argv.index("--out") + 1] = str(tmp_path / "run")
     plan = prepare(parse_args(argv))
     assert plan.hp == want
+
+
+def test_the_study_scales_every_step_count_train_ppo_overrides():
+    """The study's list (the evaluation room does not import the trainers) is the trainer's."""
+    from training.evaluation.study import jobs
+    from training.trainers.sb3 import checks
+
+    assert jobs.STEP_OVERRIDES == checks.STEP_OVERRIDES

@@ -37,7 +37,6 @@ from training.evaluation.episodes import GAIN_SEARCH_SEED
 from training.evaluation.gains import DEFAULT_CONTROL_DT, read_gains, tuned_gains_path
 from training.evaluation.study.tables import run_folder
 from training.runs import current_env_id, read_record
-from training.trainers.sb3.checks import STEP_OVERRIDES
 
 #: The learners of the study, in the order of the tables.
 MODES = ("single", "residual", "mappo")
@@ -118,6 +117,10 @@ PRESET_CONFIG = {
     ("nominal", "mappo"): "mappo_floor.json",
     ("hard", "mappo"): "mappo_floor.json",
 }
+#: Step counts of a config file besides its budget that ``--budget-scale`` scales too: the
+#: ones ``train_ppo`` takes as options (``training.trainers.sb3.checks.STEP_OVERRIDES``; the
+#: evaluation room does not import the trainers, a test holds the two equal).
+STEP_OVERRIDES = ("critic_warmup_steps", "normalization_freeze_steps")
 #: The modes of the ablation (the presets of :data:`PRESET_OBSERVATION`).
 ABLATION_MODES = ("single", "residual")
 #: What a run keeps (the rest is code or scratch: docs/guide/training.md, "Files you can trust").
