@@ -50,8 +50,8 @@ def train_tiny(tmp_path):
 
         cfg = tmp_path / "hp.json"
         cfg.write_text(json.dumps(hp))
+        kwargs.setdefault("env_kwargs", json.dumps({"episode_seconds": 1.0}))
         return main(Args(mode=mode, seed=1, out=tmp_path / "run", config=cfg, n_envs=4,
-                         progress_bar=False, checkpoint_freq=128,
-                         env_kwargs=json.dumps({"episode_seconds": 1.0}), **kwargs))  # fmt: skip
+                         progress_bar=False, checkpoint_freq=128, **kwargs))  # fmt: skip
 
     return train

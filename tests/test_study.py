@@ -370,6 +370,21 @@ def test_a_tiny_study_runs_end_to_end_and_a_second_invocation_does_nothing(tiny,
     assert "hyperparameters differs" in lines[0]
 
 
+def test_a_column_added_to_the_comparison_redoes_it_and_keeps_the_runs(tiny, capsys, monkeypatch):
+    """The comparison's table has another column when compare.COLUMNS grows: the study's
+    fingerprint of a comparison holds its columns, so it is stale, the runs are not."""
+    from training.evaluation.study import jobs
+
+    root, _ = tiny
+    capsys.readouterr()
+    lines = _dry(capsys, [*TINY, "--out", str(root)])
+    assert [line.split()[0] for line in lines] == ["keep", "keep", "keep"]
+    monkeypatch.setattr(jobs, "COMPARE_COLUMNS", [*jobs.COMPARE_COLUMNS, "another_metric"])
+    lines = _dry(capsys, [*TINY, "--out", str(root)])
+    assert [line.split()[0] for line in lines] == ["keep", "keep", "run"]
+    assert "what it reads changed" in lines[2]
+
+
 def test_a_run_replaced_outside_the_study_is_kept_with_its_own_time(tiny, tmp_path):
     """A kept run's time in the summary is its job's, unless the run is no longer the one the
     job trained (its recorded training time differs): then the run's own time, so marked."""

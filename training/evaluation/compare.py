@@ -146,6 +146,8 @@ COLUMNS = [
     "steady_tracking_error",
     "steady_tracking_error_ci95",
     "p95_tracking_error",
+    "steady_command_change",
+    "steady_command_change_ci95",
     "mean_return",
     "mean_return_ci95",
     "episodes_lost",
@@ -702,6 +704,9 @@ def _concat(results):
         lost=np.concatenate([r.lost for r in results]),
         object_pos=np.concatenate([pad(r.object_pos, steps + 1) for r in results]),
         control_dt=results[0].control_dt,
+        command_change=None
+        if any(r.command_change is None for r in results)
+        else np.concatenate([pad(r.command_change, steps) for r in results]),
     )
 
 
@@ -715,6 +720,7 @@ MARKDOWN_HEADER = (
     "P(better than tuned QP) [95% CI]",
     f"steady (t >= {STEADY_FROM_SECONDS:g} s)",
     "95th pct",
+    "steady \\|Δv_i\\| per step (m/s)",
     "mean return",
     "lost",
 )
@@ -742,6 +748,7 @@ def _markdown_cells(r: dict) -> list[str]:
         "reference" if reference else interval("prob_improvement_over_tuned_qp", ".2f"),
         pm(r["steady_tracking_error"], r["steady_tracking_error_ci95"], ".4f"),
         f"{r['p95_tracking_error']:.4f}",
+        pm(r["steady_command_change"], r["steady_command_change_ci95"], ".3f"),
         pm(r["mean_return"], r["mean_return_ci95"], ".1f"),
         f"{r['episodes_lost']}/{r['episodes']}",
     ]
@@ -755,7 +762,9 @@ def write_tables(rows, out: Path, titles: dict[str, str]) -> None:
     parts = []
     for scenario, title in titles.items():
         cells = [_markdown_cells(r) for r in rows if r["scenario"] == scenario]
-        table = markdown_table(title, MARKDOWN_HEADER, cells, align="l" + "r" * 9)
+        table = markdown_table(
+            title, MARKDOWN_HEADER, cells, align="l" + "r" * (len(MARKDOWN_HEADER) - 1)
+        )
         parts.append(f"### Scenario `{scenario}`\n\n{table}")
     (out / "results.md").write_text("\n".join(parts))
 

@@ -96,6 +96,11 @@ class EpisodeResults:
     lost: np.ndarray  # (episodes,) bool: terminated early
     object_pos: np.ndarray  # (episodes, steps + 1, dim)
     control_dt: float
+    #: ``(episodes, steps)``: how much the commanded robot velocities changed from the step
+    #: before, ``mean_i |v_i(t) - v_i(t - 1)|`` (m/s; the action as the env applies it,
+    #: clipped to ``[-1, 1]`` and times ``max_robot_speed``, before a scenario's speed limits,
+    #: delay or failure); NaN at t = 0 and after the episode ended. ``None``: not recorded.
+    command_change: np.ndarray | None = None
 
 
 def evaluate_policy_on(policy, config: TransportConfig, seeds: list[int]) -> EpisodeResults:
@@ -134,8 +139,18 @@ def evaluate_policy_on(policy, config: TransportConfig, seeds: list[int]) -> Epi
     # where a sub-env's episode starts (feed-forward policies return None and ignore it).
     state, episode_start = None, np.ones(k, dtype=bool)
     ended = np.zeros(k, dtype=bool)
+    change = np.full((k, steps), np.nan)
+    robots = (k, config.n_robots, config.dim)
+    previous = None
     for t in range(steps):
         action, state = policy.predict(obs, state, episode_start, True)
+        # What the env applies (CoTransportVectorEnv checks the shape and finiteness).
+        command = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        command = command.reshape(robots) * config.max_robot_speed
+        if previous is not None:
+            step_change = np.linalg.norm(command - previous, axis=2).mean(axis=1)
+            change[alive, t] = step_change[alive]
+        previous = command
         obs, reward, term, trunc, info = env.step(action)
         # next-step autoreset: a sub-env that ended at the previous step was reset by this one,
         # so obs is its next episode's first observation (masked out below, but played right)
@@ -147,7 +162,7 @@ def evaluate_policy_on(policy, config: TransportConfig, seeds: list[int]) -> Epi
         alive &= ~(term | trunc)
         if not alive.any():
             break
-    return EpisodeResults(errors, returns, lost, positions, config.control_dt)
+    return EpisodeResults(errors, returns, lost, positions, config.control_dt, change)
 
 
 def _ci95(x: np.ndarray) -> float:
@@ -165,14 +180,18 @@ def _nanmean(x: np.ndarray) -> float:
 
 def summarize_episodes(res: EpisodeResults) -> dict[str, float]:
     """Per-policy metrics over the episodes of ``res``: means with 95% CIs over episodes;
-    ``steady_*`` over t >= :data:`STEADY_FROM_SECONDS` (NaN for an episode lost before)."""
+    ``steady_*`` over t >= :data:`STEADY_FROM_SECONDS` (NaN for an episode lost before):
+    the tracking error and, where ``res`` records it, the command change per step
+    (``EpisodeResults.command_change``; NaN where not recorded)."""
     err = res.tracking_error
     settle = round(STEADY_FROM_SECONDS / res.control_dt)
     per_ep_mean = np.nanmean(err, axis=1)
-    steady = err[:, settle:] if err.shape[1] > settle else err
-    reached = np.isfinite(steady).any(axis=1)  # episodes lost before the window have none
-    per_ep_steady = np.full(err.shape[0], np.nan)
-    per_ep_steady[reached] = np.nanmean(steady[reached], axis=1)
+    per_ep_steady = _steady_means(err, settle)
+    per_ep_change = (
+        np.full(err.shape[0], np.nan)
+        if res.command_change is None
+        else _steady_means(res.command_change, settle)
+    )
     return {
         "episodes": int(err.shape[0]),
         "mean_return": float(res.returns.mean()),
@@ -182,5 +201,17 @@ def summarize_episodes(res: EpisodeResults) -> dict[str, float]:
         "steady_tracking_error": _nanmean(per_ep_steady),
         "steady_tracking_error_ci95": _ci95(per_ep_steady),
         "p95_tracking_error": float(np.nanpercentile(err, 95)),
+        "steady_command_change": _nanmean(per_ep_change),
+        "steady_command_change_ci95": _ci95(per_ep_change),
         "episodes_lost": int(res.lost.sum()),
     }
+
+
+def _steady_means(x: np.ndarray, settle: int) -> np.ndarray:
+    """Each episode's mean of ``x`` (``(episodes, steps)``, NaN where not recorded) over the
+    steps from ``settle`` on (all steps for a shorter episode); NaN where it has none."""
+    steady = x[:, settle:] if x.shape[1] > settle else x
+    reached = np.isfinite(steady).any(axis=1)  # episodes lost before the window have none
+    out = np.full(x.shape[0], np.nan)
+    out[reached] = np.nanmean(steady[reached], axis=1)
+    return out

@@ -32,6 +32,7 @@ from pathlib import Path
 from cotransport_env.config import TransportConfig
 from cotransport_env.task import SCENARIO_NAMES
 from training import CONFIG_DIR, MODELS_DIR
+from training.evaluation.compare import COLUMNS as COMPARE_COLUMNS
 from training.evaluation.compare import has_failover
 from training.evaluation.episodes import GAIN_SEARCH_SEED
 from training.evaluation.gains import DEFAULT_CONTROL_DT, read_gains, tuned_gains_path
@@ -503,13 +504,16 @@ def _hash_file(h, path: Path) -> None:
 
 def fingerprint(job: Job) -> str:
     """A hash of what decides a job's result: its command, and for a comparison every file it
-    reads (each run's record and policy files, the gains), the env id and the package."""
+    reads (each run's record and policy files, the gains) and the columns of its table (a
+    column added to ``training.compare`` redoes every comparison), the env id and the
+    package."""
     import cotransport_env
 
     h = hashlib.sha256(
         json.dumps([job.argv, current_env_id(), cotransport_env.__version__]).encode()
     )
     if job.kind == "compare":
+        h.update(json.dumps(COMPARE_COLUMNS).encode())
         folders = []
         argv = job.argv
         for k, a in enumerate(argv):

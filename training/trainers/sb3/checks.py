@@ -55,7 +55,7 @@ REQUIRED_HP = (
 )  # fmt: skip
 OPTIONAL_HP = ("residual_scale", "lr_schedule", "critic_input", "lstm_hidden_size",
                "n_lstm_layers", "shared_lstm", "critic_warmup_steps", "target_kl",
-               "log_std_min", "normalization_freeze_steps")  # fmt: skip
+               "log_std_min", "normalization_freeze_steps", "action_rate_penalty")  # fmt: skip
 #: Optional step counts (env-steps) that a ``train_ppo`` option of the same name overrides, only
 #: in a file that sets them (what the study passes, scaled, under ``--budget-scale``).
 STEP_OVERRIDES = ("critic_warmup_steps", "normalization_freeze_steps")
@@ -83,7 +83,8 @@ def hyperparameter_names(mode: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
 #: The modes a hyperparameter applies to (any mode when not named here).
 HP_MODES = {"critic_input": ("mappo",), "lstm_hidden_size": ("recurrent",),
             "n_lstm_layers": ("recurrent",), "shared_lstm": ("recurrent",),
-            "critic_warmup_steps": ("single", "multi", "residual")}  # fmt: skip
+            "critic_warmup_steps": ("single", "multi", "residual"),
+            "action_rate_penalty": ("single", "residual", "recurrent")}  # fmt: skip
 # The recurrent mode's LSTM (sb3-contrib's MlpLstmPolicy) has at most MAX_LSTM_LAYERS layers
 # of MAX_LSTM_HIDDEN units: what training.runs.LstmActor reads back.
 # What may change when a run is resumed; every other hyperparameter must match the record.
@@ -254,6 +255,8 @@ def _check_hyperparameters(hp: dict, path: Path) -> None:
         finite_number(where("residual_scale"), hp["residual_scale"], 0, low_open=True)
     if "target_kl" in hp:  # SB3's early stop of an update's epochs (left out: off)
         finite_number(where("target_kl"), hp["target_kl"], 0, low_open=True)
+    if "action_rate_penalty" in hp:  # a training-reward term (training.trainers.sb3.action_rate)
+        finite_number(where("action_rate_penalty"), hp["action_rate_penalty"], 0, low_open=True)
     if "log_std_min" in hp:  # a floor on the policy's log-std, kept after every update
         finite_number(where("log_std_min"), hp["log_std_min"])
         if hp["log_std_min"] > hp["log_std_init"]:
@@ -617,6 +620,12 @@ def prepare(args: Args) -> Plan:
     _check_imports(args)
     hp = load_hyperparameters(args)
     config = env_config(args)
+    if "action_rate_penalty" in hp and config.observe_last_actions < 1:
+        raise ValueError(
+            "action_rate_penalty penalises the change from the previous action, which the "
+            "policy must observe: give --env-kwargs '{\"observe_last_actions\": 1}' (or more), "
+            f"got observe_last_actions={config.observe_last_actions}"
+        )
     gains, gains_source = None, None
     if args.mode == "residual":
         try:
@@ -649,7 +658,12 @@ def prepare(args: Args) -> Plan:
             residual_scale=hp.get("residual_scale"),
             label=label
             + (PREDICTOR_SUFFIX if args.predictor else "")
-            + (FAILOVER_SUFFIX if args.failover else ""),
+            + (FAILOVER_SUFFIX if args.failover else "")
+            + (
+                f" with action-rate penalty {hp['action_rate_penalty']:g}"
+                if "action_rate_penalty" in hp
+                else ""
+            ),
             group_name=group,
             seeds_used=[
                 [args.seed, args.seed + hp["n_envs"]],

@@ -175,6 +175,7 @@ def make_venv(args: Args, hp: dict, config, n_envs: int, gains: dict | None):
     """The raw (un-normalised) SB3 VecEnv for ``args.mode``."""
     from cotransport_env.sb3 import CoTransportMultiAgentSB3VecEnv, CoTransportSB3VecEnv
     from training.policies import residual_base
+    from training.trainers.sb3.action_rate import ActionRateVecEnv
     from training.trainers.sb3.residual import ResidualVecEnv
 
     if args.mode in runs.PER_AGENT_MODES:
@@ -185,6 +186,8 @@ def make_venv(args: Args, hp: dict, config, n_envs: int, gains: dict | None):
             global_state=args.mode == "mappo",  # the centralised critic's input
         )
     venv = CoTransportSB3VecEnv(num_envs=n_envs, config=config)  # single, residual, sac
+    if "action_rate_penalty" in hp:  # on the action the env applies (the residual's sum)
+        venv = ActionRateVecEnv(venv, hp["action_rate_penalty"])
     if args.mode == "residual":
         venv = ResidualVecEnv(venv, residual_base(config, gains), scale=hp["residual_scale"])
     return venv
