@@ -144,14 +144,14 @@ def evaluate_policy_on(policy, config: TransportConfig, seeds: list[int]) -> Epi
     previous = None
     for t in range(steps):
         action, state = policy.predict(obs, state, episode_start, True)
-        # What the env applies (CoTransportVectorEnv checks the shape and finiteness).
+        obs, reward, term, trunc, info = env.step(action)  # checks the action's shape first
+        # The commands as the env applied them.
         command = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         command = command.reshape(robots) * config.max_robot_speed
         if previous is not None:
             step_change = np.linalg.norm(command - previous, axis=2).mean(axis=1)
             change[alive, t] = step_change[alive]
         previous = command
-        obs, reward, term, trunc, info = env.step(action)
         # next-step autoreset: a sub-env that ended at the previous step was reset by this one,
         # so obs is its next episode's first observation (masked out below, but played right)
         episode_start, ended = ended, term | trunc
