@@ -55,7 +55,8 @@ REQUIRED_HP = (
 )  # fmt: skip
 OPTIONAL_HP = ("residual_scale", "lr_schedule", "critic_input", "lstm_hidden_size",
                "n_lstm_layers", "shared_lstm", "critic_warmup_steps", "target_kl",
-               "log_std_min", "normalization_freeze_steps", "action_rate_penalty")  # fmt: skip
+               "log_std_min", "normalization_freeze_steps", "action_rate_penalty",
+               "short_episode_copies", "short_episode_seconds")  # fmt: skip
 #: Optional step counts (env-steps) that a ``train_ppo`` option of the same name overrides, only
 #: in a file that sets them (what the study passes, scaled, under ``--budget-scale``).
 STEP_OVERRIDES = ("critic_warmup_steps", "normalization_freeze_steps")
@@ -84,7 +85,9 @@ def hyperparameter_names(mode: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
 HP_MODES = {"critic_input": ("mappo",), "lstm_hidden_size": ("recurrent",),
             "n_lstm_layers": ("recurrent",), "shared_lstm": ("recurrent",),
             "critic_warmup_steps": ("single", "multi", "residual"),
-            "action_rate_penalty": ("single", "residual", "recurrent")}  # fmt: skip
+            "action_rate_penalty": ("single", "residual", "recurrent"),
+            "short_episode_copies": ("single", "residual", "multi", "mappo"),
+            "short_episode_seconds": ("single", "residual", "multi", "mappo")}  # fmt: skip
 # The recurrent mode's LSTM (sb3-contrib's MlpLstmPolicy) has at most MAX_LSTM_LAYERS layers
 # of MAX_LSTM_HIDDEN units: what training.runs.LstmActor reads back.
 # What may change when a run is resumed; every other hyperparameter must match the record.
@@ -257,6 +260,22 @@ def _check_hyperparameters(hp: dict, path: Path) -> None:
         finite_number(where("target_kl"), hp["target_kl"], 0, low_open=True)
     if "action_rate_penalty" in hp:  # a training-reward term (training.trainers.sb3.action_rate)
         finite_number(where("action_rate_penalty"), hp["action_rate_penalty"], 0, low_open=True)
+    if ("short_episode_copies" in hp) != ("short_episode_seconds" in hp):
+        given, other = (
+            ("short_episode_copies", "short_episode_seconds")
+            if "short_episode_copies" in hp
+            else ("short_episode_seconds", "short_episode_copies")
+        )
+        raise ValueError(f"{where(given)} needs {other} too: how many copies, and how long")
+    if "short_episode_copies" in hp:  # training.trainers.sb3.short_episodes
+        copies = _int_at_least(where("short_episode_copies"), hp["short_episode_copies"], 1)
+        if copies >= hp["n_envs"]:
+            raise ValueError(
+                f"{where('short_episode_copies')} = {copies} must be below n_envs "
+                f"({hp['n_envs']}): some copies must play the config's own episodes"
+            )
+        finite_number(where("short_episode_seconds"), hp["short_episode_seconds"], 0,
+                      low_open=True)  # fmt: skip
     if "log_std_min" in hp:  # a floor on the policy's log-std, kept after every update
         finite_number(where("log_std_min"), hp["log_std_min"])
         if hp["log_std_min"] > hp["log_std_init"]:
@@ -626,6 +645,17 @@ def prepare(args: Args) -> Plan:
             "policy must observe: give --env-kwargs '{\"observe_last_actions\": 1}' (or more), "
             f"got observe_last_actions={config.observe_last_actions}"
         )
+    if "short_episode_seconds" in hp:
+        seconds = hp["short_episode_seconds"]
+        if not seconds < config.episode_seconds:
+            raise ValueError(
+                f"short_episode_seconds = {seconds} must be below the env config's "
+                f"episode_seconds ({config.episode_seconds})"
+            )
+        try:
+            config.replace(episode_seconds=float(seconds))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"short_episode_seconds = {seconds}: {exc}") from None
     gains, gains_source = None, None
     if args.mode == "residual":
         try:
@@ -662,6 +692,12 @@ def prepare(args: Args) -> Plan:
             + (
                 f" with action-rate penalty {hp['action_rate_penalty']:g}"
                 if "action_rate_penalty" in hp
+                else ""
+            )
+            + (
+                f", {hp['short_episode_copies']} of {hp['n_envs']} copies in "
+                f"{hp['short_episode_seconds']:g} s episodes"
+                if "short_episode_copies" in hp
                 else ""
             ),
             group_name=group,

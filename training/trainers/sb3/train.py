@@ -179,13 +179,29 @@ def make_venv(args: Args, hp: dict, config, n_envs: int, gains: dict | None):
     from training.trainers.sb3.residual import ResidualVecEnv
 
     if args.mode in runs.PER_AGENT_MODES:
-        return CoTransportMultiAgentSB3VecEnv(
-            num_copies=n_envs,
-            config=config,
-            observe_others=args.observe_others,
-            global_state=args.mode == "mappo",  # the centralised critic's input
+
+        def make(copies, cfg):
+            return CoTransportMultiAgentSB3VecEnv(
+                num_copies=copies,
+                config=cfg,
+                observe_others=args.observe_others,
+                global_state=args.mode == "mappo",  # the centralised critic's input
+            )
+    else:
+
+        def make(copies, cfg):
+            return CoTransportSB3VecEnv(num_envs=copies, config=cfg)  # single, residual, sac
+
+    if "short_episode_copies" in hp:  # the last copies play shorter episodes
+        from training.trainers.sb3.short_episodes import short_episode_venv
+
+        venv = short_episode_venv(
+            config, n_envs, hp["short_episode_copies"], hp["short_episode_seconds"], make
         )
-    venv = CoTransportSB3VecEnv(num_envs=n_envs, config=config)  # single, residual, sac
+    else:
+        venv = make(n_envs, config)
+    if args.mode in runs.PER_AGENT_MODES:
+        return venv
     if "action_rate_penalty" in hp:  # on the action the env applies (the residual's sum)
         venv = ActionRateVecEnv(venv, hp["action_rate_penalty"])
     if args.mode == "residual":
