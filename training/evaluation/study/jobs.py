@@ -118,13 +118,14 @@ PRESET_START = {"disturbed": {"start": "ring", "start_position_noise": 0.7}}
 #: MAPPO trains for 8M env-steps with a floor on its log-std (without it, it collapses at
 #: long budgets: on nominal, and on hard, where ``mappo.json``'s 1.5M env-steps reached the
 #: plateau on 2 of 5 seeds and lost 28 of 125 episodes). PPO single on the nominal task plays
-#: half its training copies in 2 s episodes (``single_short.json``): the tuned QP's error is in
-#: the first few control steps, and a 20 s episode has one start in 400 steps.
+#: half its training copies in 2 s episodes (``single_short.json``), and MAPPO there too
+#: (``mappo_floor_short.json``): the tuned QP's error is in the first few control steps, and a
+#: 20 s episode has one start in 400 steps.
 PRESET_CONFIG = {
     ("nominal", "single"): "single_short.json",
     ("delayed", "residual"): "residual_fine.json",
     ("failure", "residual"): "residual_large_batch.json",
-    ("nominal", "mappo"): "mappo_floor.json",
+    ("nominal", "mappo"): "mappo_floor_short.json",
     ("hard", "mappo"): "mappo_floor.json",
 }
 #: Step counts of a config file besides its budget that ``--budget-scale`` scales too: the
