@@ -66,14 +66,18 @@ def test_concatenation_checks_its_parts_and_routes_attribute_calls():
         ConcatVecEnv([a, other])
 
 
-def test_a_run_records_it_trains_and_loads(train_tiny, tiny_ppo_hp):
+@pytest.mark.parametrize(
+    ("mode", "label"), [("single", "PPO single"), ("residual", "PPO residual")]
+)
+def test_a_run_records_it_trains_and_loads(train_tiny, tiny_ppo_hp, mode, label):
     from training.policies import load_run
 
-    out = train_tiny({**tiny_ppo_hp, "short_episode_copies": 2, "short_episode_seconds": 0.5})
+    hp = {**tiny_ppo_hp, "short_episode_copies": 2, "short_episode_seconds": 0.5}
+    out = train_tiny(hp, mode=mode)
     record = json.loads((out / "args.json").read_text())
     assert record["hyperparameters"]["short_episode_copies"] == 2
     assert record["hyperparameters"]["short_episode_seconds"] == 0.5
-    assert record["label"] == "PPO single, 2 of 4 copies in 0.5 s episodes"
+    assert record["label"] == f"{label}, 2 of 4 copies in 0.5 s episodes"
     # the record's env config is the evaluation's: the config's own episodes
     assert record["env_config"]["episode_seconds"] == 1.0
     assert load_run(out).config.episode_seconds == 1.0

@@ -186,6 +186,30 @@ def test_the_ablation_trains_without_the_options_and_compares_on_the_preset(caps
         assert groups == want
 
 
+def test_the_shipped_study_keeps_the_ablation_runs_in_the_repository():
+    """Without ``--out`` the ablation trains into ``training/models/ablation`` (checked in, its
+    data files not ignored by git, its zips and pickles ignored), so a fresh clone resumes the
+    study without training it again."""
+    import subprocess
+
+    from training import MODELS_DIR
+    from training.evaluation.study.jobs import Layout, ablation_jobs
+
+    layout = Layout.of(None)
+    trains, _ = ablation_jobs(layout, 1, study.ABLATION_MODES, ["noisy"], 1, 1.0, True, None)
+    assert [job.output for job in trains] == [
+        MODELS_DIR / "ablation" / "noisy" / mode / "seed0" for mode in study.ABLATION_MODES
+    ]
+    repo = MODELS_DIR.parent.parent
+    run = Path("training/models/ablation/noisy/single/seed0")
+    kept = ["args.json", "policy_best.npz", "normalization_best.npz", "eval_log.csv"]
+    ignored = ["best_model.zip", "vecnormalize_best.pkl", "checkpoints/rl_model_1_steps.zip"]
+    for name in kept + ignored:
+        out = subprocess.run(["git", "check-ignore", "-q", str(run / name)], cwd=repo,
+                             check=False)  # fmt: skip
+        assert out.returncode == (0 if name in ignored else 1), name
+
+
 def test_the_ablation_comparisons_wait_for_and_read_the_baselines_gains(tmp_path):
     from training.evaluation.study.jobs import Layout, ablation_jobs
 

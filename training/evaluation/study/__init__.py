@@ -19,7 +19,8 @@ package's own command line that a user can run by hand (printed with ``--dry-run
 4. the tables (:mod:`~training.evaluation.study.tables`): time to quality, the goals, the
    overview;
 5. the ablation: ``--ablation-seeds`` seeds of PPO single and residual trained without the
-   observation options on each preset that has them (into the scratch folder, not shipped),
+   observation options on each preset that has them (into ``<scratch>/ablation``; shipped in
+   ``training/models/ablation``),
    each compared on its preset with the study's runs of the same seeds.
 
 Which learner is trained on which preset, what it observes and which baseline a residual
@@ -43,7 +44,7 @@ continues.
 
 ``--out DIR`` is the study's root (``DIR/models``, ``DIR/configs``, ``DIR/results``,
 ``DIR/scratch``); without it the shipped locations (``training/models``, ``training/configs``,
-``docs/results/study``, ``outputs/study``). ``--backend ray`` runs every job as a Ray task
+``docs/results/study``, and ``training/models`` for the ablation's runs). ``--backend ray`` runs every job as a Ray task
 with one CPU (:mod:`~training.evaluation.study.runner` says what a cluster needs).
 """
 

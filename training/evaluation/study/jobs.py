@@ -145,10 +145,12 @@ RUN_DATA = ("args.json", "policy_best.npz", "normalization_best.npz", "train_sum
 @dataclass(frozen=True)
 class Layout:
     """Where a study puts things: runs (``models``), tuned gains (``configs``), tables and logs
-    (``results``) and the per-preset runs (``scratch``, not shipped). Without a root, the
+    (``results``) and the ablation's runs (``scratch / "ablation"``). Without a root, the
     shipped locations: ``training/models``, ``training/configs``, ``docs/results/study`` and
-    ``outputs/study``; with one, ``ROOT/models``, ``ROOT/configs``, ``ROOT/results``,
-    ``ROOT/scratch``."""
+    ``training/models`` again, so the ablation's runs are ``training/models/ablation/<preset>/
+    <mode>/seed<k>``, checked in like the study's own (they lived under the ignored
+    ``outputs/study`` once, and a fresh clone had to train them again to resume the study);
+    with one, ``ROOT/models``, ``ROOT/configs``, ``ROOT/results``, ``ROOT/scratch``."""
 
     models: Path
     configs: Path
@@ -159,8 +161,7 @@ class Layout:
     @classmethod
     def of(cls, root: Path | None) -> Layout:
         if root is None:
-            return cls(MODELS_DIR, CONFIG_DIR, Path("docs/results/study"), Path("outputs/study"),
-                       True)  # fmt: skip
+            return cls(MODELS_DIR, CONFIG_DIR, Path("docs/results/study"), MODELS_DIR, True)
         root = Path(root)
         return cls(root / "models", root / "configs", root / "results", root / "scratch", False)
 
