@@ -54,16 +54,56 @@ def test_concatenation_checks_its_parts_and_routes_attribute_calls():
     assert venv.num_envs == 5
     # one value per requested row, from the part that holds it
     assert venv.get_attr("config", [1, 2]) == [a.config, b.config]
+    # in the order asked, negative rows counted from the end (as a list's)
+    assert venv.get_attr("config", [3, 0, -1]) == [b.config, a.config, b.config]
     assert [c.episode_seconds for c in venv.get_attr("config")] == [1.0, 1.0, 0.5, 0.5, 0.5]
     assert venv.env_is_wrapped(object) == [False] * 5
+    with pytest.raises(IndexError, match="row 5 is outside the 5 rows"):
+        venv.get_attr("config", [5])
     with pytest.raises(ValueError, match="at least one VecEnv"):
         ConcatVecEnv([])
+    with pytest.raises(ValueError, match=r"copies must be one positive integer per part dividing its rows \[2, 3\], got \[2, 2\]"):  # fmt: skip
+        ConcatVecEnv([a, b], copies=[2, 2])
     other = CoTransportSB3VecEnv(num_envs=1, config=_config().replace(n_robots=4))
-    with pytest.raises(
-        ValueError,
-        match=r"part 1's observation and action spaces \(shapes \(16,\), \(8,\)\) differ from part 0's \(\(14,\), \(6,\)\)",
-    ):
+    with pytest.raises(ValueError, match=r"part 1's observation and action spaces \(shapes \(\(16,\), \(8,\)\)\) differ from part 0's \(shapes \(\(14,\), \(6,\)\)\): the parts must have equal spaces, bounds included"):  # fmt: skip
         ConcatVecEnv([a, other])
+
+
+def test_a_failure_config_is_refused_and_unequal_bounds_are_named():
+    """Where robots fail the observation bounds grow with the episode's length: two parts of
+    different lengths have spaces of equal shapes and different bounds, which the concatenation
+    refuses (train_ppo refuses the config before, test below)."""
+    failing = TransportConfig.from_kwargs(scenario="failure", episode_seconds=2.0)
+    a = CoTransportSB3VecEnv(num_envs=1, config=failing)
+    b = CoTransportSB3VecEnv(num_envs=1, config=failing.replace(episode_seconds=1.0))
+    assert a.observation_space.shape == b.observation_space.shape
+    with pytest.raises(ValueError, match="equal shapes with other bounds"):
+        ConcatVecEnv([a, b])
+
+
+def test_train_ppo_refuses_it_where_robots_fail(tmp_path, train_tiny, tiny_ppo_hp):
+    hp = {**tiny_ppo_hp, "short_episode_copies": 2, "short_episode_seconds": 0.5}
+    with pytest.raises(ValueError, match=r"short_episode_seconds is not available where robots fail .*scenario 'failure'"):  # fmt: skip
+        train_tiny(hp, scenario="failure")
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_per_agent_copies_are_seeded_as_one_adapter_of_all_copies_would():
+    """Copy k of the mixed per-agent env gets seed s + k (its rows are its 3 robots), so the
+    short copy starts where copy 1 of one plain adapter of 2 copies starts."""
+    from cotransport_env.sb3 import CoTransportMultiAgentSB3VecEnv
+    from training.train_ppo import Args, make_venv
+
+    hp = {"n_envs": 2, "short_episode_copies": 1, "short_episode_seconds": 0.5}
+    mixed = make_venv(Args(mode="mappo"), hp, _config(), 2, None)
+    plain = CoTransportMultiAgentSB3VecEnv(num_copies=2, config=_config(), global_state=True)
+    mixed.seed(5)
+    plain.seed(5)
+    obs = mixed.reset()
+    np.testing.assert_array_equal(obs, plain.reset())
+    other = CoTransportMultiAgentSB3VecEnv(num_copies=2, config=_config(), global_state=True)
+    other.seed(7)  # copy 1 here at s + 3, what offsetting by the 3 rows before it would give
+    assert not np.array_equal(obs[3:], other.reset()[3:])
 
 
 @pytest.mark.parametrize(

@@ -647,6 +647,13 @@ def prepare(args: Args) -> Plan:
         )
     if "short_episode_seconds" in hp:
         seconds = hp["short_episode_seconds"]
+        if config.robot_failure:
+            raise ValueError(
+                "short_episode_seconds is not available where robots fail (the env config's "
+                "robot_failure is on, scenario "
+                f"{config.scenario!r}): the failing step is drawn over the episode's length and "
+                "the observation bounds grow with it, so the short copies would be another task"
+            )
         if not seconds < config.episode_seconds:
             raise ValueError(
                 f"short_episode_seconds = {seconds} must be below the env config's "
