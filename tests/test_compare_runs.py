@@ -347,9 +347,10 @@ def test_one_scenario_writes_every_column_and_the_labels(tmp_path):
         shipped.append(label if preset == "nominal" else f"{label}, trained on scenario={preset}")
     assert labels[0].startswith("QP, paper gains") and labels[1].startswith("QP, tuned")
     assert labels[2:-1] == shipped and labels[-1] == "zero"
-    assert {"PPO single", "PPO residual"} <= set(labels) and (
-        "MAPPO" in labels or "PPO multi" in labels
-    )
+    # each mode's nominal row: its name, or its name and what its run changed ("PPO single, 64
+    # of 128 copies in 2 s episodes"), not a row trained on another preset
+    own = {l.split(",")[0] for l in labels if ", trained on scenario=" not in l}  # noqa: E741
+    assert {"PPO single", "PPO residual"} <= own and ("MAPPO" in own or "PPO multi" in own)
     assert {r["scenario"] for r in table} == {"nominal"}
     by = {r["policy"].split(" (")[0]: r for r in rows}
     for r in rows:
@@ -601,7 +602,7 @@ def test_a_suite_on_the_episodes_a_run_was_evaluated_or_selected_on_is_refused(t
     # the edge: the paper's seed is seed_base, the random ones seed_base + 1 .. + episodes
     err = _refused(capsys, [*argv, "--seed-base", str(EVAL_ENV_SEED - 8), "--episodes", "8"])
     assert f"the suite's seeds {EVAL_ENV_SEED - 8}..{EVAL_ENV_SEED} reach into" in err, err
-    assert "'PPO single'" in err and "seed 0" in err
+    assert "row 'PPO single" in err and "seed 0" in err
     err = _refused(capsys, [*argv, "--seed-base", "2", "--episodes", "1"])
     assert "reach into seeds" in err and "seed 0" in err  # seed 0's copies start at seeds 0..
     assert not out.exists()

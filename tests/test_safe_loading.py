@@ -327,6 +327,34 @@ def test_weights_whose_actions_overflow_are_refused_before_any_episode(tmp_path,
         load_run(run)
 
 
+def _load_without_torch(models, rel):
+    """Load every run ``models/<rel>`` in a fresh interpreter where torch, SB3 and cloudpickle
+    cannot be imported, and act once with each; prints ``<folder's mode> <mode> ok`` a run."""
+    code = f"""
+import sys, warnings
+for name in ("torch", "stable_baselines3", "cloudpickle"):
+    sys.modules[name] = None  # importing any of them now raises ImportError
+import numpy as np
+import cotransport_env
+from training.policies import load_run
+from training.runs import read_record
+for name in {rel!r}:
+    run = {str(models)!r} + "/" + name
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        policy = load_run(run, allow_env_id=read_record(run)["env_id"])
+    # The env of the run's observation options (what it observes), the default task else.
+    env = cotransport_env.CoTransportEnv(**policy.config.observation_options())
+    obs, _ = env.reset(seed=0)
+    act, _ = policy.predict(obs)
+    assert act.shape == (6,) and np.all(np.abs(act) <= 1), act
+    print(name.split("/")[-2], policy.mode, "ok")
+"""
+    return subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=False
+    )
+
+
 def test_shipped_runs_are_data_and_load_without_torch_or_sb3():
     models = REPO / "training" / "models"
     runs = sorted(p.parent for p in models.glob("*/*/seed*/args.json"))
@@ -349,35 +377,37 @@ def test_shipped_runs_are_data_and_load_without_torch_or_sb3():
         assert {"args.json", "policy_best.npz", "normalization_best.npz"} <= names
         assert not [n for n in names if n.endswith((".zip", ".pkl"))], (run, names)
     rel = [r.relative_to(models).as_posix() for r in runs]
-    code = f"""
-import sys, warnings
-for name in ("torch", "stable_baselines3", "cloudpickle"):
-    sys.modules[name] = None  # importing any of them now raises ImportError
-import numpy as np
-import cotransport_env
-from training.policies import load_run
-from training.runs import read_record
-for name in {rel!r}:
-    run = {str(models)!r} + "/" + name
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        policy = load_run(run, allow_env_id=read_record(run)["env_id"])
-    # The env of the run's observation options (what it observes), the default task else.
-    env = cotransport_env.CoTransportEnv(**policy.config.observation_options())
-    obs, _ = env.reset(seed=0)
-    act, _ = policy.predict(obs)
-    assert act.shape == (6,) and np.all(np.abs(act) <= 1), act
-    print(name.split("/")[1], policy.mode, "ok")
-"""
-    out = subprocess.run(
-        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=False
-    )
+    out = _load_without_torch(models, rel)
     assert out.returncode == 0, out.stderr
     # train_ppo's runs sit in a folder named after their mode; the others' mode is recorded
     modes = [json.loads((models / r / "args.json").read_text())["mode"] for r in rel]
     assert all(r.split("/")[1] == m for r, m in zip(rel, modes, strict=True) if models / r in study)
     assert out.stdout.split() == [w for r, m in zip(rel, modes, strict=True)
                                   for w in (r.split("/")[1], m, "ok")]  # fmt: skip
+
+
+def test_the_shipped_ablation_runs_are_data_and_load_without_torch_or_sb3():
+    """The study's ablation runs (training/models/ablation, checked in so a fresh clone keeps
+    them): exactly the runs its default ablation trains, data files only, each loading and
+    acting without torch, SB3 or cloudpickle importable."""
+    from training import MODELS_DIR
+    from training.evaluation.study import ABLATION_MODES, TRAIN_SCENARIOS, build_parser
+    from training.evaluation.study.jobs import Layout, ablation_jobs
+
+    seeds = build_parser().parse_args([]).ablation_seeds
+    trains, _ = ablation_jobs(Layout.of(None), seeds, ABLATION_MODES, TRAIN_SCENARIOS, 1, 1.0,
+                              True, None)  # fmt: skip
+    models = MODELS_DIR / "ablation"
+    runs = sorted(p.parent for p in models.glob("*/*/seed*/args.json"))
+    assert runs == sorted(job.output for job in trains) and len(runs) >= 8
+    for run in runs:
+        names = {p.name for p in run.iterdir()}
+        assert {"args.json", "policy_best.npz", "normalization_best.npz"} <= names
+        assert not [n for n in names if n.endswith((".zip", ".pkl"))], (run, names)
+    rel = [r.relative_to(models).as_posix() for r in runs]
+    out = _load_without_torch(models, rel)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == [w for r in rel for w in (r.split("/")[1],) * 2 + ("ok",)]
 
 
 def test_best_false_without_a_final_policy_names_the_missing_file(single_run, tmp_path):

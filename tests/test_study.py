@@ -280,6 +280,24 @@ def test_goals_are_read_off_the_results(tmp_path):
     write([r if not r[1].startswith("QP + failover") else [*r[:2], 0.05, *r[3:]] for r in rows])
     by_scenario = {g["goal"].split(":")[0]: g for g in study.goal_rows(tmp_path)}
     assert by_scenario["failure"]["met"] == "no" and by_scenario["mismatch"]["met"] == "yes"
+    # a nominal row labelled with what its run changed is still that mode's row; one trained
+    # on another preset is not, and two of one mode are an error naming them
+    named = [
+        r
+        if r[:2] != ["nominal", "PPO single"]
+        else ["nominal", "PPO single, 64 of 128 copies in 2 s episodes", *r[2:]]
+        for r in rows
+    ]
+    named.append(["nominal", "PPO single, trained on scenario=hard", 0.01, 0, 0, 0, 0, 0, 100])
+    write(named)
+    nominal = [g for g in study.goal_rows(tmp_path) if g["goal"].startswith("nominal")]
+    assert [(g["policy"], g["met"]) for g in nominal] == [
+        ("PPO single, 64 of 128 copies in 2 s episodes", "yes"),
+        ("MAPPO", "no"),
+    ]
+    write([*named, ["nominal", "PPO single, observing last 2 actions", 0.1, 0, 0, 0, 0, 0, 100]])
+    with pytest.raises(ValueError, match=r"2 nominal rows of PPO single trained on nominal, expected one: \['PPO single, 64 of 128"):  # fmt: skip
+        study.goal_rows(tmp_path)
     with pytest.raises(ValueError, match=r"results\.csv is missing"):
         study.goal_rows(tmp_path / "none")
 
@@ -598,7 +616,8 @@ def test_a_pair_of_its_own_config_file_trains_with_it_and_is_kept_when_it_did(tm
                             True, ablation=ablation)  # fmt: skip
             k = job.argv.index("--config")
             assert Path(job.argv[k + 1]).resolve() == path.resolve()
-            assert job.expect["hyperparameters"] == hp
+            budget = PRESET_BUDGET.get((preset, mode), hp["total_timesteps"])  # nominal single
+            assert job.expect["hyperparameters"] == {**hp, "total_timesteps": budget}
     # the study's other presets of each mode keep the mode's file (residual on nominal)
     kept = 0
     for mode in {mode for _, mode in PRESET_CONFIG}:

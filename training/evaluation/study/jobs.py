@@ -89,12 +89,13 @@ FAILOVER_ROWS = tuple(s for s in SCENARIO_NAMES
 #: at 16M (median last-quarter gain 12.6%) and trains for 32M: its best models on the hidden
 #: disturbed suite went from 0.0108, 0.0150, 0.0123, 0.0167 and 0.0139 m/s at 16M to 0.0108,
 #: 0.0096, 0.0123, 0.0121 and 0.0117 at 32M (row mean 0.0137 to 0.0113), none lost. PPO single
-#: on nominal reached the plateau on 2 of 5 seeds at 16M (median last-quarter gain 9.6%) and
-#: stays at 16M: at 32M (the study's 12th invocation, all 5 seeds) 4 of 5 reach it and the
-#: row's mean on the hidden suite's random episodes falls from 0.0048 to 0.0042 m/s, but the
-#: runs fit the default start's narrow distribution and stop carrying over to the paper's
-#: start: seed 2 loses that episode and the row goes from 1.89x the tuned QP to 4.08x
-#: (docs/guide/benchmark.md).
+#: on nominal from 20 s episodes alone (``single.json``) reached the plateau on 2 of 5 seeds at
+#: 16M (median last-quarter gain 9.6%) and stayed at 16M: at 32M (the study's 12th invocation,
+#: all 5 seeds) 4 of 5 reach it and the row's mean on the hidden suite's random episodes falls
+#: from 0.0048 to 0.0042 m/s, but the runs fit the default start's narrow distribution and stop
+#: carrying over to the paper's start: seed 2 loses that episode and the row goes from 1.89x
+#: the tuned QP to 4.08x. With half its copies in 2 s episodes (``PRESET_CONFIG``) the 16M runs
+#: are 1.25x (docs/guide/benchmark.md).
 PRESET_BUDGET = {
     (scenario, "single"): 16_000_000 for scenario in ("nominal", "mismatch", "delayed", "failure")
 } | {("disturbed", "single"): 32_000_000}

@@ -190,25 +190,43 @@ def goal_rows(out: Path) -> list[dict]:
             "value": value,
             "met": "yes" if met else "no",
         })  # fmt: skip
-    nominal = {r["policy"]: r for r in rows if r["scenario"] == "nominal"}
-    qp = next(r for k, r in nominal.items() if k.startswith("QP, tuned"))
+    nominal = [r for r in rows if r["scenario"] == "nominal"]
+    qp = next(r for r in nominal if r["policy"].startswith("QP, tuned"))
+    own = {label: _trained_on_nominal(nominal, label) for label in ("PPO single", "MAPPO")}
     for label, ref_label, what in (("PPO single", None, "the tuned QP"),
                                    ("MAPPO", "PPO single", "PPO single")):  # fmt: skip
-        if label not in nominal:
-            continue
-        ref = qp if ref_label is None else nominal[ref_label]
-        ratio = float(nominal[label]["mean_tracking_error"]) / float(ref["mean_tracking_error"])
-        lost = int(nominal[label]["episodes_lost"])
+        row = own[label]
+        if row is None or (ref_label is not None and own[ref_label] is None):
+            continue  # a study without that mode (--modes)
+        ref = qp if ref_label is None else own[ref_label]
+        ratio = float(row["mean_tracking_error"]) / float(ref["mean_tracking_error"])
+        lost = int(row["episodes_lost"])
         met = ratio <= 1.5 and (ref_label is not None or lost == 0)
         goals.append({
             "goal": f"nominal: {label} within 1.5x {what}"
                     + (", no episode lost" if ref_label is None else ""),
-            "policy": label,
-            "value": f"{ratio:.2f}x ({float(nominal[label]['mean_tracking_error']):.4g} vs "
+            "policy": row["policy"],
+            "value": f"{ratio:.2f}x ({float(row['mean_tracking_error']):.4g} vs "
                      f"{float(ref['mean_tracking_error']):.4g} m/s); lost {lost}",
             "met": "yes" if met else "no",
         })  # fmt: skip
     return goals
+
+
+def _trained_on_nominal(rows: list[dict], label: str) -> dict | None:
+    """The nominal suite's row of mode ``label`` trained on nominal: ``label`` itself or
+    ``label`` with what its run changed (``"PPO single, 64 of 128 copies in 2 s episodes"``),
+    not a row trained on another preset (``", trained on scenario=..."``); ``None`` if the
+    study has none, ``ValueError`` naming them if it has several."""
+    mine = [r for r in rows
+            if (r["policy"] == label or r["policy"].startswith(label + ", "))
+            and ", trained on scenario=" not in r["policy"]]  # fmt: skip
+    if len(mine) > 1:
+        raise ValueError(
+            f"results.csv has {len(mine)} nominal rows of {label} trained on nominal, expected "
+            f"one: {[r['policy'] for r in mine]}"
+        )
+    return mine[0] if mine else None
 
 
 def overview_rows(out: Path) -> list[dict]:
