@@ -355,6 +355,20 @@ for name in {rel!r}:
     )
 
 
+def _data_only_and_loaded(models, runs):
+    """Check each run folder holds the data files and no zip or pickle, then load them all
+    without torch (:func:`_load_without_torch`); returns the runs' paths under ``models`` and
+    the loader's completed process (exit status 0 checked)."""
+    for run in runs:
+        names = {p.name for p in run.iterdir()}
+        assert {"args.json", "policy_best.npz", "normalization_best.npz"} <= names
+        assert not [n for n in names if n.endswith((".zip", ".pkl"))], (run, names)
+    rel = [r.relative_to(models).as_posix() for r in runs]
+    out = _load_without_torch(models, rel)
+    assert out.returncode == 0, out.stderr
+    return rel, out
+
+
 def test_shipped_runs_are_data_and_load_without_torch_or_sb3():
     models = REPO / "training" / "models"
     runs = sorted(p.parent for p in models.glob("*/*/seed*/args.json"))
@@ -372,13 +386,7 @@ def test_shipped_runs_are_data_and_load_without_torch_or_sb3():
     assert set(compare.SHIPPED_RUNS) <= groups <= designed, sorted(groups - designed)
     for group in compare.SHIPPED_RUNS:
         assert len([r for r in study if r.parent.relative_to(models).as_posix() == group]) >= 5
-    for run in runs:
-        names = {p.name for p in run.iterdir()}
-        assert {"args.json", "policy_best.npz", "normalization_best.npz"} <= names
-        assert not [n for n in names if n.endswith((".zip", ".pkl"))], (run, names)
-    rel = [r.relative_to(models).as_posix() for r in runs]
-    out = _load_without_torch(models, rel)
-    assert out.returncode == 0, out.stderr
+    rel, out = _data_only_and_loaded(models, runs)
     # train_ppo's runs sit in a folder named after their mode; the others' mode is recorded
     modes = [json.loads((models / r / "args.json").read_text())["mode"] for r in rel]
     assert all(r.split("/")[1] == m for r, m in zip(rel, modes, strict=True) if models / r in study)
@@ -400,13 +408,7 @@ def test_the_shipped_ablation_runs_are_data_and_load_without_torch_or_sb3():
     models = MODELS_DIR / "ablation"
     runs = sorted(p.parent for p in models.glob("*/*/seed*/args.json"))
     assert runs == sorted(job.output for job in trains) and len(runs) >= 8
-    for run in runs:
-        names = {p.name for p in run.iterdir()}
-        assert {"args.json", "policy_best.npz", "normalization_best.npz"} <= names
-        assert not [n for n in names if n.endswith((".zip", ".pkl"))], (run, names)
-    rel = [r.relative_to(models).as_posix() for r in runs]
-    out = _load_without_torch(models, rel)
-    assert out.returncode == 0, out.stderr
+    rel, out = _data_only_and_loaded(models, runs)
     assert out.stdout.split() == [w for r in rel for w in (r.split("/")[1],) * 2 + ("ok",)]
 
 
