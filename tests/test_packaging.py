@@ -30,7 +30,7 @@ RUN_FILES = ("args.json", "policy_best.npz", "normalization_best.npz", "train_su
 
 def _data_files() -> list[str]:
     """What must ship: every config, and every data file of the shipped runs (each run of
-    the default table, the seeds of a group included)."""
+    the default table, the seeds of a group included, and the study's ablation runs)."""
     from training import compare
 
     files = [f"training/configs/{p.name}" for p in (REPO / "training/configs").glob("*.json")]
@@ -41,6 +41,11 @@ def _data_files() -> list[str]:
     groups += (REPO / "training/models/nominal").glob("benchmarl_*")
     runs = [r for g in groups for r in (compare.seed_folders(g) or [g])]
     assert len(runs) >= len(compare.SHIPPED_RUNS)
+    ablation = sorted(
+        p.parent for p in (REPO / "training/models/ablation").glob("*/*/seed*/args.json")
+    )
+    assert ablation  # the study's ablation runs, which it reads (tests/test_safe_loading.py)
+    runs += ablation
     for run in runs:
         for name in RUN_FILES:
             files.append((run / name).relative_to(REPO).as_posix())
