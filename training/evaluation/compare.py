@@ -168,6 +168,8 @@ COLUMNS = [
 ]
 #: How the tuned baseline's row label starts (the reference of the statistics).
 TUNED_LABEL = "QP, tuned gains"
+#: What a learned row's label says of a run trained on another preset (``TRAINED_ON + "hard"``).
+TRAINED_ON = ", trained on scenario="
 #: The delay-compensating baseline's row (baselines.predictor), on scenarios with a delay.
 PREDICTOR_LABEL = "QP + predictor, tuned"
 #: The failover baseline's row (baselines.failover), on planar scenarios with robot failures.
@@ -534,7 +536,7 @@ def _run_label(group: RunGroup, policy, differences: dict, by_path: bool) -> str
     shown.pop("control_dt", None)
     if "scenario" in differences:
         trained, here = shown.pop("scenario")
-        label += f", trained on scenario={trained}"
+        label += TRAINED_ON + trained
         for name in [k for k in shown if k in SCENARIO_SETS]:  # knobs: what the scenarios give?
             a, b = shown[name]
             if _same(a, task.knob_values(trained)[name]) and _same(b, task.knob_values(here)[name]):

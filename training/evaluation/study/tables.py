@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from training.evaluation.compare import is_learned
+from training.evaluation.compare import TRAINED_ON, is_learned
 
 #: "Quality" for the wall-time criterion: this many times the tuned QP's error.
 QUALITY_FACTOR = 1.5
@@ -220,7 +220,7 @@ def _trained_on_nominal(rows: list[dict], label: str) -> dict | None:
     study has none, ``ValueError`` naming them if it has several."""
     mine = [r for r in rows
             if (r["policy"] == label or r["policy"].startswith(label + ", "))
-            and ", trained on scenario=" not in r["policy"]]  # fmt: skip
+            and TRAINED_ON not in r["policy"]]  # fmt: skip
     if len(mine) > 1:
         raise ValueError(
             f"results.csv has {len(mine)} nominal rows of {label} trained on nominal, expected "
@@ -248,7 +248,7 @@ def overview_rows(out: Path) -> list[dict]:
             # "PPO single" on its own training preset, "PPO single, trained on scenario=X"
             # elsewhere: one row per (mode, training preset). A training field the suite sets
             # for everyone follows the preset in both ("..., trained with start=ring ...").
-            base, _, trained = label.partition(", trained on scenario=")
+            base, _, trained = label.partition(TRAINED_ON)
             if not trained:
                 base, sep, rest = base.partition(", trained with ")
                 trained = r["scenario"] + (sep + rest if sep else "")
